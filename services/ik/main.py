@@ -1,0 +1,266 @@
+"""IK service: the nominal controller, policy switching and the safety filter, at 50 Hz.
+
+Thin shell over :class:`cobotguard.control.ik.IkCore` (keys, rates and config: ``services/ik/README.md``).
+Threads: Zenoh callbacks only enqueue; a command worker validates JSON commands (goal reachability
+needs IK solves, which must not stall the control tick); the control loop owns the core.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import signal
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import tyro
+import zenoh
+
+from cobotguard.bus import BusConfig, Events, Health, declare_alive, open_session, reply_json, stream_publisher
+from cobotguard.control.ik import IkConfig, IkCore, TickInputs
+from cobotguard.control.kinematics import ArmKinematics
+from cobotguard.interface import messages as M
+from cobotguard.interface.commands import CommandError, Tool, parse_goal, parse_mode, parse_stop, parse_tool
+from cobotguard.interface.keys import Keys
+
+log = logging.getLogger("cobotguard.ik")
+SERVICE = "ik"
+
+
+@dataclass(frozen=True)
+class IkServiceConfig:
+    ik: IkConfig = IkConfig()
+    command_state_hz: float = 2.0  # republish rate of the accepted command state (and on every change)
+
+
+class Latest:
+    """Latest decoded stream sample with its local receive time (monotonic)."""
+
+    def __init__(self):
+        self.value = None
+        self.stamp_s: float | None = None
+        self.origin_ns = 0
+
+
+class IkService:
+    def __init__(self, session: zenoh.Session, keys: Keys, cfg: IkServiceConfig):
+        self.session, self.keys, self.cfg = session, keys, cfg
+        self.core = IkCore(cfg.ik)
+        self.checker = ArmKinematics()  # the command worker's own Pinocchio data (thread safety)
+        self.core_checker = IkCore(cfg.ik, kin=self.checker)
+        self.events = Events(session, keys, SERVICE)
+        self.health = Health(keys).attach(session)
+        self.mode, self.tool = "engage", Tool()
+        self.joint = Latest()
+        self.last_error: str | None = None
+        self.critic: tuple[float, float] | None = None
+        self._lock = threading.Lock()
+        self._status: dict = {}
+        self._inbox: queue.Queue = queue.Queue(maxsize=256)
+        self._accepted: queue.Queue = queue.Queue()
+        self._seq = 0
+        self._state_dirty = True
+        self.ticks = self.missed = 0
+
+        self.pub_cmd = stream_publisher(session, keys.joint_command)
+        self.pub_state = session.declare_publisher(keys.command_state)
+        self.sub_joint = session.declare_subscriber(keys.joint_state, zenoh.handlers.RingChannel(1))
+        self.sub_policy = session.declare_subscriber(keys.policy_target, zenoh.handlers.RingChannel(1))
+        self.sub_critic = session.declare_subscriber(keys.critic, zenoh.handlers.RingChannel(1))
+        self._subs = [
+            session.declare_subscriber(getattr(keys, name), self._enqueue(name))
+            for name in ("goal", "mode", "tool", "stop")
+        ]
+        self._subs.append(session.declare_subscriber(keys.events, self._on_event))
+        self.queryable = session.declare_queryable(keys.status, self._on_status)
+        self.policy, self.policy_stamp, self.critic_stamp = None, None, None
+
+    # ---------------------------------------------------------------- callbacks (Zenoh threads: tiny)
+    def _enqueue(self, name: str):
+        def cb(sample: zenoh.Sample) -> None:
+            try:
+                self._inbox.put_nowait((name, sample.payload.to_bytes()))
+            except queue.Full:
+                log.warning("command inbox full, dropping %s", name)
+
+        return cb
+
+    def _on_event(self, sample: zenoh.Sample) -> None:
+        try:
+            ev = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        if isinstance(ev, dict) and ev.get("level") == "error":
+            self.last_error = f"{ev.get('service', '?')}: {ev.get('message', '')}"
+
+    def _on_status(self, query: zenoh.Query) -> None:
+        with self._lock:
+            status = dict(self._status)
+        status["services"] = self.health.snapshot()
+        status["last_error"] = self.last_error
+        reply_json(query, status)
+
+    # ---------------------------------------------------------------- command worker
+    def command_worker(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            try:
+                name, payload = self._inbox.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                if name == "goal":
+                    goal = parse_goal(payload)
+                    q = self.joint.value
+                    reason = self.core_checker.check_goal(goal, None if q is None else q[0])
+                    if reason:
+                        raise CommandError(reason)
+                    self._accepted.put(("goal", goal))
+                elif name == "mode":
+                    self._accepted.put(("mode", parse_mode(payload)))
+                elif name == "tool":
+                    self._accepted.put(("tool", parse_tool(payload)))
+                else:
+                    parse_stop(payload)
+                    self._accepted.put(("stop", None))
+            except CommandError as exc:
+                self.events.error("rejected_command", str(exc), key=getattr(self.keys, name))
+
+    # ---------------------------------------------------------------- control loop
+    def _apply_accepted(self) -> None:
+        while True:
+            try:
+                name, value = self._accepted.get_nowait()
+            except queue.Empty:
+                return
+            if name == "goal":
+                self.core.set_goal(value)
+                self.events.info("goal", f"goal accepted: {json.dumps(value.to_json())}")
+            elif name == "mode":
+                self.mode = value
+            elif name == "tool":
+                self.tool = value
+            else:
+                self.core.stop()
+                self.events.info("stop", "controlled stop: holding until the next goal")
+            self._state_dirty = True
+
+    def _read_streams(self, now: float) -> None:
+        s = self.sub_joint.try_recv()
+        if s is not None:
+            try:
+                js = M.decode(M.JointState, s.payload.to_bytes())
+                q = M.finite_vector(js.q_rad, 6, "JointState.q_rad")
+                self.joint.value = (q, js)
+                self.joint.stamp_s = now
+                self.joint.origin_ns = js.header.origin_stamp_ns
+            except M.DecodeError as exc:
+                self.events.error("bad_joint_state", str(exc))
+        s = self.sub_policy.try_recv()
+        if s is not None:
+            try:
+                pt = M.decode(M.PolicyTarget, s.payload.to_bytes())
+                self.policy, self.policy_stamp = M.finite_vector(pt.q_rad, 6, "PolicyTarget.q_rad"), now
+            except M.DecodeError as exc:
+                self.events.error("bad_policy_target", str(exc))
+        s = self.sub_critic.try_recv()
+        if s is not None:
+            try:
+                c = M.decode(M.Critic, s.payload.to_bytes())
+                v = M.finite_vector([c.body, c.tool], 2, "Critic")
+                if np.any(v < 0) or np.any(v > 1):
+                    raise M.DecodeError(f"Critic values must be in [0, 1], got {v.tolist()}")
+                self.critic, self.critic_stamp = (float(v[0]), float(v[1])), now
+            except M.DecodeError as exc:
+                self.events.error("bad_critic", str(exc))
+
+    def tick(self, now: float) -> None:
+        self._apply_accepted()
+        self._read_streams(now)
+        q_meas = None if self.joint.value is None else self.joint.value[0]
+        out = self.core.step(
+            TickInputs(now, q_meas, self.joint.stamp_s, self.policy, self.policy_stamp, self.critic, self.critic_stamp)
+        )
+        for level, kind, message in out.events:
+            self.events.publish(level, kind, message)
+        if out.q_cmd_rad is not None:
+            msg = M.JointCommand(controller=out.controller)
+            msg.q_rad.extend(out.q_cmd_rad.tolist())
+            self._seq += 1
+            M.stamp(msg, self._seq, origin_stamp_ns=self.joint.origin_ns or None)
+            self.pub_cmd.put(msg.SerializeToString())
+        self._update_status(q_meas, out.controller)
+
+    def _command_state(self) -> dict:
+        g = self.core.goal
+        return {
+            "goal": None if g is None else g.to_json(),
+            "mode": self.mode,
+            "tool": self.tool.to_json(),
+            "stopped": self.core.stopped,
+        }
+
+    def _update_status(self, q_meas, controller: str) -> None:
+        status = self._command_state()
+        status.update(
+            q=None if q_meas is None else q_meas.tolist(),
+            q_cmd=None if self.core.q_cmd is None else self.core.q_cmd.tolist(),
+            tcp=None if q_meas is None else self.core.tcp(q_meas),
+            controller=controller,
+            critic=None if self.critic is None else {"body": self.critic[0], "tool": self.critic[1]},
+            ticks=self.ticks,
+            missed_ticks=self.missed,
+            stamp_ns=time.time_ns(),
+        )
+        with self._lock:
+            self._status = status
+
+    def publish_command_state(self) -> None:
+        self.pub_state.put(json.dumps(self._command_state()).encode())
+        self._state_dirty = False
+
+    def run(self, stop: threading.Event) -> None:
+        dt = self.cfg.ik.dt_s
+        state_period = 1.0 / self.cfg.command_state_hz
+        next_tick = time.monotonic()
+        next_state = next_tick
+        while not stop.is_set():
+            now = time.monotonic()
+            if now < next_tick:
+                time.sleep(next_tick - now)
+                continue
+            if now - next_tick > dt:  # we are late by more than a period: count and skip the backlog
+                self.missed += int((now - next_tick) / dt)
+                next_tick = now
+            self.tick(now)
+            self.ticks += 1
+            if self._state_dirty or now >= next_state:
+                self.publish_command_state()
+                next_state = now + state_period
+            next_tick += dt
+
+
+def run(cfg: IkServiceConfig, bus: BusConfig, stop: threading.Event) -> None:
+    session = open_session(bus)
+    try:
+        svc = IkService(session, bus.keys, cfg)
+        token = declare_alive(session, bus.keys, SERVICE)
+        worker = threading.Thread(target=svc.command_worker, args=(stop,), name="ik-commands", daemon=True)
+        worker.start()
+        log.info("ik running at %.0f Hz on %s", cfg.ik.rate_hz, bus.keys.prefix)
+        svc.run(stop)
+        token.undeclare()
+        worker.join(timeout=1.0)
+    finally:
+        session.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = tyro.cli(IkServiceConfig, args=argv, description="cobotguard IK service")
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    run(cfg, BusConfig.from_env(), stop)
+    return 0

@@ -1,0 +1,153 @@
+"""Zenoh plumbing shared by every service shell: session config, stream publishers, events, health.
+
+Topology (FIELD-NOTES): one router (our ``cobotguard router`` service, a Python Zenoh session in router
+mode); every service is a *peer* that connects to it, multicast scouting off, gossip through the router.
+
+Environment (read by :meth:`BusConfig.from_env`, never at import time):
+- ``COBOTGUARD_ROBOT`` (default ``indy7``): the ``<robot>`` key chunk;
+- ``COBOTGUARD_ZENOH_CONNECT`` (default ``tcp/127.0.0.1:7447``): comma-separated router endpoints;
+- ``COBOTGUARD_ZENOH_LISTEN`` (peers: default ``tcp/127.0.0.1:0``; router: ``tcp/127.0.0.1:7447``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import zenoh
+
+from cobotguard.interface.commands import event
+from cobotguard.interface.keys import DEFAULT_ROBOT, Keys
+
+log = logging.getLogger("cobotguard.bus")
+
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+
+
+def _split(value: str) -> tuple[str, ...]:
+    return tuple(v.strip() for v in value.split(",") if v.strip())
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    robot: str = DEFAULT_ROBOT
+    connect: tuple[str, ...] = (DEFAULT_ROUTER,)
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:0",)
+
+    @staticmethod
+    def from_env(router: bool = False) -> BusConfig:
+        env = os.environ
+        default_listen = DEFAULT_ROUTER if router else "tcp/127.0.0.1:0"
+        return BusConfig(
+            robot=env.get("COBOTGUARD_ROBOT", DEFAULT_ROBOT),
+            connect=() if router else _split(env.get("COBOTGUARD_ZENOH_CONNECT", DEFAULT_ROUTER)),
+            listen=_split(env.get("COBOTGUARD_ZENOH_LISTEN", default_listen)),
+        )
+
+    @property
+    def keys(self) -> Keys:
+        return Keys(self.robot)
+
+    def zenoh_config(self, mode: str = "peer") -> zenoh.Config:
+        # A config replaces Zenoh's defaults rather than merging: restate everything we rely on.
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(mode))
+        conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        if mode != "router":
+            conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+            # Keep retrying the router forever: services may start before it, or outlive a restart.
+            conf.insert_json5("connect/timeout_ms", "-1")
+            conf.insert_json5("connect/exit_on_failure", "false")
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        return conf
+
+
+def open_session(cfg: BusConfig, mode: str = "peer") -> zenoh.Session:
+    return zenoh.open(cfg.zenoh_config(mode))
+
+
+def stream_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """Publisher for a high-rate stream: drop rather than block, real-time priority, no batching."""
+    return session.declare_publisher(
+        key, congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.REAL_TIME, express=True
+    )
+
+
+def command_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """Publisher for low-rate commands and events: reliable delivery (BLOCK), default priority."""
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+class Events:
+    """Publishes JSON events on ``<prefix>/events`` and logs them; keeps the last error."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, service: str):
+        self._pub = command_publisher(session, keys.events)
+        self.service = service
+        self.last_error: str | None = None
+        self._log = logging.getLogger(f"cobotguard.{service}")
+
+    def publish(self, level: str, kind: str, message: str, **extra) -> None:
+        getattr(self._log, {"error": "error", "warn": "warning"}.get(level, "info"))("%s: %s", kind, message)
+        if level == "error":
+            self.last_error = message
+        try:
+            self._pub.put(event(self.service, level, kind, message, **extra))
+        except zenoh.ZError as exc:  # the bus may be going down; the log line above stays
+            log.warning("could not publish event: %s", exc)
+
+    def error(self, kind: str, message: str, **extra) -> None:
+        self.publish("error", kind, message, **extra)
+
+    def info(self, kind: str, message: str, **extra) -> None:
+        self.publish("info", kind, message, **extra)
+
+
+@dataclass
+class Health:
+    """Which services are alive, from liveliness tokens (PUT = alive, DELETE = gone or crashed)."""
+
+    keys: Keys
+    alive: dict[str, bool] = field(default_factory=dict)
+    on_change: Callable[[str, bool], None] | None = None
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+    _sub: object = None
+
+    def attach(self, session: zenoh.Session) -> Health:
+        self._sub = session.liveliness().declare_subscriber(self.keys.alive_all, self._on_sample, history=True)
+        return self
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        up = sample.kind == zenoh.SampleKind.PUT
+        with self._lock:
+            self.alive[name] = up
+        if self.on_change is not None:
+            self.on_change(name, up)
+
+    def snapshot(self) -> dict[str, bool]:
+        with self._lock:
+            return dict(self.alive)
+
+
+def declare_alive(session: zenoh.Session, keys: Keys, service: str) -> zenoh.LivelinessToken:
+    return session.liveliness().declare_token(keys.alive_token(service))
+
+
+def query_json(session: zenoh.Session, key: str, timeout_s: float = 2.0) -> dict | None:
+    """Ask a JSON queryable; first good reply as a dict, or None if nobody answered in time."""
+    for reply in session.get(key, timeout=timeout_s):
+        if reply.ok is not None:
+            try:
+                return json.loads(reply.ok.payload.to_bytes())
+            except ValueError:
+                continue
+    return None
+
+
+def reply_json(query: zenoh.Query, obj: dict) -> None:
+    query.reply(query.key_expr, json.dumps(obj).encode())

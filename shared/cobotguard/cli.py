@@ -1,0 +1,57 @@
+"""``cobotguard <command> [args]``: one entry point for every service, tool and pipeline.
+
+Each command is a ``module:function`` taking ``argv`` (list of strings) and returning an exit code. The
+modules are imported only when their command runs, so ``cobotguard --help`` stays fast and a service
+never pulls in another one's dependencies (torch, viser, ...).
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import os
+import sys
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "router": ("cobotguard_services.router.main:main", "Zenoh router for the cobotguard bus"),
+    "sim": ("cobotguard_services.sim.main:main", "MuJoCo Indy7 simulation service"),
+    "ik": ("cobotguard_services.ik.main:main", "IK service: nominal controller + safety filter"),
+    "launch": ("cobotguard.launch:main", "run the whole system locally (what `make demo` does)"),
+    "eval": ("cobotguard.eval:main", "evaluate a controller on scenarios in the MuJoCo sim"),
+    "send": ("cobotguard.tools.send:main", "send a JSON command (goal, mode, tool, stop, scenario)"),
+    "status": ("cobotguard.tools.send:status_main", "print the status queryable"),
+    "bench-latency": ("cobotguard.bench.latency:main", "bus latency benchmark of the running system"),
+    "gen-robot": ("cobotguard.robot.gen:main", "regenerate indy7.urdf / indy7.xml from the robot table"),
+}
+
+
+def _usage() -> str:
+    width = max(len(n) for n in COMMANDS)
+    rows = "\n".join(f"  {n.ljust(width)}  {d}" for n, (_, d) in COMMANDS.items())
+    return f"usage: cobotguard <command> [args]\n\ncommands:\n{rows}\n"
+
+
+def setup_logging() -> None:
+    logging.basicConfig(
+        level=os.environ.get("COBOTGUARD_LOG", "INFO").upper(),
+        format="%(asctime)s %(levelname).1s %(name)s: %(message)s",
+        datefmt="%H:%M:%S",
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    if not args or args[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0
+    name, rest = args[0], args[1:]
+    if name not in COMMANDS:
+        print(f"cobotguard: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module, func = COMMANDS[name][0].split(":")
+    setup_logging()
+    return int(getattr(importlib.import_module(module), func)(rest) or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

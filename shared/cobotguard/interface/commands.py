@@ -1,0 +1,130 @@
+"""JSON commands (any Zenoh client can operate the system) and their validation.
+
+Every parser takes raw bytes and returns a frozen value or raises :class:`CommandError` with a reason
+a user can act on. Nothing downstream sees an unvalidated command. Reachability of a goal is checked by
+the IK service (it needs the kinematics); everything that can be checked from the message alone is here.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+
+from cobotguard.robot.table import INDY7, RobotTable
+
+MODES = ("engage", "protective")
+TOOL_SIZE_MAX_M = 0.4
+TOOL_OFFSET_MAX_M = 0.3
+
+
+class CommandError(ValueError):
+    """A rejected command; ``str(err)`` is the reason published on ``events`` and kept in ``last_error``."""
+
+
+def _load(payload: bytes | str, what: str) -> dict:
+    try:
+        obj = json.loads(payload)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise CommandError(f"{what}: malformed JSON ({exc})") from None
+    if not isinstance(obj, dict):
+        raise CommandError(f"{what}: expected a JSON object, got {type(obj).__name__}")
+    return obj
+
+
+def _vec(obj: dict, field: str, n: int, what: str, default=None) -> tuple[float, ...]:
+    if field not in obj:
+        if default is not None:
+            return tuple(default)
+        raise CommandError(f"{what}: missing field {field!r}")
+    v = obj[field]
+    if not isinstance(v, list) or len(v) != n:
+        raise CommandError(f"{what}: {field!r} must be a list of {n} numbers, got {v!r}")
+    out = []
+    for x in v:
+        if isinstance(x, bool) or not isinstance(x, (int, float)):
+            raise CommandError(f"{what}: {field!r} must hold numbers, got {x!r}")
+        if not math.isfinite(x):
+            raise CommandError(f"{what}: {field!r} has a non-finite value {x!r}")
+        out.append(float(x))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class Goal:
+    """TCP target in the base frame: ``position`` [m], ``rpy`` [rad] (URDF convention)."""
+
+    position: tuple[float, float, float]
+    rpy: tuple[float, float, float]
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Tool:
+    """Tool box in the TCP frame: full ``size`` [m] and centre ``offset`` [m]."""
+
+    size: tuple[float, float, float] = (0.08, 0.14, 0.10)
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.05)
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+# Default orientation: tool z pointing down (as in Neuromeka's home pose).
+DEFAULT_RPY = (math.pi, 0.0, 0.0)
+
+
+def parse_goal(payload: bytes | str, robot: RobotTable = INDY7) -> Goal:
+    obj = _load(payload, "goal")
+    unknown = set(obj) - {"position", "rpy"}
+    if unknown:
+        raise CommandError(f"goal: unknown field(s) {sorted(unknown)}")
+    pos = _vec(obj, "position", 3, "goal")
+    rpy = _vec(obj, "rpy", 3, "goal", default=DEFAULT_RPY)
+    lo, hi = robot.goal_lower_m, robot.goal_upper_m
+    for i, axis in enumerate("xyz"):
+        if not lo[i] <= pos[i] <= hi[i]:
+            raise CommandError(
+                f"goal: position {axis}={pos[i]:.3f} m is outside the workspace [{lo[i]:.2f}, {hi[i]:.2f}] m"
+            )
+    return Goal(pos, rpy)  # type: ignore[arg-type]
+
+
+def parse_mode(payload: bytes | str) -> str:
+    obj = _load(payload, "mode")
+    mode = obj.get("mode")
+    if mode not in MODES:
+        raise CommandError(f"mode: unknown mode {mode!r}; expected one of {list(MODES)}")
+    return mode
+
+
+def parse_tool(payload: bytes | str) -> Tool:
+    obj = _load(payload, "tool")
+    unknown = set(obj) - {"size", "offset"}
+    if unknown:
+        raise CommandError(f"tool: unknown field(s) {sorted(unknown)}")
+    size = _vec(obj, "size", 3, "tool")
+    offset = _vec(obj, "offset", 3, "tool", default=(0.0, 0.0, 0.0))
+    if any(not 0.0 < s <= TOOL_SIZE_MAX_M for s in size):
+        raise CommandError(f"tool: each size must be in (0, {TOOL_SIZE_MAX_M}] m, got {list(size)}")
+    if any(abs(o) > TOOL_OFFSET_MAX_M for o in offset):
+        raise CommandError(f"tool: each offset must be within +-{TOOL_OFFSET_MAX_M} m, got {list(offset)}")
+    return Tool(size, offset)  # type: ignore[arg-type]
+
+
+def parse_stop(payload: bytes | str) -> None:
+    if payload in (b"", ""):
+        return None
+    _load(payload, "stop")
+    return None
+
+
+def event(service: str, level: str, kind: str, message: str, **extra) -> bytes:
+    """An ``events`` message: ``{"service", "level" (info|warn|error), "kind", "message", "stamp_ns", ...}``."""
+    import time
+
+    return json.dumps(
+        {"service": service, "level": level, "kind": kind, "message": message, "stamp_ns": time.time_ns(), **extra}
+    ).encode()

@@ -1,0 +1,1 @@
+"""Training pipelines (torch only): batched simulator, data collection, perception and policy training."""
