@@ -10,6 +10,9 @@ set -euo pipefail
 
 tag="${1:-python:3.11-slim-bookworm}"
 mirror="${DEBIAN_MIRROR:-http://deb.debian.org/debian}"
+# Python, plus the runtime libraries that the pinned wheels link against but don't bundle (Pinocchio: libgomp,
+# Boost: libquadmath). docker/Dockerfile installs the same two on the public image, where they are missing too.
+packages="python3,python3-venv,python3-pip,libgomp1,libquadmath0"
 
 if docker image inspect "$tag" >/dev/null 2>&1; then
   echo "== base image $tag exists: skip (docker rmi $tag to rebuild)"
@@ -23,7 +26,7 @@ trap 'umount -R "$root/proc" "$root/sys" 2>/dev/null || true; rm -rf "$root"' EX
 
 echo "== debootstrap bookworm minbase into $root from $mirror"
 t0=$(date +%s)
-debootstrap --variant=minbase --include=python3,python3-venv,python3-pip bookworm "$root" "$mirror" >/dev/null
+debootstrap --variant=minbase --include="$packages" bookworm "$root" "$mirror" >/dev/null
 echo "== debootstrap took $(( $(date +%s) - t0 )) s"
 
 # Slim the root: the package caches, lists, docs and locales are dead weight in a runtime base.

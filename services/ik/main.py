@@ -11,6 +11,7 @@ import json
 import logging
 import queue
 import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -18,7 +19,6 @@ from dataclasses import dataclass
 import numpy as np
 import tyro
 import zenoh
-
 from cobotguard.bus import BusConfig, Events, Health, declare_alive, open_session, reply_json, stream_publisher
 from cobotguard.control.ik import IkConfig, IkCore, TickInputs
 from cobotguard.control.kinematics import ArmKinematics
@@ -67,7 +67,11 @@ class IkService:
 
         self.pub_cmd = stream_publisher(session, keys.joint_command)
         self.pub_state = session.declare_publisher(keys.command_state)
-        self.sub_joint = session.declare_subscriber(keys.joint_state, zenoh.handlers.RingChannel(1))
+        # Joint state drives the tick (lowest latency: compute as soon as the state arrives); a timer
+        # still ticks without it, so that stale input is detected and the arm held.
+        self._joint_arrived = threading.Event()
+        self._joint_sample = None
+        self.sub_joint = session.declare_subscriber(keys.joint_state, self._on_joint)
         self.sub_policy = session.declare_subscriber(keys.policy_target, zenoh.handlers.RingChannel(1))
         self.sub_critic = session.declare_subscriber(keys.critic, zenoh.handlers.RingChannel(1))
         self._subs = [
@@ -87,6 +91,10 @@ class IkService:
                 log.warning("command inbox full, dropping %s", name)
 
         return cb
+
+    def _on_joint(self, sample: zenoh.Sample) -> None:
+        self._joint_sample = (sample, time.monotonic())  # arrival time: staleness is judged from it
+        self._joint_arrived.set()
 
     def _on_event(self, sample: zenoh.Sample) -> None:
         try:
@@ -148,13 +156,14 @@ class IkService:
             self._state_dirty = True
 
     def _read_streams(self, now: float) -> None:
-        s = self.sub_joint.try_recv()
-        if s is not None:
+        arrival, self._joint_sample = self._joint_sample, None
+        if arrival is not None:
+            s, t_arrival = arrival
             try:
                 js = M.decode(M.JointState, s.payload.to_bytes())
                 q = M.finite_vector(js.q_rad, 6, "JointState.q_rad")
                 self.joint.value = (q, js)
-                self.joint.stamp_s = now
+                self.joint.stamp_s = t_arrival
                 self.joint.origin_ns = js.header.origin_stamp_ns
             except M.DecodeError as exc:
                 self.events.error("bad_joint_state", str(exc))
@@ -222,27 +231,35 @@ class IkService:
         self._state_dirty = False
 
     def run(self, stop: threading.Event) -> None:
+        """Tick on each joint state (at most at ``rate_hz``), or after 1.5 periods without one."""
         dt = self.cfg.ik.dt_s
         state_period = 1.0 / self.cfg.command_state_hz
-        next_tick = time.monotonic()
-        next_state = next_tick
+        last_tick = time.monotonic() - dt
+        next_state = last_tick
         while not stop.is_set():
+            # Without joint state, tick every period anyway (the core then holds); with it, never
+            # faster than 0.9 periods, so the safety filter's per-tick limits stay per-period limits.
+            arrived = self._joint_arrived.wait(timeout=max(0.0, last_tick + 1.5 * dt - time.monotonic()))
             now = time.monotonic()
-            if now < next_tick:
-                time.sleep(next_tick - now)
+            if arrived and now - last_tick < 0.9 * dt:
+                time.sleep(last_tick + 0.9 * dt - now)
+                now = time.monotonic()
+            elif not arrived and now - last_tick < 1.5 * dt:
                 continue
-            if now - next_tick > dt:  # we are late by more than a period: count and skip the backlog
-                self.missed += int((now - next_tick) / dt)
-                next_tick = now
+            self._joint_arrived.clear()
+            if now - last_tick > 1.5 * dt and self.ticks > 0 and self.joint.value is not None:
+                self.missed += int((now - last_tick) / dt + 0.5) - 1
+            last_tick = now
             self.tick(now)
             self.ticks += 1
             if self._state_dirty or now >= next_state:
                 self.publish_command_state()
                 next_state = now + state_period
-            next_tick += dt
 
 
 def run(cfg: IkServiceConfig, bus: BusConfig, stop: threading.Event) -> None:
+    # The command worker's IK solves hold the GIL; switch threads often so the 50 Hz tick never waits.
+    sys.setswitchinterval(0.0005)
     session = open_session(bus)
     try:
         svc = IkService(session, bus.keys, cfg)

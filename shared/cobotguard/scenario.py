@@ -231,8 +231,8 @@ class Scenario:
         for ob in self.obstacles:
             dxy = rng.uniform(-r.obstacle_position_m, r.obstacle_position_m, size=2)
             scale = 1.0 + rng.uniform(-r.obstacle_speed_frac, r.obstacle_speed_frac)
-            pos = (ob.position[0] + dxy[0], ob.position[1] + dxy[1], ob.position[2])
-            obstacles.append(replace(ob, position=pos, velocity=tuple(v * scale for v in ob.velocity)))
+            pos = (float(ob.position[0] + dxy[0]), float(ob.position[1] + dxy[1]), ob.position[2])
+            obstacles.append(replace(ob, position=pos, velocity=tuple(float(v * scale) for v in ob.velocity)))
         off = rng.uniform(-r.goal_position_m, r.goal_position_m, size=3)
         lo, hi = np.asarray(INDY7.goal_lower_m), np.asarray(INDY7.goal_upper_m)
         wps = tuple(tuple(np.clip(np.asarray(p) + off, lo, hi).tolist()) for p in self.goal_path.waypoints)

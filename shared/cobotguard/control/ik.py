@@ -34,6 +34,7 @@ class IkConfig:
     angular_speed_rad_s: float = 1.0
     critic_threshold: float = 0.8  # paper Section I-B
     stale_ticks: int = 2  # hold when no joint state for more than this many periods
+    lost_after_s: float = 1.0  # then report the joint state as lost (an error) after this long
     policy_stale_ticks: int = 3
     resync_error_rad: float = 0.15  # re-seed from the measurement if the arm is this far from the command
     reach_tol_m: float = 1e-3  # a goal whose best IK solution misses by more is unreachable
@@ -84,6 +85,7 @@ class IkCore:
         self.q_cmd: np.ndarray | None = None
         self.controller = "hold"
         self._stale = True
+        self._stale_since: float | None = None
 
     # ----------------------------------------------------------------------------------- commands
     def check_goal(self, goal: Goal, q_seed: np.ndarray | None) -> str | None:
@@ -93,8 +95,8 @@ class IkCore:
         if q_seed is not None:
             seeds.insert(0, np.asarray(q_seed))
         rng = np.random.default_rng(0)
-        seeds += [rng.uniform(self.kin.lower, self.kin.upper) * 0.6 for _ in range(6)]
-        r = self.kin.solve_global(seeds, T, max_iters=200)
+        seeds += [rng.uniform(self.kin.lower, self.kin.upper) * 0.6 for _ in range(3)]
+        r = self.kin.solve_global(seeds, T, max_iters=100, wrap=True)
         if not r.converged(self.cfg.reach_tol_m, self.cfg.reach_tol_rad):
             return (
                 f"goal: position {[round(float(v), 3) for v in goal.position]} "
@@ -120,7 +122,12 @@ class IkCore:
         )
         if not fresh:
             if not self._stale and self.q_cmd is not None:
-                events.append(("error", "stale_joint_state", "no joint state for > 2 ticks: holding"))
+                events.append(("warn", "stale_joint_state", "no joint state for > 2 ticks: holding"))
+                self._stale_since = inp.now_s
+            elif self._stale and self._stale_since is not None and inp.now_s - self._stale_since > cfg.lost_after_s:
+                events.append(("error", "joint_state_lost", f"no joint state for > {cfg.lost_after_s:.0f} s: "
+                               "holding (is the sim / robot bridge running?)"))
+                self._stale_since = None
             self._stale = True
             self.controller = "hold"
             return TickOutput(None if self.q_cmd is None else self.q_cmd.copy(), "hold", FilterReport(), tuple(events))

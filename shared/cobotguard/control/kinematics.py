@@ -40,6 +40,18 @@ class ArmKinematics:
         self.tcp = self.model.getFrameId("tcp", pin.FrameType.BODY)
         self.lower = robot.lower_rad + robot.joint_limit_margin_rad
         self.upper = robot.upper_rad - robot.joint_limit_margin_rad
+        self._wrappable = (self.upper - self.lower) > 2 * np.pi  # joint5 spans +-215 deg
+
+    def limit(self, q: np.ndarray, wrap: bool = False) -> np.ndarray:
+        """Clip to the joint limits; with ``wrap``, first bring joints whose range exceeds a turn back
+        by 2 pi when that lands inside the limits (same pose, other branch)."""
+        if wrap:
+            q = q.copy()
+            over = self._wrappable & (q > self.upper) & (q - 2 * np.pi >= self.lower)
+            under = self._wrappable & (q < self.lower) & (q + 2 * np.pi <= self.upper)
+            q[over] -= 2 * np.pi
+            q[under] += 2 * np.pi
+        return np.clip(q, self.lower, self.upper)
 
     def fk(self, q_rad: np.ndarray) -> np.ndarray:
         """(6,) -> (4, 4) T_base_tcp."""
@@ -71,13 +83,15 @@ class ArmKinematics:
         rot_tol_rad: float = 1e-4,
         damping: float = 1e-3,
         max_step_rad: float = 0.2,
+        wrap: bool = False,
     ) -> IkResult:
         """Iterate DLS steps ``dq = J^T (J J^T + lambda^2 I)^-1 e`` from ``seed`` toward ``T_goal``.
 
         The damping grows with the error (lambda^2 = damping + ||e||^2 * 1e-2) so that far targets take
-        cautious steps and near ones converge quadratically; joint limits are enforced every iteration.
+        cautious steps and near ones converge quadratically; joint limits are enforced every iteration
+        (``wrap``: see :meth:`limit`; the controller never wraps, so its commands stay continuous).
         """
-        q = np.clip(np.asarray(seed_rad, dtype=float).copy(), self.lower, self.upper)
+        q = self.limit(np.asarray(seed_rad, dtype=float).copy())
         e, J = self.pose_error(q, T_goal)
         it = 0
         for it in range(1, max_iters + 1):
@@ -89,7 +103,7 @@ class ArmKinematics:
             n = np.abs(dq).max()
             if n > max_step_rad:
                 dq *= max_step_rad / n
-            q = np.clip(q + dq, self.lower, self.upper)
+            q = self.limit(q + dq, wrap)
             e, J = self.pose_error(q, T_goal)
         return IkResult(q, float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:])), it)
 

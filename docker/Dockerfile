@@ -1,0 +1,67 @@
+# cobotguard images: one Dockerfile, a shared build stage, one small target per dependency set.
+#
+#   core   router, sim, ik (and every service that needs only the base dependencies): no torch, no viser
+#   ui     core + the `ui` extra (dashboard, recorder)            -- built once the dashboard lands
+#   learn  core + the `learn` extra (perception, policy; torch)   -- built once those services land
+#
+# Each service runs the same image with its own command (`cobotguard <service>`), set in docker-compose.yml.
+#
+# BASE_IMAGE defaults to the public Python image. On machines without a registry `make docker-base` builds a
+# local image under that same name (debootstrap + docker import), so this file needs no branch per machine.
+#
+# Dependencies: from docker/wheels/ when it holds wheels (`make docker-wheels` fills it on the host with
+# `pip download`, which trusts the host's TLS proxy), else from PyPI. Either way only the virtualenv reaches
+# the final image: no wheels, no CA bundle, no pip cache.
+ARG BASE_IMAGE=python:3.11-slim-bookworm
+
+FROM ${BASE_IMAGE} AS build
+ENV PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1 PYTHONDONTWRITEBYTECODE=1
+RUN python3 -m venv /opt/venv
+ENV PATH=/opt/venv/bin:$PATH
+COPY docker/wheels/ /wheels/
+COPY docker/requirements.py docker/install.sh /docker/
+COPY pyproject.toml /src/
+# The dependency layer depends only on pyproject.toml (and the wheelhouse): source edits don't reinstall it.
+RUN sh /docker/install.sh deps /src/pyproject.toml
+
+FROM build AS build-core
+COPY setup.py README.md /src/
+COPY shared /src/shared
+COPY services /src/services
+COPY training /src/training
+RUN sh /docker/install.sh self /src && sh /docker/install.sh slim
+
+# Runtime images: the base plus the virtualenv, nothing else.
+FROM ${BASE_IMAGE} AS runtime
+ENV PATH=/opt/venv/bin:$PATH \
+    PYTHONUNBUFFERED=1 \
+    COBOTGUARD_ROBOT=indy7 \
+    COBOTGUARD_ZENOH_CONNECT=tcp/router:7447 \
+    COBOTGUARD_ZENOH_LISTEN=tcp/0.0.0.0:0
+# Libraries the wheels link against but don't bundle (Pinocchio: libgomp; Boost: libquadmath). The local base
+# from `make docker-base` has them already; the public image gets them from Debian.
+RUN ldconfig -p | grep -q libgomp.so.1 && ldconfig -p | grep -q libquadmath.so.0 || { \
+      apt-get update && apt-get install -y --no-install-recommends libgomp1 libquadmath0 && \
+      rm -rf /var/lib/apt/lists/*; }
+RUN useradd --uid 10001 --home-dir /var/lib/cobotguard --create-home cobotguard
+WORKDIR /var/lib/cobotguard
+USER cobotguard
+ENTRYPOINT ["cobotguard"]
+CMD ["--help"]
+
+FROM runtime AS core
+COPY --from=build-core /opt/venv /opt/venv
+
+# The classic builder (no BuildKit here) builds every stage *before* the target in file order, so the big
+# targets come after `core`, and every build names its --target (compose does).
+FROM build-core AS build-ui
+RUN sh /docker/install.sh deps /src/pyproject.toml ui && sh /docker/install.sh slim
+
+FROM runtime AS ui
+COPY --from=build-ui /opt/venv /opt/venv
+
+FROM build-core AS build-learn
+RUN sh /docker/install.sh deps /src/pyproject.toml learn && sh /docker/install.sh slim
+
+FROM runtime AS learn
+COPY --from=build-learn /opt/venv /opt/venv

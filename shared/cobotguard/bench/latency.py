@@ -1,0 +1,191 @@
+"""Bus latency benchmark of the running system: per hop and end to end, from the message headers.
+
+    cobotguard bench-latency [--launch] [--seconds 20] [--json out.json]
+
+Measured on every JointCommand (the ik output) that a subscriber sees:
+- ``state->ik``: ``cmd.stamp - cmd.origin_stamp`` (joint state published -> command published: bus
+  transit to ik + ik compute);
+- ``ik->robot``: receipt time here - ``cmd.stamp`` (command transit to a robot-side subscriber);
+- ``end-to-end``: receipt time here - ``cmd.origin_stamp`` (sensor frame -> command at the robot).
+Rates and missed ticks (sequence gaps and arrival gaps > 1.5 periods) for joint state and commands.
+Baseline in the same run: a raw Zenoh ping-pong through the same router with a payload of the same size,
+so the report also gives our pipeline's one-way latency as a ratio of the bus's own one-way floor.
+With ``--launch`` it starts router + sim + ik itself on a free port, with a goal sequence that keeps the
+arm moving; otherwise it attaches to a running system (``make demo``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cobotguard.bus import BusConfig, open_session, stream_publisher
+from cobotguard.interface import messages as M
+
+
+def _stats_ms(values_ns: list[int]) -> dict:
+    if not values_ns:
+        return {"n": 0}
+    a = np.asarray(values_ns, dtype=float) / 1e6
+    return {"n": int(a.size), "p50": round(float(np.percentile(a, 50)), 3),
+            "p99": round(float(np.percentile(a, 99)), 3), "max": round(float(a.max()), 3)}
+
+
+class StreamStats:
+    def __init__(self, period_s: float):
+        self.period_s = period_s
+        self.arrivals: list[float] = []
+        self.seqs: list[int] = []
+
+    def add(self, seq: int, t: float) -> None:
+        self.arrivals.append(t)
+        self.seqs.append(seq)
+
+    def summary(self) -> dict:
+        if len(self.arrivals) < 2:
+            return {"n": len(self.arrivals)}
+        t = np.asarray(self.arrivals)
+        gaps = np.diff(t)
+        seq = np.asarray(self.seqs)
+        seq_missed = int(np.sum(np.clip(np.diff(seq) - 1, 0, None)))
+        late = int(np.sum(gaps > 1.5 * self.period_s))
+        return {"n": len(t), "rate_hz": round((len(t) - 1) / (t[-1] - t[0]), 2),
+                "gap_p99_ms": round(float(np.percentile(gaps, 99)) * 1e3, 2),
+                "gap_max_ms": round(float(gaps.max()) * 1e3, 2), "seq_missed": seq_missed, "late_ticks": late}
+
+
+def ping_pong_baseline(cfg: BusConfig, payload_size: int, n: int = 500) -> dict:
+    """Round trips of ``payload_size`` bytes between two peer sessions through the router; one-way = rtt/2."""
+    a, b = open_session(cfg), open_session(cfg)
+    ka, kb = f"{cfg.keys.prefix}/bench/ping", f"{cfg.keys.prefix}/bench/pong"
+    pong_pub = stream_publisher(b, kb)
+    b.declare_subscriber(ka, lambda s: pong_pub.put(s.payload.to_bytes()))
+    got = threading.Event()
+    a.declare_subscriber(kb, lambda s: got.set())
+    ping_pub = stream_publisher(a, ka)
+    time.sleep(0.5)
+    payload = bytes(payload_size)
+    rtts = []
+    for i in range(n + 20):
+        got.clear()
+        t0 = time.perf_counter_ns()
+        ping_pub.put(payload)
+        if got.wait(1.0) and i >= 20:  # the first puts on a new publisher are slow: warm up
+            rtts.append(time.perf_counter_ns() - t0)
+        time.sleep(0.002)
+    a.close()
+    b.close()
+    one_way = [r // 2 for r in rtts]
+    return {"payload_bytes": payload_size, "round_trip_ms": _stats_ms(rtts), "one_way_ms": _stats_ms(one_way)}
+
+
+def measure(cfg: BusConfig, seconds: float, goals: list[list[float]] | None) -> dict:
+    session = open_session(cfg)
+    keys = cfg.keys
+    hop_ik, hop_robot, e2e = [], [], []
+    js_stats, cmd_stats = StreamStats(0.02), StreamStats(0.02)
+    depth_stats = StreamStats(1 / 15)
+    controllers: dict[str, int] = {}
+    cmd_size = [0]
+
+    def on_cmd(s):
+        now = time.time_ns()
+        raw = s.payload.to_bytes()
+        c = M.decode(M.JointCommand, raw)
+        cmd_size[0] = len(raw)
+        h = c.header
+        cmd_stats.add(h.seq, time.monotonic())
+        controllers[c.controller] = controllers.get(c.controller, 0) + 1
+        if h.origin_stamp_ns and h.origin_stamp_ns != h.stamp_ns:
+            hop_ik.append(h.stamp_ns - h.origin_stamp_ns)
+            e2e.append(now - h.origin_stamp_ns)
+        hop_robot.append(now - h.stamp_ns)
+
+    def on_js(s):
+        js = M.decode(M.JointState, s.payload.to_bytes())
+        js_stats.add(js.header.seq, time.monotonic())
+
+    def on_depth(s):
+        f = M.decode(M.DepthFrame, s.payload.to_bytes())
+        depth_stats.add(f.header.seq, time.monotonic())
+
+    subs = [session.declare_subscriber(keys.joint_command, on_cmd), session.declare_subscriber(keys.joint_state, on_js),
+            session.declare_subscriber(keys.depth, on_depth)]
+    time.sleep(1.0)
+    t_end = time.time() + seconds
+    i = 0
+    while time.time() < t_end:
+        if goals:
+            session.put(keys.goal, json.dumps({"position": goals[i % len(goals)]}))
+            i += 1
+        time.sleep(min(2.0, max(0.0, t_end - time.time())))
+    for s in subs:
+        s.undeclare()
+    session.close()
+    return {
+        "seconds": seconds,
+        "hops_ms": {"state->ik": _stats_ms(hop_ik), "ik->robot": _stats_ms(hop_robot), "end_to_end": _stats_ms(e2e)},
+        "joint_state": js_stats.summary(),
+        "joint_command": cmd_stats.summary(),
+        "depth": depth_stats.summary(),
+        "controllers": controllers,
+        "command_bytes": cmd_size[0],
+    }
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="cobotguard bench-latency", description=__doc__.splitlines()[0])
+    ap.add_argument("--launch", action="store_true", help="start router + sim + ik on a free port first")
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--json", type=Path, default=None, help="also write the report here")
+    a = ap.parse_args(argv)
+    procs = []
+    if a.launch:
+        port = _free_port()
+        endpoint = f"tcp/127.0.0.1:{port}"
+        os.environ["COBOTGUARD_ZENOH_CONNECT"] = endpoint
+        logs = Path("runs/bench")
+        logs.mkdir(parents=True, exist_ok=True)
+        for name in ("router", "sim", "ik"):
+            env = dict(os.environ, PYTHONUNBUFFERED="1")
+            if name == "router":
+                env["COBOTGUARD_ZENOH_LISTEN"] = endpoint
+            procs.append(subprocess.Popen([sys.executable, "-m", "cobotguard.cli", name], env=env,
+                                          stdout=open(logs / f"{name}.log", "wb"), stderr=subprocess.STDOUT))
+            time.sleep(1.0 if name == "router" else 0.2)
+        time.sleep(4.0)
+    cfg = BusConfig.from_env()
+    try:
+        goals = [[0.5, 0.25, 0.3], [0.45, -0.3, 0.25], [0.6, 0.0, 0.45]]
+        report = measure(cfg, a.seconds, goals)
+        report["baseline_ping_pong"] = ping_pong_baseline(cfg, max(report["command_bytes"], 64))
+        base = report["baseline_ping_pong"]["one_way_ms"]
+        e2e = report["hops_ms"]["end_to_end"]
+        if base.get("n") and e2e.get("n"):
+            report["ratio_end_to_end_vs_two_bus_hops_p50"] = round(e2e["p50"] / (2 * base["p50"]), 2)
+        report["machine"] = {"cpus": os.cpu_count(), "python": sys.version.split()[0]}
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=10)
+    text = json.dumps(report, indent=2)
+    print(text)
+    if a.json:
+        a.json.write_text(text + "\n")
+    return 0

@@ -1,0 +1,169 @@
+"""The sim service over the real router: streams, status, and bad input that must not move the robot."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+from cobotguard.bus import query_json
+from cobotguard.interface import messages
+from cobotguard.robot.table import INDY7
+from conftest import put_json, wait_alive, wait_until
+
+
+class Collector:
+    """Keeps every sample of a key (decoded by ``decode``) with its arrival time."""
+
+    def __init__(self, session, key, decode):
+        self.items: list[tuple[float, object]] = []
+        self._lock = threading.Lock()
+        self._decode = decode
+        self.sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample) -> None:
+        item = (time.monotonic(), self._decode(sample.payload.to_bytes()))
+        with self._lock:
+            self.items.append(item)
+
+    def since(self, t: float) -> list:
+        with self._lock:
+            return [x for ts, x in self.items if ts >= t]
+
+    def last(self):
+        with self._lock:
+            return self.items[-1][1] if self.items else None
+
+
+@pytest.fixture(scope="module")
+def sim(bus, session):
+    bus.start("sim", "--error-event-interval-s", "0")
+    wait_alive(session, bus.keys, ["sim"])
+    k = bus.keys
+    streams = {
+        "joints": Collector(session, k.joint_state, lambda b: messages.decode(messages.JointState, b)),
+        "depth": Collector(session, k.depth, lambda b: messages.decode(messages.DepthFrame, b)),
+        "events": Collector(session, k.events, json.loads),
+    }
+    wait_until(lambda: streams["joints"].last() is not None, 20, what="first joint state")
+    yield streams
+    bus.stop("sim")
+
+
+def _errors(events: Collector, kind: str, t: float) -> list[dict]:
+    return [e for e in events.since(t) if e.get("service") == "sim" and e["level"] == "error" and e["kind"] == kind]
+
+
+def _command(q, gripper_m: float = 0.0) -> bytes:
+    msg = messages.JointCommand(controller="ik", gripper_m=gripper_m)
+    msg.q_rad[:] = list(q)
+    return messages.stamp(msg, 0).SerializeToString()
+
+
+def test_joint_state_at_50_hz(sim):
+    t0 = time.monotonic()
+    time.sleep(2.0)
+    got = sim["joints"].since(t0)
+    assert 80 <= len(got) <= 110, len(got)  # 2 s at 50 Hz
+    seqs = [m.header.seq for m in got]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+    m = got[-1]
+    assert len(m.q_rad) == 6 and len(m.qd_rad_s) == 6 and len(m.q_cmd_rad) == 6
+    assert m.header.stamp_ns > 0 and m.header.origin_stamp_ns == m.header.stamp_ns and m.sim_time_s > 0
+    np.testing.assert_allclose(m.q_rad, INDY7.q_home_rad, atol=1e-3)  # no scenario: home pose
+
+
+def test_depth_frames_arrive_with_the_right_size(sim):
+    t0 = time.monotonic()
+    time.sleep(2.0)
+    frames = sim["depth"].since(t0)
+    assert len(frames) >= 16, len(frames)  # 15 Hz nominal; slack for a loaded 2-core machine
+    f = frames[-1]
+    assert (f.width, f.height) == (INDY7.camera.width_px, INDY7.camera.height_px)
+    depth = messages.depth_image(f)
+    assert 0.3 <= depth[depth > 0].min() and depth.max() <= 3.0 and np.mean(depth > 0) > 0.3
+    assert len(f.p_base_cam_m) == 3 and len(f.q_base_cam_wxyz) == 4
+
+
+def test_sim_status_answers(sim, bus, session):
+    st = query_json(session, bus.keys.sim_status)
+    assert st is not None and st["service"] == "sim"
+    assert st["time_s"] > 0 and st["mode"] == "engage" and st["obstacles"] == []
+    assert st["collisions"]["body"] == 0 and st["collisions"]["tool"] == 0
+    assert st["rates"]["joint_state_hz"] > 0
+
+
+def test_bad_joint_commands_are_rejected_and_do_not_move_the_robot(sim, bus, session):
+    k = bus.keys
+    target = np.array(INDY7.q_home_rad) + [0.2, 0.0, 0.1, 0.0, 0.0, 0.0]
+    session.put(k.joint_command, _command(target))
+    wait_until(lambda: np.allclose(sim["joints"].last().q_cmd_rad, target), 5, what="valid target taken")
+    wait_until(lambda: np.allclose(sim["joints"].last().q_rad, target, atol=1e-4), 10, what="robot settled")
+    t0 = time.monotonic()
+    bad = [
+        _command([0.0, 0.0, float("nan"), 0.0, 0.0, 0.0]),
+        _command([0.1] * 5),
+        _command(target, gripper_m=float("inf")),
+        b"\xff\xff not a protobuf",
+    ]
+    for payload in bad:
+        session.put(k.joint_command, payload)
+        time.sleep(0.1)
+    wait_until(lambda: len(_errors(sim["events"], "joint_command", t0)) >= 3, 5, what="error events")
+    reasons = " | ".join(e["message"] for e in _errors(sim["events"], "joint_command", t0))
+    assert "non-finite" in reasons and "expected 6 values" in reasons
+    time.sleep(0.3)
+    last = sim["joints"].last()
+    np.testing.assert_allclose(last.q_cmd_rad, target)  # the last valid target is kept
+    np.testing.assert_allclose(last.q_rad, target, atol=1e-4)  # and the robot stays there
+
+
+def test_scenarios_over_the_bus(sim, bus, session):
+    k = bus.keys
+    q_before = np.array(sim["joints"].last().q_rad)
+    t0 = time.monotonic()
+    put_json(session, k.scenario, b"{not json")
+    put_json(session, k.scenario, {"obstacles": [{"shape": "sphere", "size": [0.1], "position": [0.5, 0, 0.1]}]})
+    put_json(session, k.scenario, {"name": "x", "duration": 1.0, "goal_path": {"waypoints": [[0.5, 0, float("nan")]]}})
+    wait_until(lambda: len(_errors(sim["events"], "scenario", t0)) >= 3, 5, what="scenario error events")
+    reasons = [e["message"] for e in _errors(sim["events"], "scenario", t0)]
+    assert any("sphere" in r for r in reasons) and any("non-finite" in r for r in reasons)
+    assert query_json(session, k.sim_status)["obstacles"] == []
+    np.testing.assert_allclose(sim["joints"].last().q_rad, q_before, atol=1e-4)
+
+    box = {"shape": "box", "size": [0.1, 0.1, 0.2], "position": [0.7, 0.3, 0.1], "velocity": [0.0, -0.05, 0.0]}
+    put_json(session, k.scenario, {"obstacles": [box]})
+    wait_until(lambda: len(query_json(session, k.sim_status)["obstacles"]) == 1, 5, what="obstacle loaded")
+    np.testing.assert_allclose(sim["joints"].last().q_rad, q_before, atol=1e-3)  # obstacles alone keep the arm
+
+    from cobotguard.scenario import load_scenario
+
+    put_json(session, k.scenario, load_scenario("crossing_0.2").to_dict())
+    wait_until(lambda: query_json(session, k.sim_status)["scenario"] == "crossing_0.2", 5, what="scenario loaded")
+    st = query_json(session, k.sim_status)
+    assert st["obstacles"][0]["shape"] == "cylinder"
+
+
+def test_command_state_sets_mode_and_tool(sim, bus, session):
+    k = bus.keys
+    put_json(session, k.command_state, {"goal": None, "mode": "protective",
+                                        "tool": {"size": [0.1, 0.1, 0.2], "offset": [0, 0, 0.1]}})
+    wait_until(lambda: query_json(session, k.sim_status)["mode"] == "protective", 5, what="mode taken")
+    assert query_json(session, k.sim_status)["tool"]["size"] == [0.1, 0.1, 0.2]
+    t0 = time.monotonic()
+    put_json(session, k.command_state, {"mode": "reckless"})
+    wait_until(lambda: _errors(sim["events"], "command_state", t0), 5, what="command state error")
+    assert query_json(session, k.sim_status)["mode"] == "protective"
+
+
+def test_cli_help_and_bad_scenario_exit():
+    out = subprocess.run([sys.executable, "-m", "cobotguard.cli", "sim", "--help"], capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0 and "--joint-state-hz" in out.stdout and "--scenario" in out.stdout
+    bad = subprocess.run([sys.executable, "-m", "cobotguard.cli", "sim", "--scenario", "no_such_scenario"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "no such scenario" in bad.stderr

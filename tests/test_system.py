@@ -1,0 +1,200 @@
+"""The walking skeleton end to end, over a real Zenoh router on loopback with real MuJoCo and Pinocchio:
+each service is its own process, started as users start it (``cobotguard <service>``)."""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+from cobotguard.bus import query_json
+from cobotguard.control.kinematics import ArmKinematics
+from cobotguard.interface import messages as M
+from conftest import put_json, wait_alive, wait_until
+
+pytestmark = pytest.mark.slow
+KIN = ArmKinematics()
+
+
+class Watch:
+    """Latest joint state, joint commands and events seen on the bus."""
+
+    def __init__(self, session, keys):
+        self.q = None
+        self.q_stamp = 0.0
+        self.cmds: list[tuple[float, np.ndarray, str]] = []
+        self.events: list[dict] = []
+        self._lock = threading.Lock()
+        self.subs = [
+            session.declare_subscriber(keys.joint_state, self._on_js),
+            session.declare_subscriber(keys.joint_command, self._on_cmd),
+            session.declare_subscriber(keys.events, self._on_event),
+        ]
+
+    def _on_js(self, s):
+        js = M.decode(M.JointState, s.payload.to_bytes())
+        self.q, self.q_stamp = np.array(js.q_rad), time.monotonic()
+
+    def _on_cmd(self, s):
+        c = M.decode(M.JointCommand, s.payload.to_bytes())
+        with self._lock:
+            self.cmds.append((time.monotonic(), np.array(c.q_rad), c.controller))
+
+    def _on_event(self, s):
+        with self._lock:
+            self.events.append(json.loads(s.payload.to_bytes()))
+
+    def errors_since(self, n: int) -> list[dict]:
+        with self._lock:
+            return [e for e in self.events[n:] if e.get("level") == "error"]
+
+    def tcp(self) -> np.ndarray:
+        return KIN.tcp_position(self.q)
+
+    def close(self):
+        for s in self.subs:
+            s.undeclare()
+
+
+@pytest.fixture(scope="module")
+def system(bus, session):
+    bus.start("sim")
+    bus.start("ik")
+    wait_alive(session, bus.keys, ["router", "sim", "ik"])
+    w = Watch(session, bus.keys)
+    wait_until(lambda: w.q is not None, 20, what="joint state")
+    yield w
+    w.close()
+
+
+def status(session, keys) -> dict:
+    st = query_json(session, keys.status, timeout_s=3.0)
+    assert st is not None, "no status answer"
+    return st
+
+
+def reach(system, session, keys, position, tol_m=1e-3, timeout_s=15.0):
+    put_json(session, keys.goal, {"position": list(position)})
+    return wait_until(
+        lambda: np.linalg.norm(system.tcp() - np.asarray(position)) < tol_m, timeout_s, what=f"TCP at {position}"
+    )
+
+
+def test_goal_reached_within_1mm(system, session, bus):
+    goal = (0.5, 0.2, 0.3)
+    reach(system, session, bus.keys, goal)
+    time.sleep(1.0)  # settle: the measured TCP stays within 1 mm
+    err = np.linalg.norm(system.tcp() - np.asarray(goal))
+    assert err < 1e-3, f"TCP error {err * 1000:.3f} mm"
+    st = status(session, bus.keys)
+    assert st["controller"] == "ik" and st["goal"]["position"] == list(goal)
+    assert st["services"].get("sim") and st["services"].get("ik") and st["services"].get("router")
+    assert np.linalg.norm(np.asarray(st["tcp"]["position"]) - goal) < 1e-3
+    assert st["critic"] is None
+
+
+def test_commands_within_safety_limits(system, session, bus):
+    n0 = len(system.cmds)
+    reach(system, session, bus.keys, (0.35, -0.4, 0.15), tol_m=2e-3)
+    cmds = system.cmds[n0:]
+    qs = np.array([c[1] for c in cmds])
+    steps = np.abs(np.diff(qs, axis=0))
+    from cobotguard.robot.table import INDY7
+
+    assert np.all(steps <= 0.8 * INDY7.vmax_rad_s * 0.02 + 1e-9)
+    dp = np.linalg.norm(np.diff(np.array([KIN.tcp_position(q) for q in qs]), axis=0), axis=1)
+    assert dp.max() <= 0.5 * 0.02 + 1e-6
+
+
+@pytest.mark.parametrize(
+    "key, payload, reason",
+    [
+        ("goal", b"{broken", "malformed JSON"),
+        ("goal", b'{"position": [0.5, NaN, 0.3]}', "non-finite"),
+        ("goal", b'{"position": [0.5, 0.1]}', "list of 3"),
+        ("goal", b'{"position": [1.5, 0.0, 0.3]}', "outside the workspace"),
+        ("goal", b'{"position": [0.9, 0.7, 0.95]}', "unreachable"),
+        ("mode", b'{"mode": "warp"}', "unknown mode"),
+        ("tool", b'{"size": [0.1, -1, 0.1]}', "size"),
+        ("tool", b'{"size": [0.1, 0.1, 0.1], "offset": [0, 0, "x"]}', "numbers"),
+    ],
+)
+def test_bad_commands_rejected_and_robot_does_not_move(system, session, bus, key, payload, reason):
+    keys = bus.keys
+    reach(system, session, keys, (0.45, 0.0, 0.35), tol_m=1e-3)
+    time.sleep(0.3)
+    q_before = system.q.copy()
+    before = status(session, keys)
+    n = len(system.events)
+    session.put(getattr(keys, key), payload)
+    errs = wait_until(lambda: system.errors_since(n), 5, what="error event")
+    assert reason in errs[0]["message"], errs[0]
+    time.sleep(0.5)
+    after = status(session, keys)
+    assert reason in (after["last_error"] or "")
+    assert after["goal"] == before["goal"] and after["mode"] == before["mode"] and after["tool"] == before["tool"]
+    assert np.abs(system.q - q_before).max() < 1e-4
+
+
+def test_bad_joint_state_rejected(system, session, bus):
+    """A rogue publisher sending NaN joint state: ik reports it and never commands from it."""
+    n = len(system.events)
+    bad = M.JointState()
+    bad.q_rad.extend([0.0, math.nan, 0.0, 0.0, 0.0, 0.0])
+    session.put(bus.keys.joint_state, M.stamp(bad, 1).SerializeToString())
+    session.put(bus.keys.joint_state, b"\x01\x02garbage")
+    errs = wait_until(lambda: [e for e in system.errors_since(n) if e["kind"] == "bad_joint_state"], 5,
+                      what="bad_joint_state")
+    assert errs
+    time.sleep(0.2)
+    assert all(np.all(np.isfinite(c[1])) for c in system.cmds[-20:])
+
+
+def test_stop_holds_until_next_goal(system, session, bus):
+    keys = bus.keys
+    reach(system, session, keys, (0.5, 0.2, 0.3))
+    put_json(session, keys.goal, {"position": [0.5, -0.3, 0.3]})
+    time.sleep(0.4)
+    put_json(session, keys.stop, {})
+    wait_until(lambda: status(session, keys)["controller"] == "hold", 3, what="hold")
+    time.sleep(0.3)
+    q_hold = system.q.copy()
+    time.sleep(1.0)
+    assert np.abs(system.q - q_hold).max() < 2e-3  # stopped (position-controlled arm settles on its target)
+    assert status(session, keys)["stopped"] is True
+    reach(system, session, keys, (0.5, -0.3, 0.3))
+
+
+def test_stale_joint_state_hold_and_restart_in_any_order(system, session, bus):
+    keys = bus.keys
+    reach(system, session, keys, (0.5, 0.2, 0.3))
+    # sim gone -> ik holds on stale joint state; health shows the sim as gone
+    bus.kill("sim")
+    wait_until(lambda: status(session, keys)["controller"] == "hold", 5, what="hold on stale joint state")
+    wait_until(lambda: status(session, keys)["services"].get("sim") is False, 10, what="sim gone")
+    # both down, then back in the other order: ik first, then sim
+    bus.kill("ik")
+    bus.start("ik")
+    wait_alive(session, keys, ["ik"])
+    bus.start("sim")
+    wait_alive(session, keys, ["sim"])
+    wait_until(lambda: system.q_stamp > time.monotonic() - 0.5, 20, what="joint state again")
+    reach(system, session, keys, (0.45, -0.2, 0.35), timeout_s=20)
+    # sim restarted alone while ik runs: commands resume without a jump
+    bus.kill("sim")
+    bus.start("sim")
+    wait_alive(session, keys, ["sim"])
+    reach(system, session, keys, (0.5, 0.2, 0.3), timeout_s=20)
+
+
+def test_router_restart_everything_reconnects(system, session, bus):
+    keys = bus.keys
+    bus.kill("router")
+    time.sleep(1.0)
+    bus.start("router")
+    wait_alive(session, keys, ["router", "sim", "ik"], timeout_s=40)
+    wait_until(lambda: system.q_stamp > time.monotonic() - 0.5, 30, what="joint state after router restart")
+    reach(system, session, keys, (0.45, 0.1, 0.4), timeout_s=20)

@@ -1,0 +1,207 @@
+"""Typed scenario configuration of the batched training simulator (Section III-D-2 of the paper).
+
+"To define a new setup, users have to specify the workspace dimensions (x, y, z), grid resolution, sampling
+ranges for target EE poses, and a range of tool region parameters, including size and offsets." Those are the
+fields of :class:`ScenarioConfig`; the obstacle, camera-noise and control fields are our choices, documented
+where they are defined. Every config is a frozen dataclass that validates itself in ``__post_init__``.
+Frames: all positions are in the robot base frame (z up, table top at z = 0). Units: m, rad, s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from cobotguard.interface.commands import TOOL_OFFSET_MAX_M, TOOL_SIZE_MAX_M
+from cobotguard.robot.table import INDY7
+
+Vec3 = tuple[float, float, float]
+
+
+def _check_range(name: str, lo, hi, min_value: float | None = None) -> None:
+    lo_t, hi_t = (tuple(lo), tuple(hi)) if isinstance(lo, tuple) else ((lo,), (hi,))
+    for a, b in zip(lo_t, hi_t):
+        if not (math.isfinite(a) and math.isfinite(b)):
+            raise ValueError(f"{name}: bounds must be finite, got {lo} .. {hi}")
+        if a > b:
+            raise ValueError(f"{name}: lower bound {lo} exceeds upper bound {hi}")
+        if min_value is not None and a < min_value:
+            raise ValueError(f"{name}: values must be >= {min_value}, got {lo}")
+
+
+@dataclass(frozen=True)
+class ObstacleConfig:
+    """Random 2.5D obstacles standing on the table: yawed boxes and vertical cylinders (Section III-A).
+
+    ``*_count``: (min, max) per episode; slots above the drawn count are parked far below the table.
+    A slot moves with probability ``moving_prob`` at a constant planar speed drawn from ``speed_m_s`` and
+    bounces off the workspace's xy bounds; the paper evaluates 0.2 and 0.4 m/s (Table II), so the default
+    range reaches 0.5 m/s.
+    """
+
+    box_count: tuple[int, int] = (0, 4)
+    cylinder_count: tuple[int, int] = (0, 3)
+    box_half_xy_m: tuple[float, float] = (0.02, 0.12)
+    cylinder_radius_m: tuple[float, float] = (0.02, 0.10)
+    height_m: tuple[float, float] = (0.05, 0.6)
+    moving_prob: float = 0.3
+    speed_m_s: tuple[float, float] = (0.05, 0.5)
+
+    def __post_init__(self) -> None:
+        for name in ("box_count", "cylinder_count"):
+            lo, hi = getattr(self, name)
+            if lo < 0 or lo > hi:
+                raise ValueError(f"obstacles.{name}: need 0 <= min <= max, got {(lo, hi)}")
+        for name in ("box_half_xy_m", "cylinder_radius_m", "height_m", "speed_m_s"):
+            _check_range(f"obstacles.{name}", *getattr(self, name), min_value=0.0)
+        if self.box_half_xy_m[0] <= 0 or self.cylinder_radius_m[0] <= 0 or self.height_m[0] <= 0:
+            raise ValueError("obstacles: sizes must be positive")
+        if not 0.0 <= self.moving_prob <= 1.0:
+            raise ValueError(f"obstacles.moving_prob must be in [0, 1], got {self.moving_prob}")
+
+    @property
+    def max_boxes(self) -> int:
+        return self.box_count[1]
+
+    @property
+    def max_cylinders(self) -> int:
+        return self.cylinder_count[1]
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """The fixed D435-like depth camera of :class:`cobotguard.robot.table.Camera`, plus sensor effects.
+
+    ``stride``: cast one ray every ``stride`` pixels of the 424 x 240 image. At the default 4 (106 x 60 rays)
+    neighbouring rays are <= 0.03 m apart at 1.5 m, finer than the 0.05 m voxels that perception sees, and
+    the ray count (the simulator's main cost) drops 16-fold. ``noise_k``: depth noise std = k * z^2 [m]
+    (stereo error grows with z^2; 0.004 gives ~9 mm at 1.5 m, about a D435's RMS error). ``dropout``:
+    probability that a pixel returns no depth. ``jitter_*``: per-episode error of the camera pose (calibration
+    error): rays are cast from the jittered pose but the point cloud is built with the nominal one.
+    """
+
+    stride: int = 4
+    noise_k: float = 0.004
+    dropout: float = 0.02
+    depth_quantum_m: float = 0.001
+    jitter_pos_m: float = 0.01
+    jitter_rot_rad: float = 0.01
+    env_chunk: int = 512  # envs ray-cast at once (bounds memory: chunk * rays * primitives floats)
+
+    def __post_init__(self) -> None:
+        if self.stride < 1:
+            raise ValueError(f"camera.stride must be >= 1, got {self.stride}")
+        if self.env_chunk < 1:
+            raise ValueError(f"camera.env_chunk must be >= 1, got {self.env_chunk}")
+        for name in ("noise_k", "depth_quantum_m", "jitter_pos_m", "jitter_rot_rad"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"camera.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"camera.dropout must be in [0, 1), got {self.dropout}")
+
+
+@dataclass(frozen=True)
+class RewardScales:
+    """Scales of the Table I reward terms (the terms themselves are returned unscaled)."""
+
+    position_tracking: float = 1.0
+    orientation_tracking: float = 1.0
+    smoothness_1: float = -1.0e-3
+    smoothness_2: float = -1.0e-4
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """One training setup. Defaults: the paper's workspace (0.6 x 1.0 x 0.6 m, 0.05 m voxels -> 12 x 20 x 12).
+
+    ``target_*``: TCP target position box and roll-pitch-yaw ranges (URDF rpy; roll ~ pi = tool pointing down);
+    targets are re-drawn every ``target_hold_s`` and only where the scene's ESDF exceeds ``target_min_esdf_m``
+    (Section IV-G: waypoints from free space, ESDF > 0.1 m). ``tool_size_m`` / ``tool_offset_m``: per-axis
+    (low, high) of the tool box's full size and centre offset in the TCP frame (cf. ``commands.Tool``).
+    ``tool_fill``: range of the per-episode fraction of rays that stop inside the tool box (a real tool
+    fills its region only partly). ``joint_tau_s``: first-order time constant of the position-controlled
+    joints; velocities are clipped to the table's limits. ``protective_prob``: chance an episode is in
+    Protective mode (else Engage).
+    """
+
+    workspace_lower_m: Vec3 = INDY7.workspace.lower_m
+    workspace_upper_m: Vec3 = INDY7.workspace.upper_m
+    voxel_m: float = INDY7.workspace.voxel_m
+    target_lower_m: Vec3 = (0.3, -0.45, 0.1)
+    target_upper_m: Vec3 = (0.75, 0.45, 0.55)
+    target_rpy_lower: Vec3 = (math.pi - 0.4, -0.4, -math.pi)
+    target_rpy_upper: Vec3 = (math.pi + 0.4, 0.4, math.pi)
+    target_min_esdf_m: float = 0.1
+    target_hold_s: float = 3.0
+    tool_size_lower_m: Vec3 = (0.04, 0.04, 0.04)
+    tool_size_upper_m: Vec3 = (0.16, 0.20, 0.20)
+    tool_offset_lower_m: Vec3 = (-0.03, -0.03, 0.0)
+    tool_offset_upper_m: Vec3 = (0.03, 0.03, 0.12)
+    tool_fill: tuple[float, float] = (0.3, 1.0)
+    obstacles: ObstacleConfig = field(default_factory=ObstacleConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    rewards: RewardScales = field(default_factory=RewardScales)
+    control_dt_s: float = 0.02  # 50 Hz (Section IV-C)
+    joint_tau_s: float = 0.05
+    episode_s: float = 10.0  # Section IV-G: each episode runs for 10 s
+    init_q_noise_rad: float = 0.3
+    protective_prob: float = 0.5
+    finger_open_m: float = 0.02
+
+    def __post_init__(self) -> None:
+        _check_range("workspace", self.workspace_lower_m, self.workspace_upper_m)
+        if self.voxel_m <= 0:
+            raise ValueError(f"voxel_m must be positive, got {self.voxel_m}")
+        for lo, hi in zip(self.workspace_lower_m, self.workspace_upper_m):
+            n = (hi - lo) / self.voxel_m
+            if abs(n - round(n)) > 1e-6 or round(n) < 1:
+                raise ValueError(f"workspace extent {hi - lo:.3f} m is not a whole number of {self.voxel_m} m voxels")
+        _check_range("target position", self.target_lower_m, self.target_upper_m)
+        _check_range("target rpy", self.target_rpy_lower, self.target_rpy_upper)
+        _check_range("tool size", self.tool_size_lower_m, self.tool_size_upper_m, min_value=1e-3)
+        _check_range("tool offset", self.tool_offset_lower_m, self.tool_offset_upper_m)
+        if max(self.tool_size_upper_m) > TOOL_SIZE_MAX_M:
+            raise ValueError(f"tool size above the interface's limit {TOOL_SIZE_MAX_M} m: {self.tool_size_upper_m}")
+        if max(abs(v) for v in self.tool_offset_lower_m + self.tool_offset_upper_m) > TOOL_OFFSET_MAX_M:
+            raise ValueError(f"tool offset beyond the interface's limit +-{TOOL_OFFSET_MAX_M} m")
+        _check_range("tool_fill", *self.tool_fill, min_value=0.0)
+        if self.tool_fill[1] > 1.0:
+            raise ValueError(f"tool_fill must lie in [0, 1], got {self.tool_fill}")
+        for name in ("control_dt_s", "joint_tau_s", "episode_s", "target_hold_s"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.episode_s < self.control_dt_s:
+            raise ValueError("episode_s must cover at least one control step")
+        if not 0.0 <= self.protective_prob <= 1.0:
+            raise ValueError(f"protective_prob must be in [0, 1], got {self.protective_prob}")
+        if not 0.0 <= self.finger_open_m <= INDY7.gripper.stroke_m:
+            raise ValueError(f"finger_open_m must be in [0, {INDY7.gripper.stroke_m}] m")
+
+    @property
+    def grid_dims(self) -> tuple[int, int, int]:
+        """(X, Y, Z) voxel counts of the workspace grid."""
+        return tuple(  # type: ignore[return-value]
+            int(round((hi - lo) / self.voxel_m)) for lo, hi in zip(self.workspace_lower_m, self.workspace_upper_m)
+        )
+
+    @property
+    def episode_steps(self) -> int:
+        return int(round(self.episode_s / self.control_dt_s))
+
+    @property
+    def target_hold_steps(self) -> int:
+        return max(1, int(round(self.target_hold_s / self.control_dt_s)))
+
+
+# Registered setups: every one is built, reset and stepped by the parameterised test.
+CONFIGS: dict[str, ScenarioConfig] = {
+    "default": ScenarioConfig(),
+    "static": ScenarioConfig(obstacles=ObstacleConfig(moving_prob=0.0)),
+    "dynamic": ScenarioConfig(obstacles=ObstacleConfig(box_count=(1, 3), cylinder_count=(1, 2), moving_prob=1.0,
+                                                       speed_m_s=(0.2, 0.5))),
+    "empty": ScenarioConfig(obstacles=ObstacleConfig(box_count=(0, 0), cylinder_count=(0, 0))),
+    "protective": ScenarioConfig(protective_prob=1.0),
+    "clean_camera": ScenarioConfig(camera=CameraConfig(noise_k=0.0, dropout=0.0, depth_quantum_m=0.0,
+                                                       jitter_pos_m=0.0, jitter_rot_rad=0.0)),
+    "fine_grid": ScenarioConfig(voxel_m=0.025, camera=CameraConfig(stride=2)),
+}
