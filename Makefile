@@ -45,3 +45,45 @@ gen-robot: setup
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache
+
+# ---- Docker compose deployment (docs/deploy.md). `make docker-up` builds what is missing and starts it.
+.PHONY: docker-base docker-wheels docker-build docker-up docker-down docker-e2e
+DOCKER_BASE_IMAGE ?= python:3.11-slim-bookworm
+# `docker compose` (plugin) where present, else the `docker-compose` tool.
+COMPOSE ?= $(shell docker compose version >/dev/null 2>&1 && echo "docker compose" || echo docker-compose)
+# Extras whose wheels docker-wheels also fetches (e.g. `ui` for the dashboard image, `learn` for torch).
+DOCKER_EXTRAS ?=
+WHEELS := docker/wheels
+# Wheels for the image's Python (3.11, manylinux x86_64), whatever the host's Python is.
+WHEEL_TARGET := --only-binary=:all: --python-version 3.11 --implementation cp --abi cp311 --abi abi3 --abi none \
+  --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 \
+  --platform manylinux2014_x86_64 --platform manylinux_2_5_x86_64 --platform manylinux1_x86_64 --platform any
+HOST_PIP = $(if $(wildcard $(BIN)/pip),$(BIN)/pip,$(PYTHON) -m pip)
+
+# Local base image under the Dockerfile's default BASE_IMAGE name (no registry here); skipped if it exists.
+docker-base:
+	@docker/make-base.sh $(DOCKER_BASE_IMAGE)
+
+# Host-side wheelhouse: pip on the host trusts the TLS proxy (PIP_CERT); the build then installs offline,
+# and neither the wheels nor the CA bundle reach the runtime image.
+docker-wheels: $(WHEELS)/.filled
+$(WHEELS)/.filled: pyproject.toml docker/requirements.py
+	@echo "== filling $(WHEELS) (pip download)"
+	$(PYTHON) docker/requirements.py pyproject.toml $(DOCKER_EXTRAS) > $(WHEELS)/requirements.txt
+	$(HOST_PIP) download -q -d $(WHEELS) $(WHEEL_TARGET) -r $(WHEELS)/requirements.txt "setuptools>=68" wheel
+	@touch $@
+
+docker-build: docker-base docker-wheels
+	docker build -q -f docker/Dockerfile --target core --build-arg BASE_IMAGE=$(DOCKER_BASE_IMAGE) -t cobotguard:core .
+	@docker image ls cobotguard
+
+docker-up: docker-build
+	$(COMPOSE) up -d
+	@docker/wait-healthy.sh $(COMPOSE)
+
+docker-down:
+	$(COMPOSE) down
+
+# Compose up on its own project and port, goal from the host, fault tests (kill ik / router, stop sim).
+docker-e2e: $(STAMP) docker-build
+	COBOTGUARD_DOCKER_BUILT=1 $(BIN)/python -m pytest -q -m docker tests/test_docker_e2e.py

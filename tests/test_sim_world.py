@@ -201,3 +201,25 @@ def test_box_corners():
     np.testing.assert_allclose(sorted(set(np.round(corners[:, 2], 9))), [0.4, 0.5])
     np.testing.assert_allclose(sorted(set(np.round(corners[:, 0], 9))), [0.4, 0.6])
     assert TOOL_MARGIN_M == 0.025
+
+
+def test_episode_result_success_needs_the_final_target_and_no_collision():
+    with pytest.raises(ValueError):
+        SimWorld().episode_result()
+    w = SimWorld(load_scenario("free_space"))
+    w.step(0.1)
+    r = w.episode_result()
+    assert not r["success"] and r["final_error_m"] == pytest.approx(load_scenario("free_space").goal_path.length_m,
+                                                                    abs=1e-3)
+    q_final = (0.5995303, -0.5296423, -1.5154347, 0.0, -1.0965156, 0.5995303)  # TCP at the last waypoint
+    w.apply_command(q_final)
+    for _ in range(150):
+        w.step(0.02)
+    r = w.episode_result()
+    assert r["success"] and r["final_error_m"] < 1e-4 and r["counts_steps"] == 151
+    w.set_obstacles([Obstacle("box", (0.3, 0.3, 0.1), (0.55, 0.15, 0.14))])  # 1 cm under the tool region
+    w.step(0.02)
+    assert w.episode_result()["success"]  # engage mode: the tool region does not count
+    w.set_mode("protective")
+    w.step(0.02)
+    assert not w.episode_result()["success"] and w.episode_result()["tool_violation"]

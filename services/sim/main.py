@@ -44,11 +44,15 @@ class SimConfig:
     tick_hz: float = 250.0
     """Loop rate: inputs are read and physics advanced (physics_hz / tick_hz substeps) at this rate."""
     joint_state_hz: float = RATE_JOINT_STATE_HZ
+    """Joint state publishing rate."""
     camera: bool = True
     """Simulate and publish the depth camera."""
     depth_hz: float = RATE_DEPTH_HZ
+    """Depth frame rate (a frame costs ~20-25 ms of one core at 424x240, see cobotguard.sim.camera)."""
     camera_width: int = INDY7.camera.width_px
+    """Depth image width [px]; intrinsics follow from the D435 field of view."""
     camera_height: int = INDY7.camera.height_px
+    """Depth image height [px]."""
     error_event_interval_s: float = 1.0
     """Repeated errors of one kind (e.g. a stream of NaN commands) are published at most this often."""
 
@@ -227,7 +231,7 @@ def _loop(node: SimNode, js_pub, cmd_sub, state_sub, scen_sub, stop: threading.E
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg = tyro.cli(SimConfig, args=argv, description="MuJoCo Indy7 simulation service")
+    cfg = tyro.cli(SimConfig, args=argv, prog="cobotguard sim", description="MuJoCo Indy7 simulation service")
     if cfg.scenario:
         try:
             load_scenario(cfg.scenario)

@@ -4,14 +4,17 @@ One ray per pixel from the optical centre through the pixel (pinhole, OpenCV opt
 y down, z forward), cast with ``mujoco.mj_multiRay`` against the robot (group 0) and env (group 1) geoms,
 camera body excluded. Each ray direction has optical z = 1, so MuJoCo's ray parameter *is* the z-depth a
 D435 reports. Then the sensor model: returns outside [min_range, max_range] -> 0, Gaussian noise with
-std ``noise_base_m + noise_quad_per_m * z**2`` (a stereo camera's error grows with z^2), and random
+std ``DepthNoise.base_m + DepthNoise.quad_per_m * z**2`` (a stereo camera's error grows with z^2), and random
 per-pixel dropout -> 0.
 
-Measured cost (this 2-core dev machine, MuJoCo 4.0.0, the Indy7 cell + 1 obstacle, ``bench()`` below):
-424x240: ~23 ms ray cast + ~5 ms noise/dropout = ~28 ms per frame, i.e. ~0.4 of one core at 15 Hz;
-320x240: ~16 ms. We keep the D435's native 424x240 at 15 Hz as the default (rendered in its own thread
-in the service, ``mj_multiRay`` releases the GIL); drop to 320x240 with ``--camera-width 320`` if the
-machine is loaded.
+Measured cost (2-core dev machine shared with other work, MuJoCo 4.0.0, the Indy7 cell + 1 obstacle;
+rerun with ``python -m cobotguard.sim.camera``): 424x240 (101,760 rays): ray cast 18-26 ms, full frame
+with noise and dropout 19-28 ms; 320x240: 14-16 ms. In the running service (physics 500 Hz + joint
+state 50 Hz + depth 424x240 at 15 Hz) the whole process used ~0.38 of one core (0.08 without the
+camera), and reached 13 Hz depth while the machine's load average was 3.7 on its 2 cores.
+``mj_multiRay`` releases the GIL, so the service renders in its own thread without stalling physics
+(loop gaps p99 2.7 ms while rendering continuously). Default: the D435's native 424x240 at 15 Hz;
+``cobotguard sim --camera-width 320`` lowers the cost by ~40% on a busier machine.
 """
 
 from __future__ import annotations

@@ -321,6 +321,19 @@ class SimWorld:
             out["goal"] = {"position": p.tolist(), "rpy": rpy.tolist()}
         return out
 
+    def episode_result(self) -> dict:
+        """The issue's trial outcome now: success = TCP within the scenario's ``position_tol_m`` of the final
+        target, no body collision and (protective mode) no tool-region violation during the episode."""
+        if self.scenario is None:
+            raise ValueError("episode_result needs a loaded scenario")
+        target, _ = self.scenario.goal_path.final_target()
+        err = float(np.linalg.norm(self.tcp_pose()[:3, 3] - target))
+        c = self.counts
+        ok = err <= self.scenario.position_tol_m and not c.body and not c.tool
+        return {"scenario": self.scenario.name, "success": ok, "final_error_m": err, "body_collision": c.body,
+                "tool_violation": c.tool, "time_s": self.time_s, **{f"counts_{k}": v for k, v in
+                                                                    asdict(c).items()}}
+
     def snapshot(self) -> tuple[mujoco.MjModel, mujoco.MjData]:
         """A copy of the current geometry (model, data with kinematics) for a sensor thread to read while
         physics goes on. Call it under the same lock as ``step``; read the result outside it."""

@@ -40,6 +40,8 @@ class State:
     depth (E, H', W') measured depth [m] (0 = no return); voxels (E, X, Y, Z) uint8 observed point cloud;
     esdf (E, X, Y, Z) [m], occupancy (E, X, Y, Z) bool, occluded (E, X, Y, Z) bool: labels;
     costs / rewards: dicts of (E,) float (Table I, rewards unscaled); done (E,) bool.
+    Costs are evaluated on the state after the step (the speeds over the step), so they belong to this frame.
+    With ``render=False`` the camera fields (depth, voxels, occluded) are empty placeholders.
     """
 
     q: torch.Tensor
@@ -178,8 +180,13 @@ class BatchedSim:
         return self._observe(state, T, gen)
 
     # ------------------------------------------------------------------------------------------ stepping
-    def step(self, state: State, action: torch.Tensor, gen: torch.Generator | None = None) -> State:
-        """Apply residual joint targets ``action`` (E, dof) [rad] for one control step (1 / 50 s)."""
+    def step(self, state: State, action: torch.Tensor, gen: torch.Generator | None = None,
+             auto_reset: bool = True) -> State:
+        """Apply residual joint targets ``action`` (E, dof) [rad] for one control step (1 / 50 s).
+
+        With ``auto_reset=False`` the returned state shows the last frame of ended episodes (``done``) and the
+        caller calls :meth:`reset_done` itself (the data collector does, to record terminal frames).
+        """
         cfg, kin = self.cfg, self.kin
         dt = cfg.control_dt_s
         margin = self.robot.joint_limit_margin_rad
@@ -207,12 +214,15 @@ class BatchedSim:
             pos, R = self._sample_targets(scene, gen)
             new = new.replace(target_pos=_where(resample, pos, new.target_pos),
                               target_R=_where(resample, R, new.target_R))
-        if bool(done.any()):
-            fresh = self.reset(gen)
-            new = _where(done, fresh, new)
-            new = dataclasses.replace(new, costs=costs, rewards=rewards, done=done)
-            T = kin.link_transforms(new.q)
-        return self._observe(new, T, gen)
+        new = self._observe(new, T, gen)
+        return self.reset_done(new, gen) if auto_reset else new
+
+    def reset_done(self, state: State, gen: torch.Generator | None = None) -> State:
+        """Start a new episode in the envs where ``state.done``; ``costs``, ``rewards`` and ``done`` are kept."""
+        if not bool(state.done.any()):
+            return state
+        merged = _where(state.done, self.reset(gen), state)
+        return merged.replace(costs=state.costs, rewards=state.rewards, done=state.done)
 
     # ------------------------------------------------------------------------------------------ observing
     def render_prims(self, state: State, T: torch.Tensor) -> cam.RenderPrims:

@@ -1,0 +1,134 @@
+# cobotguard on Docker compose: `make docker-up` (builds what is missing, then `up -d`), or by hand:
+#   make docker-base docker-build && docker-compose up -d     (or `docker compose up -d`)
+# Works with both the `docker compose` plugin and the `docker-compose` 1.29 tool (no `version:` key, no
+# features newer than the compose spec of 1.29). Configuration by environment (or an `.env` file here):
+#   COBOTGUARD_ROBOT          robot key chunk of every key (default indy7)
+#   COBOTGUARD_LOG            log level of every service (default INFO)
+#   COBOTGUARD_ROUTER_PORT    host port of the router, published on 127.0.0.1 only (default 7447): host tools
+#                             connect with COBOTGUARD_ZENOH_CONNECT=tcp/127.0.0.1:<port>
+#   COBOTGUARD_SIM_ARGS       extra `cobotguard sim` arguments (e.g. `--scenario crossing_0.2 --no-camera`)
+#   COBOTGUARD_IK_ARGS        extra `cobotguard ik` arguments
+#   BASE_IMAGE                base of every image (default: the public python:3.11-slim-bookworm; on machines
+#                             without a registry `make docker-base` builds a local image under that name)
+# Profiles: (none) router + sim + ik [+ dashboard]; `gpu` adds the torch services; `real` adds the hardware bridge.
+#
+# Topology (FIELD-NOTES, Zenoh): the router is found by its service name; every other service is a peer that
+# connects to it, listens on all container interfaces (peers gossip their locators through the router and
+# connect to each other directly), multicast scouting off (it fails silently in containers).
+#
+# Adding a service = one block like `sim` below: a command, its health check line, what it waits for.
+
+x-build: &build
+  context: .
+  dockerfile: docker/Dockerfile
+  target: core
+  args:
+    BASE_IMAGE: ${BASE_IMAGE:-python:3.11-slim-bookworm}
+
+x-env: &env
+  COBOTGUARD_ROBOT: ${COBOTGUARD_ROBOT:-indy7}
+  COBOTGUARD_LOG: ${COBOTGUARD_LOG:-INFO}
+  COBOTGUARD_ZENOH_CONNECT: tcp/router:7447
+  COBOTGUARD_ZENOH_LISTEN: tcp/0.0.0.0:0
+
+# Health = the service's liveliness token on the bus (`cobotguard health <service>`: a Zenoh client that asks
+# the router for alive/<service>; ~0.25 s of CPU). Each service restates `test` with its own name.
+x-health: &health
+  interval: 5s
+  timeout: 5s
+  retries: 3
+  start_period: 30s
+
+x-service: &service
+  image: cobotguard:core
+  build: *build
+  init: true  # a real PID 1 that forwards SIGTERM and reaps; services stop cleanly on `down`
+  restart: unless-stopped
+  stop_grace_period: 5s
+  environment: *env
+  logging:
+    driver: json-file
+    options: { max-size: 10m, max-file: "3" }
+
+x-needs-router: &needs-router
+  router:
+    condition: service_healthy
+
+# For the torch services (perception, policy): reserve one NVIDIA GPU (needs the NVIDIA container toolkit).
+x-gpu: &gpu
+  image: cobotguard:learn
+  build: { <<: *build, target: learn }
+  profiles: ["gpu"]
+  deploy:
+    resources:
+      reservations:
+        devices:
+          - driver: nvidia
+            count: 1
+            capabilities: [gpu]
+
+services:
+  router:
+    <<: *service
+    command: ["router"]
+    environment:
+      <<: *env
+      COBOTGUARD_ZENOH_LISTEN: tcp/0.0.0.0:7447
+      COBOTGUARD_ZENOH_CONNECT: tcp/127.0.0.1:7447  # only its own health check connects
+    ports:
+      - "127.0.0.1:${COBOTGUARD_ROUTER_PORT:-7447}:7447"
+    healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "router", "--quiet"] }
+
+  sim:
+    <<: *service
+    command: sim ${COBOTGUARD_SIM_ARGS:-}
+    depends_on: *needs-router
+    healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "sim", "--quiet"] }
+
+  # ik needs no sim to start: without joint state it holds, and picks the arm up when the state appears.
+  ik:
+    <<: *service
+    command: ik ${COBOTGUARD_IK_ARGS:-}
+    depends_on: *needs-router
+    healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "ik", "--quiet"] }
+
+  # Slot: the dashboard (viser) once it lands. It must listen on 0.0.0.0 inside its container; the host
+  # sees it on 127.0.0.1 only.
+  # dashboard:
+  #   <<: *service
+  #   image: cobotguard:ui
+  #   build: { <<: *build, target: ui }
+  #   command: ["dashboard", "--host", "0.0.0.0", "--port", "8080"]
+  #   ports: ["127.0.0.1:${COBOTGUARD_DASHBOARD_PORT:-8080}:8080"]
+  #   depends_on: *needs-router
+  #   healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "dashboard", "--quiet"] }
+
+  # Slot: the recorder (same `ui` image); recordings on a named volume.
+  # recorder:
+  #   <<: *service
+  #   image: cobotguard:ui
+  #   build: { <<: *build, target: ui }
+  #   command: ["recorder", "--out", "/var/lib/cobotguard/recordings"]
+  #   volumes: ["recordings:/var/lib/cobotguard/recordings"]
+  #   depends_on: *needs-router
+  #   healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "recorder", "--quiet"] }
+
+  # Slot, profile `gpu` (`docker-compose --profile gpu up -d`): the torch services.
+  # perception:
+  #   <<: [*service, *gpu]
+  #   command: ["perception"]
+  #   depends_on: *needs-router
+  #   healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "perception", "--quiet"] }
+  # policy: the same with "policy".
+
+  # Slot, profile `real`: the Indy7 hardware bridge, in place of the sim:
+  #   docker-compose --profile real up -d router ik bridge
+  # bridge:
+  #   <<: *service
+  #   profiles: ["real"]
+  #   command: ["bridge", "--robot-ip", "${INDY7_IP:?set INDY7_IP}"]
+  #   depends_on: *needs-router
+  #   healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "bridge", "--quiet"] }
+
+# volumes:
+#   recordings:

@@ -1,0 +1,86 @@
+"""Table I cost indicators and reward terms on constructed cases, by hand and through the simulator."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from cobotguard_train.sim.config import CONFIGS, RewardScales
+from cobotguard_train.sim.costs import cost_indicators, reward_terms, total_reward
+from cobotguard_train.sim.env import BatchedSim
+from cobotguard_train.sim.kinematics import rpy_to_matrix_t
+
+VMAX = torch.tensor([2.6, 2.6, 2.6, 3.1, 3.1, 3.1])
+
+
+def test_cost_indicators_by_hand():
+    clearance = torch.tensor([[0.1, -0.001], [0.1, 0.2], [0.1, 0.2], [0.1, 0.2]])
+    corners = torch.tensor([[0.5] * 8, [0.02] + [0.5] * 7, [0.02] + [0.5] * 7, [0.03] * 8])
+    protective = torch.tensor([True, True, False, True])
+    ee = torch.tensor([0.0, 0.51, 0.49, 0.0])
+    qdot = torch.zeros(4, 6)
+    qdot[2, 4] = 0.81 * 3.1
+    qdot[3, 0] = -0.79 * 2.6
+    c = cost_indicators(clearance, corners, protective, ee, qdot, VMAX)
+    assert c["collision"].tolist() == [1, 0, 0, 0]
+    assert c["tool_violation"].tolist() == [0, 1, 0, 0]  # env 2 is in Engage mode: tool contact allowed
+    assert c["ee_speed"].tolist() == [0, 1, 0, 0]
+    assert c["joint_speed"].tolist() == [0, 0, 1, 0]
+
+
+def test_reward_terms_by_hand():
+    p = torch.zeros(2, 3)
+    pt = torch.tensor([[0.3, 0.4, 0.0], [2.0, 0.0, 0.0]])
+    R = rpy_to_matrix_t(torch.zeros(2, 3))
+    Rt = rpy_to_matrix_t(torch.tensor([[0.0, 0.0, 0.5], [0.2, 0.0, 0.0]]))
+    q = torch.ones(2, 6)
+    q1, q2 = 0.5 * q, 0.1 * q
+    r = reward_terms(p, pt, R, Rt, q, q1, q2)
+    assert r["position_tracking"].tolist() == pytest.approx([0.75, 0.0])  # clip(|e|^2, 0, 1)
+    assert r["orientation_tracking"].tolist() == pytest.approx([0.5, 0.8], abs=1e-5)
+    assert r["smoothness_1"].tolist() == pytest.approx([6 * 0.25] * 2)
+    assert r["smoothness_2"].tolist() == pytest.approx([6 * 0.1**2] * 2)
+    total = total_reward(r, RewardScales())
+    assert total[0].item() == pytest.approx(0.75 + 0.5 - 1e-3 * 1.5 - 1e-4 * 0.06, abs=1e-5)
+
+
+def _sim_with_box(centre, half, protective: bool):
+    """One env in the empty config, robot at rest, a single box placed by hand."""
+    sim = BatchedSim(CONFIGS["empty"], 1, render=False)
+    s = sim.reset(torch.Generator().manual_seed(0))
+    sc = s.scene._replace(box_centre=torch.tensor([[centre]]), box_half=torch.tensor([[half]]),
+                          box_yaw=torch.zeros(1, 1), box_vel=torch.zeros(1, 1, 3))
+    s = s.replace(scene=sc, protective=torch.tensor([protective]), tool_size=torch.tensor([[0.1, 0.1, 0.1]]),
+                  tool_offset=torch.tensor([[0.0, 0.0, 0.05]]))
+    return sim, sim.step(s, torch.zeros(1, 6))
+
+
+def test_collision_and_tool_violation_through_the_sim():
+    sim, s = _sim_with_box((0.0, 0.0, -50.0), (0.05, 0.05, 0.05), True)
+    assert s.costs["collision"].item() == 0 and s.costs["tool_violation"].item() == 0
+    # A box around the link3 elbow: body collision.
+    T = sim.kin.link_transforms(s.q)
+    elbow = T[0, 3, :3, 3].tolist()
+    _, s = _sim_with_box(elbow, (0.05, 0.05, 0.05), True)
+    assert s.costs["collision"].item() == 1
+    # A thin slab 1 cm below the tool box's lowest corner: tool violation in Protective only, no body contact.
+    low = s.tool_corners[0, :, 2].min().item()
+    xy = s.tool_corners[0, :, :2].mean(0).tolist()
+    slab = (xy[0], xy[1], low - 0.01 - 0.005)
+    for protective in (True, False):
+        _, s = _sim_with_box(slab, (0.1, 0.1, 0.005), protective)
+        assert s.costs["collision"].item() == 0
+        assert s.costs["tool_violation"].item() == float(protective)
+
+
+def test_speed_costs_through_the_sim():
+    sim = BatchedSim(CONFIGS["empty"], 2, render=False)
+    s = sim.reset(torch.Generator().manual_seed(0))
+    a = torch.zeros(2, 6)
+    a[0, 0] = 1.0  # a 1 rad jump: the joint runs at its velocity limit
+    s = sim.step(s, a)
+    assert s.costs["joint_speed"].tolist() == [1, 0]
+    assert s.qdot[0, 0].item() == pytest.approx(150 * math.pi / 180, rel=1e-5)
+    assert s.costs["ee_speed"].tolist() == [1, 0]  # base rotation at 2.6 rad/s moves the TCP > 0.5 m/s
