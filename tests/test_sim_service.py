@@ -167,3 +167,41 @@ def test_cli_help_and_bad_scenario_exit():
     bad = subprocess.run([sys.executable, "-m", "cobotguard.cli", "sim", "--scenario", "no_such_scenario"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "no such scenario" in bad.stderr
+
+
+class FakeEvents:
+    def __init__(self):
+        self.errors: list[tuple[str, str, dict]] = []
+        self.infos: list[tuple[str, str]] = []
+
+    def error(self, kind, message, **extra):
+        self.errors.append((kind, message, extra))
+
+    def info(self, kind, message, **extra):
+        self.infos.append((kind, message))
+
+
+def test_sim_node_without_zenoh():
+    """The shell's input handling, scripted (no bus): bad input is reported, throttled, and ignored."""
+    from cobotguard_services.sim.main import SimConfig, SimNode
+
+    ev = FakeEvents()
+    node = SimNode(SimConfig(scenario="static_center", camera=False, error_event_interval_s=60.0), ev)
+    q0 = node.world.q_cmd
+    for _ in range(3):
+        node.on_joint_command(_command([float("nan")] * 6))
+    assert len(ev.errors) == 1 and ev.errors[0][0] == "joint_command"  # throttled: one event per interval
+    np.testing.assert_array_equal(node.world.q_cmd, q0)
+    node.on_joint_command(_command(q0 + 0.1, gripper_m=0.02))
+    np.testing.assert_allclose(node.world.q_cmd, q0 + 0.1)
+    node.on_scenario(b'{"obstacles": []}')
+    assert node.world.obstacles == () and ev.infos[-1][0] == "scenario"
+    node.on_command_state(b'{"mode": "engage", "tool": null}')
+    assert node.world.mode == "engage"
+    node.on_command_state(b"[1, 2]")
+    assert ev.errors[-1][0] == "command_state"
+    js = node.joint_state(seq=3)
+    assert js.header.seq == 3 and len(js.q_cmd_rad) == 6 and js.gripper_m >= 0
+    assert node.status()["scenario"] == "static_center"
+    with pytest.raises(ValueError, match="physics_hz"):
+        SimConfig(physics_hz=100)

@@ -27,7 +27,7 @@ import tyro
 
 from cobotguard.control.ik import IkConfig, IkCore, TickInputs
 from cobotguard.interface.commands import Goal
-from cobotguard.scenario import Scenario, load_scenario
+from cobotguard.scenario import Scenario, ScenarioError, load_scenario
 from cobotguard.sim.world import SimWorld
 
 CONTROL_HZ = 50.0
@@ -162,5 +162,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"cobotguard eval: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps(evaluate(args), indent=2))
+    try:
+        report = evaluate(args)
+    except ScenarioError as exc:
+        print(f"cobotguard eval: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(report, indent=2))
     return 0

@@ -114,7 +114,7 @@ def run(cfg: CollectConfig, progress: bool = True) -> Path:
     else:
         state = sim.reset(gen)
         episode = torch.arange(cfg.num_envs, device=cfg.device)  # globally unique: e + k * num_envs
-        next_chunk, n_episodes = 0, cfg.num_envs
+        next_chunk = 0
         manifest = {
             "format": FORMAT, "collect": json.loads(json.dumps(cfg.identity(), default=str)),
             "scenario": json.loads(json.dumps(dataclasses.asdict(scenario), default=str)),

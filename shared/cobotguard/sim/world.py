@@ -98,6 +98,8 @@ class SimWorld:
         self.counts = EpisodeCounts()
         self._body_now = False
         self._tool_now = False
+        self._snap_model: mujoco.MjModel | None = None
+        self._snap_data: mujoco.MjData | None = None
         self._build(())
         if scenario is not None:
             self.load(scenario)
@@ -145,15 +147,11 @@ class SimWorld:
 
     def set_obstacles(self, obstacles: Sequence[Obstacle]) -> None:
         """Replace the obstacles without resetting the robot; they start from ``position`` now."""
-        m, d = self.model, self.data
-        saved = (d.time, d.qpos.copy(), d.qvel.copy(), d.ctrl.copy(), d.act.copy(), d.qacc_warmstart.copy())
-        self._build(tuple(obstacles))
         d = self.data
-        d.time, d.qpos[:], d.qvel[:], d.ctrl[:] = saved[0], saved[1], saved[2], saved[3]
-        if d.act.size:
-            d.act[:] = saved[4]
-        d.qacc_warmstart[:] = saved[5]
-        del m
+        saved = (d.time, d.qpos.copy(), d.qvel.copy(), d.ctrl.copy(), d.qacc_warmstart.copy())
+        self._build(tuple(obstacles))  # same robot, so the state vectors keep their layout
+        d = self.data
+        d.time, d.qpos[:], d.qvel[:], d.ctrl[:], d.qacc_warmstart[:] = saved
         self._spawn_t = d.time
         self._place_obstacles()
         mujoco.mj_forward(self.model, d)
@@ -337,7 +335,7 @@ class SimWorld:
     def snapshot(self) -> tuple[mujoco.MjModel, mujoco.MjData]:
         """A copy of the current geometry (model, data with kinematics) for a sensor thread to read while
         physics goes on. Call it under the same lock as ``step``; read the result outside it."""
-        if getattr(self, "_snap_model", None) is not self.model:
+        if self._snap_model is not self.model or self._snap_data is None:
             self._snap_model, self._snap_data = self.model, mujoco.MjData(self.model)
         s = self._snap_data
         s.time = self.data.time

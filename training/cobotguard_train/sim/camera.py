@@ -132,15 +132,9 @@ class RenderPrims(NamedTuple):
         return RenderPrims(*(x[sl] for x in self))
 
 
-def cast(o: torch.Tensor, R_cam: torch.Tensor, rays: Rays, prims: RenderPrims,
-         gen: torch.Generator | None) -> torch.Tensor:
-    """Camera origins (E, 3) and rotations R_base_cam (E, 3, 3) -> noise-free depth (E, H', W') [m], +inf on a miss.
-
-    The tool box is volumetric: a crossing ray stops inside it with probability ``tool_fill``, at a depth
-    uniform between entry and exit, so the camera sees a cloud of points inside the tool region (Fig. 3B).
-    """
-    E = o.shape[0]
-    d = torch.einsum("eij,rj->eri", R_cam, rays.dirs_cam)  # (E, R, 3) in base
+def intersect(o: torch.Tensor, d: torch.Tensor, prims: RenderPrims) -> tuple[torch.Tensor, ...]:
+    """Camera origins (E, 3), ray dirs (E, R, 3) in base -> first solid hit (E, R) and the tool box's entry and
+    exit (E, R) (+inf on a miss). Pure tensor code, so :func:`use_compiled` can hand it to ``torch.compile``."""
     ob, db = _to_local(o, d, prims.box_centre, prims.box_R)
     t = ray_box(ob, db, prims.box_half)[0].min(dim=1).values
     if prims.cyl_centre.shape[1]:
@@ -150,7 +144,29 @@ def cast(o: torch.Tensor, R_cam: torch.Tensor, rays: Rays, prims: RenderPrims,
         ok, dk = _to_local(o, d, prims.cap_centre, prims.cap_R)
         t = torch.minimum(t, ray_capsule(ok, dk, prims.cap_radius, prims.cap_half_len).min(dim=1).values)
     ot, dt = _to_local(o, d, prims.tool_centre, prims.tool_R)
-    t_in, t_out = (x[:, 0] for x in ray_box(ot, dt, prims.tool_half))
+    t_in, t_out = ray_box(ot, dt, prims.tool_half)
+    return t, t_in[:, 0], t_out[:, 0]
+
+
+_intersect = intersect
+
+
+def use_compiled(enabled: bool = True) -> None:
+    """Route :func:`cast` through ``torch.compile(intersect)`` (fuses the elementwise ray tests on GPU)."""
+    global _intersect
+    _intersect = torch.compile(intersect, dynamic=False) if enabled else intersect
+
+
+def cast(o: torch.Tensor, R_cam: torch.Tensor, rays: Rays, prims: RenderPrims,
+         gen: torch.Generator | None) -> torch.Tensor:
+    """Camera origins (E, 3) and rotations R_base_cam (E, 3, 3) -> noise-free depth (E, H', W') [m], +inf on a miss.
+
+    The tool box is volumetric: a crossing ray stops inside it with probability ``tool_fill``, at a depth
+    uniform between entry and exit, so the camera sees a cloud of points inside the tool region (Fig. 3B).
+    """
+    E = o.shape[0]
+    d = torch.einsum("eij,rj->eri", R_cam, rays.dirs_cam)  # (E, R, 3) in base
+    t, t_in, t_out = _intersect(o, d, prims)
     u = torch.rand(t_in.shape, generator=gen, device=o.device)
     stops = (torch.rand(t_in.shape, generator=gen, device=o.device) < prims.tool_fill[:, None]) & (t_in < INF)
     t = torch.minimum(t, torch.where(stops, t_in + u * (t_out - t_in), INF))

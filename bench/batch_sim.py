@@ -1,0 +1,113 @@
+"""Throughput of the batched training simulator with full observations (camera, voxels, labels, costs).
+
+    PYTHONPATH=shared:training python bench/batch_sim.py --num-envs 64 --device cpu
+    PYTHONPATH=shared:training python bench/batch_sim.py --num-envs 4096 --device cuda --compile
+
+Prints env-steps/s of the batched sim, of a baseline measured in the same run (the same sim stepped one env
+at a time in a Python loop, i.e. what a per-env simulator would do), their ratio, and memory per env
+(CUDA: peak allocated / envs; CPU: the State's tensors / envs, plus the process's peak RSS).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+import resource
+import time
+from dataclasses import dataclass
+
+import torch
+import tyro
+
+from cobotguard_train.sim import camera as cam
+from cobotguard_train.sim.config import CONFIGS
+from cobotguard_train.sim.env import BatchedSim, State
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    num_envs: int = 64
+    device: str = "cpu"
+    scenario: str = "default"
+    steps: int = 20
+    warmup: int = 3
+    threads: int = 1  # torch intra-op threads (CPU); 1 unless measuring threading
+    env_chunk: int = 0  # envs ray-cast at once; 0 keeps the scenario's
+    stride: int = 0  # camera ray stride; 0 keeps the scenario's
+    compile: bool = False  # torch.compile the ray tests
+    baseline_envs: int = 4  # envs stepped one by one for the baseline (0 skips it)
+    baseline_steps: int = 5
+
+
+def state_bytes(s: State) -> int:
+    n = 0
+    for f in dataclasses.fields(s):
+        x = getattr(s, f.name)
+        for t in x.values() if isinstance(x, dict) else (x if isinstance(x, tuple) else [x]):
+            n += t.numel() * t.element_size()
+    return n
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def time_steps(sim: BatchedSim, steps: int, warmup: int, device: str) -> tuple[float, State]:
+    """Seconds per step of ``sim`` (after ``warmup`` steps) and the last state."""
+    g = torch.Generator(device=device).manual_seed(0)
+    s = sim.reset(g)
+    a = 0.02 * torch.randn(sim.num_envs, sim.kin.dof, device=device, generator=g)
+    for _ in range(warmup):
+        s = sim.step(s, a, g)
+    _sync(device)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        s = sim.step(s, a, g)
+    _sync(device)
+    return (time.perf_counter() - t0) / steps, s
+
+
+def main(cfg: BenchConfig) -> dict:
+    torch.set_num_threads(cfg.threads)
+    scen = CONFIGS[cfg.scenario]
+    cc = scen.camera
+    cc = dataclasses.replace(cc, env_chunk=cfg.env_chunk or cc.env_chunk, stride=cfg.stride or cc.stride)
+    scen = dataclasses.replace(scen, camera=cc)
+    if cfg.compile:
+        cam.use_compiled(True)
+    if cfg.device.startswith("cuda"):
+        torch.cuda.reset_peak_memory_stats()
+    sim = BatchedSim(scen, cfg.num_envs, cfg.device)
+    sec, s = time_steps(sim, cfg.steps, cfg.warmup, cfg.device)
+    res = {
+        "num_envs": cfg.num_envs, "device": cfg.device, "scenario": cfg.scenario, "stride": cc.stride,
+        "rays_per_env": sim.rays.height * sim.rays.width, "env_chunk": cc.env_chunk, "compile": cfg.compile,
+        "threads": cfg.threads, "step_ms": 1e3 * sec, "env_steps_per_s": cfg.num_envs / sec,
+        "state_bytes_per_env": state_bytes(s) / cfg.num_envs,
+    }
+    if cfg.device.startswith("cuda"):
+        res["gpu"] = torch.cuda.get_device_name()
+        res["peak_gpu_bytes_per_env"] = torch.cuda.max_memory_allocated() / cfg.num_envs
+    else:
+        res["cpu"] = platform.processor() or platform.machine()
+        res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    if cfg.baseline_envs:
+        one = BatchedSim(scen, 1, cfg.device)
+        per = [time_steps(one, cfg.baseline_steps, 1, cfg.device)[0] for _ in range(cfg.baseline_envs)]
+        res["baseline_env_steps_per_s"] = cfg.baseline_envs / sum(per)
+        res["speedup_vs_per_env_loop"] = res["env_steps_per_s"] / res["baseline_env_steps_per_s"]
+    print(f"batched  {cfg.num_envs:6d} envs on {cfg.device}: {res['env_steps_per_s']:10.0f} env-steps/s "
+          f"({res['step_ms']:.1f} ms/step, {res['rays_per_env']} rays/env)")
+    if cfg.baseline_envs:
+        print(f"baseline per-env loop        : {res['baseline_env_steps_per_s']:10.0f} env-steps/s  "
+              f"-> ratio {res['speedup_vs_per_env_loop']:.1f}x")
+    mem = res.get("peak_gpu_bytes_per_env", res["state_bytes_per_env"])
+    print(f"memory per env: {mem / 1024:.1f} KiB ({'peak GPU' if 'gpu' in res else 'state tensors'})")
+    print(json.dumps(res))
+    return res
+
+
+if __name__ == "__main__":
+    main(tyro.cli(BenchConfig))

@@ -1,0 +1,74 @@
+"""Every CLI is smoke-run with a tiny budget (STYLE §10): help, gen-robot, eval, launch + send + status."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from conftest import free_port, wait_until
+
+CLI = [sys.executable, "-m", "cobotguard.cli"]
+
+
+def run(*args, env=None, timeout=120):
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def test_help_lists_commands():
+    r = run("--help")
+    assert r.returncode == 0 and "eval" in r.stdout and "launch" in r.stdout
+    assert run("no-such-command").returncode == 2
+
+
+def test_gen_robot_check():
+    r = run("gen-robot", "--check")
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_eval_one_trial_json():
+    r = run("eval", "--scenario", "free_space", "--trials", "1", "--detail")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["trials"] == 1 and out["success_rate"] == 1.0 and out["collision_rate"] == 0.0
+    assert out["detail"][0]["final_error_m"] < 1e-3
+
+
+def test_eval_rejects_unknown_controller_and_bad_scenario(tmp_path):
+    assert run("eval", "--controller", "nope").returncode != 0
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: x\nduration: -1\ngoal_path: {waypoints: [[0.5, 0, 0.3]], speed: 0.1}\n")
+    r = run("eval", "--scenario", str(bad), "--trials", "1")
+    assert r.returncode == 2 and "duration" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.slow
+def test_launch_send_status_and_clean_shutdown(tmp_path):
+    port = free_port()
+    env = dict(os.environ, COBOTGUARD_ZENOH_CONNECT=f"tcp/127.0.0.1:{port}", PYTHONUNBUFFERED="1")
+    p = subprocess.Popen([*CLI, "launch", "--port", str(port), "--log-dir", str(tmp_path), "--only", "sim", "ik"],
+                         env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        def status_ok():
+            r = run("status", env=env, timeout=30)
+            return r.returncode == 0 and json.loads(r.stdout)["services"].get("sim")
+
+        wait_until(status_ok, 60, 0.5, "status from the launched system")
+        r = run("send", "goal", "0.5", "0.1", "0.3", env=env)
+        assert r.returncode == 0, r.stderr
+        r = run("send", "goal", "0.5", "0.1", "5.0", env=env)
+        assert r.returncode == 1 and "outside the workspace" in r.stderr
+        r = run("send", "scenario", "static_center", env=env)
+        assert r.returncode == 0, r.stderr
+        r = run("status", "--sim", env=env)
+        assert r.returncode == 0 and json.loads(r.stdout)["obstacles"], r.stdout
+    finally:
+        os.killpg(p.pid, signal.SIGINT)
+        out, _ = p.communicate(timeout=30)
+    assert "cobotguard is running" in out and "send goal" in out
+    assert p.returncode == 0
+    time.sleep(0.2)
