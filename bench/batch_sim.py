@@ -18,8 +18,6 @@ import time
 from dataclasses import dataclass
 
 import torch
-import tyro
-
 from cobotguard_train.sim import camera as cam
 from cobotguard_train.sim.config import CONFIGS
 from cobotguard_train.sim.env import BatchedSim, State
@@ -83,7 +81,8 @@ def main(cfg: BenchConfig) -> dict:
     sec, s = time_steps(sim, cfg.steps, cfg.warmup, cfg.device)
     res = {
         "num_envs": cfg.num_envs, "device": cfg.device, "scenario": cfg.scenario, "stride": cc.stride,
-        "rays_per_env": sim.rays.height * sim.rays.width, "env_chunk": cc.env_chunk, "compile": cfg.compile,
+        "rays_per_env": sim.rays.height * sim.rays.width, "rays_cast_per_env": int(sim.rays.cast_index.numel()),
+        "env_chunk": cc.env_chunk, "compile": cfg.compile,
         "threads": cfg.threads, "step_ms": 1e3 * sec, "env_steps_per_s": cfg.num_envs / sec,
         "state_bytes_per_env": state_bytes(s) / cfg.num_envs,
     }
@@ -99,7 +98,7 @@ def main(cfg: BenchConfig) -> dict:
         res["baseline_env_steps_per_s"] = cfg.baseline_envs / sum(per)
         res["speedup_vs_per_env_loop"] = res["env_steps_per_s"] / res["baseline_env_steps_per_s"]
     print(f"batched  {cfg.num_envs:6d} envs on {cfg.device}: {res['env_steps_per_s']:10.0f} env-steps/s "
-          f"({res['step_ms']:.1f} ms/step, {res['rays_per_env']} rays/env)")
+          f"({res['step_ms']:.1f} ms/step, {res['rays_cast_per_env']} of {res['rays_per_env']} rays cast per env)")
     if cfg.baseline_envs:
         print(f"baseline per-env loop        : {res['baseline_env_steps_per_s']:10.0f} env-steps/s  "
               f"-> ratio {res['speedup_vs_per_env_loop']:.1f}x")
@@ -109,5 +108,19 @@ def main(cfg: BenchConfig) -> dict:
     return res
 
 
+def parse(argv: list[str] | None = None) -> BenchConfig:
+    """``--num-envs 4096 --compile ...`` -> BenchConfig (argparse: the GPU box has only torch + numpy)."""
+    import argparse
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    for f in dataclasses.fields(BenchConfig):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in (bool, "bool"):
+            p.add_argument(flag, action="store_true")
+        else:
+            p.add_argument(flag, type=type(f.default), default=f.default)
+    return BenchConfig(**vars(p.parse_args(argv)))
+
+
 if __name__ == "__main__":
-    main(tyro.cli(BenchConfig))
+    main(parse())

@@ -69,7 +69,7 @@ def test_schema_descriptor_and_proto_text():
 def test_goal_parsing():
     g = parse_goal(json.dumps({"position": [0.5, 0.0, 0.3], "rpy": [3.14159, 0, 0]}))
     assert g.position == (0.5, 0.0, 0.3)
-    assert parse_goal(b'{"position": [0.5, 0.1, 0.3]}').rpy == (math.pi, 0.0, 0.0)
+    assert parse_goal(b'{"position": [0.5, 0.1, 0.3]}').rpy == (math.pi, 0.0, math.pi)
 
 
 @pytest.mark.parametrize(

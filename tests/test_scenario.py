@@ -110,7 +110,7 @@ def test_goal_path_target_at():
     np.testing.assert_allclose(g.target_at(5.0)[0], [0.3, 0.2, 0.2])
     np.testing.assert_allclose(g.target_at(100.0)[0], [0.3, 0.4, 0.2])
     np.testing.assert_allclose(g.target_at(-1.0)[0], [0, 0, 0.2])
-    np.testing.assert_allclose(g.target_at(3.0)[1], [math.pi, 0, 0])
+    np.testing.assert_allclose(g.target_at(3.0)[1], [math.pi, 0, math.pi])
     np.testing.assert_allclose(g.final_target()[0], [0.3, 0.4, 0.2])
     single = GoalPath(((0.5, 0.0, 0.3),))
     np.testing.assert_allclose(single.target_at(2.0)[0], [0.5, 0, 0.3])

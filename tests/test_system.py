@@ -198,3 +198,15 @@ def test_router_restart_everything_reconnects(system, session, bus):
     wait_alive(session, keys, ["router", "sim", "ik"], timeout_s=40)
     wait_until(lambda: system.q_stamp > time.monotonic() - 0.5, 30, what="joint state after router restart")
     reach(system, session, keys, (0.45, 0.1, 0.4), timeout_s=20)
+
+
+def test_play_scenario_over_the_bus(system, session, bus):
+    """``cobotguard play`` drives a scenario through the running system like a task script."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "cobotguard.cli", "play", "free_space"], env=bus.env,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["final_error_m"] < 1e-3 and out["collisions"]["body_events"] == 0

@@ -8,7 +8,6 @@ import subprocess
 import sys
 
 import numpy as np
-
 from cobotguard_train.collect import CollectConfig, run
 
 

@@ -6,7 +6,6 @@ import math
 
 import pytest
 import torch
-
 from cobotguard_train.sim.config import CONFIGS, RewardScales
 from cobotguard_train.sim.costs import cost_indicators, reward_terms, total_reward
 from cobotguard_train.sim.env import BatchedSim

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-
 from cobotguard.robot.table import INDY7
 from cobotguard_train.sim import camera as cam
 from cobotguard_train.sim import labels as lab

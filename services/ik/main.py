@@ -64,6 +64,7 @@ class IkService:
         self._seq = 0
         self._state_dirty = True
         self.ticks = self.missed = 0
+        self._last_goal_event = -1e9
 
         self.pub_cmd = stream_publisher(session, keys.joint_command)
         self.pub_state = session.declare_publisher(keys.command_state)
@@ -145,7 +146,9 @@ class IkService:
                 return
             if name == "goal":
                 self.core.set_goal(value)
-                self.events.info("goal", f"goal accepted: {json.dumps(value.to_json())}")
+                if time.monotonic() - self._last_goal_event > 1.0:  # streamed goals: at most 1 event/s
+                    self.events.info("goal", f"goal accepted: {json.dumps(value.to_json())}")
+                    self._last_goal_event = time.monotonic()
             elif name == "mode":
                 self.mode = value
             elif name == "tool":

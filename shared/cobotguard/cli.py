@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("cobotguard.eval:main", "evaluate a controller on scenarios in the MuJoCo sim"),
     "send": ("cobotguard.tools.send:main", "send a JSON command (goal, mode, tool, stop, scenario)"),
     "status": ("cobotguard.tools.send:status_main", "print the status queryable"),
+    "play": ("cobotguard.tools.play:main", "play a scenario on the running system (sim + goal path)"),
     "health": ("cobotguard.tools.health:main", "exit 0 iff a service's liveliness token is up (healthchecks)"),
     "bench-latency": ("cobotguard.bench.latency:main", "bus latency benchmark of the running system"),
     "gen-robot": ("cobotguard.robot.gen:main", "regenerate indy7.urdf / indy7.xml from the robot table"),

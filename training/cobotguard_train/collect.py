@@ -141,8 +141,8 @@ def run(cfg: CollectConfig, progress: bool = True) -> Path:
         chunk = {key: np.concatenate([f[key] for f in frames]) for key in frames[0]}
         name = f"chunk_{k:06d}.npz"
         _atomic_write(cfg.out / name, lambda f, c=chunk: np.savez_compressed(f, **c))
-        _atomic_write(ckpt_path, lambda f: torch.save(
-            {"state": state, "episode": episode, "next_chunk": k + 1, "gen": gen.get_state()}, f))
+        ckpt = {"state": state, "episode": episode, "next_chunk": k + 1, "gen": gen.get_state()}
+        _atomic_write(ckpt_path, lambda f, c=ckpt: torch.save(c, f))
         manifest["chunks"] = sorted(set(manifest["chunks"]) | {name})
         manifest["fields"] = {key: {"dtype": str(v.dtype), "shape": list(v.shape[1:])} for key, v in chunk.items()}
         _atomic_write(manifest_path, lambda f: f.write(json.dumps(manifest, indent=1).encode()))

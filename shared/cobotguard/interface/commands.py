@@ -72,8 +72,9 @@ class Tool:
         return asdict(self)
 
 
-# Default orientation: tool z pointing down (as in Neuromeka's home pose).
-DEFAULT_RPY = (math.pi, 0.0, 0.0)
+
+# Default orientation = the home pose's: tool z down, yaw pi (keeps joint5 near 0, far from its +-215 deg limits).
+DEFAULT_RPY = (math.pi, 0.0, math.pi)
 
 
 def parse_goal(payload: bytes | str, robot: RobotTable = INDY7) -> Goal:

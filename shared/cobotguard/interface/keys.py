@@ -33,6 +33,9 @@ TABLE: tuple[tuple[str, str, str, str, str, str], ...] = (
     ("scenario", "sim/scenario", "command", "json", "any client", "sim only: scenario or {\"obstacles\": [...]}"),
     ("status", "status", "query", "json", "ik", "system status"),
     ("sim_status", "sim/status", "query", "json", "sim", "sim time, obstacles, collision counts"),
+    ("recorder_start", "recorder/start", "query", "json", "recorder", 'start MCAP recording {"key_expr", "name", ...}'),
+    ("recorder_stop", "recorder/stop", "query", "json", "recorder", "stop recording, finish the file (index)"),
+    ("recorder_status", "recorder/status", "query", "json", "recorder", "recording?, files, messages per key"),
     ("events", "events", "event", "json", "every service", "errors and notable events"),
     ("alive", "alive", "token", "-", "every service", "liveliness tokens alive/<service>"),
 )

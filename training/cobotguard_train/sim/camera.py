@@ -13,24 +13,30 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import torch
-
 from cobotguard.robot.table import INDY7, Camera
 
 INF = float("inf")
 
 
 class Rays(NamedTuple):
-    """Pixel rays of the strided image in the camera frame: dirs (R, 3) with z = 1, u (R,), v (R,) [px]."""
+    """Pixel rays of the strided image in the camera frame: dirs (R, 3) with z = 1, u (R,), v (R,) [px];
+    ``cast_index`` (Rc,): the rays that are actually cast (the others report no return)."""
 
     dirs_cam: torch.Tensor
     u: torch.Tensor
     v: torch.Tensor
     height: int
     width: int
+    cast_index: torch.Tensor
 
 
-def make_rays(camera: Camera, stride: int, device) -> Rays:
-    """Rays through the centres of ``stride`` x ``stride`` pixel blocks of the camera image."""
+def make_rays(camera: Camera, stride: int, device, workspace: tuple | None = None, margin_m: float = 0.1) -> Rays:
+    """Rays through the centres of ``stride`` x ``stride`` pixel blocks of the camera image.
+
+    With ``workspace = (lower, upper)``, only rays of the nominal camera that cross the workspace box grown by
+    ``margin_m`` (>= the camera pose jitter's effect) are cast: only they can produce voxels or decide a
+    voxel's visibility, and they are ~60 % of the image for our camera.
+    """
     H, W = camera.height_px // stride, camera.width_px // stride
     # Block j covers pixels [j * stride, (j + 1) * stride); its centre is at (j + 0.5) * stride - 0.5.
     u = (torch.arange(W, device=device, dtype=torch.float32) + 0.5) * stride - 0.5
@@ -38,7 +44,14 @@ def make_rays(camera: Camera, stride: int, device) -> Rays:
     vv, uu = torch.meshgrid(v, u, indexing="ij")
     uu, vv = uu.reshape(-1), vv.reshape(-1)
     d = torch.stack([(uu - camera.cx) / camera.fx, (vv - camera.cy) / camera.fy, torch.ones_like(uu)], -1)
-    return Rays(d, uu, vv, H, W)
+    keep = torch.ones(d.shape[0], dtype=torch.bool, device=device)
+    if workspace is not None:
+        o, R = nominal_pose(camera, device)
+        lo = torch.tensor(workspace[0], device=device) - margin_m
+        hi = torch.tensor(workspace[1], device=device) + margin_m
+        t_in, _ = ray_box((o - (lo + hi) / 2)[None, None, None], (d @ R.T)[None, None], ((hi - lo) / 2)[None, None])
+        keep = t_in[0, 0] < INF
+    return Rays(d, uu, vv, H, W, keep.nonzero()[:, 0])
 
 
 def _to_local(o: torch.Tensor, d: torch.Tensor, centre: torch.Tensor, R: torch.Tensor):
@@ -165,12 +178,14 @@ def cast(o: torch.Tensor, R_cam: torch.Tensor, rays: Rays, prims: RenderPrims,
     uniform between entry and exit, so the camera sees a cloud of points inside the tool region (Fig. 3B).
     """
     E = o.shape[0]
-    d = torch.einsum("eij,rj->eri", R_cam, rays.dirs_cam)  # (E, R, 3) in base
+    d = torch.einsum("eij,rj->eri", R_cam, rays.dirs_cam[rays.cast_index])  # (E, Rc, 3) in base
     t, t_in, t_out = _intersect(o, d, prims)
     u = torch.rand(t_in.shape, generator=gen, device=o.device)
     stops = (torch.rand(t_in.shape, generator=gen, device=o.device) < prims.tool_fill[:, None]) & (t_in < INF)
     t = torch.minimum(t, torch.where(stops, t_in + u * (t_out - t_in), INF))
-    return t.view(E, rays.height, rays.width)
+    full = torch.full((E, rays.height * rays.width), INF, device=o.device)
+    full[:, rays.cast_index] = t
+    return full.view(E, rays.height, rays.width)
 
 
 def sensor_effects(depth: torch.Tensor, camera: Camera, noise_k: float, dropout: float, quantum_m: float,

@@ -87,10 +87,13 @@ class CameraConfig:
     jitter_pos_m: float = 0.01
     jitter_rot_rad: float = 0.01
     env_chunk: int = 512  # envs ray-cast at once (bounds memory: chunk * rays * primitives floats)
+    cull_margin_m: float | None = 0.1  # cast only rays crossing the workspace grown by this; None: all rays
 
     def __post_init__(self) -> None:
         if self.stride < 1:
             raise ValueError(f"camera.stride must be >= 1, got {self.stride}")
+        if self.cull_margin_m is not None and self.cull_margin_m < 0:
+            raise ValueError(f"camera.cull_margin_m must be >= 0 or None, got {self.cull_margin_m}")
         if self.env_chunk < 1:
             raise ValueError(f"camera.env_chunk must be >= 1, got {self.env_chunk}")
         for name in ("noise_k", "depth_quantum_m", "jitter_pos_m", "jitter_rot_rad"):
@@ -204,4 +207,5 @@ CONFIGS: dict[str, ScenarioConfig] = {
     "clean_camera": ScenarioConfig(camera=CameraConfig(noise_k=0.0, dropout=0.0, depth_quantum_m=0.0,
                                                        jitter_pos_m=0.0, jitter_rot_rad=0.0)),
     "fine_grid": ScenarioConfig(voxel_m=0.025, camera=CameraConfig(stride=2)),
+    "uncull": ScenarioConfig(camera=CameraConfig(stride=8, cull_margin_m=None)),
 }

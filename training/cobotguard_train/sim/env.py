@@ -17,7 +17,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-
 from cobotguard.geometry import make_T, rpy_to_matrix
 from cobotguard.robot.table import INDY7, RobotTable
 
@@ -98,7 +97,8 @@ class BatchedSim:
         self.device = torch.device(device)
         self.kin = TorchKinematics(robot, self.device)
         self.camera = robot.camera
-        self.rays = cam.make_rays(self.camera, cfg.camera.stride, self.device)
+        ws = None if cfg.camera.cull_margin_m is None else (cfg.workspace_lower_m, cfg.workspace_upper_m)
+        self.rays = cam.make_rays(self.camera, cfg.camera.stride, self.device, ws, cfg.camera.cull_margin_m or 0.0)
         self.cam_pos0, self.cam_R0 = cam.nominal_pose(self.camera, self.device)
         self.centres = lab.voxel_centres(cfg, self.device)
         self.dims = cfg.grid_dims

@@ -11,7 +11,6 @@ import math
 
 import numpy as np
 import torch
-
 from cobotguard.geometry import make_T, rpy_to_matrix
 from cobotguard.robot.table import INDY7, Primitive, RobotTable
 

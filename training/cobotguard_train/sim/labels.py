@@ -8,7 +8,6 @@ construction, and cells the camera cannot see are labelled all the same. Shapes:
 from __future__ import annotations
 
 import torch
-
 from cobotguard.robot.table import Camera
 
 from .camera import project

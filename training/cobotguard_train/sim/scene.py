@@ -10,7 +10,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import torch
-
 from cobotguard.robot.table import INDY7, TableTop
 
 from .config import ScenarioConfig

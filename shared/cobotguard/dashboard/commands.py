@@ -1,0 +1,97 @@
+"""GUI values -> the documented JSON commands, validated before they are published.
+
+Each builder returns an :class:`Outgoing` (key attribute of :class:`~cobotguard.interface.keys.Keys` + JSON
+payload) whose payload has passed the same parser the receiving service uses
+(``cobotguard.interface.commands`` / ``cobotguard.scenario``), or raises :class:`CommandError` with the
+reason shown on the page. What only the system can check (goal reachability) is reported back on ``events``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+from cobotguard.interface.commands import CommandError, parse_goal, parse_mode, parse_stop, parse_tool
+from cobotguard.scenario import ScenarioError, load_scenario, parse_obstacles, parse_scenario
+
+# GUI floats (0.30000000000000004) are rounded to 0.1 mm / 0.1 mrad: exact enough, readable on the bus.
+DECIMALS = 4
+
+
+@dataclass(frozen=True)
+class Outgoing:
+    """A command to publish: ``attr`` names the key (``Keys.goal`` ...), ``payload`` is JSON bytes."""
+
+    attr: str
+    payload: bytes
+
+    @property
+    def obj(self):
+        return json.loads(self.payload)
+
+
+def _r(values) -> list[float]:
+    return [round(float(v), DECIMALS) + 0.0 for v in values]  # + 0.0 turns -0.0 into 0.0
+
+
+def _dump(obj) -> bytes:
+    return json.dumps(obj).encode()
+
+
+def goal_command(position_m, rpy_rad) -> Outgoing:
+    """TCP goal in base: position (3,) [m], URDF rpy (3,) [rad]. Rejects what is outside the goal box."""
+    payload = _dump({"position": _r(position_m), "rpy": _r(rpy_rad)})
+    parse_goal(payload)
+    return Outgoing("goal", payload)
+
+
+def mode_command(mode: str) -> Outgoing:
+    payload = _dump({"mode": str(mode).strip().lower()})
+    parse_mode(payload)
+    return Outgoing("mode", payload)
+
+
+def tool_command(size_m, offset_m) -> Outgoing:
+    """Tool box in the TCP frame: full sizes (3,) [m], centre offset (3,) [m]."""
+    payload = _dump({"size": _r(size_m), "offset": _r(offset_m)})
+    parse_tool(payload)
+    return Outgoing("tool", payload)
+
+
+def stop_command() -> Outgoing:
+    parse_stop(b"{}")
+    return Outgoing("stop", b"{}")
+
+
+def scenario_command(name_or_path: str) -> Outgoing:
+    """A packaged scenario (``list_scenarios()``) or a file, validated and sent as JSON on ``sim/scenario``."""
+    try:
+        scenario = load_scenario(name_or_path)
+        obj = scenario.to_dict()
+        parse_scenario(obj)  # what the sim will parse
+    except ScenarioError as exc:
+        raise CommandError(f"scenario: {exc}") from None
+    return Outgoing("scenario", _dump(obj))
+
+
+def obstacles_command(obstacles: list[dict]) -> Outgoing:
+    """Replace the sim's obstacles (``{"obstacles": [...]}``, the scenario format's obstacle entries)."""
+    try:
+        parse_obstacles(obstacles)
+    except ScenarioError as exc:
+        raise CommandError(f"obstacles: {exc}") from None
+    return Outgoing("scenario", _dump({"obstacles": obstacles}))
+
+
+def add_obstacle_command(current: list[dict], shape: str, size_m, position_m) -> Outgoing:
+    """The current obstacles (``sim/status`` ``obstacles``, positions now) plus one static obstacle.
+
+    ``size_m``: box full extents (3,), or cylinder (radius, height)."""
+    size = _r(size_m)[: 3 if shape == "box" else 2]
+    new = {"shape": shape, "size": size, "position": _r(position_m)}
+    kept = [{k: ob[k] for k in ("shape", "size", "position", "velocity", "yaw") if k in ob} for ob in current]
+    return obstacles_command([*kept, new])
+
+
+def clear_obstacles_command() -> Outgoing:
+    return obstacles_command([])

@@ -1,0 +1,114 @@
+"""Text panels of the dashboard (markdown): system state, service health, events and rejections.
+
+Rejections must never be silent: every ``error`` event (e.g. ``rejected_command`` from the ik) and every
+command the dashboard itself refused to send become the *alert* shown at the top of the panel until a
+newer one replaces it or the user's next accepted command clears it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass
+
+# Services a running system has (the launcher's graph); others that show up on the bus are listed too.
+EXPECTED_SERVICES = ("router", "sim", "ik", "perception", "policy", "dashboard")
+CONTROLLERS = {"ik": "IK (nominal)", "policy": "RL policy (critic ≥ 0.8)", "hold": "hold (stopped / no state)"}
+
+
+@dataclass(frozen=True)
+class Alert:
+    """A visible message: ``level`` error | warn | info, ``text`` for the user, ``stamp_s`` wall clock."""
+
+    level: str
+    text: str
+    stamp_s: float
+
+
+def _escape(text: str) -> str:
+    return str(text).replace("|", "\\|").replace("<", "&lt;").replace(">", "&gt;")
+
+
+class EventLog:
+    """Last ``maxlen`` events from ``events`` plus the dashboard's own refusals; the current alert."""
+
+    def __init__(self, maxlen: int = 12):
+        self._events: deque[dict] = deque(maxlen=maxlen)
+        self.alert: Alert | None = None
+
+    def add_event(self, ev: dict) -> None:
+        """An ``events`` message (``{"service", "level", "kind", "message", "stamp_ns", ...}``)."""
+        if not isinstance(ev, dict):
+            return
+        self._events.append(ev)
+        level, kind = ev.get("level"), ev.get("kind", "")
+        if level == "error":
+            what = "rejected" if kind == "rejected_command" else kind or "error"
+            self.alert = Alert("error", f"{what} by {ev.get('service', '?')}: {ev.get('message', '')}",
+                               ev.get("stamp_ns", time.time_ns()) * 1e-9)
+        elif kind == "goal" and self.alert is not None and self.alert.level == "error":
+            self.alert = Alert("info", str(ev.get("message", "goal accepted")), ev.get("stamp_ns", 0) * 1e-9)
+
+    def refuse(self, reason: str) -> None:
+        """A command the dashboard did not send because it is invalid (validated like the receiver does)."""
+        self.alert = Alert("error", f"not sent: {reason}", time.time())
+        self._events.append({"service": "dashboard", "level": "error", "kind": "invalid_input",
+                             "message": reason, "stamp_ns": time.time_ns()})
+
+    def sent(self, attr: str, payload: bytes) -> None:
+        self._events.append({"service": "dashboard", "level": "info", "kind": f"sent {attr}",
+                             "message": payload.decode(), "stamp_ns": time.time_ns()})
+
+    def events(self) -> list[dict]:
+        return list(self._events)
+
+    def alert_markdown(self) -> str:
+        if self.alert is None:
+            return "✅ no rejected commands"
+        icon = {"error": "⛔", "warn": "⚠️"}.get(self.alert.level, "ℹ️")
+        return f"{icon} **{_escape(self.alert.text)}**"
+
+    def markdown(self, limit: int = 8) -> str:
+        rows = []
+        for ev in reversed(list(self._events)[-limit:]):
+            t = time.strftime("%H:%M:%S", time.localtime(ev.get("stamp_ns", 0) * 1e-9))
+            icon = {"error": "⛔", "warn": "⚠️"}.get(ev.get("level"), "·")
+            rows.append(f"{icon} `{t}` **{_escape(ev.get('service', '?'))}** {_escape(ev.get('kind', ''))}: "
+                        f"{_escape(ev.get('message', ''))[:160]}")
+        return "  \n".join(rows) if rows else "*no events yet*"
+
+
+def health_markdown(alive: dict[str, bool]) -> str:
+    """Liveliness (``alive/<service>``: PUT = up, DELETE = gone) -> one line per service."""
+    names = list(EXPECTED_SERVICES) + sorted(set(alive) - set(EXPECTED_SERVICES))
+    parts = []
+    for name in names:
+        up = alive.get(name)
+        mark = "🟢" if up else ("🔴" if up is False else "⚪")
+        parts.append(f"{mark} {name}")
+    return " &nbsp; ".join(parts) + "\n\n🟢 up · 🔴 lost · ⚪ not started"
+
+
+def state_markdown(controller: str | None, command_state: dict | None, critic: tuple[float, float] | None,
+                   sim_time_s: float | None = None) -> str:
+    """The headline: active controller, accepted mode / goal / tool / stopped (``state/command``), critic."""
+    ctl = CONTROLLERS.get(controller or "", "— (no joint command)")
+    lines = [f"**Controller:** {ctl}"]
+    cs = command_state or {}
+    mode = cs.get("mode")
+    stopped = " · **STOPPED**" if cs.get("stopped") else ""
+    lines.append(f"**Mode:** {mode.capitalize() if isinstance(mode, str) else '—'}{stopped}")
+    goal = cs.get("goal")
+    if isinstance(goal, dict) and isinstance(goal.get("position"), list):
+        p = ", ".join(f"{v:.3f}" for v in goal["position"])
+        lines.append(f"**Goal:** ({p}) m")
+    else:
+        lines.append("**Goal:** none")
+    tool = cs.get("tool")
+    if isinstance(tool, dict) and isinstance(tool.get("size"), list):
+        lines.append("**Tool:** " + " × ".join(f"{100 * v:.0f}" for v in tool["size"]) + " cm")
+    if critic is not None:
+        lines.append(f"**Critic:** body {critic[0]:.2f} · tool {critic[1]:.2f}")
+    if sim_time_s:
+        lines.append(f"**Sim time:** {sim_time_s:.1f} s")
+    return "  \n".join(lines)

@@ -1,0 +1,329 @@
+"""The compose deployment end to end on a real Docker engine (issue 6, ``docs/deploy.md``).
+
+``docker-compose.yml`` is brought up as its own project with the router on a free host port; the test is a
+Zenoh *client* on the host that talks to the containers only through that published port, like any user tool.
+Then the faults: kill ik mid-motion, restart it, kill and restart the router, stop the sim, crash ik (restart
+policy). Figures (bring-up time, fault timings, hold errors) are printed and written to
+``out/docker_e2e_figures.json``.
+
+Skipped, with the reason, when there is no Docker engine or no compose tool. Images are built first with
+``make docker-build`` (layer-cached; ``COBOTGUARD_DOCKER_BUILT=1`` skips that, as ``make docker-e2e`` does).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import threading
+import time
+
+import numpy as np
+import pytest
+from conftest import ROOT, free_port, put_json, wait_until
+
+pytestmark = pytest.mark.docker
+
+SERVICES = ("router", "sim", "ik")
+GOAL_A = (0.5, 0.2, 0.3)
+GOAL_B = (0.5, -0.3, 0.3)
+TOL_M = 3e-3  # "a few mm": the status TCP is measured through the whole stack
+FIGURES: dict[str, float | str] = {}
+
+
+def _run(cmd: list[str], timeout: float = 60, check: bool = True, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=check, **kw)
+
+
+def _docker_skip_reason() -> str | None:
+    if shutil.which("docker") is None:
+        return "no `docker` client on PATH"
+    try:
+        r = _run(["docker", "info", "--format", "{{.ServerVersion}}"], timeout=20, check=False)
+    except subprocess.TimeoutExpired:
+        return "`docker info` timed out"
+    if r.returncode != 0 or not r.stdout.strip():
+        return f"no Docker engine reachable (`docker info`: {(r.stderr or r.stdout).strip()[:200]})"
+    return None
+
+
+def _compose_command() -> list[str] | None:
+    if shutil.which("docker") and _run(["docker", "compose", "version"], check=False).returncode == 0:
+        return ["docker", "compose"]
+    if shutil.which("docker-compose"):
+        return ["docker-compose"]
+    return None
+
+
+_reason = _docker_skip_reason()
+if _reason is None and _compose_command() is None:
+    _reason = "neither `docker compose` nor `docker-compose` is installed"
+if _reason is not None:
+    pytest.skip(f"docker e2e skipped: {_reason}", allow_module_level=True)
+
+
+def figure(name: str, value: float | str, unit: str = "") -> None:
+    FIGURES[name] = value
+    out = ROOT / "out"
+    out.mkdir(exist_ok=True)
+    (out / "docker_e2e_figures.json").write_text(json.dumps(FIGURES, indent=2) + "\n")
+    print(f"[docker e2e] {name}: {value if isinstance(value, str) else f'{value:.3f}'} {unit}")
+
+
+class Stack:
+    """One compose project of ``docker-compose.yml``, with the router published on ``port``."""
+
+    def __init__(self, project: str, port: int, logs_dir):
+        self.project, self.port, self.logs_dir = project, port, logs_dir
+        self.compose = [*_compose_command(), "-p", project, "-f", str(ROOT / "docker-compose.yml")]
+        self.env = dict(os.environ, COBOTGUARD_ROUTER_PORT=str(port), COBOTGUARD_ROBOT="indy7")
+
+    def run(self, *args: str, timeout: float = 120) -> str:
+        r = _run([*self.compose, *args], timeout=timeout, check=False, env=self.env, cwd=ROOT)
+        assert r.returncode == 0, f"{' '.join(args)} failed:\n{r.stdout}\n{r.stderr}"
+        return r.stdout
+
+    def container(self, service: str) -> str:
+        cid = self.run("ps", "-q", service).strip()
+        assert cid, f"no container for {service}"
+        return cid
+
+    def inspect(self, service: str, fmt: str) -> str:
+        return _run(["docker", "inspect", "-f", fmt, self.container(service)]).stdout.strip()
+
+    def health(self, service: str) -> str:
+        return self.inspect(service, "{{if .State.Health}}{{.State.Health.Status}}{{else}}{{.State.Status}}{{end}}")
+
+    def all_healthy(self) -> bool:
+        return all(self.health(s) == "healthy" for s in SERVICES)
+
+    def docker(self, verb: str, service: str) -> None:
+        _run(["docker", verb, self.container(service)], timeout=60)
+
+    def save_logs(self) -> None:
+        r = _run([*self.compose, "logs", "--no-color", "-t"], timeout=60, check=False, env=self.env, cwd=ROOT)
+        (self.logs_dir / "compose.log").write_text(r.stdout + r.stderr)
+
+
+class Watch:
+    """Every joint state (with the target the sim tracks) and joint command seen by the host client."""
+
+    def __init__(self, session, keys):
+        from cobotguard.interface import messages as M
+
+        self.M = M
+        self.lock = threading.Lock()
+        self.states: list[tuple[float, np.ndarray, np.ndarray]] = []  # (t, q_rad, q_cmd_rad the sim tracks)
+        self.cmds: list[tuple[float, np.ndarray, str]] = []  # (t, q_rad, controller)
+        self.subs = [
+            session.declare_subscriber(keys.joint_state, self._on_state),
+            session.declare_subscriber(keys.joint_command, self._on_cmd),
+        ]
+
+    def _on_state(self, s) -> None:
+        js = self.M.decode(self.M.JointState, s.payload.to_bytes())
+        with self.lock:
+            self.states.append((time.monotonic(), np.array(js.q_rad), np.array(js.q_cmd_rad)))
+
+    def _on_cmd(self, s) -> None:
+        c = self.M.decode(self.M.JointCommand, s.payload.to_bytes())
+        with self.lock:
+            self.cmds.append((time.monotonic(), np.array(c.q_rad), c.controller))
+
+    def q(self) -> np.ndarray:
+        with self.lock:
+            return self.states[-1][1]
+
+    def states_since(self, t: float):
+        with self.lock:
+            return [s for s in self.states if s[0] >= t]
+
+    def cmds_since(self, t: float):
+        with self.lock:
+            return [c for c in self.cmds if c[0] >= t]
+
+    def fresh(self, age_s: float = 0.5) -> bool:
+        with self.lock:
+            return bool(self.states) and self.states[-1][0] > time.monotonic() - age_s
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    if os.environ.get("COBOTGUARD_DOCKER_BUILT") != "1":
+        t0 = time.monotonic()
+        r = _run(["make", "-s", "docker-build"], timeout=1800, check=False, cwd=ROOT)
+        assert r.returncode == 0, f"make docker-build failed:\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
+        figure("make docker-build (cached layers or not)", time.monotonic() - t0, "s")
+    size = _run(["docker", "image", "inspect", "-f", "{{.Size}}", "cobotguard:core"]).stdout.strip()
+    figure("image cobotguard:core size", int(size) / 1e6, "MB")
+    st = Stack(f"cobotguard-e2e-{os.getpid()}", free_port(), tmp_path_factory.mktemp("compose"))
+    t0 = time.monotonic()
+    try:
+        st.run("up", "-d", timeout=300)
+        wait_until(st.all_healthy, 150, 1.0, "every container healthy")
+        figure("bring-up: compose up -> all healthy", time.monotonic() - t0, "s")
+        yield st
+    finally:
+        st.save_logs()
+        print(f"[docker e2e] compose logs: {st.logs_dir / 'compose.log'}")
+        st.run("down", "-t", "5", timeout=180)
+
+
+@pytest.fixture(scope="module")
+def client(stack):
+    """A Zenoh client on the host, connected only to the router's published port."""
+    from cobotguard.bus import BusConfig, open_session
+
+    cfg = BusConfig(robot="indy7", connect=(f"tcp/127.0.0.1:{stack.port}",), listen=())
+    session = open_session(cfg, mode="client")
+    yield session, cfg.keys
+    session.close()
+
+
+@pytest.fixture(scope="module")
+def watch(client):
+    session, keys = client
+    w = Watch(session, keys)
+    wait_until(lambda: w.states, 30, what="joint state on the host")
+    yield w
+    for s in w.subs:
+        s.undeclare()
+
+
+def alive(session, keys) -> set[str]:
+    replies = session.liveliness().get(keys.alive_all, timeout=1.0)
+    return {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
+
+
+def status(session, keys, key: str = "status") -> dict | None:
+    from cobotguard.bus import query_json
+
+    try:
+        return query_json(session, getattr(keys, key), timeout_s=2.0)
+    except Exception:  # the router may be down mid-test
+        return None
+
+
+def tcp_error_m(st: dict | None, goal) -> float:
+    if not st or not st.get("tcp"):
+        return float("inf")
+    return float(np.linalg.norm(np.asarray(st["tcp"]["position"]) - np.asarray(goal)))
+
+
+def reach(session, keys, goal, timeout_s: float = 20.0) -> float:
+    """Send ``goal`` and wait until ik's status TCP is within TOL_M of it; returns seconds taken."""
+    t0 = time.monotonic()
+    put_json(session, keys.goal, {"position": list(goal)})
+    wait_until(lambda: tcp_error_m(status(session, keys), goal) < TOL_M, timeout_s, 0.1, f"TCP at {goal}")
+    return time.monotonic() - t0
+
+
+def tcp_m(q: np.ndarray) -> np.ndarray:
+    from cobotguard.control.kinematics import ArmKinematics
+
+    return ArmKinematics().tcp_position(q)
+
+
+# ------------------------------------------------------------------------------------------------ tests
+def test_up_healthy_and_goal_from_host_reached(stack, client, watch):
+    session, keys = client
+    assert set(SERVICES) <= alive(session, keys)
+    figure("goal A reached from the host", reach(session, keys, GOAL_A), "s")
+    time.sleep(0.5)
+    st = status(session, keys)
+    figure("goal A TCP error", tcp_error_m(st, GOAL_A) * 1e3, "mm")
+    assert tcp_error_m(st, GOAL_A) < TOL_M
+    assert st["controller"] == "ik"
+    assert all(st["services"].get(s) for s in SERVICES), st["services"]
+    sim = status(session, keys, "sim_status")
+    assert sim is not None, "sim/status queryable did not answer through the router"
+
+
+def test_kill_ik_mid_motion_arm_holds(stack, client, watch):
+    session, keys = client
+    reach(session, keys, GOAL_A)
+    put_json(session, keys.goal, {"position": list(GOAL_B)})
+    p0 = tcp_m(watch.q())
+    wait_until(lambda: np.linalg.norm(tcp_m(watch.q()) - p0) > 0.05, 10, 0.02, "arm moving towards goal B")
+    stack.docker("kill", "ik")
+    t_kill = time.monotonic()
+    wait_until(lambda: "ik" not in alive(session, keys), 15, 0.1, "ik liveliness gone")
+    figure("ik killed -> liveliness gone (host)", time.monotonic() - t_kill, "s")
+    time.sleep(1.5)
+    q_last = watch.cmds_since(0)[-1][1]  # ik's last command before it died
+    after = watch.states_since(t_kill + 0.5)
+    assert len(after) > 20, "no joint state after the kill"
+    # The sim keeps tracking exactly the last command, and the arm settles on it: no motion beyond it.
+    assert all(np.array_equal(s[2], q_last) for s in after), "the sim tracks something else than the last command"
+    settle = float(np.abs(after[-1][1] - q_last).max())
+    drift = float(np.abs(np.array([s[1] for s in after[-25:]]) - after[-25][1]).max())
+    figure("after ik kill: |q - last command| (settled)", settle * 1e3, "mrad")
+    figure("after ik kill: joint drift over the last 0.5 s", drift * 1e3, "mrad")
+    figure("after ik kill: TCP distance to the abandoned goal B", np.linalg.norm(tcp_m(after[-1][1]) - GOAL_B), "m")
+    assert settle < 2e-3 and drift < 1e-3
+    assert np.linalg.norm(tcp_m(after[-1][1]) - GOAL_B) > 0.05  # it stopped, not finished the motion
+    wait_until(lambda: stack.health("ik") != "healthy" or stack.inspect("ik", "{{.State.Running}}") == "false", 5)
+    assert stack.inspect("ik", "{{.State.Running}}") == "false"  # `docker kill` is a manual stop: no restart
+
+
+def test_restart_ik_no_jump_and_motion_resumes(stack, client, watch):
+    session, keys = client
+    q_held = watch.q().copy()
+    t_start = time.monotonic()
+    stack.docker("start", "ik")
+    wait_until(lambda: "ik" in alive(session, keys), 60, 0.2, "ik alive again")
+    figure("ik restarted -> liveliness back", time.monotonic() - t_start, "s")
+    wait_until(lambda: watch.cmds_since(t_start), 10, 0.05, "joint commands again")
+    time.sleep(0.5)
+    first = watch.cmds_since(t_start)
+    jump = float(max(np.abs(c[1] - q_held).max() for c in first))
+    figure("ik restart: max |command - held joints| before a new goal", jump * 1e3, "mrad")
+    assert jump < 2e-3, "commanded joints jumped on ik restart"
+    figure("goal B reached after ik restart", reach(session, keys, GOAL_B), "s")
+    wait_until(lambda: stack.health("ik") == "healthy", 30, 0.5, "ik container healthy")
+
+
+def test_router_kill_and_restart_everything_reconnects(stack, client, watch):
+    session, keys = client
+    stack.docker("kill", "router")
+    time.sleep(1.0)
+    t_start = time.monotonic()
+    stack.docker("start", "router")
+    wait_until(lambda: set(SERVICES) <= alive(session, keys), 60, 0.2, "every token back through the new router")
+    figure("router restarted -> router, sim, ik tokens back (host)", time.monotonic() - t_start, "s")
+    wait_until(lambda: watch.fresh(), 30, 0.1, "joint state flowing again")
+    figure("router restarted -> joint state on the host again", time.monotonic() - t_start, "s")
+    figure("goal A reached after router restart", reach(session, keys, GOAL_A, timeout_s=30), "s")
+    wait_until(stack.all_healthy, 60, 1.0, "every container healthy again")
+    figure("router restarted -> every container healthy", time.monotonic() - t_start, "s")
+
+
+def test_stop_sim_ik_holds(stack, client, watch):
+    session, keys = client
+    t_stop = time.monotonic()
+    stack.run("stop", "-t", "5", "sim")
+    wait_until(lambda: (status(session, keys) or {}).get("controller") == "hold", 10, 0.05, "ik holds")
+    figure("sim stopped -> ik status controller == hold", time.monotonic() - t_stop, "s")
+    wait_until(lambda: (status(session, keys) or {}).get("services", {}).get("sim") is False, 15, 0.2, "sim gone")
+    n = len(watch.cmds_since(0))
+    time.sleep(0.5)
+    assert all(c[2] == "hold" for c in watch.cmds_since(0)[n:]), "ik commanded something else than hold"
+    t_start = time.monotonic()
+    stack.run("start", "sim")
+    wait_until(lambda: watch.fresh(), 60, 0.1, "joint state again")
+    figure("sim restarted -> joint state again", time.monotonic() - t_start, "s")
+    figure("goal B reached after sim restart", reach(session, keys, GOAL_B, timeout_s=30), "s")
+
+
+def test_ik_crash_restarted_by_policy(stack, client, watch):
+    """A crash (the service process killed inside its container) is restarted by ``restart: unless-stopped``."""
+    session, keys = client
+    before = int(stack.inspect("ik", "{{.RestartCount}}"))
+    t0 = time.monotonic()
+    # kill(-1) from inside: every process of the container's user except init (tini) and the caller.
+    _run(["docker", "exec", stack.container("ik"), "sh", "-c", "kill -KILL -1"], check=False)
+    wait_until(lambda: int(stack.inspect("ik", "{{.RestartCount}}")) > before, 30, 0.2, "ik restarted by policy")
+    wait_until(lambda: "ik" in alive(session, keys), 60, 0.2, "ik alive after the crash")
+    figure("ik crash -> restarted by policy, liveliness back", time.monotonic() - t0, "s")
+    figure("goal A reached after the crash", reach(session, keys, GOAL_A), "s")
