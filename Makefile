@@ -51,6 +51,7 @@ clean:
 DOCKER_BASE_IMAGE ?= python:3.11-slim-bookworm
 # `docker compose` (plugin) where present, else the `docker-compose` tool.
 COMPOSE ?= $(shell docker compose version >/dev/null 2>&1 && echo "docker compose" || echo docker-compose)
+COMPOSE_PROJECT ?= cobotguard
 # Extras whose wheels docker-wheels also fetches (e.g. `ui` for the dashboard image, `learn` for torch).
 DOCKER_EXTRAS ?=
 WHEELS := docker/wheels
@@ -78,11 +79,11 @@ docker-build: docker-base docker-wheels
 	@docker image ls cobotguard
 
 docker-up: docker-build
-	$(COMPOSE) up -d
-	@docker/wait-healthy.sh $(COMPOSE)
+	$(COMPOSE) -p $(COMPOSE_PROJECT) up -d
+	@docker/wait-healthy.sh $(COMPOSE) -p $(COMPOSE_PROJECT)
 
 docker-down:
-	$(COMPOSE) down
+	$(COMPOSE) -p $(COMPOSE_PROJECT) down
 
 # Compose up on its own project and port, goal from the host, fault tests (kill ik / router, stop sim).
 docker-e2e: $(STAMP) docker-build

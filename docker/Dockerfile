@@ -22,14 +22,16 @@ COPY docker/wheels/ /wheels/
 COPY docker/requirements.py docker/install.sh /docker/
 COPY pyproject.toml /src/
 # The dependency layer depends only on pyproject.toml (and the wheelhouse): source edits don't reinstall it.
-RUN sh /docker/install.sh deps /src/pyproject.toml
+RUN sh /docker/install.sh deps /src/pyproject.toml && sh /docker/install.sh slim
 
-FROM build AS build-core
+# The package itself, staged apart (/opt/app mirrors the paths it has in the venv) so that a source edit
+# rebuilds only this small layer, not the ~400 MB dependency layer of the images.
+FROM build AS build-app
 COPY setup.py README.md /src/
 COPY shared /src/shared
 COPY services /src/services
 COPY training /src/training
-RUN sh /docker/install.sh self /src && sh /docker/install.sh slim
+RUN sh /docker/install.sh self /src && sh /docker/install.sh stage /opt/app
 
 # Runtime images: the base plus the virtualenv, nothing else.
 FROM ${BASE_IMAGE} AS runtime
@@ -50,18 +52,21 @@ ENTRYPOINT ["cobotguard"]
 CMD ["--help"]
 
 FROM runtime AS core
-COPY --from=build-core /opt/venv /opt/venv
+COPY --from=build /opt/venv /opt/venv
+COPY --from=build-app /opt/app/ /
 
 # The classic builder (no BuildKit here) builds every stage *before* the target in file order, so the big
 # targets come after `core`, and every build names its --target (compose does).
-FROM build-core AS build-ui
+FROM build AS build-ui
 RUN sh /docker/install.sh deps /src/pyproject.toml ui && sh /docker/install.sh slim
 
 FROM runtime AS ui
 COPY --from=build-ui /opt/venv /opt/venv
+COPY --from=build-app /opt/app/ /
 
-FROM build-core AS build-learn
+FROM build AS build-learn
 RUN sh /docker/install.sh deps /src/pyproject.toml learn && sh /docker/install.sh slim
 
 FROM runtime AS learn
 COPY --from=build-learn /opt/venv /opt/venv
+COPY --from=build-app /opt/app/ /

@@ -2,6 +2,7 @@
 # Steps of the image build (docker/Dockerfile), kept here because the classic builder has no heredocs.
 #   install.sh deps PYPROJECT [EXTRA]   pinned requirements of the package (or of one extra)
 #   install.sh self SRC                 the cobotguard package itself, no dependencies
+#   install.sh stage DIR                copy the installed package's files (its RECORD) under DIR, same paths
 #   install.sh slim                     drop what a runtime never reads (headers, tests, pip caches)
 set -eu
 if ls /wheels/*.whl >/dev/null 2>&1; then
@@ -28,6 +29,15 @@ case "$1" in
     # shellcheck disable=SC2086
     pip install -q $index "setuptools>=68" wheel
     pip install -q --no-deps --no-build-isolation "$2"
+    ;;
+  stage)
+    site=$(python3 -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
+    record=$(ls "$site"/cobotguard-*.dist-info/RECORD)
+    cut -d, -f1 "$record" | while read -r f; do
+      path=$(realpath -m "$site/$f")
+      mkdir -p "$2$(dirname "$path")"
+      cp -a "$path" "$2$path"
+    done
     ;;
   slim)
     site=$(python3 -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Build the Docker base image locally, for machines whose engine has no registry to pull from.
+# Provide the Docker base image: pulled where a registry answers, else built locally (our machines have none).
 #
 # A Debian bookworm minbase root (its python3 is 3.11) made by debootstrap and loaded with `docker import`,
 # tagged under the name that docker/Dockerfile's ARG BASE_IMAGE defaults to: the same Dockerfile then
@@ -18,6 +18,12 @@ if docker image inspect "$tag" >/dev/null 2>&1; then
   echo "== base image $tag exists: skip (docker rmi $tag to rebuild)"
   exit 0
 fi
+# Where a registry is reachable, the public image is the base; only build one when it cannot be pulled.
+if timeout 120 docker pull -q "$tag" >/dev/null 2>&1; then
+  echo "== pulled $tag"
+  exit 0
+fi
+echo "== $tag cannot be pulled (no registry): building it locally"
 command -v debootstrap >/dev/null || { echo "!! debootstrap not found (apt-get install debootstrap)" >&2; exit 1; }
 [ "$(id -u)" = 0 ] || { echo "!! debootstrap needs root" >&2; exit 1; }
 

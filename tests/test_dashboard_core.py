@@ -10,7 +10,7 @@ import pytest
 from cobotguard.dashboard import commands as C
 from cobotguard.dashboard.history import CRITIC_THRESHOLD, CriticHistory
 from cobotguard.dashboard.latency import LatencyTracker, format_ms, latency_markdown, percentiles_ms
-from cobotguard.dashboard.panels import EventLog, health_markdown, state_markdown
+from cobotguard.dashboard.panels import EventLog, health_html, state_markdown
 from cobotguard.dashboard.scene import (
     CUBE_FACES,
     CUBE_VERTICES,
@@ -92,6 +92,8 @@ def test_depth_points_match_the_camera_reference():
     mask = decoded[::4, ::4] > 0
     assert len(sub) == mask.sum()
     assert len(depth_points(frame, stride=4, max_points=500)) == 500
+    high = depth_points(frame, stride=1, max_points=10**9, min_z_m=0.3)
+    assert len(high) == (ref[:, 2] > 0.3).sum() and high[:, 2].min() > 0.3
 
 
 def test_depth_points_reject_bad_frames():
@@ -246,14 +248,14 @@ def test_scenario_and_obstacle_commands():
 # ------------------------------------------------------------------ panels
 def test_event_log_alerts_on_rejections():
     log = EventLog(maxlen=3)
-    assert "no rejected" in log.alert_markdown()
+    assert "No rejected" in log.alert_html()
     log.add_event({"service": "ik", "level": "info", "kind": "goal", "message": "goal accepted", "stamp_ns": 1})
     assert log.alert is None
     log.add_event({"service": "ik", "level": "error", "kind": "rejected_command",
                    "message": "goal: unreachable (best error 0.2 m)", "stamp_ns": 2, "key": "x/cmd/goal"})
-    assert "rejected by ik: goal: unreachable" in log.alert_markdown()
+    assert "REJECTED" in log.alert_html() and "rejected by ik: goal: unreachable" in log.alert_html()
     log.refuse("goal: position x=1.500 m is outside the workspace")
-    assert "not sent: goal: position x=1.500" in log.alert_markdown()
+    assert "not sent: goal: position x=1.500" in log.alert_html()
     log.add_event({"service": "ik", "level": "info", "kind": "goal", "message": "goal accepted: {}", "stamp_ns": 3})
     assert log.alert.level == "info"  # an accepted goal replaces a stale rejection
     assert len(log.events()) == 3
@@ -262,8 +264,11 @@ def test_event_log_alerts_on_rejections():
 
 
 def test_health_and_state_markdown():
-    md = health_markdown({"router": True, "sim": True, "ik": False, "recorder": True})
-    assert "🟢 router" in md and "🔴 ik" in md and "⚪ perception" in md and "🟢 recorder" in md
+    md = health_html({"router": True, "sim": True, "ik": False, "recorder": True})
+    assert "router: up" in md and "ik: lost" in md and "perception: not started" in md and "recorder: up" in md
+    log = EventLog()
+    log.refuse("<script>")
+    assert "<script>" not in log.alert_html()  # event text is escaped, never HTML
     st = state_markdown("policy", {"mode": "protective", "stopped": True, "goal": {"position": [0.5, 0.1, 0.3]},
                                    "tool": {"size": [0.08, 0.14, 0.1]}}, (0.9, 0.2))
     assert "RL policy" in st and "Protective" in st and "STOPPED" in st and "0.500" in st and "8 × 14 × 10" in st

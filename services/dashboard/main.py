@@ -48,6 +48,8 @@ class DashboardConfig:
     """Depth point cloud: every n-th pixel in both directions."""
     max_points: int = 6000
     """Depth point cloud: at most this many points."""
+    depth_min_z_m: float | None = 0.015
+    """Depth point cloud: hide points below this height above the table top [m] (None: show the table too)."""
     max_voxels: int = 10000
     """Voxel views: at most this many cubes each."""
     voxel_threshold: int = 128
@@ -144,7 +146,6 @@ class Bus:
 
 def run(cfg: DashboardConfig, bus_cfg: BusConfig, stop: threading.Event) -> None:
     import viser
-
     from cobotguard_services.dashboard.view import DashboardView
 
     session = open_session(bus_cfg)

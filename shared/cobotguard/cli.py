@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "router": ("cobotguard_services.router.main:main", "Zenoh router for the cobotguard bus"),
     "sim": ("cobotguard_services.sim.main:main", "MuJoCo Indy7 simulation service"),
     "ik": ("cobotguard_services.ik.main:main", "IK service: nominal controller + safety filter"),
+    "dashboard": ("cobotguard_services.dashboard.main:main", "browser dashboard (viser) on http://127.0.0.1:8080"),
     "launch": ("cobotguard.launch:main", "run the whole system locally (what `make demo` does)"),
     "eval": ("cobotguard.eval:main", "evaluate a controller on scenarios in the MuJoCo sim"),
     "send": ("cobotguard.tools.send:main", "send a JSON command (goal, mode, tool, stop, scenario)"),
@@ -24,6 +25,13 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "health": ("cobotguard.tools.health:main", "exit 0 iff a service's liveliness token is up (healthchecks)"),
     "bench-latency": ("cobotguard.bench.latency:main", "bus latency benchmark of the running system"),
     "gen-robot": ("cobotguard.robot.gen:main", "regenerate indy7.urdf / indy7.xml from the robot table"),
+    "recorder": ("cobotguard_services.recorder.main:main", "MCAP recorder service (start/stop/status queryables)"),
+    "record": ("cobotguard_services.recorder.main:record_main", "record the bus to MCAP now (Ctrl-C stops)"),
+    "replay": ("cobotguard.record.replay:main", "publish an MCAP recording back onto the keys"),
+    "rerun": ("cobotguard.record.rerun_log:main", "rerun view (live or .rrd) of the bus or of an MCAP file"),
+    "hz": ("cobotguard.record.tools:hz_main", "rate and jitter of a key"),
+    "echo": ("cobotguard.record.tools:echo_main", "decode and print the messages of a key"),
+    "list": ("cobotguard.record.tools:list_main", "keys seen on the bus with their types and rates"),
 }
 
 

@@ -62,31 +62,45 @@ class EventLog:
     def events(self) -> list[dict]:
         return list(self._events)
 
-    def alert_markdown(self) -> str:
+    def alert_html(self) -> str:
+        """A coloured banner: red for a rejection / refusal, green when none, blue for info."""
         if self.alert is None:
-            return "✅ no rejected commands"
-        icon = {"error": "⛔", "warn": "⚠️"}.get(self.alert.level, "ℹ️")
-        return f"{icon} **{_escape(self.alert.text)}**"
+            return _banner("ok", "No rejected commands")
+        return _banner(self.alert.level, self.alert.text)
 
     def markdown(self, limit: int = 8) -> str:
         rows = []
         for ev in reversed(list(self._events)[-limit:]):
             t = time.strftime("%H:%M:%S", time.localtime(ev.get("stamp_ns", 0) * 1e-9))
-            icon = {"error": "⛔", "warn": "⚠️"}.get(ev.get("level"), "·")
-            rows.append(f"{icon} `{t}` **{_escape(ev.get('service', '?'))}** {_escape(ev.get('kind', ''))}: "
+            level = {"error": "**ERROR**", "warn": "*warn*"}.get(ev.get("level"), "")
+            rows.append(f"`{t}` {level} **{_escape(ev.get('service', '?'))}** {_escape(ev.get('kind', ''))}: "
                         f"{_escape(ev.get('message', ''))[:160]}")
         return "  \n".join(rows) if rows else "*no events yet*"
 
 
-def health_markdown(alive: dict[str, bool]) -> str:
-    """Liveliness (``alive/<service>``: PUT = up, DELETE = gone) -> one line per service."""
+# Plain CSS colours and ASCII words: headless browsers and kiosks often lack colour-emoji fonts.
+_BANNER = {"error": ("#fdecea", "#b3261e", "REJECTED"), "warn": ("#fff4e5", "#8a5300", "WARNING"),
+           "info": ("#e8f1fd", "#1f4e8c", "OK"), "ok": ("#e9f6ec", "#1e6b34", "OK")}
+_HEALTH = {True: ("#2e9d4f", "up"), False: ("#d93025", "lost"), None: ("#b0b0b0", "not started")}
+
+
+def _banner(level: str, text: str) -> str:
+    bg, fg, tag = _BANNER.get(level, _BANNER["info"])
+    return (f'<div style="background:{bg};color:{fg};border-left:4px solid {fg};padding:6px 8px;'
+            f'border-radius:4px;font-size:0.85em"><b>{tag}</b> {_escape(text)}</div>')
+
+
+def health_html(alive: dict[str, bool]) -> str:
+    """Liveliness (``alive/<service>``: PUT = up, DELETE = gone) -> a coloured chip per service."""
     names = list(EXPECTED_SERVICES) + sorted(set(alive) - set(EXPECTED_SERVICES))
-    parts = []
+    chips = []
     for name in names:
-        up = alive.get(name)
-        mark = "🟢" if up else ("🔴" if up is False else "⚪")
-        parts.append(f"{mark} {name}")
-    return " &nbsp; ".join(parts) + "\n\n🟢 up · 🔴 lost · ⚪ not started"
+        colour, word = _HEALTH[alive.get(name)]
+        chips.append(f'<span title="{word}" style="display:inline-block;margin:2px 4px 2px 0;padding:1px 8px;'
+                     f'border-radius:10px;border:1px solid {colour};color:{colour};font-size:0.82em">'
+                     f'<span style="display:inline-block;width:8px;height:8px;border-radius:4px;'
+                     f'background:{colour};margin-right:5px"></span>{_escape(name)}: {word}</span>')
+    return f'<div style="line-height:1.9">{"".join(chips)}</div>'
 
 
 def state_markdown(controller: str | None, command_state: dict | None, critic: tuple[float, float] | None,

@@ -58,8 +58,9 @@ def voxel_view(grid, threshold: int = 128, max_voxels: int = 20_000) -> VoxelVie
     return VoxelView(centres, values, voxel_m, total)
 
 
-def depth_points(frame, stride: int = 4, max_points: int = 10_000) -> np.ndarray:
-    """``messages.DepthFrame`` -> (N, 3) float32 points in base from every ``stride``-th pixel with a return.
+def depth_points(frame, stride: int = 4, max_points: int = 10_000, min_z_m: float | None = None) -> np.ndarray:
+    """``messages.DepthFrame`` -> (N, 3) float32 points in base from every ``stride``-th pixel with a return,
+    at most ``max_points`` (evenly spread), only those above ``min_z_m`` (base z, e.g. to hide the table top).
 
     Pinhole with the frame's own intrinsics and pose (so the real camera works the same as the sim's):
     p_cam = z * ((u - cx) / fx, (v - cy) / fy, 1); p_base = R_base_cam p_cam + p_base_cam."""
@@ -77,11 +78,13 @@ def depth_points(frame, stride: int = 4, max_points: int = 10_000) -> np.ndarray
     vs, us = np.nonzero(sub > 0)
     z = sub[vs, us].astype(np.float64)
     u, v = us * stride, vs * stride  # back to full-resolution pixel coordinates
-    if len(z) > max_points:
-        keep = np.linspace(0, len(z) - 1, max_points).astype(np.int64)
-        u, v, z = u[keep], v[keep], z[keep]
     p_cam = np.stack([(u - K[2]) / K[0] * z, (v - K[3]) / K[1] * z, z], axis=1)
-    return (p_cam @ quat_to_matrix(q).T + p_base_cam).astype(np.float32)
+    p_base = p_cam @ quat_to_matrix(q).T + p_base_cam
+    if min_z_m is not None:
+        p_base = p_base[p_base[:, 2] > min_z_m]
+    if len(p_base) > max_points:
+        p_base = p_base[np.linspace(0, len(p_base) - 1, max_points).astype(np.int64)]
+    return p_base.astype(np.float32)
 
 
 def height_colors(points_m: np.ndarray, z_lo_m: float = 0.0, z_hi_m: float = 0.8) -> np.ndarray:

@@ -83,7 +83,7 @@ def table_row(key: str) -> tuple[str, str, str, str, str, str] | None:
     if parts is None:
         return None
     for row in TABLE:
-        if row[1] == parts[1]:
+        if row[1] == parts[1] or (row[2] == "token" and parts[1].startswith(row[1] + "/")):
             return row
     return None
 

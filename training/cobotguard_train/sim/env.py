@@ -177,7 +177,7 @@ class BatchedSim:
             rewards={k: zeros for k in ("position_tracking", "orientation_tracking", "smoothness_1", "smoothness_2")},
             done=torch.zeros(E, device=self.device, dtype=torch.bool),
         )
-        return self._observe(state, T, gen)
+        return self.observe(state, T, gen)
 
     # ------------------------------------------------------------------------------------------ stepping
     def step(self, state: State, action: torch.Tensor, gen: torch.Generator | None = None,
@@ -214,7 +214,7 @@ class BatchedSim:
             pos, R = self._sample_targets(scene, gen)
             new = new.replace(target_pos=_where(resample, pos, new.target_pos),
                               target_R=_where(resample, R, new.target_R))
-        new = self._observe(new, T, gen)
+        new = self.observe(new, T, gen)
         return self.reset_done(new, gen) if auto_reset else new
 
     def reset_done(self, state: State, gen: torch.Generator | None = None) -> State:
@@ -251,8 +251,10 @@ class BatchedSim:
             tool_c.unsqueeze(1), tool_R.unsqueeze(1), (state.tool_size / 2).unsqueeze(1), state.tool_fill,
         )
 
-    def _observe(self, state: State, T: torch.Tensor, gen) -> State:
-        """Render the camera and compute the grid labels for ``state`` (whose robot pose gives ``T``)."""
+    def observe(self, state: State, T: torch.Tensor | None = None, gen: torch.Generator | None = None) -> State:
+        """Render the camera and compute the grid labels for ``state`` (``T``: its link transforms, if known)."""
+        if T is None:
+            T = self.kin.link_transforms(state.q)
         cfg, cc = self.cfg, self.cfg.camera
         esdf = lab.esdf_grid(state.scene, self.centres, self.dims)
         if not self.render:

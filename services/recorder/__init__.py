@@ -1,0 +1,1 @@
+"""Recorder service (MCAP) of the cobotguard bus."""

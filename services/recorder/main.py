@@ -1,0 +1,148 @@
+"""Recorder service: Zenoh samples of a key expression -> rotated MCAP files (``services/recorder/README.md``).
+
+Thin shell over :class:`cobotguard.record.control.Session` / :class:`cobotguard.record.writer.McapRecorder`.
+Threads: the Zenoh subscriber callback only stamps the receive time and enqueues the bytes; one writer
+thread owns the MCAP files (serialisation, compression, disk); queryables answer start/stop/status.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import signal
+import threading
+import time
+from dataclasses import dataclass
+
+import tyro
+import zenoh
+from cobotguard.bus import BusConfig, Events, declare_alive, open_session, reply_json
+from cobotguard.record.control import Session
+from cobotguard.record.writer import RecorderConfig
+
+log = logging.getLogger("cobotguard.recorder")
+SERVICE = "recorder"
+
+
+@dataclass(frozen=True)
+class RecorderServiceConfig:
+    recorder: RecorderConfig = RecorderConfig()
+    key_expr: str = ""
+    """what to record; default ``cobotguard/<robot>/**``"""
+    autostart: bool = False
+    """start recording at once (``cobotguard record`` sets it), else wait for ``recorder/start``"""
+    seconds: float = 0.0
+    """stop and exit after this long (0 = until SIGINT / SIGTERM)"""
+    queue_max: int = 8192
+    """samples buffered between the Zenoh callback and the writer thread; beyond it samples are dropped"""
+
+
+class RecorderService:
+    def __init__(self, session: zenoh.Session, bus: BusConfig, cfg: RecorderServiceConfig):
+        self.session, self.keys, self.cfg = session, bus.keys, cfg
+        self.events = Events(session, self.keys, SERVICE)
+        self.inbox: queue.Queue = queue.Queue(maxsize=cfg.queue_max)
+        self._sub: zenoh.Subscriber | None = None
+        meta = {"robot": bus.robot, "service": SERVICE}
+        self.rec = Session(cfg.recorder, cfg.key_expr or self.keys.everything, meta, self._subscribe,
+                           self._unsubscribe)
+        self._queryables = [
+            session.declare_queryable(self.keys.recorder_start, self._on_query(self._start)),
+            session.declare_queryable(self.keys.recorder_stop, self._on_query(self._stop)),
+            session.declare_queryable(self.keys.recorder_status, self._on_query(lambda _: self.rec.status())),
+        ]
+
+    # ---------------------------------------------------------------- Zenoh side (callbacks: tiny)
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        try:
+            self.inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        except queue.Full:
+            self.rec.dropped += 1
+
+    def _subscribe(self, key_expr: str) -> None:
+        self._sub = self.session.declare_subscriber(zenoh.KeyExpr(key_expr), self._on_sample)
+
+    def _unsubscribe(self) -> None:
+        sub, self._sub = self._sub, None
+        if sub is not None:
+            sub.undeclare()
+        self._drain()  # what arrived before the stop still goes into the file
+
+    def _on_query(self, handler):
+        def cb(query: zenoh.Query) -> None:
+            payload = None if query.payload is None else query.payload.to_bytes()
+            reply_json(query, handler(payload))
+
+        return cb
+
+    def _start(self, payload) -> dict:
+        out = self.rec.start(payload)
+        if out.get("ok"):
+            self.events.info("recording_started", f"recording {self.rec.key_expr} to {out.get('path') or '-'}")
+        return out
+
+    def _stop(self, _payload) -> dict:
+        out = self.rec.stop()
+        if out.get("ok"):
+            last = out["last"]
+            self.events.info("recording_stopped", f"{last['messages']} messages in {', '.join(last['files'])}")
+        return out
+
+    # ---------------------------------------------------------------- writer thread
+    def _drain(self) -> None:
+        while True:
+            try:
+                key, payload, t = self.inbox.get_nowait()
+            except queue.Empty:
+                return
+            self.rec.write(key, payload, t)
+
+    def run(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            try:
+                key, payload, t = self.inbox.get(timeout=0.1)
+                self.rec.write(key, payload, t)
+            except queue.Empty:
+                pass
+            self.rec.tick()  # force a chunk out every flush_interval_s even when idle
+        if self.rec.recorder is not None:
+            self._stop(None)
+
+
+def run(cfg: RecorderServiceConfig, bus: BusConfig, stop: threading.Event) -> None:
+    session = open_session(bus)
+    try:
+        svc = RecorderService(session, bus, cfg)
+        token = declare_alive(session, bus.keys, SERVICE)
+        if cfg.autostart:
+            out = svc._start(None)
+            if not out.get("ok"):
+                raise SystemExit(f"recorder: {out.get('error')}")
+        if cfg.seconds > 0:
+            threading.Timer(cfg.seconds, stop.set).start()
+        log.info("recorder on %s (%s)", bus.keys.prefix, "recording" if cfg.autostart else "idle until start")
+        svc.run(stop)
+        token.undeclare()
+    finally:
+        session.close()
+
+
+def _serve(argv: list[str] | None, default: RecorderServiceConfig, description: str) -> int:
+    cfg = tyro.cli(RecorderServiceConfig, args=argv, default=default, description=description)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    run(cfg, BusConfig.from_env(), stop)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``cobotguard recorder``: the service, idle until ``recorder/start`` (or ``--autostart``)."""
+    return _serve(argv, RecorderServiceConfig(), "cobotguard recorder service (MCAP)")
+
+
+def record_main(argv: list[str] | None = None) -> int:
+    """``cobotguard record``: record now, until Ctrl-C or ``--seconds``."""
+    return _serve(argv, RecorderServiceConfig(autostart=True), "record the cobotguard bus to MCAP")

@@ -1,0 +1,271 @@
+"""The dashboard in real headless Chromium against router + sim + ik + dashboard processes on loopback.
+
+Chromium is Debian's (``/usr/bin/chromium``), driven by Playwright's Python package (never ``playwright
+install``). Set ``COBOTGUARD_DASHBOARD_SCREENSHOT=docs/dashboard.png`` to refresh the screenshot in the docs.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import shutil
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import free_port, wait_alive, wait_until
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+CHROMIUM_ARGS = [  # FIELD-NOTES: software WebGL in headless Chromium, running as root
+    "--enable-unsafe-swiftshader", "--use-angle=swiftshader", "--no-sandbox", "--disable-gpu",
+    "--disable-background-networking", "--disable-component-update", "--no-first-run",
+]
+
+if not Path(CHROMIUM).exists():
+    pytest.skip(f"no chromium at {CHROMIUM} (Debian package `chromium`; `make system-deps` installs it)",
+                allow_module_level=True)
+sync_playwright = pytest.importorskip("playwright.sync_api", reason="playwright (Python) not installed").sync_playwright
+PIL_Image = pytest.importorskip("PIL.Image", reason="Pillow needed to check screenshot pixels")
+
+
+class Commands:
+    """Every JSON command published on ``cmd/*`` and ``sim/scenario`` (what the dashboard sends)."""
+
+    def __init__(self, session, keys):
+        self.items: list[tuple[str, dict]] = []
+        self._lock = threading.Lock()
+        self._subs = [session.declare_subscriber(f"{keys.prefix}/cmd/*", self._on),
+                      session.declare_subscriber(keys.scenario, self._on)]
+
+    def _on(self, sample) -> None:
+        with self._lock:
+            self.items.append((str(sample.key_expr), json.loads(sample.payload.to_bytes())))
+
+    def since(self, n: int, key: str) -> list[dict]:
+        with self._lock:
+            return [obj for k, obj in self.items[n:] if k == key]
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+
+@pytest.fixture(scope="module")
+def dashboard_url(bus, session):
+    port = free_port()
+    bus.start("sim")
+    bus.start("ik")
+    bus.start("dashboard", "--port", str(port))
+    url = f"http://127.0.0.1:{port}"
+
+    def http_ok():
+        try:
+            with urllib.request.urlopen(url, timeout=2) as r:
+                return r.status == 200
+        except OSError:
+            return False
+
+    try:
+        wait_alive(session, bus.keys, ["sim", "ik", "dashboard"], timeout_s=90)
+        wait_until(http_ok, 60, 0.3, "dashboard HTTP")
+    except Exception:
+        print(bus.log("dashboard"))
+        raise
+    yield url
+    bus.stop("dashboard")
+    assert "Traceback" not in bus.log("dashboard"), bus.log("dashboard")[-3000:]
+
+
+@pytest.fixture(scope="module")
+def page(dashboard_url):
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+        try:
+            pg = browser.new_page(viewport={"width": 1600, "height": 1000})
+            pg.goto(dashboard_url)
+            pg.get_by_text("Send goal").wait_for(timeout=60_000)
+            yield pg
+        finally:
+            browser.close()
+
+
+@pytest.fixture(scope="module")
+def commands(session, bus):
+    return Commands(session, bus.keys)
+
+
+def _status(session, keys) -> dict:
+    from cobotguard.bus import query_json
+
+    return query_json(session, keys.status, timeout_s=2.0) or {}
+
+
+def _main_canvas(page):
+    """The three.js canvas: the largest one on the page (uPlot draws into a small canvas too)."""
+    canvases = page.locator("canvas")
+    best, area = None, 0.0
+    for i in range(canvases.count()):
+        box = canvases.nth(i).bounding_box()
+        if box and box["width"] * box["height"] > area:
+            best, area = canvases.nth(i), box["width"] * box["height"]
+    assert best is not None, "no canvas on the page"
+    return best
+
+
+def _pixels(png: bytes) -> np.ndarray:
+    return np.asarray(PIL_Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.int16)
+
+
+def _non_background_fraction(img: np.ndarray) -> float:
+    """Share of pixels that differ (> 24 in some channel) from the most common colour (the background)."""
+    flat = img.reshape(-1, 3)
+    colours, counts = np.unique(flat // 8, axis=0, return_counts=True)
+    bg = colours[np.argmax(counts)] * 8 + 4
+    return float((np.abs(flat - bg).max(axis=1) > 24).mean())
+
+
+def _vector_inputs(page, label: str):
+    row = page.locator("label", has_text=label).locator("xpath=ancestor::div[contains(@class,'mantine-Flex-root')][1]")
+    inputs = row.locator("input")
+    assert inputs.count() == 3, f"{label}: expected 3 inputs"
+    return inputs
+
+
+def _type_vector(page, label: str, values) -> None:
+    inputs = _vector_inputs(page, label)
+    for i, v in enumerate(values):
+        inputs.nth(i).fill(str(v))
+        inputs.nth(i).press("Tab")
+    time.sleep(0.4)  # GUI updates and the click travel in order on one websocket; this is only slack
+
+
+def test_page_shows_robot_on_a_non_blank_canvas(page):
+    page.get_by_text("sim: up").wait_for(timeout=30_000)
+    page.get_by_text("IK (nominal)").wait_for(timeout=30_000)  # joint commands reach the page
+    page.get_by_text("joint state (sim/bridge)").wait_for(timeout=30_000)  # latency table
+    time.sleep(2.0)
+    img = _pixels(_main_canvas(page).screenshot())
+    assert img.shape[0] > 400 and img.shape[1] > 600
+    frac = _non_background_fraction(img)
+    assert img.std() > 15 and frac > 0.10, f"canvas looks blank: std {img.std():.1f}, non-background {frac:.3f}"
+
+
+def test_mode_dropdown_publishes_mode_command(page, commands, session, bus):
+    keys = bus.keys
+    n = len(commands)
+    page.get_by_label("Mode").click()
+    page.get_by_role("option", name="Protective").click()
+    got = wait_until(lambda: commands.since(n, keys.mode), 10, what="mode command")
+    assert got == [{"mode": "protective"}]
+    wait_until(lambda: _status(session, keys).get("mode") == "protective", 10, what="ik accepts the mode")
+    page.get_by_text("Mode: Protective").wait_for(timeout=10_000)
+    n = len(commands)
+    page.get_by_label("Mode").click()
+    page.get_by_role("option", name="Engage").click()
+    assert wait_until(lambda: commands.since(n, keys.mode), 10, what="mode command") == [{"mode": "engage"}]
+
+
+def test_send_goal_publishes_goal_and_ik_accepts_it(page, commands, session, bus):
+    keys = bus.keys
+    _type_vector(page, "Goal xyz (m)", (0.5, 0.1, 0.3))
+    _type_vector(page, "Goal rpy (rad)", (3.1416, 0, 0))
+    n = len(commands)
+    page.get_by_role("button", name="Send goal").click()
+    got = wait_until(lambda: commands.since(n, keys.goal), 10, what="goal command")
+    assert got == [{"position": [0.5, 0.1, 0.3], "rpy": [3.1416, 0.0, 0.0]}]
+    wait_until(lambda: (_status(session, keys).get("goal") or {}).get("position") == [0.5, 0.1, 0.3], 10,
+               what="ik accepts the goal")
+    page.get_by_text("Goal: (0.500, 0.100, 0.300) m").wait_for(timeout=10_000)
+
+
+def test_unreachable_goal_rejected_by_the_system_shows_on_the_page(page, commands, bus):
+    keys = bus.keys
+    _type_vector(page, "Goal xyz (m)", (0.9, 0.7, 0.95))  # inside the goal box, out of reach
+    n = len(commands)
+    page.get_by_role("button", name="Send goal").click()
+    assert wait_until(lambda: commands.since(n, keys.goal), 10, what="goal command")[0]["position"] == [0.9, 0.7, 0.95]
+    banner = page.get_by_text("rejected by ik: goal")
+    banner.first.wait_for(timeout=10_000)
+    assert "unreachable" in banner.first.inner_text()
+
+
+def test_goal_outside_the_workspace_is_not_sent_and_says_why(page, commands, bus):
+    _type_vector(page, "Goal xyz (m)", (1.5, 0.0, 0.3))
+    n = len(commands)
+    page.get_by_role("button", name="Send goal").click()
+    page.get_by_text("not sent: goal: position x=1.500 m is outside the workspace").first.wait_for(timeout=10_000)
+    time.sleep(0.5)
+    assert commands.since(n, bus.keys.goal) == []
+
+
+def _publish_perception(session, keys, stop: threading.Event) -> None:
+    """Synthetic perception output until ``stop``: a voxel input grid, predicted occupancy, the critic."""
+    from cobotguard.bus import stream_publisher
+    from cobotguard.interface import messages as M
+    from cobotguard.robot.table import INDY7
+
+    ws = INDY7.workspace
+    dims = ws.dims
+    occ_in = np.zeros(dims, np.uint8)
+    occ_in[5:8, 12:15, 0:6] = 255  # a 15 x 15 x 30 cm block left of the robot
+    occ_pred = np.zeros(dims, np.uint8)
+    occ_pred[4:9, 11:16, 0:7] = 200  # the prediction: a bit larger (occluded parts filled in)
+    pubs = {name: stream_publisher(session, getattr(keys, name)) for name in ("voxels", "occupancy", "critic")}
+    seq = 0
+    while not stop.is_set():
+        now = time.time_ns()
+        origin = now - 30_000_000  # the depth frame these derive from: 30 ms ago
+        for name, occ in (("voxels", occ_in), ("occupancy", occ_pred)):
+            g = M.VoxelGrid(voxel_m=ws.voxel_m)
+            g.dims[:] = list(dims)
+            g.origin_m[:] = list(ws.lower_m)
+            g.data = occ.tobytes()
+            pubs[name].put(M.stamp(g, seq, origin_stamp_ns=origin, now_ns=now).SerializeToString())
+        body = 0.45 + 0.4 * math.sin(seq / 15.0)
+        c = M.Critic(body=body, tool=0.3 + 0.15 * math.cos(seq / 10.0))
+        pubs["critic"].put(M.stamp(c, seq, origin_stamp_ns=origin, now_ns=now).SerializeToString())
+        seq += 1
+        stop.wait(0.05)
+
+
+def test_perception_views_scenario_and_screenshot(page, commands, session, bus, tmp_path):
+    keys = bus.keys
+    page.get_by_label("Scenario").click()
+    page.get_by_role("option", name="static_center").click()
+    n = len(commands)
+    page.get_by_role("button", name="Load scenario").click()
+    got = wait_until(lambda: commands.since(n, keys.scenario), 10, what="scenario command")
+    assert got[0]["name"] == "static_center" and got[0]["obstacles"]
+    canvas = _main_canvas(page)
+    time.sleep(1.5)
+    red_before = _red_pixels(_pixels(canvas.screenshot()))
+    stop = threading.Event()
+    t = threading.Thread(target=_publish_perception, args=(session, keys, stop), daemon=True)
+    t.start()
+    try:
+        page.get_by_text("critic (perception)").wait_for(timeout=20_000)
+        page.get_by_text("voxels (perception)").wait_for(timeout=20_000)
+        page.get_by_text("Critic: body").wait_for(timeout=20_000)
+        time.sleep(4.0)  # let the critic plot scroll
+        red_after = _red_pixels(_pixels(canvas.screenshot()))
+        assert red_after > red_before + 500, f"predicted occupancy not drawn ({red_before} -> {red_after} px)"
+        # Hide the software-WebGL and rejection toasts for the picture, then keep it.
+        page.evaluate("document.querySelectorAll('.mantine-Notification-root').forEach(e => e.remove())")
+        out = os.environ.get("COBOTGUARD_DASHBOARD_SCREENSHOT") or str(tmp_path / "dashboard.png")
+        page.screenshot(path=out)
+        img = _pixels(Path(out).read_bytes())
+        assert _non_background_fraction(img) > 0.10
+    finally:
+        stop.set()
+        t.join(timeout=2)
+
+
+def _red_pixels(img: np.ndarray) -> int:
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    return int(((r > 170) & (g < 140) & (b < 130) & (r - g > 70)).sum())
