@@ -52,8 +52,11 @@ DOCKER_BASE_IMAGE ?= python:3.11-slim-bookworm
 # `docker compose` (plugin) where present, else the `docker-compose` tool.
 COMPOSE ?= $(shell docker compose version >/dev/null 2>&1 && echo "docker compose" || echo docker-compose)
 COMPOSE_PROJECT ?= cobotguard
-# Extras whose wheels docker-wheels also fetches (e.g. `ui` for the dashboard image, `learn` for torch).
-DOCKER_EXTRAS ?=
+# Images to build (docker/Dockerfile targets) and the extras their wheels come from; rerun-sdk is left out
+# of the images (offline viewing only, ~500 MB).
+DOCKER_TARGETS ?= core ui
+DOCKER_EXTRAS ?= ui
+DOCKER_EXCLUDE ?= rerun-sdk
 WHEELS := docker/wheels
 # Wheels for the image's Python (3.11, manylinux x86_64), whatever the host's Python is.
 WHEEL_TARGET := --only-binary=:all: --python-version 3.11 --implementation cp --abi cp311 --abi abi3 --abi none \
@@ -70,13 +73,21 @@ docker-base:
 docker-wheels: $(WHEELS)/.filled
 $(WHEELS)/.filled: pyproject.toml docker/requirements.py
 	@echo "== filling $(WHEELS) (pip download)"
-	$(PYTHON) docker/requirements.py pyproject.toml $(DOCKER_EXTRAS) > $(WHEELS)/requirements.txt
+	$(PYTHON) docker/requirements.py pyproject.toml $(DOCKER_EXTRAS) --exclude "$(DOCKER_EXCLUDE)" > $(WHEELS)/requirements.txt
 	$(HOST_PIP) download -q -d $(WHEELS) $(WHEEL_TARGET) -r $(WHEELS)/requirements.txt "setuptools>=68" wheel
 	@touch $@
 
+# Rebuilt when a file that goes into the image changed (or the image is gone): even a fully cached
+# `docker build` takes a minute here (the legacy builder re-hashes the 400 MB virtualenv).
+DOCKER_SOURCES := $(shell find shared services training -type f -not -name '*.pyc' -not -path '*/__pycache__/*' \
+  2>/dev/null) pyproject.toml setup.py README.md docker/Dockerfile docker/install.sh docker/requirements.py
 docker-build: docker-base docker-wheels
-	docker build -q -f docker/Dockerfile --target core --build-arg BASE_IMAGE=$(DOCKER_BASE_IMAGE) -t cobotguard:core .
+	@for t in $(DOCKER_TARGETS); do docker image inspect cobotguard:$$t >/dev/null 2>&1 || rm -f docker/.image-$$t; done
+	@$(MAKE) --no-print-directory $(DOCKER_TARGETS:%=docker/.image-%)
 	@docker image ls cobotguard
+docker/.image-%: $(DOCKER_SOURCES) $(WHEELS)/.filled
+	docker build -q -f docker/Dockerfile --target $* --build-arg BASE_IMAGE=$(DOCKER_BASE_IMAGE) -t cobotguard:$* .
+	@touch $@
 
 docker-up: docker-build
 	$(COMPOSE) -p $(COMPOSE_PROJECT) up -d
@@ -87,4 +98,4 @@ docker-down:
 
 # Compose up on its own project and port, goal from the host, fault tests (kill ik / router, stop sim).
 docker-e2e: $(STAMP) docker-build
-	COBOTGUARD_DOCKER_BUILT=1 $(BIN)/python -m pytest -q -m docker tests/test_docker_e2e.py
+	$(BIN)/python -m pytest -q -s -m docker tests/test_docker_e2e.py

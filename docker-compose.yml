@@ -8,9 +8,12 @@
 #                             connect with COBOTGUARD_ZENOH_CONNECT=tcp/127.0.0.1:<port>
 #   COBOTGUARD_SIM_ARGS       extra `cobotguard sim` arguments (e.g. `--scenario crossing_0.2 --no-camera`)
 #   COBOTGUARD_IK_ARGS        extra `cobotguard ik` arguments
+#   COBOTGUARD_DASHBOARD_PORT host port of the dashboard, on 127.0.0.1 only (default 8080)
+#   COBOTGUARD_DASHBOARD_ARGS, COBOTGUARD_RECORDER_ARGS   extra arguments of those services
 #   BASE_IMAGE                base of every image (default: the public python:3.11-slim-bookworm; on machines
 #                             without a registry `make docker-base` builds a local image under that name)
-# Profiles: (none) router + sim + ik [+ dashboard]; `gpu` adds the torch services; `real` adds the hardware bridge.
+# Profiles: (none) router, sim, ik, dashboard, recorder; `gpu` adds the torch services (slots below);
+# `real` adds the hardware bridge (slot below).
 #
 # Topology (FIELD-NOTES, Zenoh): the router is found by its service name; every other service is a peer that
 # connects to it, listens on all container interfaces (peers gossip their locators through the router and
@@ -92,26 +95,28 @@ services:
     depends_on: *needs-router
     healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "ik", "--quiet"] }
 
-  # Slot: the dashboard (viser) once it lands. It must listen on 0.0.0.0 inside its container; the host
-  # sees it on 127.0.0.1 only.
-  # dashboard:
-  #   <<: *service
-  #   image: cobotguard:ui
-  #   build: { <<: *build, target: ui }
-  #   command: ["dashboard", "--host", "0.0.0.0", "--port", "8080"]
-  #   ports: ["127.0.0.1:${COBOTGUARD_DASHBOARD_PORT:-8080}:8080"]
-  #   depends_on: *needs-router
-  #   healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "dashboard", "--quiet"] }
+  # The dashboard (viser) listens on all interfaces inside its container; the host sees it on 127.0.0.1 only.
+  dashboard:
+    <<: *service
+    image: cobotguard:ui
+    build: { <<: *build, target: ui }
+    command: dashboard --host 0.0.0.0 --port 8080 ${COBOTGUARD_DASHBOARD_ARGS:-}
+    ports:
+      - "127.0.0.1:${COBOTGUARD_DASHBOARD_PORT:-8080}:8080"
+    depends_on: *needs-router
+    healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "dashboard", "--quiet"] }
 
-  # Slot: the recorder (same `ui` image); recordings on a named volume.
-  # recorder:
-  #   <<: *service
-  #   image: cobotguard:ui
-  #   build: { <<: *build, target: ui }
-  #   command: ["recorder", "--out", "/var/lib/cobotguard/recordings"]
-  #   volumes: ["recordings:/var/lib/cobotguard/recordings"]
-  #   depends_on: *needs-router
-  #   healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "recorder", "--quiet"] }
+  # The recorder waits for `recorder/start` (or `--autostart` in COBOTGUARD_RECORDER_ARGS); MCAP files go to
+  # the `recordings` volume (`docker cp` or `docker run -v cobotguard_recordings:/r ...` to get them out).
+  recorder:
+    <<: *service
+    image: cobotguard:ui
+    build: { <<: *build, target: ui }
+    command: recorder --recorder.out-dir /var/lib/cobotguard/recordings ${COBOTGUARD_RECORDER_ARGS:-}
+    volumes:
+      - recordings:/var/lib/cobotguard/recordings
+    depends_on: *needs-router
+    healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "recorder", "--quiet"] }
 
   # Slot, profile `gpu` (`docker-compose --profile gpu up -d`): the torch services.
   # perception:
@@ -130,5 +135,5 @@ services:
   #   depends_on: *needs-router
   #   healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "bridge", "--quiet"] }
 
-# volumes:
-#   recordings:
+volumes:
+  recordings:

@@ -5,9 +5,10 @@
 Starts router + sim (camera on: depth at 15 Hz is the bulk of the bytes) + ik on a free loopback port,
 keeps the arm moving between goals, and measures the control loop with
 :func:`cobotguard.bench.latency.measure` (joint state -> ik -> command hops from the message headers,
-rates, late ticks) in three phases of ``--seconds`` each: A = without recorder, B = with
-``cobotguard record`` on ``cobotguard/<robot>/**``, A' = without again (so drift of the shared machine
-shows). Prints each phase and the ratios B / mean(A, A').
+rates, late ticks) in alternating phases of ``--seconds`` each, A B A B A (``--cycles 2``): A = without
+recorder, B = with ``cobotguard record`` on ``cobotguard/<robot>/**``; alternation spreads the drift of
+a shared machine over both. Prints each phase, the recorder's own CPU and throughput, and the ratios
+mean(B) / mean(A).
 """
 
 from __future__ import annotations
@@ -23,8 +24,10 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 from cobotguard.bench.latency import measure
 from cobotguard.bus import BusConfig, open_session, query_json
+from cobotguard.record.writer import has_summary
 
 GOALS = [[0.5, 0.25, 0.3], [0.45, -0.3, 0.25], [0.6, 0.0, 0.45]]
 
@@ -40,6 +43,25 @@ def _start(name: str, args: list[str], env: dict, logs: Path) -> subprocess.Pope
                             stdout=open(logs / f"{name}.log", "wb"), stderr=subprocess.STDOUT)
 
 
+def _cpu_s(pid: int) -> float:
+    """user + system CPU seconds of a process (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _status(cfg: BusConfig) -> dict:
+    s = open_session(cfg)
+    try:
+        for _ in range(5):  # a fresh session needs a moment for its routes through the router
+            time.sleep(0.5)
+            out = query_json(s, cfg.keys.recorder_status, 2.0)
+            if out:
+                return out
+        return {}
+    finally:
+        s.close()
+
+
 def _figures(r: dict) -> dict:
     h = r["hops_ms"]
     return {"e2e_p50_ms": h["end_to_end"].get("p50"), "e2e_p99_ms": h["end_to_end"].get("p99"),
@@ -52,6 +74,7 @@ def _figures(r: dict) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=15.0, help="length of each phase")
+    ap.add_argument("--cycles", type=int, default=2, help="A B pairs; the run is A B A B ... A")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
     port = _free_port()
@@ -68,30 +91,38 @@ def main() -> int:
         time.sleep(1.0)
         procs += [_start("sim", [], env, tmp), _start("ik", [], env, tmp)]
         time.sleep(5.0)
-        phases = {}
-        phases["A_without"] = measure(cfg, a.seconds, GOALS)
-        rec = _start("record", ["--recorder.out-dir", str(tmp / "mcap")], env, tmp)
-        time.sleep(3.0)  # interpreter start, subscription
-        phases["B_with_recorder"] = measure(cfg, a.seconds, GOALS)
-        s = open_session(cfg)
-        status = query_json(s, cfg.keys.recorder_status, 5.0) or {}
-        s.close()
-        rec.terminate()
-        rec.wait(timeout=20)
-        phases["A2_without"] = measure(cfg, a.seconds, GOALS)
-        report["phases"] = {k: _figures(v) for k, v in phases.items()}
-        report["recorder"] = {"messages": status.get("messages"), "bytes": status.get("bytes"),
-                              "dropped": status.get("dropped"),
-                              "mb_per_s": round((status.get("bytes") or 0) / 1e6 / (a.seconds + 3.0), 2),
-                              "file_bytes": sum(p.stat().st_size for p in (tmp / "mcap").glob("*.mcap"))}
-        base, with_ = report["phases"]["A_without"], report["phases"]["B_with_recorder"]
-        base2 = report["phases"]["A2_without"]
-        ratios = {}
-        for k in ("e2e_p50_ms", "e2e_p99_ms", "state_ik_p50_ms", "state_ik_p99_ms", "cmd_gap_p99_ms"):
-            if base.get(k) and base2.get(k) and with_.get(k) is not None:
-                ratios[k] = round(with_[k] / ((base[k] + base2[k]) / 2), 2)
+        phases: dict[str, list[dict]] = {"without": [], "with_recorder": []}
+        rec_figures: list[dict] = []
+        for cycle in range(a.cycles):
+            phases["without"].append(_figures(measure(cfg, a.seconds, GOALS)))
+            out_dir = tmp / f"mcap{cycle}"
+            rec = _start("record", ["--recorder.out-dir", str(out_dir)], env, tmp)
+            time.sleep(3.0)  # interpreter start, subscription
+            cpu0, t0 = _cpu_s(rec.pid), time.monotonic()
+            phases["with_recorder"].append(_figures(measure(cfg, a.seconds, GOALS)))
+            cpu1, t1 = _cpu_s(rec.pid), time.monotonic()
+            status = _status(cfg)
+            rec.terminate()
+            rec.wait(timeout=20)
+            files = sorted(out_dir.glob("*.mcap"))
+            rec_figures.append({
+                "messages": status.get("messages"), "dropped": status.get("dropped"),
+                "payload_mb_per_s": round((status.get("bytes") or 0) / 1e6 / (a.seconds + 3.0), 2),
+                "file_mb": round(sum(p.stat().st_size for p in files) / 1e6, 2),
+                "recorder_cpu_of_one_core": round((cpu1 - cpu0) / (t1 - t0), 3),
+                "finished_with_summary": all(has_summary(p) for p in files)})
+        phases["without"].append(_figures(measure(cfg, a.seconds, GOALS)))  # A ... A: drift shows
+        report["phases"] = phases
+        report["recorder"] = rec_figures
+        mean = {c: {k: float(np.mean([ph[k] for ph in phases[c] if ph.get(k) is not None]))
+                    for k in phases[c][0]} for c in phases}
+        report["mean"] = {c: {k: round(v, 3) for k, v in m.items()} for c, m in mean.items()}
+        ratios, added = {}, {}
+        for k in ("e2e_p50_ms", "e2e_p99_ms", "state_ik_p50_ms", "state_ik_p99_ms", "cmd_gap_p99_ms", "cmd_rate_hz"):
+            b, w = mean["without"][k], mean["with_recorder"][k]
+            ratios[k], added[k] = round(w / b, 2), round(w - b, 3)
         report["ratio_with_vs_without"] = ratios
-        report["added_ms"] = {k: round(with_[k] - (base[k] + base2[k]) / 2, 3) for k in ratios}
+        report["added"] = added
         report["machine"]["loadavg_end"] = os.getloadavg()
     finally:
         for p in reversed(procs):

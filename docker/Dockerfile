@@ -1,7 +1,7 @@
 # cobotguard images: one Dockerfile, a shared build stage, one small target per dependency set.
 #
 #   core   router, sim, ik (and every service that needs only the base dependencies): no torch, no viser
-#   ui     core + the `ui` extra (dashboard, recorder)            -- built once the dashboard lands
+#   ui     core + the `ui` extra less rerun-sdk (dashboard, recorder; rerun is for offline viewing)
 #   learn  core + the `learn` extra (perception, policy; torch)   -- built once those services land
 #
 # Each service runs the same image with its own command (`cobotguard <service>`), set in docker-compose.yml.
@@ -48,6 +48,8 @@ RUN ldconfig -p | grep -q libgomp.so.1 && ldconfig -p | grep -q libquadmath.so.0
 RUN useradd --uid 10001 --home-dir /var/lib/cobotguard --create-home cobotguard
 WORKDIR /var/lib/cobotguard
 USER cobotguard
+# Mount point of the recorder's volume; a fresh named volume takes this owner.
+RUN mkdir -p /var/lib/cobotguard/recordings
 ENTRYPOINT ["cobotguard"]
 CMD ["--help"]
 
@@ -58,7 +60,9 @@ COPY --from=build-app /opt/app/ /
 # The classic builder (no BuildKit here) builds every stage *before* the target in file order, so the big
 # targets come after `core`, and every build names its --target (compose does).
 FROM build AS build-ui
-RUN sh /docker/install.sh deps /src/pyproject.toml ui && sh /docker/install.sh slim
+# rerun-sdk (~500 MB) is only used by offline tools (`.rrd` export, replay), not by any service.
+ARG UI_EXCLUDE=rerun-sdk
+RUN sh /docker/install.sh deps /src/pyproject.toml ui "$UI_EXCLUDE" && sh /docker/install.sh slim
 
 FROM runtime AS ui
 COPY --from=build-ui /opt/venv /opt/venv

@@ -1,6 +1,7 @@
 #!/bin/sh
 # Steps of the image build (docker/Dockerfile), kept here because the classic builder has no heredocs.
-#   install.sh deps PYPROJECT [EXTRA]   pinned requirements of the package (or of one extra)
+#   install.sh deps PYPROJECT [EXTRA [EXCLUDE]]   pinned requirements of the package (or of one extra,
+#                                                 less the comma-separated EXCLUDE names)
 #   install.sh self SRC                 the cobotguard package itself, no dependencies
 #   install.sh stage DIR                copy the installed package's files (its RECORD) under DIR, same paths
 #   install.sh slim                     drop what a runtime never reads (headers, tests, pip caches)
@@ -15,7 +16,7 @@ case "$1" in
   deps)
     if [ -n "${3:-}" ]; then
       # Only the extra's own lines: the base dependencies are already in.
-      python3 /docker/requirements.py "$2" "$3" | sort > /tmp/all.txt
+      python3 /docker/requirements.py "$2" "$3" --exclude "${4:-}" | sort > /tmp/all.txt
       python3 /docker/requirements.py "$2" | sort > /tmp/base.txt
       comm -23 /tmp/all.txt /tmp/base.txt > /tmp/req.txt
     else

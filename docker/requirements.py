@@ -3,7 +3,7 @@
 pyproject.toml stays the only place where versions are pinned: the image build installs from this list, and
 `make docker-wheels` fills the host wheelhouse from the same list.
 
-usage: python3 docker/requirements.py [PYPROJECT] [EXTRA ...]
+usage: python3 docker/requirements.py [PYPROJECT] [EXTRA ...] [--exclude NAME ...]
 """
 
 from __future__ import annotations
@@ -13,7 +13,13 @@ import tomllib
 from pathlib import Path
 
 
-def requirements(pyproject: Path, extras: list[str]) -> list[str]:
+def _name(req: str) -> str:
+    for sep in "=<>!~[; ":
+        req = req.split(sep, 1)[0]
+    return req.lower().replace("_", "-")
+
+
+def requirements(pyproject: Path, extras: list[str], exclude: tuple[str, ...] = ()) -> list[str]:
     project = tomllib.loads(pyproject.read_text())["project"]
     out = list(project["dependencies"])
     optional = project.get("optional-dependencies", {})
@@ -31,10 +37,16 @@ def requirements(pyproject: Path, extras: list[str]) -> list[str]:
                 pending.extend(e.strip() for e in req[req.index("[") + 1 : req.index("]")].split(","))
             else:
                 out.append(req)
-    return list(dict.fromkeys(out))
+    drop = {_name(e) for e in exclude}
+    return [r for r in dict.fromkeys(out) if _name(r) not in drop]
 
 
 if __name__ == "__main__":
     args = sys.argv[1:]
     path = Path(args.pop(0)) if args and args[0].endswith(".toml") else Path("pyproject.toml")
-    print("\n".join(requirements(path, [e for a in args for e in a.split(",") if e])))
+    exclude: list[str] = []
+    while "--exclude" in args:
+        i = args.index("--exclude")
+        exclude += [e for e in args[i + 1].split(",") if e]
+        del args[i : i + 2]
+    print("\n".join(requirements(path, [e for a in args for e in a.split(",") if e], tuple(exclude))))

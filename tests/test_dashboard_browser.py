@@ -10,6 +10,7 @@ import io
 import json
 import math
 import os
+import re
 import shutil
 import threading
 import time
@@ -88,6 +89,7 @@ def page(dashboard_url):
         browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
         try:
             pg = browser.new_page(viewport={"width": 1600, "height": 1000})
+            pg.set_default_timeout(120_000)  # software WebGL on a shared 2-core machine can take its time
             pg.goto(dashboard_url)
             pg.get_by_text("Send goal").wait_for(timeout=60_000)
             yield pg
@@ -106,16 +108,21 @@ def _status(session, keys) -> dict:
     return query_json(session, keys.status, timeout_s=2.0) or {}
 
 
-def _main_canvas(page):
-    """The three.js canvas: the largest one on the page (uPlot draws into a small canvas too)."""
-    canvases = page.locator("canvas")
-    best, area = None, 0.0
-    for i in range(canvases.count()):
-        box = canvases.nth(i).bounding_box()
-        if box and box["width"] * box["height"] > area:
-            best, area = canvases.nth(i), box["width"] * box["height"]
-    assert best is not None, "no canvas on the page"
-    return best
+def _canvas_shot(page) -> bytes:
+    """Screenshot of the three.js canvas: the largest one on the page (uPlot draws into a small canvas too).
+
+    Clipped from a page screenshot: an element screenshot waits for the canvas to be "stable", which a
+    continuously rendering WebGL view may never be."""
+    rect = page.evaluate("""() => {
+        let best = null, area = 0;
+        document.querySelectorAll('canvas').forEach(c => {
+            const r = c.getBoundingClientRect();
+            if (r.width * r.height > area) { area = r.width * r.height; best = r; }
+        });
+        return best && {x: best.x, y: best.y, width: best.width, height: best.height};
+    }""")
+    assert rect, "no visible canvas on the page"
+    return page.screenshot(clip=rect)
 
 
 def _pixels(png: bytes) -> np.ndarray:
@@ -147,10 +154,11 @@ def _type_vector(page, label: str, values) -> None:
 
 def test_page_shows_robot_on_a_non_blank_canvas(page):
     page.get_by_text("sim: up").wait_for(timeout=30_000)
-    page.get_by_text("IK (nominal)").wait_for(timeout=30_000)  # joint commands reach the page
+    # joint commands reach the page (hold: no goal yet)
+    page.get_by_text(re.compile(r"IK \(nominal\)|hold \(stopped")).first.wait_for(timeout=30_000)
     page.get_by_text("joint state (sim/bridge)").wait_for(timeout=30_000)  # latency table
     time.sleep(2.0)
-    img = _pixels(_main_canvas(page).screenshot())
+    img = _pixels(_canvas_shot(page))
     assert img.shape[0] > 400 and img.shape[1] > 600
     frac = _non_background_fraction(img)
     assert img.std() > 15 and frac > 0.10, f"canvas looks blank: std {img.std():.1f}, non-background {frac:.3f}"
@@ -159,14 +167,14 @@ def test_page_shows_robot_on_a_non_blank_canvas(page):
 def test_mode_dropdown_publishes_mode_command(page, commands, session, bus):
     keys = bus.keys
     n = len(commands)
-    page.get_by_label("Mode").click()
+    page.get_by_role("combobox", name="Mode", exact=True).click()
     page.get_by_role("option", name="Protective").click()
     got = wait_until(lambda: commands.since(n, keys.mode), 10, what="mode command")
     assert got == [{"mode": "protective"}]
     wait_until(lambda: _status(session, keys).get("mode") == "protective", 10, what="ik accepts the mode")
     page.get_by_text("Mode: Protective").wait_for(timeout=10_000)
     n = len(commands)
-    page.get_by_label("Mode").click()
+    page.get_by_role("combobox", name="Mode", exact=True).click()
     page.get_by_role("option", name="Engage").click()
     assert wait_until(lambda: commands.since(n, keys.mode), 10, what="mode command") == [{"mode": "engage"}]
 
@@ -182,6 +190,7 @@ def test_send_goal_publishes_goal_and_ik_accepts_it(page, commands, session, bus
     wait_until(lambda: (_status(session, keys).get("goal") or {}).get("position") == [0.5, 0.1, 0.3], 10,
                what="ik accepts the goal")
     page.get_by_text("Goal: (0.500, 0.100, 0.300) m").wait_for(timeout=10_000)
+    page.get_by_text("IK (nominal)").wait_for(timeout=10_000)
 
 
 def test_unreachable_goal_rejected_by_the_system_shows_on_the_page(page, commands, bus):
@@ -236,15 +245,14 @@ def _publish_perception(session, keys, stop: threading.Event) -> None:
 
 def test_perception_views_scenario_and_screenshot(page, commands, session, bus, tmp_path):
     keys = bus.keys
-    page.get_by_label("Scenario").click()
+    page.get_by_role("combobox", name="Scenario", exact=True).click()
     page.get_by_role("option", name="static_center").click()
     n = len(commands)
     page.get_by_role("button", name="Load scenario").click()
     got = wait_until(lambda: commands.since(n, keys.scenario), 10, what="scenario command")
     assert got[0]["name"] == "static_center" and got[0]["obstacles"]
-    canvas = _main_canvas(page)
     time.sleep(1.5)
-    red_before = _red_pixels(_pixels(canvas.screenshot()))
+    red_before = _red_pixels(_pixels(_canvas_shot(page)))
     stop = threading.Event()
     t = threading.Thread(target=_publish_perception, args=(session, keys, stop), daemon=True)
     t.start()
@@ -253,14 +261,14 @@ def test_perception_views_scenario_and_screenshot(page, commands, session, bus, 
         page.get_by_text("voxels (perception)").wait_for(timeout=20_000)
         page.get_by_text("Critic: body").wait_for(timeout=20_000)
         time.sleep(4.0)  # let the critic plot scroll
-        red_after = _red_pixels(_pixels(canvas.screenshot()))
-        assert red_after > red_before + 500, f"predicted occupancy not drawn ({red_before} -> {red_after} px)"
+        red_after = _red_pixels(_pixels(_canvas_shot(page)))
         # Hide the software-WebGL and rejection toasts for the picture, then keep it.
         page.evaluate("document.querySelectorAll('.mantine-Notification-root').forEach(e => e.remove())")
         out = os.environ.get("COBOTGUARD_DASHBOARD_SCREENSHOT") or str(tmp_path / "dashboard.png")
         page.screenshot(path=out)
         img = _pixels(Path(out).read_bytes())
         assert _non_background_fraction(img) > 0.10
+        assert red_after > red_before + 500, f"predicted occupancy not drawn ({red_before} -> {red_after} px)"
     finally:
         stop.set()
         t.join(timeout=2)

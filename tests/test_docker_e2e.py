@@ -6,8 +6,8 @@ Then the faults: kill ik mid-motion, restart it, kill and restart the router, st
 policy). Figures (bring-up time, fault timings, hold errors) are printed and written to
 ``out/docker_e2e_figures.json``.
 
-Skipped, with the reason, when there is no Docker engine or no compose tool. Images are built first with
-``make docker-build`` (layer-cached; ``COBOTGUARD_DOCKER_BUILT=1`` skips that, as ``make docker-e2e`` does).
+Skipped, with the reason, when there is no Docker engine or no compose tool. The image is brought up to date
+first with ``make docker-build`` (a no-op when no file that goes into it changed).
 """
 
 from __future__ import annotations
@@ -18,6 +18,8 @@ import shutil
 import subprocess
 import threading
 import time
+import urllib.request
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,9 +27,10 @@ from conftest import ROOT, free_port, put_json, wait_until
 
 pytestmark = pytest.mark.docker
 
-SERVICES = ("router", "sim", "ik")
+SERVICES = ("router", "sim", "ik", "dashboard", "recorder")
 GOAL_A = (0.5, 0.2, 0.3)
 GOAL_B = (0.5, -0.3, 0.3)
+GOAL_FAR = (0.35, -0.4, 0.15)  # ~0.64 m from GOAL_A: >1 s of motion at the 0.5 m/s TCP limit
 TOL_M = 3e-3  # "a few mm": the status TCP is measured through the whole stack
 FIGURES: dict[str, float | str] = {}
 
@@ -74,10 +77,12 @@ def figure(name: str, value: float | str, unit: str = "") -> None:
 class Stack:
     """One compose project of ``docker-compose.yml``, with the router published on ``port``."""
 
-    def __init__(self, project: str, port: int, logs_dir):
+    def __init__(self, project: str, port: int, dashboard_port: int, logs_dir):
         self.project, self.port, self.logs_dir = project, port, logs_dir
+        self.dashboard_url = f"http://127.0.0.1:{dashboard_port}"
         self.compose = [*_compose_command(), "-p", project, "-f", str(ROOT / "docker-compose.yml")]
-        self.env = dict(os.environ, COBOTGUARD_ROUTER_PORT=str(port), COBOTGUARD_ROBOT="indy7")
+        self.env = dict(os.environ, COBOTGUARD_ROUTER_PORT=str(port), COBOTGUARD_DASHBOARD_PORT=str(dashboard_port),
+                        COBOTGUARD_ROBOT="indy7")
 
     def run(self, *args: str, timeout: float = 120) -> str:
         r = _run([*self.compose, *args], timeout=timeout, check=False, env=self.env, cwd=ROOT)
@@ -150,14 +155,14 @@ class Watch:
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
-    if os.environ.get("COBOTGUARD_DOCKER_BUILT") != "1":
-        t0 = time.monotonic()
-        r = _run(["make", "-s", "docker-build"], timeout=1800, check=False, cwd=ROOT)
-        assert r.returncode == 0, f"make docker-build failed:\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
-        figure("make docker-build (cached layers or not)", time.monotonic() - t0, "s")
-    size = _run(["docker", "image", "inspect", "-f", "{{.Size}}", "cobotguard:core"]).stdout.strip()
-    figure("image cobotguard:core size", int(size) / 1e6, "MB")
-    st = Stack(f"cobotguard-e2e-{os.getpid()}", free_port(), tmp_path_factory.mktemp("compose"))
+    t0 = time.monotonic()
+    r = _run(["make", "-s", "docker-build"], timeout=1800, check=False, cwd=ROOT)
+    assert r.returncode == 0, f"make docker-build failed:\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
+    figure("make docker-build (no-op if up to date)", time.monotonic() - t0, "s")
+    for image in ("cobotguard:core", "cobotguard:ui"):
+        size = _run(["docker", "image", "inspect", "-f", "{{.Size}}", image]).stdout.strip()
+        figure(f"image {image} size", int(size) / 1e6, "MB")
+    st = Stack(f"cobotguard-e2e-{os.getpid()}", free_port(), free_port(), tmp_path_factory.mktemp("compose"))
     t0 = time.monotonic()
     try:
         st.run("up", "-d", timeout=300)
@@ -167,7 +172,7 @@ def stack(tmp_path_factory):
     finally:
         st.save_logs()
         print(f"[docker e2e] compose logs: {st.logs_dir / 'compose.log'}")
-        st.run("down", "-t", "5", timeout=180)
+        st.run("down", "-v", "-t", "5", timeout=180)
 
 
 @pytest.fixture(scope="module")
@@ -189,6 +194,44 @@ def watch(client):
     yield w
     for s in w.subs:
         s.undeclare()
+
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+CHROMIUM_ARGS = [  # FIELD-NOTES: software WebGL in headless Chromium, running as root
+    "--enable-unsafe-swiftshader", "--use-angle=swiftshader", "--no-sandbox", "--disable-gpu",
+    "--disable-background-networking", "--disable-component-update", "--no-first-run",
+]
+
+
+@pytest.fixture(scope="module")
+def dashboard_page(stack):
+    """The dashboard in headless Chromium through the published localhost port, or None without a browser."""
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        sync_playwright = None
+    if sync_playwright is None or not Path(CHROMIUM).exists():
+        print("[docker e2e] no chromium/playwright: the dashboard's health panel is not checked")
+        yield None
+        return
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1400, "height": 900})
+            page.set_default_timeout(120_000)  # software WebGL on a shared 2-core machine can take its time
+            page.goto(stack.dashboard_url)
+            page.get_by_text("ik: up").wait_for(timeout=90_000)
+            yield page
+        finally:
+            browser.close()
+
+
+def http_status(url: str) -> int:
+    try:
+        with urllib.request.urlopen(url, timeout=3) as r:
+            return r.status
+    except OSError:
+        return 0
 
 
 def alive(session, keys) -> set[str]:
@@ -238,18 +281,44 @@ def test_up_healthy_and_goal_from_host_reached(stack, client, watch):
     assert all(st["services"].get(s) for s in SERVICES), st["services"]
     sim = status(session, keys, "sim_status")
     assert sim is not None, "sim/status queryable did not answer through the router"
+    assert http_status(stack.dashboard_url) == 200, f"dashboard does not answer on {stack.dashboard_url}"
 
 
-def test_kill_ik_mid_motion_arm_holds(stack, client, watch):
+def test_recorder_records_into_its_volume(stack, client, watch):
+    session, keys = client
+
+    def ask(key: str) -> dict:
+        replies = [r.ok for r in session.get(getattr(keys, key), payload=b"{}", timeout=5.0) if r.ok is not None]
+        assert replies, f"{key} did not answer"
+        return json.loads(replies[0].payload.to_bytes())
+
+    assert ask("recorder_start")["ok"]
+    time.sleep(2.0)
+    out = ask("recorder_stop")
+    assert out["ok"], out
+    figure("recorder: messages recorded in 2 s", out["last"]["messages"], "")
+    assert out["last"]["messages"] > 50 and out["last"]["path"].startswith("/var/lib/cobotguard/recordings/")
+    ls = _run(["docker", "exec", stack.container("recorder"), "ls", "-l", out["last"]["path"]], check=False)
+    assert ls.returncode == 0, ls.stderr
+
+
+def test_kill_ik_mid_motion_arm_holds(stack, client, watch, dashboard_page):
     session, keys = client
     reach(session, keys, GOAL_A)
-    put_json(session, keys.goal, {"position": list(GOAL_B)})
     p0 = tcp_m(watch.q())
-    wait_until(lambda: np.linalg.norm(tcp_m(watch.q()) - p0) > 0.05, 10, 0.02, "arm moving towards goal B")
+    # Kill at once: `docker kill` itself takes 0.5-3 s on a loaded 2-core machine, and the motion ~3 s.
+    put_json(session, keys.goal, {"position": list(GOAL_FAR)})
+    t_cli = time.monotonic()
     stack.docker("kill", "ik")
     t_kill = time.monotonic()
+    figure("docker kill ik: CLI round trip", t_kill - t_cli, "s")
     wait_until(lambda: "ik" not in alive(session, keys), 15, 0.1, "ik liveliness gone")
     figure("ik killed -> liveliness gone (host)", time.monotonic() - t_kill, "s")
+    if dashboard_page is not None:
+        dashboard_page.get_by_text("ik: lost").wait_for(timeout=30_000)
+        figure("ik killed -> dashboard shows `ik: lost`", time.monotonic() - t_kill, "s")
+    at_kill = watch.states_since(t_kill)[0][1]
+    figure("TCP distance to the far goal when the kill returned", np.linalg.norm(tcp_m(at_kill) - GOAL_FAR), "m")
     time.sleep(1.5)
     last_cmds = [c[1] for c in watch.cmds_since(0)[-3:]]  # ik's last commands before it died, as the host saw
     after = watch.states_since(t_kill + 0.5)
@@ -265,9 +334,13 @@ def test_kill_ik_mid_motion_arm_holds(stack, client, watch):
     drift = float(np.abs(np.array([s[1] for s in after[-25:]]) - after[-25][1]).max())
     figure("after ik kill: |q - last command| (settled)", settle * 1e3, "mrad")
     figure("after ik kill: joint drift over the last 0.5 s", drift * 1e3, "mrad")
-    figure("after ik kill: TCP distance to the abandoned goal B", np.linalg.norm(tcp_m(after[-1][1]) - GOAL_B), "m")
+    left = float(np.linalg.norm(tcp_m(after[-1][1]) - GOAL_FAR))
+    figure("after ik kill: TCP distance to the abandoned far goal", left, "m")
     assert settle < 2e-3 and drift < 1e-3
-    assert np.linalg.norm(tcp_m(after[-1][1]) - GOAL_B) > 0.05  # it stopped, not finished the motion
+    moved = float(np.linalg.norm(tcp_m(after[-1][1]) - p0))
+    figure("after ik kill: TCP distance travelled towards it", moved, "m")
+    assert left > 0.05, "the arm finished the motion: the kill came too late to test a hold mid-motion"
+    assert moved > 0.02, "the arm had not started: the kill came too early to test a hold mid-motion"
     wait_until(lambda: stack.health("ik") != "healthy" or stack.inspect("ik", "{{.State.Running}}") == "false", 5)
     assert stack.inspect("ik", "{{.State.Running}}") == "false"  # `docker kill` is a manual stop: no restart
 

@@ -161,6 +161,18 @@ def _query(session, key: str, payload: dict | None = None) -> dict:
             return json.loads(r.ok.payload.to_bytes())
     raise AssertionError(f"no reply on {key}")
 
+PROBE = "cobotguard/indy7/test/probe"
+
+
+def _wait_recording(session) -> None:
+    """Until the recorder's subscription is routed: probes on a spare key show up in its status."""
+    def seen():
+        put_json(session, PROBE, {"probe": True})
+        return PROBE in _query(session, K.recorder_status).get("channels", {})
+
+    wait_until(seen, 20, 0.2, "the recorder's subscription")
+
+
 def _publish_some(session, n: int, start: int = 0) -> None:
     from cobotguard.bus import stream_publisher
 
@@ -181,7 +193,7 @@ def test_service_start_stop_status_by_queryables(bus, session, tmp_path):
     assert _query(session, K.recorder_status)["recording"] is False
     started = _query(session, K.recorder_start, {"name": "svc"})
     assert started["ok"] and started["recording"], started
-    time.sleep(0.5)  # let the subscription reach the router
+    _wait_recording(session)
     _publish_some(session, 100)
     put_json(session, K.goal, {"position": [0.5, 0.0, 0.3]})
     wait_until(lambda: _query(session, K.recorder_status).get("messages", 0) >= 110, 10, 0.2, "samples recorded")
@@ -203,7 +215,7 @@ def test_killed_recorder_leaves_a_readable_file(bus, session, tmp_path):
     bus.start("record", "--recorder.out-dir", str(out_dir), "--recorder.chunk-bytes", "4096",
               "--recorder.flush-interval-s", "0.2")
     wait_alive(session, bus.keys, ["recorder"])
-    time.sleep(0.5)
+    _wait_recording(session)
     _publish_some(session, 150)
     time.sleep(0.6)  # > flush interval: everything up to here is in complete chunks
     bus.kill("record")  # SIGKILL: no finish(), no summary

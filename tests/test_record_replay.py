@@ -42,6 +42,32 @@ def test_schedule_and_play_keep_the_recorded_timing():
         list(schedule(msgs, 0.0, Remap()))
 
 
+def test_replay_cli_rate_and_remap(bus, session, tmp_path):
+    from cobotguard.record.writer import McapRecorder, RecorderConfig
+
+    rec = McapRecorder(RecorderConfig(out_dir=tmp_path))
+    t0 = time.time_ns()
+    for i in range(50):  # 1 s at 50 Hz, replayed at --rate 5: 0.2 s
+        js = M.JointState()
+        js.q_rad.extend([0.01 * i] * 6)
+        rec.write(K.joint_state, M.stamp(js, i).SerializeToString(), t0 + i * 20_000_000)
+    rec.write(K.goal, b'{"position": [0.5, 0.0, 0.3]}', t0 + 500_000_000)
+    path = rec.path
+    rec.close()
+    got, goals = [], []
+    subs = [session.declare_subscriber("cobotguard/r2/state/joints", lambda s: got.append(time.monotonic())),
+            session.declare_subscriber("cobotguard/r2/cmd/goal", lambda s: goals.append(s.payload.to_bytes()))]
+    out = subprocess.run([sys.executable, "-m", "cobotguard.cli", "replay", str(path), "--rate", "5", "--remap",
+                          "cobotguard/indy7/=cobotguard/r2/"], env=bus.env, capture_output=True, text=True,
+                         timeout=60)
+    time.sleep(0.2)
+    for s in subs:
+        s.undeclare()
+    assert out.returncode == 0, out.stderr
+    assert len(got) >= 45 and goals == [b'{"position": [0.5, 0.0, 0.3]}']
+    assert 0.1 < got[-1] - got[0] < 0.6  # 0.98 s recorded / 5
+
+
 @pytest.mark.slow
 def test_30s_sim_recording_replays_to_the_same_trajectory(bus, session, tmp_path):
     out_dir = tmp_path / "sim30"

@@ -8,6 +8,7 @@ import re
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -123,18 +124,26 @@ def test_rerun_cli_live_to_rrd(bus, session, tmp_path):
     from cobotguard.bus import stream_publisher
 
     rrd = tmp_path / "cli.rrd"
-    p = subprocess.Popen([sys.executable, "-m", "cobotguard.cli", "rerun", "--rrd", str(rrd), "--seconds", "6"],
-                         env=bus.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    pub = stream_publisher(session, K.joint_state)
+    stop = threading.Event()
+    js = [p for k, p in _samples(10) if k == K.joint_state]
+
+    def publish():  # from before the CLI starts until it is done: its start-up time does not matter
+        i = 0
+        while not stop.is_set():
+            pub.put(js[i % len(js)])
+            i += 1
+            time.sleep(0.02)
+
+    t = threading.Thread(target=publish, daemon=True)
+    t.start()
     try:
-        time.sleep(3.0)  # interpreter start + subscription
-        pub = stream_publisher(session, K.joint_state)
-        for key, payload in _samples(40):
-            if key == K.joint_state:
-                pub.put(payload)
-                time.sleep(0.02)
-        out, _ = p.communicate(timeout=30)
+        out = subprocess.run([sys.executable, "-m", "cobotguard.cli", "rerun", "--rrd", str(rrd), "--seconds", "3"],
+                             env=bus.env, capture_output=True, text=True, timeout=60)
     finally:
-        if p.poll() is None:
-            p.kill()
-    assert p.returncode == 0, out
+        stop.set()
+        t.join()
+        pub.undeclare()
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert int(out.stdout.split()[0]) > 20, out.stdout
     assert "/world/robot/tcp" in _entities(rrd)

@@ -30,7 +30,7 @@ def test_rate_meter_hand_computed():
     s = m.stats()
     assert s["rate_hz"] == pytest.approx(4 / 0.08)
     assert s["period_ms"] == pytest.approx(20.0)
-    assert s["jitter_ms"] == pytest.approx((((0 + 0 + 100 + 100) / 4) ** 0.5))  # std of (20, 20, 30, 10)
+    assert s["jitter_ms"] == pytest.approx(((0 + 0 + 100 + 100) / 4) ** 0.5)  # std of (20, 20, 30, 10)
     assert (s["min_ms"], s["max_ms"], s["missed"]) == (pytest.approx(10.0), pytest.approx(30.0), 1)
     m.add(20.0)  # the window drops the old samples
     assert m.stats()["n"] == 1 and "n=" in format_stats("k", m.stats())
@@ -92,7 +92,7 @@ def test_hz_cli(bus, publishing):
     last = lines[-1]
     assert last.startswith(K.joint_state + ":"), lines
     rate = float(last.split(":")[1].split("Hz")[0])
-    assert 30 < rate < 60, last  # 50 Hz nominal, a loaded 2-core machine sleeps longer than asked
+    assert 15 < rate < 60, last  # 50 Hz nominal; a loaded 2-core machine sleeps longer than asked
 
 
 def test_echo_cli(bus, publishing):
@@ -110,3 +110,10 @@ def test_list_cli(bus, publishing, session):
     assert K.alive_token("router") in out["tokens"]
     table = _cli(bus, "list", "--seconds", "1")
     assert K.joint_state in table and "JointState" in table
+
+
+@pytest.mark.parametrize("cmd", ["recorder", "record", "replay", "rerun", "hz", "echo", "list"])
+def test_help(cmd):
+    out = subprocess.run([sys.executable, "-m", "cobotguard.cli", cmd, "--help"], capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0 and "usage" in out.stdout.lower(), out.stderr

@@ -120,6 +120,7 @@ def test_commands_within_safety_limits(system, session, bus):
         ("mode", b'{"mode": "warp"}', "unknown mode"),
         ("tool", b'{"size": [0.1, -1, 0.1]}', "size"),
         ("tool", b'{"size": [0.1, 0.1, 0.1], "offset": [0, 0, "x"]}', "numbers"),
+        ("stop", b"stop!", "malformed JSON"),
     ],
 )
 def test_bad_commands_rejected_and_robot_does_not_move(system, session, bus, key, payload, reason):

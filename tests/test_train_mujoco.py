@@ -6,7 +6,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-
 from cobotguard_train.sim.config import CameraConfig, ObstacleConfig, ScenarioConfig
 from cobotguard_train.sim.env import BatchedSim
 from cobotguard_train.sim.scene import Scene, scene_sdf

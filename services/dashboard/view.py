@@ -23,7 +23,6 @@ from cobotguard.dashboard.scene import (
     CUBE_FACES,
     CUBE_VERTICES,
     depth_points,
-    goal_rpy,
     goal_wxyz,
     height_colors,
     obstacles_from_status,
@@ -96,14 +95,19 @@ class DashboardView:
         self._update_robot(self.q, 0.0)
         self.tool_box = s.add_box("/tool", color=(255, 150, 40), dimensions=Tool().size, opacity=0.35,
                                   cast_shadow=False)
-        self.goal_gizmo = s.add_transform_controls("/goal/gizmo", scale=0.2, line_width=2.0,
+        # Translation only: the orientation is typed (rpy). The browser's rotation handles report
+        # equivalent-looking but different quaternions (seen: yaw flipped by pi), which would surprise users.
+        self.goal_gizmo = s.add_transform_controls("/goal/gizmo", scale=0.2, line_width=2.0, disable_rotations=True,
                                                    position=HOME_GOAL_M, wxyz=goal_wxyz(DEFAULT_RPY))
         self.goal_accepted = s.add_frame("/goal_accepted", axes_length=0.07, axes_radius=0.005,
                                          origin_radius=0.012, origin_color=(40, 200, 90), visible=False)
         self.depth_cloud = s.add_point_cloud("/sensing/depth", points=np.zeros((1, 3), np.float32),
-                                             colors=(0, 0, 0), point_size=0.006,
+                                             colors=(0, 0, 0), point_size=0.005,
                                              point_shape="circle", visible=False)
         self.voxels: dict[str, viser.BatchedMeshHandle | None] = {"voxels": None, "occupancy": None}
+        self._voxel_digest: dict[str, int] = {}
+        self._voxel_count = {"voxels": 0, "occupancy": 0}
+        self._voxel_size = {"voxels": 0.0, "occupancy": 0.0}
 
     def _build_gui(self) -> None:
         g = self.server.gui
@@ -197,7 +201,6 @@ class DashboardView:
 
     def _gizmo_moved(self) -> None:
         self.goal_xyz.value = tuple(round(float(v), 3) for v in self.goal_gizmo.position)
-        self.goal_rpy.value = tuple(round(float(v), 3) for v in goal_rpy(self.goal_gizmo.wxyz))
 
     def _goal_inputs_changed(self) -> None:
         self.goal_gizmo.position = tuple(self.goal_xyz.value)
@@ -320,23 +323,32 @@ class DashboardView:
         grid = self._decode(name, M.VoxelGrid)
         handle = self.voxels[name]
         if handle is not None:
-            handle.visible = self.show[name].value
+            handle.visible = self.show[name].value and self._voxel_count[name] > 0
         if grid is None or not self.show[name].value:
             return
+        digest = hash((bytes(grid.data), tuple(grid.dims), tuple(grid.origin_m), grid.voxel_m))
+        if digest == self._voxel_digest.get(name):
+            return  # unchanged grid: resending it would only make the browser rebuild the same mesh
+        self._voxel_digest[name] = digest
         try:
             v = voxel_view(grid, self.cfg.voxel_threshold, self.cfg.max_voxels)
         except M.DecodeError as exc:
             log.debug("%s: %s", name, exc)
             return
+        n = len(v.positions_m)
         base = VOXEL_COLOR if name == "voxels" else OCCUPANCY_COLOR
-        shade = (0.55 + 0.45 * (v.values[:, None] / 255.0)) * base  # denser = more saturated
-        self.voxels[name] = self.server.scene.add_batched_meshes_simple(
-            f"/perception/{name}", CUBE_VERTICES * np.float32(0.9 * v.voxel_m), CUBE_FACES,
-            batched_wxyzs=np.tile(np.array([1.0, 0.0, 0.0, 0.0], np.float32), (len(v.positions_m), 1)),
-            batched_positions=v.positions_m, batched_colors=shade.astype(np.uint8),
-            opacity=0.45 if name == "voxels" else 0.7, cast_shadow=False, receive_shadow=False,
-            visible=len(v.positions_m) > 0,
-        )
+        colours = ((0.55 + 0.45 * (v.values[:, None] / 255.0)) * base).astype(np.uint8)  # denser = brighter
+        wxyzs = np.tile(np.array([1.0, 0.0, 0.0, 0.0], np.float32), (n, 1))
+        if handle is not None and n == self._voxel_count[name] and v.voxel_m == self._voxel_size[name]:
+            handle.batched_positions, handle.batched_colors = v.positions_m, colours  # same count: patch in place
+        else:  # new count or size: one new batched mesh (the old one is replaced by name)
+            self.voxels[name] = self.server.scene.add_batched_meshes_simple(
+                f"/perception/{name}", CUBE_VERTICES * np.float32(0.9 * v.voxel_m), CUBE_FACES,
+                batched_wxyzs=wxyzs, batched_positions=v.positions_m, batched_colors=colours,
+                opacity=0.45 if name == "voxels" else 0.75, cast_shadow=False, receive_shadow=False,
+                visible=n > 0,
+            )
+        self._voxel_count[name], self._voxel_size[name] = n, v.voxel_m
 
     def _critic(self) -> None:
         c = self._decode("critic", M.Critic)

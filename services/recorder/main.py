@@ -121,7 +121,9 @@ def run(cfg: RecorderServiceConfig, bus: BusConfig, stop: threading.Event) -> No
             if not out.get("ok"):
                 raise SystemExit(f"recorder: {out.get('error')}")
         if cfg.seconds > 0:
-            threading.Timer(cfg.seconds, stop.set).start()
+            timer = threading.Timer(cfg.seconds, stop.set)
+            timer.daemon = True  # a SIGTERM before it fires must not wait for it
+            timer.start()
         log.info("recorder on %s (%s)", bus.keys.prefix, "recording" if cfg.autostart else "idle until start")
         svc.run(stop)
         token.undeclare()

@@ -33,6 +33,7 @@ GRAPH: tuple[Node, ...] = (
     Node("perception", module="cobotguard_services.perception.main"),
     Node("policy", module="cobotguard_services.policy.main"),
     Node("dashboard", module="cobotguard_services.dashboard.main"),
+    Node("recorder", module="cobotguard_services.recorder.main"),  # idle until recorder/start
 )
 
 

@@ -103,7 +103,7 @@ def play(events: Iterable[tuple[float, str, bytes]], publish: Callable[[str, byt
         wait = t_start + offset - clock()
         if wait > 0:
             sleep(wait)
-        else:
+        elif wait < -1e-3:  # more than 1 ms behind schedule
             late.append(-wait)
         publish(key, payload)
         n += 1

@@ -157,6 +157,10 @@ class RerunArgs:
     """write a .rrd file"""
     serve: bool = False
     """serve the live view over gRPC (connect a viewer to the printed URL)"""
+    grpc_port: int = 9876
+    """--serve: port of the gRPC server"""
+    bind: str = "127.0.0.1"
+    """--serve: address to listen on (0.0.0.0 for viewers on other machines)"""
     spawn: bool = False
     """spawn a native viewer (needs a display)"""
     key_expr: str = ""
@@ -184,7 +188,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.rrd:
         sinks.append(rr.FileSink(str(args.rrd)))
     if args.serve:
-        sinks.append(rr.GrpcServerSink())
+        server = rr.GrpcServerSink(bind_ip=args.bind, port=args.grpc_port)
+        sinks.append(server)
+        print(f"serving: rerun {server.uri}", flush=True)
     if args.spawn:
         rec.spawn(connect=False)
         sinks.append(rr.GrpcSink())

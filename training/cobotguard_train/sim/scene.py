@@ -148,8 +148,7 @@ def clear_robot(scene: Scene, sphere_centres: torch.Tensor, sphere_radius: torch
         if n == 0:
             keep.append(torch.ones(centre.shape[:2], dtype=torch.bool, device=centre.device))
             continue
-        # Per-slot distance: evaluate each slot alone by building a one-slot-per-call scene is costly; instead use
-        # a conservative bounding circle in xy and the slot's height.
+        # Per-slot test against a conservative bound of the slot (its xy bounding circle and its top height).
         pts = torch.cat([sphere_centres, extra_points], 1)  # (E, Q, 3)
         rad = torch.cat([sphere_radius.expand(pts.shape[0], -1),
                          torch.zeros(extra_points.shape[:2], device=pts.device)], 1)  # (E, Q)
