@@ -29,6 +29,7 @@ demo: setup
 	$(BIN)/cobotguard launch
 
 test: setup
+	$(BIN)/ruff check shared services tests training bench
 	$(BIN)/python -m pytest -q
 
 test-fast: setup

@@ -98,7 +98,8 @@ def test_mode_tool_stop():
         parse_mode(b'{"mode": "turbo"}')
     t = parse_tool(b'{"size": [0.1, 0.1, 0.2], "offset": [0, 0, 0.1]}')
     assert t.size == (0.1, 0.1, 0.2)
-    for bad in (b'{"size": [0.1, 0.1]}', b'{"size": [0.1, 0.1, -0.2]}', b'{"size": [0.1, 0.1, 0.1], "offset": [0, 0, 2]}'):
+    bads = (b'{"size": [0.1, 0.1]}', b'{"size": [0.1, 0.1, -0.2]}', b'{"size": [0.1, 0.1, 0.1], "offset": [0, 0, 2]}')
+    for bad in bads:
         with pytest.raises(CommandError):
             parse_tool(bad)
     assert parse_stop(b"{}") is None and parse_stop(b"") is None

@@ -47,8 +47,8 @@ class NominalController:
 
     name = "nominal"
 
-    def __init__(self, cfg: IkConfig = IkConfig()):
-        self.core = IkCore(cfg)
+    def __init__(self, cfg: IkConfig | None = None):
+        self.core = IkCore(cfg or IkConfig())
         self._last_goal: Goal | None = None
 
     def reset(self, world: SimWorld, scenario: Scenario) -> None:

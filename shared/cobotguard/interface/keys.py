@@ -79,7 +79,7 @@ class Keys:
 def markdown_table(robot: str = DEFAULT_ROBOT) -> str:
     k = Keys(robot)
     rows = ["| key | kind | encoding | producer | what |", "|---|---|---|---|---|"]
-    for attr, rel, kind, enc, producer, desc in TABLE:
+    for _attr, rel, kind, enc, producer, desc in TABLE:
         key = k.key(rel) + ("/<service>" if kind == "token" else "")
         cell = desc.replace("|", "\\|")
         rows.append(f"| `{key}` | {kind} | {enc} | {producer} | {cell} |")

@@ -205,7 +205,7 @@ def build_mjcf(robot: RobotTable = INDY7) -> str:
     L.append(f'      <inertial pos="{_v(com)}" mass="{_f(root.mass_kg)}" diaginertia="{_v(diag)}"/>')
     for k, p in enumerate(root.primitives):
         L.append("      " + _mjcf_geom(p, f"{root.name}_g{k}", ROBOT_RGBA, "robot"))
-    for i, j in enumerate(robot.joints):
+    for j in robot.joints:
         depth += 1
         ind = "  " * depth
         lk = links[j.child]
