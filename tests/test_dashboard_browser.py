@@ -245,6 +245,7 @@ def _publish_perception(session, keys, stop: threading.Event) -> None:
 
 def test_perception_views_scenario_and_screenshot(page, commands, session, bus, tmp_path):
     keys = bus.keys
+    _type_vector(page, "Goal xyz (m)", (0.4, -0.3, 0.35))  # typed, not sent: moves the gizmo back to the table
     page.get_by_role("combobox", name="Scenario", exact=True).click()
     page.get_by_role("option", name="static_center").click()
     n = len(commands)
@@ -264,6 +265,8 @@ def test_perception_views_scenario_and_screenshot(page, commands, session, bus, 
         red_after = _red_pixels(_pixels(_canvas_shot(page)))
         # Hide the software-WebGL and rejection toasts for the picture, then keep it.
         page.evaluate("document.querySelectorAll('.mantine-Notification-root').forEach(e => e.remove())")
+        page.evaluate("document.querySelectorAll('*').forEach(e => { if (e.scrollTop) e.scrollTop = 0; })")
+        time.sleep(0.5)
         out = os.environ.get("COBOTGUARD_DASHBOARD_SCREENSHOT") or str(tmp_path / "dashboard.png")
         page.screenshot(path=out)
         img = _pixels(Path(out).read_bytes())
@@ -275,5 +278,6 @@ def test_perception_views_scenario_and_screenshot(page, commands, session, bus, 
 
 
 def _red_pixels(img: np.ndarray) -> int:
+    """Pixels of the predicted-occupancy red (translucent over a light scene, so pink-ish too)."""
     r, g, b = img[..., 0], img[..., 1], img[..., 2]
-    return int(((r > 170) & (g < 140) & (b < 130) & (r - g > 70)).sum())
+    return int(((r > 190) & (g < 200) & (r - g > 35) & (r - b > 35)).sum())

@@ -79,6 +79,7 @@ class Stack:
 
     def __init__(self, project: str, port: int, dashboard_port: int, logs_dir):
         self.project, self.port, self.logs_dir = project, port, logs_dir
+        self._ids: dict[str, str] = {}
         self.dashboard_url = f"http://127.0.0.1:{dashboard_port}"
         self.compose = [*_compose_command(), "-p", project, "-f", str(ROOT / "docker-compose.yml")]
         self.env = dict(os.environ, COBOTGUARD_ROUTER_PORT=str(port), COBOTGUARD_DASHBOARD_PORT=str(dashboard_port),
@@ -90,9 +91,12 @@ class Stack:
         return r.stdout
 
     def container(self, service: str) -> str:
-        cid = self.run("ps", "-q", service).strip()
-        assert cid, f"no container for {service}"
-        return cid
+        # Cached: `compose ps` costs 1-2 s here, and stop/start/kill keep a container's id.
+        if service not in self._ids:
+            cid = self.run("ps", "-q", service).strip()
+            assert cid, f"no container for {service}"
+            self._ids[service] = cid
+        return self._ids[service]
 
     def inspect(self, service: str, fmt: str) -> str:
         return _run(["docker", "inspect", "-f", fmt, self.container(service)]).stdout.strip()
@@ -297,17 +301,19 @@ def test_recorder_records_into_its_volume(stack, client, watch):
     out = ask("recorder_stop")
     assert out["ok"], out
     figure("recorder: messages recorded in 2 s", out["last"]["messages"], "")
-    assert out["last"]["messages"] > 50 and out["last"]["path"].startswith("/var/lib/cobotguard/recordings/")
-    ls = _run(["docker", "exec", stack.container("recorder"), "ls", "-l", out["last"]["path"]], check=False)
+    files = out["last"]["files"]
+    assert out["last"]["messages"] > 50 and files and files[0].startswith("/var/lib/cobotguard/recordings/"), out
+    ls = _run(["docker", "exec", stack.container("recorder"), "ls", "-l", *files], check=False)
     assert ls.returncode == 0, ls.stderr
 
 
 def test_kill_ik_mid_motion_arm_holds(stack, client, watch, dashboard_page):
     session, keys = client
     reach(session, keys, GOAL_A)
+    stack.container("ik")  # resolve the id before the clock starts
     p0 = tcp_m(watch.q())
-    # Kill at once: `docker kill` itself takes 0.5-3 s on a loaded 2-core machine, and the motion ~3 s.
     put_json(session, keys.goal, {"position": list(GOAL_FAR)})
+    wait_until(lambda: np.linalg.norm(tcp_m(watch.q()) - p0) > 0.03, 10, 0.01, "arm moving towards the far goal")
     t_cli = time.monotonic()
     stack.docker("kill", "ik")
     t_kill = time.monotonic()

@@ -223,3 +223,24 @@ def test_episode_result_success_needs_the_final_target_and_no_collision():
     w.set_mode("protective")
     w.step(0.02)
     assert not w.episode_result()["success"] and w.episode_result()["tool_violation"]
+
+
+def test_velocity_feed_forward_tracks_a_moving_target_closely():
+    """Streamed targets at half the joint speed limit: the position actuator's kv would lag them by
+    kv/kp * qd (~0.1 s); the feed-forward keeps the lag small, and the arm settles on the last target."""
+    from cobotguard.robot.table import INDY7
+
+    w = SimWorld()
+    q = np.array(INDY7.q_home_rad)
+    v = 0.4 * INDY7.vmax_rad_s
+    lags = []
+    for _ in range(40):
+        q = q + v * 0.02
+        w.apply_command(q)
+        w.step(0.02)
+        lags.append(np.abs(w.q - q).max())
+    assert max(lags[10:]) < 0.03, max(lags[10:])
+    for _ in range(50):
+        w.step(0.02)
+    np.testing.assert_allclose(w.q, q, atol=1e-3)
+    np.testing.assert_allclose(w.q_cmd, q)

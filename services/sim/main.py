@@ -53,6 +53,9 @@ class SimConfig:
     """Depth image width [px]; intrinsics follow from the D435 field of view."""
     camera_height: int = INDY7.camera.height_px
     """Depth image height [px]."""
+    max_command_jump_rad: float = 0.2
+    """A joint command further than this from the current target is rejected (the robot side's own guard:
+    ik's steps are <= 0.042 rad, and it re-seeds from the measured joints beyond 0.15 rad)."""
     error_event_interval_s: float = 1.0
     """Repeated errors of one kind (e.g. a stream of NaN commands) are published at most this often."""
 
@@ -99,7 +102,15 @@ class SimNode:
             self.error("joint_command", f"rejected joint command, keeping the last target: {exc}")
             return
         with self.lock:
-            self.world.apply_command(q, msg.gripper_m)
+            jump = float(np.abs(q - self.world.q_cmd).max())
+            if jump > self.cfg.max_command_jump_rad:
+                reason = (f"rejected joint command, keeping the last target: it jumps {jump:.3f} rad from the "
+                          f"current target (limit {self.cfg.max_command_jump_rad} rad)")
+            else:
+                reason = None
+                self.world.apply_command(q, msg.gripper_m)
+        if reason:
+            self.error("joint_command_jump", reason)
 
     def on_command_state(self, payload: bytes) -> None:
         try:

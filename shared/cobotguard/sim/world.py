@@ -129,6 +129,8 @@ class SimWorld:
         self._fing_q = m.joint("finger_left_joint").qposadr[0]
         self._lo = m.actuator_ctrlrange[self._act, 0].copy()
         self._hi = m.actuator_ctrlrange[self._act, 1].copy()
+        # position actuator: force = kp * (ctrl - q) - kv * qd  (gainprm[0] = kp, biasprm[2] = -kv)
+        self._ff_gain = -m.actuator_biasprm[self._act, 2] / m.actuator_gainprm[self._act, 0]
         self._grip_hi = float(m.actuator_ctrlrange[self._fing_act[0], 1])
         self._tcp = m.site("tcp").id
         self._is_robot = (m.geom_contype == 1) & (m.geom_conaffinity == 2)
@@ -165,6 +167,8 @@ class SimWorld:
         mujoco.mj_resetData(m, d)
         d.qpos[self._qadr] = q
         d.ctrl[self._act] = np.clip(q, self._lo, self._hi)
+        self._q_target, self._v_ff = d.ctrl[self._act].copy(), np.zeros(INDY7.dof)
+        self._t_cmd, self._dt_cmd = -1.0, 0.0
         self._spawn_t, self._debt_s = 0.0, 0.0
         self.counts = EpisodeCounts()
         self._place_obstacles()
@@ -185,7 +189,16 @@ class SimWorld:
         finger opening [m] (each side, clamped to [0, stroke])."""
         q = np.asarray(q_rad, dtype=float)
         self._check_q(q)
-        self.data.ctrl[self._act] = np.clip(q, self._lo, self._hi)
+        q = np.clip(q, self._lo, self._hi)
+        # Velocity feed-forward from consecutive targets: a MuJoCo position actuator damps absolute joint
+        # velocity (kv * qd), which alone would make the arm lag a moving target by kv/kp * qd (0.1 s,
+        # up to 0.35 rad at full speed); ctrl = q + kv/kp * qd_ref cancels that, as the real arm's
+        # 4 kHz joint controller tracks streamed targets closely.
+        t = float(self.data.time)
+        dt = t - self._t_cmd
+        self._v_ff = (q - self._q_target) / dt if 0.005 <= dt <= 0.1 else np.zeros(INDY7.dof)
+        self._q_target, self._t_cmd, self._dt_cmd = q.copy(), t, dt
+        self.data.ctrl[self._act] = np.clip(q + self._ff_gain * self._v_ff, self._lo, self._hi)
         if gripper_m is not None:
             g = float(gripper_m)
             if not np.isfinite(g):
@@ -223,6 +236,9 @@ class SimWorld:
         self._debt_s -= n / self.physics_hz
         body = False
         for _ in range(n):
+            if self._v_ff.any() and d.time - self._t_cmd > 1.5 * min(max(self._dt_cmd, 0.005), 0.1):
+                self._v_ff = np.zeros(INDY7.dof)  # no new target: stop feeding forward, hold the target
+                d.ctrl[self._act] = self._q_target
             self._place_obstacles()
             mujoco.mj_step(m, d)
             body = body or self._body_contact()
@@ -253,7 +269,8 @@ class SimWorld:
 
     @property
     def q_cmd(self) -> np.ndarray:
-        return self.data.ctrl[self._act].copy()
+        """The joint target being tracked (the last command), without the feed-forward term."""
+        return self._q_target.copy()
 
     @property
     def gripper_m(self) -> float:
