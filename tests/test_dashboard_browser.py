@@ -281,3 +281,15 @@ def _red_pixels(img: np.ndarray) -> int:
     """Pixels of the predicted-occupancy red (translucent over a light scene, so pink-ish too)."""
     r, g, b = img[..., 0], img[..., 1], img[..., 2]
     return int(((r > 190) & (g < 200) & (r - g > 35) & (r - b > 35)).sum())
+
+
+def test_robot_keeps_running_when_the_dashboard_dies(page, session, bus):
+    keys = bus.keys
+    bus.kill("dashboard")  # SIGKILL: no clean shutdown
+    wait_until(lambda: _status(session, keys).get("services", {}).get("dashboard") is False, 20,
+               what="dashboard token gone")
+    t0 = _status(session, keys)["ticks"]
+    time.sleep(1.0)
+    st = _status(session, keys)
+    assert st["ticks"] - t0 >= 30, "the ik control loop slowed down without the dashboard"
+    assert st["controller"] in ("ik", "hold")

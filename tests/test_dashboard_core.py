@@ -274,3 +274,23 @@ def test_health_and_state_markdown():
     assert "RL policy" in st and "Protective" in st and "STOPPED" in st and "0.500" in st and "8 × 14 × 10" in st
     assert "body 0.90" in st
     assert "no joint command" in state_markdown(None, None, None)
+
+
+# ------------------------------------------------------------------ service config (no server started)
+def test_dashboard_config_defaults_and_validation():
+    from cobotguard_services.dashboard.main import DashboardConfig
+
+    cfg = DashboardConfig()
+    assert (cfg.host, cfg.port) == ("127.0.0.1", 8080) and 0 < cfg.render_hz <= 15
+    for bad in ({"render_hz": 30.0}, {"render_hz": 0.0}, {"port": 0}, {"voxel_threshold": 0}, {"depth_stride": 0}):
+        with pytest.raises(ValueError):
+            DashboardConfig(**bad)
+
+
+def test_dashboard_cli_help():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "cobotguard.cli", "dashboard", "--help"], capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0 and "--render-hz" in out.stdout and "--port" in out.stdout

@@ -388,11 +388,19 @@ def test_stop_sim_ik_holds(stack, client, watch):
     t_stop = time.monotonic()
     stack.run("stop", "-t", "5", "sim")
     wait_until(lambda: (status(session, keys) or {}).get("controller") == "hold", 10, 0.05, "ik holds")
-    figure("sim stopped -> ik status controller == hold", time.monotonic() - t_stop, "s")
+    figure("sim stopped -> ik status controller == hold (incl. `compose stop`)", time.monotonic() - t_stop, "s")
     wait_until(lambda: (status(session, keys) or {}).get("services", {}).get("sim") is False, 15, 0.2, "sim gone")
-    n = len(watch.cmds_since(0))
     time.sleep(0.5)
-    assert all(c[2] == "hold" for c in watch.cmds_since(0)[n:]), "ik commanded something else than hold"
+    # Since the sim's last joint state, ik commands only hold from some point on: how soon (host clock).
+    t_last = watch.states[-1][0]
+    cmds = watch.cmds_since(t_last)
+    assert cmds and cmds[-1][2] == "hold", "ik is not commanding hold"
+    i = len(cmds)
+    while i > 0 and cmds[i - 1][2] == "hold":
+        i -= 1
+    t_hold = cmds[i][0]
+    figure("last joint state -> ik commands only hold (host clock)", t_hold - t_last, "s")
+    assert t_hold - t_last < 0.5
     t_start = time.monotonic()
     stack.run("start", "sim")
     wait_until(lambda: watch.fresh(), 60, 0.1, "joint state again")

@@ -211,3 +211,19 @@ def test_play_scenario_over_the_bus(system, session, bus):
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["final_error_m"] < 1e-3 and out["collisions"]["body_events"] == 0
+
+
+def test_scenario_reset_resyncs_without_errors(system, session, bus):
+    """Loading a scenario resets (teleports) the sim's robot: ik re-seeds from the new joint state, the sim
+    refuses the stale targets quietly, and control continues to the next goal."""
+    keys = bus.keys
+    reach(system, session, keys, (0.5, 0.2, 0.3))
+    n = len(system.events)
+    from cobotguard.scenario import load_scenario
+
+    put_json(session, keys.scenario, load_scenario("free_space").to_dict())
+    wait_until(lambda: any(e.get("kind") == "resync" for e in system.events[n:]), 10, what="ik resync")
+    reach(system, session, keys, (0.45, -0.2, 0.35), timeout_s=20)
+    kinds = {e.get("kind") for e in system.errors_since(n)}
+    assert "joint_command_jump" not in kinds, kinds
+    put_json(session, keys.scenario, {"obstacles": []})
