@@ -71,8 +71,12 @@ docker-base:
 
 # Host-side wheelhouse: pip on the host trusts the TLS proxy (PIP_CERT); the build then installs offline,
 # and neither the wheels nor the CA bundle reach the runtime image.
-docker-wheels: $(WHEELS)/.filled
-$(WHEELS)/.filled: pyproject.toml docker/requirements.py
+# One stamp per set of extras: changing DOCKER_EXTRAS fetches what is missing.
+comma := ,
+space := $() $()
+WHEELS_STAMP := $(WHEELS)/.filled$(subst $(space),,$(foreach e,$(subst $(comma), ,$(DOCKER_EXTRAS)),-$(e)))
+docker-wheels: $(WHEELS_STAMP)
+$(WHEELS_STAMP): pyproject.toml docker/requirements.py
 	@echo "== filling $(WHEELS) (pip download)"
 	$(PYTHON) docker/requirements.py pyproject.toml $(DOCKER_EXTRAS) --exclude "$(DOCKER_EXCLUDE)" > $(WHEELS)/requirements.txt
 	$(HOST_PIP) download -q -d $(WHEELS) $(WHEEL_TARGET) -r $(WHEELS)/requirements.txt "setuptools>=68" wheel
@@ -86,7 +90,7 @@ docker-build: docker-base docker-wheels
 	@for t in $(DOCKER_TARGETS); do docker image inspect cobotguard:$$t >/dev/null 2>&1 || rm -f docker/.image-$$t; done
 	@$(MAKE) --no-print-directory $(DOCKER_TARGETS:%=docker/.image-%)
 	@docker image ls cobotguard
-docker/.image-%: $(DOCKER_SOURCES) $(WHEELS)/.filled
+docker/.image-%: $(DOCKER_SOURCES) $(WHEELS_STAMP)
 	docker build -q -f docker/Dockerfile --target $* --build-arg BASE_IMAGE=$(DOCKER_BASE_IMAGE) -t cobotguard:$* .
 	@touch $@
 

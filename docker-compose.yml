@@ -120,7 +120,7 @@ services:
 
   # Slot, profile `gpu` (`docker-compose --profile gpu up -d`): the torch services.
   # perception:
-  #   <<: [*service, *gpu]
+  #   <<: [*gpu, *service]  # the first wins: gpu image, build and profile
   #   command: ["perception"]
   #   depends_on: *needs-router
   #   healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "perception", "--quiet"] }
@@ -131,7 +131,7 @@ services:
   # bridge:
   #   <<: *service
   #   profiles: ["real"]
-  #   command: ["bridge", "--robot-ip", "${INDY7_IP:?set INDY7_IP}"]
+  #   command: bridge ${COBOTGUARD_BRIDGE_ARGS:-}  # e.g. the robot controller's address
   #   depends_on: *needs-router
   #   healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "bridge", "--quiet"] }
 

@@ -64,8 +64,11 @@ def test_launch_send_status_and_clean_shutdown(tmp_path):
         assert r.returncode == 1 and "outside the workspace" in r.stderr
         r = run("send", "scenario", "static_center", env=env)
         assert r.returncode == 0, r.stderr
-        r = run("status", "--sim", env=env)
-        assert r.returncode == 0 and json.loads(r.stdout)["obstacles"], r.stdout
+        def sim_has_obstacles():  # the sim recompiles its model for the new obstacles: give it time
+            r = run("status", "--sim", env=env, timeout=30)
+            return r.returncode == 0 and json.loads(r.stdout)["obstacles"]
+
+        wait_until(sim_has_obstacles, 60, 0.5, "sim status with the scenario's obstacles")
     finally:
         os.killpg(p.pid, signal.SIGINT)
         out, _ = p.communicate(timeout=30)

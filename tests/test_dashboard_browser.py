@@ -277,6 +277,30 @@ def test_perception_views_scenario_and_screenshot(page, commands, session, bus, 
         t.join(timeout=2)
 
 
+def test_recording_from_the_dashboard(page, session, bus, tmp_path_factory):
+    """Start / stop an MCAP recording from the page: the recorder's queryables answer, the file is complete."""
+    from cobotguard.record.writer import has_summary
+
+    out_dir = tmp_path_factory.mktemp("dash_rec")
+    bus.start("recorder", "--recorder.out-dir", str(out_dir))
+    wait_alive(session, bus.keys, ["recorder"], timeout_s=60)
+    page.get_by_text("Recording", exact=True).first.click()  # expand the folder
+    page.get_by_text("idle", exact=True).first.wait_for(timeout=30_000)
+    row = page.locator("label", has_text="File name prefix").locator(
+        "xpath=ancestor::div[contains(@class,'mantine-Flex-root')][1]")
+    row.locator("input").first.fill("fromdash")
+    row.locator("input").first.press("Tab")
+    time.sleep(0.4)
+    page.get_by_role("button", name="Start recording").click()
+    page.get_by_text("● recording").first.wait_for(timeout=30_000)
+    time.sleep(2.0)
+    page.get_by_role("button", name="Stop recording").click()
+    page.get_by_text("last:").first.wait_for(timeout=30_000)
+    files = list(out_dir.glob("fromdash*.mcap"))
+    assert files and has_summary(files[0]), files
+    bus.stop("recorder")
+
+
 def _red_pixels(img: np.ndarray) -> int:
     """Pixels of the predicted-occupancy red (translucent over a light scene, so pink-ish too)."""
     r, g, b = img[..., 0], img[..., 1], img[..., 2]

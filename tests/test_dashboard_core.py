@@ -294,3 +294,20 @@ def test_dashboard_cli_help():
     out = subprocess.run([sys.executable, "-m", "cobotguard.cli", "dashboard", "--help"], capture_output=True,
                          text=True, timeout=60)
     assert out.returncode == 0 and "--render-hz" in out.stdout and "--port" in out.stdout
+
+
+def test_recorder_controls_and_panel():
+    from cobotguard.dashboard.commands import recorder_start_command, recorder_stop_command
+    from cobotguard.dashboard.panels import recorder_markdown
+    from cobotguard.interface.commands import CommandError
+
+    assert recorder_start_command("run42").obj == {"name": "run42"}
+    assert recorder_start_command("  ").payload == b"{}"
+    assert recorder_stop_command().attr == "recorder_stop"
+    with pytest.raises(CommandError):
+        recorder_start_command("../etc/passwd")
+    assert "not running" in recorder_markdown(None, False)
+    text = recorder_markdown({"ok": True, "recording": True, "path": "/r/run42.mcap", "messages": 12,
+                              "bytes": 2_000_000, "started_ns": 1}, True)
+    assert "recording" in text and "run42.mcap" in text and "12 messages" in text and "2.0 MB" in text
+    assert "refused" in recorder_markdown({"ok": False, "recording": False, "error": "already recording"}, True)

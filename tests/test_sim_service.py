@@ -186,7 +186,8 @@ def test_sim_node_without_zenoh():
     from cobotguard_services.sim.main import SimConfig, SimNode
 
     ev = FakeEvents()
-    node = SimNode(SimConfig(scenario="static_center", camera=False, error_event_interval_s=60.0), ev)
+    cfg = SimConfig(scenario="static_center", camera=False, error_event_interval_s=60.0, reset_grace_s=0.0)
+    node = SimNode(cfg, ev)
     q0 = node.world.q_cmd
     for _ in range(3):
         node.on_joint_command(_command([float("nan")] * 6))

@@ -84,6 +84,7 @@ class Bus:
         self.health = Health(keys).attach(session)
         self.status: dict | None = None
         self.sim_status: dict | None = None
+        self.recorder_status: dict | None = None
         self.outbox: queue.Queue[Outgoing] = queue.Queue(maxsize=64)
         self._subs = [session.declare_subscriber(getattr(keys, s), self._stash(s)) for s in STREAMS]
         self._subs.append(session.declare_subscriber(keys.events, self._on_event))
@@ -130,6 +131,10 @@ class Bus:
             except queue.Empty:
                 continue
             key = getattr(self.keys, out.attr)
+            if out.attr.startswith("recorder_"):  # the recorder's controls are queryables
+                self.recorder_status = query_json(self.session, key, timeout_s=3.0, payload=out.payload)
+                log.info("asked %s: %s", key, self.recorder_status)
+                continue
             if key not in self._pubs:
                 self._pubs[key] = command_publisher(self.session, key)
             self._pubs[key].put(out.payload)
@@ -141,6 +146,9 @@ class Bus:
             t0 = time.monotonic()
             self.status = query_json(self.session, self.keys.status, timeout_s=min(1.0, period))
             self.sim_status = query_json(self.session, self.keys.sim_status, timeout_s=min(1.0, period))
+            if self.health.snapshot().get("recorder"):
+                self.recorder_status = query_json(self.session, self.keys.recorder_status,
+                                                  timeout_s=min(1.0, period))
             stop.wait(max(0.0, period - (time.monotonic() - t0)))
 
 

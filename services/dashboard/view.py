@@ -18,7 +18,7 @@ import viser
 from cobotguard.dashboard import commands as C
 from cobotguard.dashboard.history import CriticHistory
 from cobotguard.dashboard.latency import LatencyTracker, latency_markdown
-from cobotguard.dashboard.panels import EventLog, health_html, state_markdown
+from cobotguard.dashboard.panels import EventLog, health_html, recorder_markdown, state_markdown
 from cobotguard.dashboard.scene import (
     CUBE_FACES,
     CUBE_VERTICES,
@@ -156,6 +156,11 @@ class DashboardView:
             self.ob_pos = g.add_vector3("position (m)", (0.5, 0.3, 0.15), step=0.01)
             self.btn_add = g.add_button("Add obstacle", icon=viser.Icon.PLUS)
             self.btn_clear = g.add_button("Clear obstacles", icon=viser.Icon.TRASH)
+        with g.add_folder("Recording", expand_by_default=False) as self.rec_folder:
+            self.rec_name = g.add_text("File name prefix", "", hint="optional; the recorder picks the folder")
+            self.btn_rec_start = g.add_button("Start recording", color="red", icon=viser.Icon.PLAYER_RECORD)
+            self.btn_rec_stop = g.add_button("Stop recording", icon=viser.Icon.PLAYER_STOP)
+            self.md_recorder = g.add_markdown(recorder_markdown(None, False))
         with g.add_folder("Layers", expand_by_default=False):
             self.show = {name: g.add_checkbox(label, True) for name, label in (
                 ("depth", "depth point cloud"), ("voxels", "voxel input"), ("occupancy", "predicted occupancy"),
@@ -178,6 +183,8 @@ class DashboardView:
             [ob.to_dict() for ob in self._obstacles_now()], str(self.ob_shape.value), self.ob_size.value,
             self.ob_pos.value)))
         self.btn_clear.on_click(lambda _: self._submit(C.clear_obstacles_command))
+        self.btn_rec_start.on_click(lambda _: self._submit(lambda: C.recorder_start_command(self.rec_name.value)))
+        self.btn_rec_stop.on_click(lambda _: self._submit(C.recorder_stop_command))
         self.goal_xyz.on_update(user(self._goal_inputs_changed))
         self.goal_rpy.on_update(user(self._goal_inputs_changed))
         self.goal_gizmo.on_update(lambda _: self._gizmo_moved())
@@ -410,6 +417,8 @@ class DashboardView:
         alive = self.bus.health.snapshot()
         self.sim_folder.visible = bool(alive.get("sim"))
         self._set_text("health", self.html_health, health_html(alive))
+        self._set_text("recorder", self.md_recorder, recorder_markdown(self.bus.recorder_status,
+                                                                        bool(alive.get("recorder"))))
         self._set_text("latency", self.md_latency, latency_markdown(self.latency.summary(now_ns), self.rates_hz))
 
     def _set_text(self, key: str, handle, text: str) -> None:

@@ -57,7 +57,9 @@ class SimConfig:
     """A joint command further than this from the current target is rejected (the robot side's own guard:
     ik's steps are <= 0.042 rad, and it re-seeds from the measured joints beyond 0.15 rad)."""
     reset_grace_s: float = 1.0
-    """After a scenario load resets the robot, jumping commands are refused without an error event this long."""
+    """After the sim starts or a scenario load resets the robot, commands that jump (a controller still
+    streaming the old pose until it re-seeds from the new joint state) are refused without an error event
+    for this long."""
     error_event_interval_s: float = 1.0
     """Repeated errors of one kind (e.g. a stream of NaN commands) are published at most this often."""
 
@@ -83,7 +85,7 @@ class SimNode:
         scenario = load_scenario(cfg.scenario).randomized(cfg.seed) if cfg.scenario else None
         self.world = SimWorld(scenario, seed=cfg.seed, physics_hz=cfg.physics_hz)
         self._last_error_t: dict[str, float] = {}
-        self._reset_t = -1e9  # monotonic time of the last episode reset (scenario load)
+        self._reset_t = time.monotonic()  # last episode reset (start, scenario load): see reset_grace_s
         self._suppressed: dict[str, int] = {}
         self.rates = {"joint_state_hz": 0.0, "depth_hz": 0.0, "depth_frame_ms": 0.0}
 
@@ -114,8 +116,8 @@ class SimNode:
                 self.world.apply_command(q, msg.gripper_m)
         if reason:
             if time.monotonic() - self._reset_t < self.cfg.reset_grace_s:
-                # Just after an episode reset the controller still streams targets of the pose before the
-                # teleport until it re-seeds from the new joint state: expected, refused quietly.
+                # Just after a start or an episode reset the controller still streams targets of the old pose
+                # until it re-seeds from the new joint state: expected, refused quietly.
                 log.info("%s (just after an episode reset)", reason)
             else:
                 self.error("joint_command_jump", reason)

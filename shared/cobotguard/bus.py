@@ -138,9 +138,10 @@ def declare_alive(session: zenoh.Session, keys: Keys, service: str) -> zenoh.Liv
     return session.liveliness().declare_token(keys.alive_token(service))
 
 
-def query_json(session: zenoh.Session, key: str, timeout_s: float = 2.0) -> dict | None:
-    """Ask a JSON queryable; first good reply as a dict, or None if nobody answered in time."""
-    for reply in session.get(key, timeout=timeout_s):
+def query_json(session: zenoh.Session, key: str, timeout_s: float = 2.0, payload: bytes | None = None) -> dict | None:
+    """Ask a JSON queryable (optionally with a payload); first good reply as a dict, or None if nobody
+    answered in time."""
+    for reply in session.get(key, timeout=timeout_s, payload=payload or None):
         if reply.ok is not None:
             try:
                 return json.loads(reply.ok.payload.to_bytes())

@@ -95,3 +95,16 @@ def add_obstacle_command(current: list[dict], shape: str, size_m, position_m) ->
 
 def clear_obstacles_command() -> Outgoing:
     return obstacles_command([])
+
+
+def recorder_start_command(name: str) -> Outgoing:
+    """``recorder/start`` request (a queryable, not a put): validated with the recorder's own parser."""
+    from cobotguard.record.control import parse_start
+
+    payload = _dump({"name": name.strip()} if name.strip() else {})
+    parse_start(payload, "cobotguard/**")
+    return Outgoing("recorder_start", payload)
+
+
+def recorder_stop_command() -> Outgoing:
+    return Outgoing("recorder_stop", b"")

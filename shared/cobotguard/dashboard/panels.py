@@ -12,7 +12,7 @@ from collections import deque
 from dataclasses import dataclass
 
 # Services a running system has (the launcher's graph); others that show up on the bus are listed too.
-EXPECTED_SERVICES = ("router", "sim", "ik", "perception", "policy", "dashboard")
+EXPECTED_SERVICES = ("router", "sim", "ik", "perception", "policy", "dashboard", "recorder")
 CONTROLLERS = {"ik": "IK (nominal)", "policy": "RL policy (critic ≥ 0.8)", "hold": "hold (stopped / no state)"}
 
 
@@ -125,4 +125,27 @@ def state_markdown(controller: str | None, command_state: dict | None, critic: t
         lines.append(f"**Critic:** body {critic[0]:.2f} · tool {critic[1]:.2f}")
     if sim_time_s:
         lines.append(f"**Sim time:** {sim_time_s:.1f} s")
+    return "  \n".join(lines)
+
+
+def recorder_markdown(status: dict | None, alive: bool) -> str:
+    """The Recording panel: what the recorder (``recorder/status``) says, or why there is nothing to say."""
+    if not alive:
+        return "*recorder service not running* (`cobotguard recorder`)"
+    if status is None:
+        return "*no answer from recorder/status yet*"
+    lines = []
+    if status.get("error"):
+        lines.append(f"**refused:** {_escape(str(status['error']))}")
+    if status.get("recording"):
+        mb = status.get("bytes", 0) / 1e6
+        lines.append(f"**● recording** `{_escape(str(status.get('path', '?')))}`")
+        started = status.get("started_ns") or 0
+        secs = max(0.0, (time.time_ns() - started) / 1e9) if started else 0.0
+        lines.append(f"{status.get('messages', 0)} messages · {mb:.1f} MB · {secs:.0f} s")
+    else:
+        lines.append("idle")
+        last = status.get("last")
+        if last:
+            lines.append(f"last: `{_escape(str(last.get('path', '?')))}` ({last.get('messages', 0)} messages)")
     return "  \n".join(lines)
