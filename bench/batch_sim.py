@@ -33,6 +33,7 @@ class BenchConfig:
     threads: int = 1  # torch intra-op threads (CPU); 1 unless measuring threading
     env_chunk: int = 0  # envs ray-cast at once; 0 keeps the scenario's
     stride: int = 0  # camera ray stride; 0 keeps the scenario's
+    camera_period: int = 0  # render every n-th step (3 = the deployed 15 Hz camera); 0 keeps the scenario's
     compile: bool = False  # torch.compile the ray tests
     baseline_envs: int = 4  # envs stepped one by one for the baseline (0 skips it)
     baseline_steps: int = 5
@@ -71,7 +72,8 @@ def main(cfg: BenchConfig) -> dict:
     torch.set_num_threads(cfg.threads)
     scen = CONFIGS[cfg.scenario]
     cc = scen.camera
-    cc = dataclasses.replace(cc, env_chunk=cfg.env_chunk or cc.env_chunk, stride=cfg.stride or cc.stride)
+    cc = dataclasses.replace(cc, env_chunk=cfg.env_chunk or cc.env_chunk, stride=cfg.stride or cc.stride,
+                             period_steps=cfg.camera_period or cc.period_steps)
     scen = dataclasses.replace(scen, camera=cc)
     if cfg.compile:
         cam.use_compiled(True)

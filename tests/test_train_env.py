@@ -102,3 +102,28 @@ def test_nominal_controller_reaches_targets_within_limits():
         assert s.costs["joint_speed"].sum() == 0 and s.costs["ee_speed"].sum() == 0
     err = (s.target_pos - s.tcp_pos).norm(dim=-1)
     assert err.median() < 0.01
+
+
+def test_camera_period_keeps_the_last_frame_between_renders():
+    """camera.period_steps = 3: frames at steps 0, 3, 6 ...; in between the observation is the last frame
+    while the labels (ESDF, occupancy) follow the moving obstacles every step."""
+    import dataclasses
+
+    import torch
+    from cobotguard_train.sim.config import CONFIGS
+    from cobotguard_train.sim.env import BatchedSim
+
+    base = CONFIGS["dynamic"]
+    cfg = dataclasses.replace(base, camera=dataclasses.replace(base.camera, period_steps=3))
+    sim = BatchedSim(cfg, 2, "cpu")
+    g = torch.Generator().manual_seed(0)
+    s0 = sim.reset(g)
+    zero = torch.zeros(2, 6)
+    s1 = sim.step(s0, zero, g)
+    s2 = sim.step(s1, zero, g)
+    s3 = sim.step(s2, zero, g)
+    assert torch.equal(s1.depth, s0.depth) and torch.equal(s2.voxels, s0.voxels)
+    assert not torch.equal(s3.depth, s0.depth)  # a new frame (new noise at least)
+    assert not torch.equal(s1.esdf, s0.esdf)  # labels move with the obstacles
+    with pytest.raises(ValueError, match="period_steps"):
+        dataclasses.replace(base.camera, period_steps=0)

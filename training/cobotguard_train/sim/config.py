@@ -88,6 +88,8 @@ class CameraConfig:
     jitter_rot_rad: float = 0.01
     env_chunk: int = 512  # envs ray-cast at once (bounds memory: chunk * rays * primitives floats)
     cull_margin_m: float | None = 0.1  # cast only rays crossing the workspace grown by this; None: all rays
+    period_steps: int = 1  # render every n-th control step (3 = 16.7 Hz, the deployed camera's ~15 Hz); between
+    # frames the observation keeps the last frame, as perception does with a real camera
 
     def __post_init__(self) -> None:
         if self.stride < 1:
@@ -96,6 +98,8 @@ class CameraConfig:
             raise ValueError(f"camera.cull_margin_m must be >= 0 or None, got {self.cull_margin_m}")
         if self.env_chunk < 1:
             raise ValueError(f"camera.env_chunk must be >= 1, got {self.env_chunk}")
+        if self.period_steps < 1:
+            raise ValueError(f"camera.period_steps must be >= 1, got {self.period_steps}")
         for name in ("noise_k", "depth_quantum_m", "jitter_pos_m", "jitter_rot_rad"):
             if getattr(self, name) < 0:
                 raise ValueError(f"camera.{name} must be >= 0, got {getattr(self, name)}")

@@ -214,7 +214,8 @@ class BatchedSim:
             pos, R = self._sample_targets(scene, gen)
             new = new.replace(target_pos=_where(resample, pos, new.target_pos),
                               target_R=_where(resample, R, new.target_R))
-        new = self.observe(new, T, gen)
+        frame = cfg.camera.period_steps == 1 or bool((t % cfg.camera.period_steps == 0).any())
+        new = self.observe(new, T, gen, camera=frame)
         return self.reset_done(new, gen) if auto_reset else new
 
     def reset_done(self, state: State, gen: torch.Generator | None = None) -> State:
@@ -251,13 +252,16 @@ class BatchedSim:
             tool_c.unsqueeze(1), tool_R.unsqueeze(1), (state.tool_size / 2).unsqueeze(1), state.tool_fill,
         )
 
-    def observe(self, state: State, T: torch.Tensor | None = None, gen: torch.Generator | None = None) -> State:
-        """Render the camera and compute the grid labels for ``state`` (``T``: its link transforms, if known)."""
+    def observe(self, state: State, T: torch.Tensor | None = None, gen: torch.Generator | None = None,
+                camera: bool = True) -> State:
+        """Render the camera and compute the grid labels for ``state`` (``T``: its link transforms, if known).
+        With ``camera=False`` (between frames, ``camera.period_steps``) only the labels are recomputed and the
+        last frame's depth, voxels and occlusion are kept."""
         if T is None:
             T = self.kin.link_transforms(state.q)
         cfg, cc = self.cfg, self.cfg.camera
         esdf = lab.esdf_grid(state.scene, self.centres, self.dims)
-        if not self.render:
+        if not self.render or not camera:
             return state.replace(esdf=esdf, occupancy=lab.occupancy(esdf, cfg.voxel_m))
         prims = self.render_prims(state, T)
         clean = torch.cat([
