@@ -179,6 +179,15 @@ def test_mode_dropdown_publishes_mode_command(page, commands, session, bus):
     assert wait_until(lambda: commands.since(n, keys.mode), 10, what="mode command") == [{"mode": "engage"}]
 
 
+def test_mode_set_by_another_client_shows_in_the_dropdown(page, session, bus):
+    keys = bus.keys
+    mode_box = page.get_by_role("combobox", name="Mode", exact=True)
+    session.put(keys.mode, json.dumps({"mode": "protective"}))
+    wait_until(lambda: mode_box.input_value() == "Protective", 20, what="dropdown follows the system's mode")
+    session.put(keys.mode, json.dumps({"mode": "engage"}))
+    wait_until(lambda: mode_box.input_value() == "Engage", 20, what="dropdown back to Engage")
+
+
 def test_send_goal_publishes_goal_and_ik_accepts_it(page, commands, session, bus):
     keys = bus.keys
     _type_vector(page, "Goal xyz (m)", (0.5, 0.1, 0.3))

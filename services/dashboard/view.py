@@ -60,7 +60,8 @@ class DashboardView:
         self.command_state: dict | None = None
         self.sim_time_s: float | None = None
         self.q = np.array(INDY7.q_home_rad)
-        self._synced = False
+        self._sys_mode: str | None = None
+        self._sys_tool: dict | None = None
         self._texts: dict[str, str] = {}
         self._drawn_obstacles: tuple = ()
         self._have_depth = False
@@ -301,11 +302,14 @@ class DashboardView:
             self.goal_accepted.position = goal.get("position", HOME_GOAL_M)
             self.goal_accepted.wxyz = goal_wxyz(goal.get("rpy", DEFAULT_RPY))
         self.goal_accepted.visible = isinstance(goal, dict)
-        if not self._synced:  # start from what the system runs now, not from our defaults
-            self._synced = True
-            if cs.get("mode") in ("engage", "protective"):
-                self.mode.value = cs["mode"].capitalize()
-            tool = cs.get("tool") or {}
+        # Follow what the system runs (at start, and whenever any client changes it), but only on a change
+        # of the system's value, so a user's unsent slider edits are not overwritten twice a second.
+        if cs.get("mode") in ("engage", "protective") and cs["mode"] != self._sys_mode:
+            self._sys_mode = cs["mode"]
+            self.mode.value = cs["mode"].capitalize()
+        tool = cs.get("tool") or {}
+        if tool != self._sys_tool:
+            self._sys_tool = tool
             for handles, key in ((self.tool_size, "size"), (self.tool_offset, "offset")):
                 if isinstance(tool.get(key), list) and len(tool[key]) == 3:
                     for h, v in zip(handles, tool[key]):
