@@ -226,3 +226,12 @@ def test_killed_recorder_leaves_a_readable_file(bus, session, tmp_path):
     fixed = tmp_path / "fixed.mcap"
     recover(path, fixed)
     assert len(read_decoded(fixed)[K.joint_state]) == len(seqs)
+    # the same through the CLI, as a user would after a crash
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "cobotguard.cli", "recover", str(path)], capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0 and "recovered" in out.stdout, out.stderr
+    cli_fixed = path.with_suffix(".recovered.mcap")
+    assert has_summary(cli_fixed) and len(read_decoded(cli_fixed)[K.joint_state]) == len(seqs)

@@ -210,3 +210,19 @@ def test_sim_node_without_zenoh():
     assert node.status()["scenario"] == "static_center"
     with pytest.raises(ValueError, match="physics_hz"):
         SimConfig(physics_hz=100)
+
+
+def test_depth_noise_is_configurable_and_validated():
+    import subprocess
+    import sys
+
+    from cobotguard.sim.camera import DepthNoise
+    from cobotguard_services.sim.main import SimConfig
+
+    cfg = SimConfig(depth_noise=DepthNoise(0.0, 0.0, 0.0))
+    assert cfg.depth_noise.dropout == 0.0
+    with pytest.raises(ValueError, match="invalid depth noise"):
+        DepthNoise(dropout=1.5)
+    r = subprocess.run([sys.executable, "-m", "cobotguard.cli", "sim", "--depth-noise.dropout", "1.5"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0 and "invalid depth noise" in (r.stderr + r.stdout)

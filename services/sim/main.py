@@ -24,7 +24,7 @@ from cobotguard.interface.commands import CommandError, parse_mode, parse_tool
 from cobotguard.interface.keys import RATE_DEPTH_HZ, RATE_JOINT_STATE_HZ
 from cobotguard.robot.table import INDY7
 from cobotguard.scenario import ScenarioError, load_scenario, parse_obstacles, parse_scenario
-from cobotguard.sim.camera import DepthCamera
+from cobotguard.sim.camera import DepthCamera, DepthNoise
 from cobotguard.sim.world import SimWorld
 
 log = logging.getLogger("cobotguard.sim")
@@ -53,6 +53,9 @@ class SimConfig:
     """Depth image width [px]; intrinsics follow from the D435 field of view."""
     camera_height: int = INDY7.camera.height_px
     """Depth image height [px]."""
+    depth_noise: DepthNoise = DepthNoise()
+    """Depth sensor model: std = base_m + quad_per_m * z^2 [m] and the dropout probability
+    (``--depth-noise.base-m 0 --depth-noise.quad-per-m 0 --depth-noise.dropout 0``: ideal depth)."""
     max_command_jump_rad: float = 0.2
     """A joint command further than this from the current target is rejected (the robot side's own guard:
     ik's steps are <= 0.042 rad, and it re-seeds from the measured joints beyond 0.15 rad)."""
@@ -176,7 +179,7 @@ class SimNode:
 
 def _depth_loop(node: SimNode, pub, stop: threading.Event) -> None:
     cfg = node.cfg
-    cam = DepthCamera.with_resolution(cfg.camera_width, cfg.camera_height)
+    cam = DepthCamera.with_resolution(cfg.camera_width, cfg.camera_height, noise=cfg.depth_noise)
     rng = np.random.default_rng([cfg.seed, 1])
     period, seq, next_t = 1.0 / cfg.depth_hz, 0, time.monotonic()
     t_rate, n_rate = time.monotonic(), 0

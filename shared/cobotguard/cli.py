@@ -32,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "hz": ("cobotguard.record.tools:hz_main", "rate and jitter of a key"),
     "echo": ("cobotguard.record.tools:echo_main", "decode and print the messages of a key"),
     "list": ("cobotguard.record.tools:list_main", "keys seen on the bus with their types and rates"),
+    "recover": ("cobotguard.record.writer:recover_main", "rewrite a killed recording as an indexed MCAP file"),
 }
 
 

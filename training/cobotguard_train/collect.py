@@ -35,13 +35,21 @@ class CollectConfig:
     """Data collection run. ``scenario``: a name in ``cobotguard_train.sim.config.CONFIGS``."""
 
     out: Path = Path("runs/perception_data")
+    """Dataset folder (chunks, manifest, resume checkpoint); rerunning with the same settings resumes."""
     scenario: str = "default"
+    """Scenario config name (``cobotguard_train.sim.config.CONFIGS``)."""
     num_envs: int = 64
+    """Environments simulated in parallel."""
     num_chunks: int = 10
+    """Chunks to write in total (a resumed run continues up to this count)."""
     steps_per_chunk: int = 50
+    """Control steps (1/50 s each) per chunk."""
     seed: int = 0
+    """Seed of the whole run (scenes, tools, modes, sensor noise)."""
     device: str = "cpu"
-    threads: int = 1  # torch intra-op threads on CPU
+    """torch device: cpu or cuda."""
+    threads: int = 1
+    """torch intra-op threads on CPU."""
     nominal: NominalConfig = dataclasses.field(default_factory=NominalConfig)
 
     def __post_init__(self) -> None:

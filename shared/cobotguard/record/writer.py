@@ -274,3 +274,21 @@ def recover(src: Path, dst: Path) -> int:
         w.finish()
     os.replace(tmp, dst)  # dst appears only once complete
     return n
+
+
+def recover_main(argv: list[str] | None = None) -> int:
+    """``cobotguard recover SRC [DST]``: rewrite a killed recording as a finished, indexed MCAP file."""
+    import argparse
+    import sys
+
+    ap = argparse.ArgumentParser(prog="cobotguard recover", description=recover_main.__doc__.split(": ", 1)[1])
+    ap.add_argument("src", type=Path, help="the recording left by a killed recorder")
+    ap.add_argument("dst", type=Path, nargs="?", help="output file (default: SRC with .recovered.mcap)")
+    a = ap.parse_args(argv)
+    if not a.src.is_file():
+        print(f"cobotguard recover: no such file {a.src}", file=sys.stderr)
+        return 2
+    dst = a.dst or a.src.with_suffix(".recovered.mcap")
+    n = recover(a.src, dst)
+    print(f"recovered {n} messages into {dst}")
+    return 0
