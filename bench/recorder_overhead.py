@@ -17,30 +17,20 @@ import argparse
 import json
 import os
 import shutil
-import socket
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-from cobotguard.bench.latency import measure
+from cobotguard.bench.latency import GOALS, measure
 from cobotguard.bus import BusConfig, open_session, query_json
+from cobotguard.launch import free_port, start_service
 from cobotguard.record.writer import has_summary
-
-GOALS = [[0.5, 0.25, 0.3], [0.45, -0.3, 0.25], [0.6, 0.0, 0.45]]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _start(name: str, args: list[str], env: dict, logs: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "cobotguard.cli", name, *args], env=env,
-                            stdout=open(logs / f"{name}.log", "wb"), stderr=subprocess.STDOUT)
+    return start_service(name, args, env, logs, log_mode="wb")
 
 
 def _cpu_s(pid: int) -> float:
@@ -77,7 +67,7 @@ def main() -> int:
     ap.add_argument("--cycles", type=int, default=2, help="A B pairs; the run is A B A B ... A")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
-    port = _free_port()
+    port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     env = dict(os.environ, COBOTGUARD_ZENOH_CONNECT=endpoint, COBOTGUARD_ZENOH_LISTEN="tcp/127.0.0.1:0",
                PYTHONUNBUFFERED="1")

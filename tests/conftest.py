@@ -13,14 +13,11 @@ import time
 from pathlib import Path
 
 import pytest
+from cobotguard.launch import free_port  # re-exported: tests import it from conftest
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Bus:

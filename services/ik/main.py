@@ -49,8 +49,8 @@ class IkService:
     def __init__(self, session: zenoh.Session, keys: Keys, cfg: IkServiceConfig):
         self.session, self.keys, self.cfg = session, keys, cfg
         self.core = IkCore(cfg.ik)
-        self.checker = ArmKinematics()  # the command worker's own Pinocchio data (thread safety)
-        self.core_checker = IkCore(cfg.ik, kin=self.checker)
+        # the command worker's own core, with its own Pinocchio data (thread safety)
+        self.core_checker = IkCore(cfg.ik, kin=ArmKinematics())
         self.events = Events(session, keys, SERVICE)
         self.health = Health(keys).attach(session)
         self.mode, self.tool = "engage", Tool()
@@ -122,8 +122,7 @@ class IkService:
             try:
                 if name == "goal":
                     goal = parse_goal(payload)
-                    q = self.joint.value
-                    reason = self.core_checker.check_goal(goal, None if q is None else q[0])
+                    reason = self.core_checker.check_goal(goal, self.joint.value)
                     if reason:
                         raise CommandError(reason)
                     self._accepted.put(("goal", goal))
@@ -165,7 +164,7 @@ class IkService:
             try:
                 js = M.decode(M.JointState, s.payload.to_bytes())
                 q = M.finite_vector(js.q_rad, 6, "JointState.q_rad")
-                self.joint.value = (q, js)
+                self.joint.value = q
                 self.joint.stamp_s = t_arrival
                 self.joint.origin_ns = js.header.origin_stamp_ns
             except M.DecodeError as exc:
@@ -191,7 +190,7 @@ class IkService:
     def tick(self, now: float) -> None:
         self._apply_accepted()
         self._read_streams(now)
-        q_meas = None if self.joint.value is None else self.joint.value[0]
+        q_meas = self.joint.value
         out = self.core.step(
             TickInputs(now, q_meas, self.joint.stamp_s, self.policy, self.policy_stamp, self.critic, self.critic_stamp)
         )

@@ -81,9 +81,7 @@ class TrialResult:
 
 def run_trial(scenario: Scenario, controller: Controller, seed: int) -> TrialResult:
     sc = scenario.randomized(seed)
-    world = SimWorld(sc, seed=seed)
-    world.set_mode(sc.mode)
-    world.set_tool(sc.tool)
+    world = SimWorld(sc, seed=seed)  # loading the scenario sets its mode and tool
     controller.reset(world, sc)
     dt = 1.0 / CONTROL_HZ
     n = int(round(sc.duration_s * CONTROL_HZ))
@@ -97,12 +95,9 @@ def run_trial(scenario: Scenario, controller: Controller, seed: int) -> TrialRes
             world.apply_command(q_cmd)
         world.step(dt)
         min_sdf = min(min_sdf, world.contacts().tool_sdf_m)
-    p_final, _ = sc.goal_path.final_target()
-    err = float(np.linalg.norm(world.tcp_pose()[:3, 3] - np.asarray(p_final)))
+    r = world.episode_result()  # the sim's success rule (tool violations count only in protective mode)
     c = world.counts
-    tool_violation = c.tool and sc.mode == "protective"
-    success = err <= sc.position_tol_m and not c.body and not tool_violation
-    return TrialResult(sc.name, seed, success, err, c.body, tool_violation, c.body_steps, c.tool_steps,
+    return TrialResult(sc.name, seed, r["success"], r["final_error_m"], c.body, c.tool, c.body_steps, c.tool_steps,
                        float(min_sdf), time.perf_counter() - t0)
 
 

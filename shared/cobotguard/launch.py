@@ -46,6 +46,21 @@ def available(node: Node) -> bool:
         return False
 
 
+def free_port() -> int:
+    """A TCP port on loopback that nothing listens on now (for a router of our own)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_service(name: str, args: list[str] | tuple[str, ...], env: dict, log_dir: Path,
+                  log_mode: str = "ab") -> subprocess.Popen:
+    """Start ``cobotguard <name> args`` as its own process, stdout and stderr to ``log_dir/<name>.log``."""
+    log = open(log_dir / f"{name}.log", log_mode)
+    return subprocess.Popen([sys.executable, "-m", "cobotguard.cli", name, *args], env=env, stdout=log,
+                            stderr=subprocess.STDOUT)
+
+
 def _wait_port(host: str, port: int, timeout_s: float) -> bool:
     deadline = time.time() + timeout_s
     while time.time() < deadline:
@@ -64,9 +79,8 @@ class Launcher:
         log_dir.mkdir(parents=True, exist_ok=True)
 
     def start(self, node: Node) -> None:
-        log = open(self.log_dir / f"{node.name}.log", "ab")
-        cmd = [sys.executable, "-m", "cobotguard.cli", node.name, *node.args, *self.extra.get(node.name, [])]
-        self.procs[node.name] = subprocess.Popen(cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT)
+        args = [*node.args, *self.extra.get(node.name, [])]
+        self.procs[node.name] = start_service(node.name, args, self.env, self.log_dir)
 
     def supervise(self, stop_flag: list[bool]) -> None:
         next_try: dict[str, float] = {}

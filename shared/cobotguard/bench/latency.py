@@ -19,8 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
-import subprocess
 import sys
 import threading
 import time
@@ -30,6 +28,10 @@ import numpy as np
 
 from cobotguard.bus import BusConfig, open_session, stream_publisher
 from cobotguard.interface import messages as M
+from cobotguard.launch import free_port, start_service
+
+# Goals sent every 2 s while measuring, so the arm keeps moving (all reachable, tool down).
+GOALS = [[0.5, 0.25, 0.3], [0.45, -0.3, 0.25], [0.6, 0.0, 0.45]]
 
 
 def _stats_ms(values_ns: list[int]) -> dict:
@@ -142,12 +144,6 @@ def measure(cfg: BusConfig, seconds: float, goals: list[list[float]] | None) -> 
     }
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="cobotguard bench-latency", description=__doc__.splitlines()[0])
     ap.add_argument("--launch", action="store_true", help="start router + sim + ik on a free port first")
@@ -156,8 +152,7 @@ def main(argv: list[str]) -> int:
     a = ap.parse_args(argv)
     procs = []
     if a.launch:
-        port = _free_port()
-        endpoint = f"tcp/127.0.0.1:{port}"
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
         os.environ["COBOTGUARD_ZENOH_CONNECT"] = endpoint
         logs = Path("runs/bench")
         logs.mkdir(parents=True, exist_ok=True)
@@ -165,14 +160,12 @@ def main(argv: list[str]) -> int:
             env = dict(os.environ, PYTHONUNBUFFERED="1")
             if name == "router":
                 env["COBOTGUARD_ZENOH_LISTEN"] = endpoint
-            procs.append(subprocess.Popen([sys.executable, "-m", "cobotguard.cli", name], env=env,
-                                          stdout=open(logs / f"{name}.log", "wb"), stderr=subprocess.STDOUT))
+            procs.append(start_service(name, [], env, logs, log_mode="wb"))
             time.sleep(1.0 if name == "router" else 0.2)
         time.sleep(4.0)
     cfg = BusConfig.from_env()
     try:
-        goals = [[0.5, 0.25, 0.3], [0.45, -0.3, 0.25], [0.6, 0.0, 0.45]]
-        report = measure(cfg, a.seconds, goals)
+        report = measure(cfg, a.seconds, GOALS)
         report["baseline_ping_pong"] = ping_pong_baseline(cfg, max(report["command_bytes"], 64))
         base = report["baseline_ping_pong"]["one_way_ms"]
         e2e = report["hops_ms"]["end_to_end"]

@@ -72,7 +72,6 @@ class Tool:
         return asdict(self)
 
 
-
 # Default orientation = the home pose's: tool z down, yaw pi (keeps joint5 near 0, far from its +-215 deg limits).
 DEFAULT_RPY = (math.pi, 0.0, math.pi)
 

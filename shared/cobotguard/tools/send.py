@@ -23,11 +23,11 @@ from cobotguard.bus import BusConfig, open_session, query_json
 def _scenario_payload(arg: str) -> bytes:
     from pathlib import Path
 
-    import cobotguard
+    from cobotguard.scenario import SCENARIO_DIR
 
     p = Path(arg)
     if not p.exists():  # a packaged scenario name
-        p = Path(cobotguard.__file__).parent / "scenarios" / f"{arg}.yaml"
+        p = SCENARIO_DIR / f"{arg}.yaml"
     if p.exists():
         text = p.read_text()
         if p.suffix in (".yaml", ".yml"):
