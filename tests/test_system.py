@@ -83,6 +83,18 @@ def reach(system, session, keys, position, tol_m=1e-3, timeout_s=15.0):
     )
 
 
+def settle(system, tol_rad=1e-5, window_s=0.25, timeout_s=10.0) -> np.ndarray:
+    """Wait until the measured joints stop moving (the position-controlled arm's final convergence on its
+    target takes a few hundred ms after the TCP is within tolerance); returns the settled q."""
+    def still():
+        q0 = system.q.copy()
+        time.sleep(window_s)
+        return np.abs(system.q - q0).max() < tol_rad
+
+    wait_until(still, timeout_s, interval_s=0.0, what="arm at rest")
+    return system.q.copy()
+
+
 def test_goal_reached_within_1mm(system, session, bus):
     goal = (0.5, 0.2, 0.3)
     reach(system, session, bus.keys, goal)
@@ -126,8 +138,7 @@ def test_commands_within_safety_limits(system, session, bus):
 def test_bad_commands_rejected_and_robot_does_not_move(system, session, bus, key, payload, reason):
     keys = bus.keys
     reach(system, session, keys, (0.45, 0.0, 0.35), tol_m=1e-3)
-    time.sleep(0.3)
-    q_before = system.q.copy()
+    q_before = settle(system)
     before = status(session, keys)
     n = len(system.events)
     session.put(getattr(keys, key), payload)
@@ -152,6 +163,78 @@ def test_bad_joint_state_rejected(system, session, bus):
     assert errs
     time.sleep(0.2)
     assert all(np.all(np.isfinite(c[1])) for c in system.cmds[-20:])
+
+
+class PolicyStream:
+    """Stands in for perception + policy on the bus: critic and policy target at 50 Hz from a thread."""
+
+    def __init__(self, session, keys, critic, q_target):
+        self.critic, self.q_target = critic, np.asarray(q_target, dtype=float)
+        self._stop = threading.Event()
+        self._pub_c = session.declare_publisher(keys.critic)
+        self._pub_p = session.declare_publisher(keys.policy_target)
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self):
+        seq = 0
+        while not self._stop.is_set():
+            seq += 1
+            self._pub_c.put(M.stamp(M.Critic(body=self.critic[0], tool=self.critic[1]), seq).SerializeToString())
+            pt = M.PolicyTarget()
+            pt.q_rad.extend(self.q_target.tolist())
+            self._pub_p.put(M.stamp(pt, seq).SerializeToString())
+            time.sleep(0.02)
+
+    def close(self):
+        self._stop.set()
+        self._t.join()
+        self._pub_c.undeclare()
+        self._pub_p.undeclare()
+
+
+def test_policy_target_passes_through_the_safety_filter(system, session, bus):
+    """Critic >= 0.8: ik passes the policy target through; a target far away is still rate-limited by the
+    safety filter; bad critic / policy samples are each reported and never used; without the streams ik
+    falls back to the nominal controller."""
+    from cobotguard.robot.table import INDY7
+
+    keys = bus.keys
+    reach(system, session, keys, (0.45, 0.0, 0.35))
+    q0 = settle(system)
+    far = q0 + np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0])  # 0.3 rad: 4+ ticks at 0.8 x the joint-1 speed limit
+    n_cmd, n_ev = len(system.cmds), len(system.events)
+    stream = PolicyStream(session, keys, (0.95, 0.1), far)
+    try:
+        wait_until(lambda: status(session, keys)["controller"] == "policy", 5, what="policy controller")
+        wait_until(lambda: np.abs(system.q - far).max() < 1e-3, 10, what="arm at the policy target")
+        st = status(session, keys)
+        assert st["critic"] == {"body": 0.95, "tool": 0.1}
+        qs = np.array([c[1] for c in system.cmds[n_cmd:] if c[2] == "policy"])
+        assert len(qs) > 5 and np.abs(qs[-1] - far).max() < 1e-9
+        steps = np.abs(np.diff(np.vstack([q0, qs]), axis=0))
+        assert np.all(steps <= 0.8 * INDY7.vmax_rad_s * 0.02 + 1e-9)
+        # rogue samples between the good ones: each one is reported, none is used
+        bad_critic = [M.Critic(body=math.nan, tool=0.1), M.Critic(body=1.5, tool=0.1)]
+        for i, c in enumerate(bad_critic):
+            session.put(keys.critic, M.stamp(c, 10_000 + i).SerializeToString())
+        session.put(keys.policy_target, b"\x01\x02garbage")
+        bad_q = M.PolicyTarget()
+        bad_q.q_rad.extend([0.0, math.inf, 0.0, 0.0, 0.0, 0.0])
+        session.put(keys.policy_target, M.stamp(bad_q, 10_002).SerializeToString())
+        errs = wait_until(lambda: (lambda e: e if len(e) >= 4 else None)(
+            [e for e in system.errors_since(n_ev) if e["kind"] in ("bad_critic", "bad_policy_target")]), 5,
+            what="four bad-stream errors")
+        kinds = sorted(e["kind"] for e in errs)
+        assert kinds == ["bad_critic", "bad_critic", "bad_policy_target", "bad_policy_target"], kinds
+        time.sleep(0.3)
+        assert all(np.all(np.isfinite(c[1])) for c in system.cmds[n_cmd:])
+        assert np.abs(system.q - far).max() < 1e-3
+    finally:
+        stream.close()
+    # streams gone -> stale after a few ticks -> the nominal controller takes the arm back to the goal
+    wait_until(lambda: status(session, keys)["controller"] == "ik", 5, what="nominal controller again")
+    reach(system, session, keys, (0.45, 0.0, 0.35))
 
 
 def test_stop_holds_until_next_goal(system, session, bus):

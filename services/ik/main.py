@@ -37,12 +37,33 @@ class IkServiceConfig:
 
 
 class Latest:
-    """Latest decoded stream sample with its local receive time (monotonic)."""
+    """Latest valid stream sample with its local receive time (monotonic) and origin stamp."""
 
     def __init__(self):
         self.value = None
         self.stamp_s: float | None = None
         self.origin_ns = 0
+
+    def set(self, value, stamp_s: float, origin_ns: int) -> None:
+        self.value, self.stamp_s, self.origin_ns = value, stamp_s, origin_ns
+
+
+def _joint_state(payload: bytes) -> tuple[np.ndarray, int]:
+    js = M.decode(M.JointState, payload)
+    return M.finite_vector(js.q_rad, 6, "JointState.q_rad"), js.header.origin_stamp_ns
+
+
+def _policy_target(payload: bytes) -> tuple[np.ndarray, int]:
+    pt = M.decode(M.PolicyTarget, payload)
+    return M.finite_vector(pt.q_rad, 6, "PolicyTarget.q_rad"), pt.header.origin_stamp_ns
+
+
+def _critic(payload: bytes) -> tuple[tuple[float, float], int]:
+    c = M.decode(M.Critic, payload)
+    v = M.finite_vector([c.body, c.tool], 2, "Critic")
+    if np.any(v < 0) or np.any(v > 1):
+        raise M.DecodeError(f"Critic values must be in [0, 1], got {v.tolist()}")
+    return (float(v[0]), float(v[1])), c.header.origin_stamp_ns
 
 
 class IkService:
@@ -54,9 +75,8 @@ class IkService:
         self.events = Events(session, keys, SERVICE)
         self.health = Health(keys).attach(session)
         self.mode, self.tool = "engage", Tool()
-        self.joint = Latest()
+        self.joint, self.policy, self.critic = Latest(), Latest(), Latest()
         self.last_error: str | None = None
-        self.critic: tuple[float, float] | None = None
         self._lock = threading.Lock()
         self._status: dict = {}
         self._inbox: queue.Queue = queue.Queue(maxsize=256)
@@ -70,18 +90,21 @@ class IkService:
         self.pub_state = session.declare_publisher(keys.command_state)
         # Joint state drives the tick (lowest latency: compute as soon as the state arrives); a timer
         # still ticks without it, so that stale input is detected and the arm held.
+        # Streams are decoded and validated in their callbacks (microseconds), so that every bad sample is
+        # reported, none is hidden by a newer good one, and a bad one never replaces the last valid value.
         self._joint_arrived = threading.Event()
-        self._joint_sample = None
-        self.sub_joint = session.declare_subscriber(keys.joint_state, self._on_joint)
-        self.sub_policy = session.declare_subscriber(keys.policy_target, zenoh.handlers.RingChannel(1))
-        self.sub_critic = session.declare_subscriber(keys.critic, zenoh.handlers.RingChannel(1))
+        self._stream_lock = threading.Lock()
+        self.sub_joint = session.declare_subscriber(
+            keys.joint_state, self._stream(self.joint, _joint_state, "bad_joint_state", self._joint_arrived))
+        self.sub_policy = session.declare_subscriber(
+            keys.policy_target, self._stream(self.policy, _policy_target, "bad_policy_target"))
+        self.sub_critic = session.declare_subscriber(keys.critic, self._stream(self.critic, _critic, "bad_critic"))
         self._subs = [
             session.declare_subscriber(getattr(keys, name), self._enqueue(name))
             for name in ("goal", "mode", "tool", "stop")
         ]
         self._subs.append(session.declare_subscriber(keys.events, self._on_event))
         self.queryable = session.declare_queryable(keys.status, self._on_status)
-        self.policy, self.policy_stamp, self.critic_stamp = None, None, None
 
     # ---------------------------------------------------------------- callbacks (Zenoh threads: tiny)
     def _enqueue(self, name: str):
@@ -93,9 +116,20 @@ class IkService:
 
         return cb
 
-    def _on_joint(self, sample: zenoh.Sample) -> None:
-        self._joint_sample = (sample, time.monotonic())  # arrival time: staleness is judged from it
-        self._joint_arrived.set()
+    def _stream(self, slot: Latest, decode, kind: str, arrived: threading.Event | None = None):
+        def cb(sample: zenoh.Sample) -> None:
+            t_arrival = time.monotonic()  # staleness is judged from the arrival time
+            try:
+                value, origin_ns = decode(sample.payload.to_bytes())
+            except M.DecodeError as exc:
+                self.events.error(kind, str(exc))
+                return
+            with self._stream_lock:
+                slot.set(value, t_arrival, origin_ns)
+            if arrived is not None:
+                arrived.set()
+
+        return cb
 
     def _on_event(self, sample: zenoh.Sample) -> None:
         try:
@@ -157,52 +191,22 @@ class IkService:
                 self.events.info("stop", "controlled stop: holding until the next goal")
             self._state_dirty = True
 
-    def _read_streams(self, now: float) -> None:
-        arrival, self._joint_sample = self._joint_sample, None
-        if arrival is not None:
-            s, t_arrival = arrival
-            try:
-                js = M.decode(M.JointState, s.payload.to_bytes())
-                q = M.finite_vector(js.q_rad, 6, "JointState.q_rad")
-                self.joint.value = q
-                self.joint.stamp_s = t_arrival
-                self.joint.origin_ns = js.header.origin_stamp_ns
-            except M.DecodeError as exc:
-                self.events.error("bad_joint_state", str(exc))
-        s = self.sub_policy.try_recv()
-        if s is not None:
-            try:
-                pt = M.decode(M.PolicyTarget, s.payload.to_bytes())
-                self.policy, self.policy_stamp = M.finite_vector(pt.q_rad, 6, "PolicyTarget.q_rad"), now
-            except M.DecodeError as exc:
-                self.events.error("bad_policy_target", str(exc))
-        s = self.sub_critic.try_recv()
-        if s is not None:
-            try:
-                c = M.decode(M.Critic, s.payload.to_bytes())
-                v = M.finite_vector([c.body, c.tool], 2, "Critic")
-                if np.any(v < 0) or np.any(v > 1):
-                    raise M.DecodeError(f"Critic values must be in [0, 1], got {v.tolist()}")
-                self.critic, self.critic_stamp = (float(v[0]), float(v[1])), now
-            except M.DecodeError as exc:
-                self.events.error("bad_critic", str(exc))
-
     def tick(self, now: float) -> None:
         self._apply_accepted()
-        self._read_streams(now)
-        q_meas = self.joint.value
-        out = self.core.step(
-            TickInputs(now, q_meas, self.joint.stamp_s, self.policy, self.policy_stamp, self.critic, self.critic_stamp)
-        )
+        with self._stream_lock:  # one consistent snapshot of the three streams for this tick
+            q_meas, q_stamp, origin_ns = self.joint.value, self.joint.stamp_s, self.joint.origin_ns
+            policy, policy_stamp = self.policy.value, self.policy.stamp_s
+            critic, critic_stamp = self.critic.value, self.critic.stamp_s
+        out = self.core.step(TickInputs(now, q_meas, q_stamp, policy, policy_stamp, critic, critic_stamp))
         for level, kind, message in out.events:
             self.events.publish(level, kind, message)
         if out.q_cmd_rad is not None:
             msg = M.JointCommand(controller=out.controller)
             msg.q_rad.extend(out.q_cmd_rad.tolist())
             self._seq += 1
-            M.stamp(msg, self._seq, origin_stamp_ns=self.joint.origin_ns or None)
+            M.stamp(msg, self._seq, origin_stamp_ns=origin_ns or None)
             self.pub_cmd.put(msg.SerializeToString())
-        self._update_status(q_meas, out.controller)
+        self._update_status(q_meas, out.controller, critic)
 
     def _command_state(self) -> dict:
         g = self.core.goal
@@ -213,14 +217,14 @@ class IkService:
             "stopped": self.core.stopped,
         }
 
-    def _update_status(self, q_meas, controller: str) -> None:
+    def _update_status(self, q_meas, controller: str, critic) -> None:
         status = self._command_state()
         status.update(
             q=None if q_meas is None else q_meas.tolist(),
             q_cmd=None if self.core.q_cmd is None else self.core.q_cmd.tolist(),
             tcp=None if q_meas is None else self.core.tcp(q_meas),
             controller=controller,
-            critic=None if self.critic is None else {"body": self.critic[0], "tool": self.critic[1]},
+            critic=None if critic is None else {"body": critic[0], "tool": critic[1]},
             ticks=self.ticks,
             missed_ticks=self.missed,
             stamp_ns=time.time_ns(),
