@@ -17,13 +17,18 @@ $(STAMP): pyproject.toml setup.py
 
 setup: $(STAMP) system-deps
 
-# Headless Chromium for the dashboard browser tests (Debian's, never a download by playwright).
+# Debian packages the tests need: headless Chromium for the dashboard browser tests (Debian's, never a
+# download by playwright) and, where a Docker engine runs, debootstrap for the local base image (docker-base).
+SYSTEM_PKGS = $(if $(shell command -v chromium),,chromium) \
+  $(if $(shell docker info >/dev/null 2>&1 && echo y),$(if $(shell command -v debootstrap),,debootstrap),)
 system-deps:
-	@command -v chromium >/dev/null 2>&1 || { \
+	@if [ -n "$(strip $(SYSTEM_PKGS))" ]; then \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
-	    echo "== installing Debian chromium"; \
-	    DEBIAN_FRONTEND=noninteractive apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
-	  else echo "!! chromium not found and cannot install it: browser tests will skip"; fi; }
+	    echo "== installing Debian packages: $(strip $(SYSTEM_PKGS))"; \
+	    DEBIAN_FRONTEND=noninteractive apt-get update -qq && \
+	    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(SYSTEM_PKGS) >/dev/null; \
+	  else echo "!! missing $(strip $(SYSTEM_PKGS)) and cannot install them: browser / docker tests will skip or fail"; fi; \
+	fi
 
 demo: setup
 	$(BIN)/cobotguard launch
@@ -103,4 +108,4 @@ docker-down:
 
 # Compose up on its own project and port, goal from the host, fault tests (kill ik / router, stop sim).
 docker-e2e: $(STAMP) docker-build
-	$(BIN)/python -m pytest -q -s -m docker tests/test_docker_e2e.py
+	COMPOSE="$(COMPOSE)" $(BIN)/python -m pytest -q -s -m docker tests/test_docker_e2e.py

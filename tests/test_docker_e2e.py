@@ -52,6 +52,9 @@ def _docker_skip_reason() -> str | None:
 
 
 def _compose_command() -> list[str] | None:
+    """``$COMPOSE`` if set (``make docker-e2e COMPOSE=docker-compose``), else the plugin, else the tool."""
+    if os.environ.get("COMPOSE", "").strip():
+        return os.environ["COMPOSE"].split()
     if shutil.which("docker") and _run(["docker", "compose", "version"], check=False).returncode == 0:
         return ["docker", "compose"]
     if shutil.which("docker-compose"):
