@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 from conftest import free_port, wait_until
@@ -46,6 +47,23 @@ def test_eval_rejects_unknown_controller_and_bad_scenario(tmp_path):
     assert r.returncode == 2 and "duration" in r.stderr and "Traceback" not in r.stderr
 
 
+def _child_pid(parent: int, service: str, missing_ok: bool = False) -> int | None:
+    """The pid of ``cobotguard <service>`` started by process ``parent`` (from /proc)."""
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            argv = (d / "cmdline").read_bytes().split(b"\0")
+            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid == parent and b"cobotguard.cli" in argv and argv[argv.index(b"cobotguard.cli") + 1] == service.encode():
+            return int(d.name)
+    if missing_ok:
+        return None
+    raise AssertionError(f"no {service} process under {parent}")
+
+
 @pytest.mark.slow
 def test_launch_send_status_and_clean_shutdown(tmp_path):
     port = free_port()
@@ -69,9 +87,22 @@ def test_launch_send_status_and_clean_shutdown(tmp_path):
             return r.returncode == 0 and json.loads(r.stdout)["obstacles"]
 
         wait_until(sim_has_obstacles, 60, 0.5, "sim status with the scenario's obstacles")
+
+        # supervision: a crashed service is restarted; the router comes back on its own port
+        def ik_alive():
+            r = run("status", env=env, timeout=30)
+            return r.returncode == 0 and json.loads(r.stdout)["services"].get("ik")
+
+        for name in ("ik", "router"):
+            pid = _child_pid(p.pid, name)
+            os.kill(pid, signal.SIGKILL)
+            wait_until(lambda n=name, old=pid: _child_pid(p.pid, n, missing_ok=True) not in (None, old), 30, 0.2,
+                       f"{name} restarted by the launcher")
+            wait_until(ik_alive, 60, 0.5, f"status with ik alive after the {name} restart")
     finally:
         os.killpg(p.pid, signal.SIGINT)
         out, _ = p.communicate(timeout=30)
     assert "cobotguard is running" in out and "send goal" in out
+    assert "[launch] ik restarted (restart 1)" in out and "[launch] router restarted (restart 1)" in out, out
     assert p.returncode == 0
     time.sleep(0.2)

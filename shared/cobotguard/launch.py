@@ -72,33 +72,48 @@ def _wait_port(host: str, port: int, timeout_s: float) -> bool:
 
 
 class Launcher:
-    def __init__(self, nodes: list[Node], env: dict, log_dir: Path, extra: dict[str, list[str]]):
+    """Starts the nodes and restarts any that exits: after 0.5 s, doubling per restart up to 10 s; a node
+    that had run for ``healthy_s`` before it exited starts again from the shortest delay."""
+
+    def __init__(self, nodes: list[Node], env: dict, log_dir: Path, extra: dict[str, list[str]],
+                 node_env: dict[str, dict] | None = None, healthy_s: float = 60.0):
         self.nodes, self.env, self.log_dir, self.extra = nodes, env, log_dir, extra
+        self.node_env = node_env or {}  # per-node environment in place of ``env`` (the router's listen endpoint)
+        self.healthy_s = healthy_s
         self.procs: dict[str, subprocess.Popen] = {}
+        self.started: dict[str, float] = {}
         self.restarts: dict[str, int] = {}
         log_dir.mkdir(parents=True, exist_ok=True)
 
     def start(self, node: Node) -> None:
         args = [*node.args, *self.extra.get(node.name, [])]
-        self.procs[node.name] = start_service(node.name, args, self.env, self.log_dir)
+        self.procs[node.name] = start_service(node.name, args, self.node_env.get(node.name, self.env), self.log_dir)
+        self.started[node.name] = time.monotonic()
 
-    def supervise(self, stop_flag: list[bool]) -> None:
-        next_try: dict[str, float] = {}
+    def restart_delay(self, name: str, now: float) -> float:
+        if now - self.started.get(name, now) >= self.healthy_s:
+            self.restarts[name] = 0
+        return min(10.0, 0.5 * 2 ** self.restarts.get(name, 0))
+
+    def supervise(self, stop_flag: list[bool], poll_s: float = 0.2) -> None:
+        due: dict[str, float] = {}  # node -> when to start it again (it has exited and was reported)
         while not stop_flag[0]:
             for node in self.nodes:
                 p = self.procs.get(node.name)
-                if p is not None and p.poll() is not None:
-                    now = time.time()
-                    if node.name not in next_try:
-                        n = self.restarts.get(node.name, 0)
-                        delay = min(10.0, 0.5 * 2**n)
-                        print(f"[launch] {node.name} exited with {p.returncode}; restarting in {delay:.1f} s "
-                              f"(log: {self.log_dir / (node.name + '.log')})", flush=True)
-                        next_try[node.name] = now + delay
-                    elif now >= next_try.pop(node.name):
-                        self.restarts[node.name] = self.restarts.get(node.name, 0) + 1
-                        self.start(node)
-            time.sleep(0.2)
+                if p is None or p.poll() is None:
+                    continue
+                now = time.monotonic()
+                if node.name not in due:
+                    delay = self.restart_delay(node.name, now)
+                    print(f"[launch] {node.name} exited with {p.returncode}; restarting in {delay:.1f} s "
+                          f"(log: {self.log_dir / (node.name + '.log')})", flush=True)
+                    due[node.name] = now + delay
+                elif now >= due[node.name]:
+                    del due[node.name]
+                    self.restarts[node.name] = self.restarts.get(node.name, 0) + 1
+                    self.start(node)
+                    print(f"[launch] {node.name} restarted (restart {self.restarts[node.name]})", flush=True)
+            time.sleep(poll_s)
 
     def stop_all(self) -> None:
         for name in reversed(list(self.procs)):
@@ -123,7 +138,8 @@ def main(argv: list[str]) -> int:
     endpoint = f"tcp/127.0.0.1:{a.port}"
     env = dict(os.environ, COBOTGUARD_ZENOH_CONNECT=endpoint, PYTHONUNBUFFERED="1")
     extra = {"sim": ["--scenario", a.scenario]} if a.scenario else {}
-    launcher = Launcher(nodes, env, Path(a.log_dir), extra)
+    router_env = dict(env, COBOTGUARD_ZENOH_LISTEN=endpoint)
+    launcher = Launcher(nodes, env, Path(a.log_dir), extra, node_env={"router": router_env})
     stop_flag = [False]
 
     def on_signal(*_):
@@ -131,14 +147,11 @@ def main(argv: list[str]) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    router_env = dict(env, COBOTGUARD_ZENOH_LISTEN=endpoint)
-    launcher.env = router_env
     launcher.start(nodes[0])
     if not _wait_port("127.0.0.1", a.port, 15.0):
         print(f"[launch] router did not open port {a.port}; see {a.log_dir}/router.log", file=sys.stderr)
         launcher.stop_all()
         return 1
-    launcher.env = env
     for node in nodes[1:]:
         launcher.start(node)
     names = ", ".join(n.name for n in nodes)
