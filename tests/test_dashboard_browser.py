@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import free_port, wait_alive, wait_until
+from cobotguard.bus import query_json
+from conftest import free_port, put_json, wait_alive, wait_until
 
 pytestmark = pytest.mark.browser
 
@@ -103,8 +104,6 @@ def commands(session, bus):
 
 
 def _status(session, keys) -> dict:
-    from cobotguard.bus import query_json
-
     return query_json(session, keys.status, timeout_s=2.0) or {}
 
 
@@ -314,6 +313,36 @@ def _red_pixels(img: np.ndarray) -> int:
     """Pixels of the predicted-occupancy red (translucent over a light scene, so pink-ish too)."""
     r, g, b = img[..., 0], img[..., 1], img[..., 2]
     return int(((r > 190) & (g < 200) & (r - g > 35) & (r - b > 35)).sum())
+
+
+def _purple_mask(img: np.ndarray) -> np.ndarray:
+    """Pixels of the obstacles' purple (150, 95, 200), lit and shaded."""
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    return (b > 120) & (b - g > 50) & (r - g > 25)
+
+
+def test_moving_obstacle_is_drawn_and_moves(page, session, bus):
+    """A moving obstacle from the sim status (2 Hz) is drawn and moves between polls (it was once re-added
+    every frame, which the client re-mounts and never draws)."""
+    keys = bus.keys
+    box = {"shape": "box", "size": [0.1, 0.1, 0.3], "position": [0.6, 0.4, 0.15], "velocity": [0.0, -0.2, 0.0]}
+    put_json(session, keys.scenario, {"obstacles": [box]})
+    try:
+        wait_until(lambda: len((query_json(session, keys.sim_status) or {}).get("obstacles", [])) == 1, 10,
+                   what="obstacle in the sim")
+        time.sleep(1.5)
+        centroids = []
+        for _ in range(2):
+            mask = _purple_mask(_pixels(_canvas_shot(page)))
+            assert mask.sum() > 400, f"obstacle not drawn ({mask.sum()} purple px)"
+            ys, xs = np.nonzero(mask)
+            centroids.append(np.array([xs.mean(), ys.mean()]))
+            time.sleep(1.0)
+        moved_px = float(np.linalg.norm(centroids[1] - centroids[0]))
+        assert moved_px > 10, f"obstacle drawn but not moving ({moved_px:.1f} px)"
+    finally:
+        put_json(session, keys.scenario, {"obstacles": []})
+    wait_until(lambda: not _purple_mask(_pixels(_canvas_shot(page))).sum() > 400, 10, what="obstacle removed")
 
 
 def test_robot_keeps_running_when_the_dashboard_dies(page, session, bus):

@@ -131,6 +131,12 @@ def test_obstacles_from_status():
     obs = obstacles_from_status(st)
     assert len(obs) == 1 and obs[0].shape == "box"
     assert obstacles_from_status(None) == () and obstacles_from_status({"obstacles": [{"shape": "x"}]}) == ()
+    # between status polls a moving obstacle is drawn where it is now: moved on by velocity x age
+    st["obstacles"][0]["velocity"] = [0.0, -0.4, 0.0]
+    moved = obstacles_from_status(st, age_s=0.25)[0]
+    np.testing.assert_allclose(moved.position, [0.5, -0.1, 0.15], atol=1e-12)
+    assert moved.velocity == (0.0, -0.4, 0.0) and moved.size == (0.1, 0.2, 0.3)
+    assert obstacles_from_status(st, age_s=0.0)[0].position == (0.5, 0.0, 0.15)
 
 
 # ------------------------------------------------------------------ latency

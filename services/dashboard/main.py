@@ -84,6 +84,7 @@ class Bus:
         self.health = Health(keys).attach(session)
         self.status: dict | None = None
         self.sim_status: dict | None = None
+        self.sim_status_t = 0.0  # monotonic time of the last sim status answer
         self.recorder_status: dict | None = None
         self.outbox: queue.Queue[Outgoing] = queue.Queue(maxsize=64)
         self._subs = [session.declare_subscriber(getattr(keys, s), self._stash(s)) for s in STREAMS]
@@ -146,6 +147,7 @@ class Bus:
             t0 = time.monotonic()
             self.status = query_json(self.session, self.keys.status, timeout_s=min(1.0, period))
             self.sim_status = query_json(self.session, self.keys.sim_status, timeout_s=min(1.0, period))
+            self.sim_status_t = time.monotonic()
             if self.health.snapshot().get("recorder"):
                 self.recorder_status = query_json(self.session, self.keys.recorder_status,
                                                   timeout_s=min(1.0, period))

@@ -11,6 +11,7 @@ import json
 import logging
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -63,7 +64,8 @@ class DashboardView:
         self._sys_mode: str | None = None
         self._sys_tool: dict | None = None
         self._texts: dict[str, str] = {}
-        self._drawn_obstacles: tuple = ()
+        self._drawn_obstacles: tuple = ()  # the drawn obstacles less their positions
+        self._obstacle_handles: list = []
         self._have_depth = False
         self._next_panels = 0.0
         self._rate_counts, self._rate_t, self.rates_hz = dict(bus.counts), time.monotonic(), {}
@@ -373,24 +375,33 @@ class DashboardView:
         self._decode(name, cls)
 
     def _obstacles_now(self):
-        return obstacles_from_status(self.bus.sim_status)
+        # Moved on from the last 2 Hz status poll by their velocity (at most two poll periods: a sim that
+        # stopped answering is not extrapolated further).
+        age_s = min(time.monotonic() - self.bus.sim_status_t, 2.0 / self.cfg.status_hz)
+        return obstacles_from_status(self.bus.sim_status, age_s)
 
     def _obstacles(self) -> None:
+        """Scene nodes are (re)made only when the obstacle set changes; moves only set their position (a
+        node re-added every frame is re-mounted by the client and, at 10 Hz, never gets drawn)."""
         obs = self._obstacles_now() if self.show["obstacles"].value else ()
-        if obs == self._drawn_obstacles:
-            return
-        s = self.server.scene
-        for i in range(len(obs), len(self._drawn_obstacles)):
-            s.remove_by_name(f"/obstacles/{i}")
-        for i, ob in enumerate(obs):
-            name, color = f"/obstacles/{i}", (150, 95, 200)
-            if ob.shape == "box":
-                s.add_box(name, color=color, dimensions=ob.size, position=ob.position, opacity=0.85,
+        shapes = tuple(replace(ob, position=(0.0, 0.0, 0.0)) for ob in obs)
+        if shapes != self._drawn_obstacles:
+            for h in self._obstacle_handles:
+                h.remove()
+            s, color = self.server.scene, (150, 95, 200)
+            self._obstacle_handles = [
+                s.add_box(f"/obstacles/{i}", color=color, dimensions=ob.size, position=ob.position, opacity=0.85,
                           wxyz=matrix_to_quat(rot_z(ob.yaw)))
-            else:
-                s.add_cylinder(name, radius=ob.size[0], height=ob.size[1], color=color, position=ob.position,
-                               opacity=0.85)
-        self._drawn_obstacles = obs
+                if ob.shape == "box" else
+                s.add_cylinder(f"/obstacles/{i}", radius=ob.size[0], height=ob.size[1], color=color,
+                               position=ob.position, opacity=0.85)
+                for i, ob in enumerate(obs)
+            ]
+            self._drawn_obstacles = shapes
+            return
+        for h, ob in zip(self._obstacle_handles, obs):
+            if not np.allclose(h.position, ob.position, atol=1e-4):  # 0.1 mm: static ones send nothing
+                h.position = ob.position
 
     def _events(self) -> None:
         events = self.bus.take_events()

@@ -5,7 +5,7 @@ All outputs are in the robot ``base`` frame (z up, origin at the base on the tab
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -113,11 +113,16 @@ def goal_rpy(wxyz) -> np.ndarray:
     return matrix_to_rpy(quat_to_matrix(wxyz))
 
 
-def obstacles_from_status(sim_status: dict | None) -> tuple[Obstacle, ...]:
-    """The sim status' ``obstacles`` (current positions) -> validated obstacles; () if absent or malformed."""
+def obstacles_from_status(sim_status: dict | None, age_s: float = 0.0) -> tuple[Obstacle, ...]:
+    """The sim status' ``obstacles`` (positions when it answered) -> validated obstacles moved on by their
+    constant velocity for ``age_s`` (the status' age), so moving obstacles are drawn between the status
+    polls where the sim has them now; () if absent or malformed."""
     if not sim_status or not isinstance(sim_status.get("obstacles"), list):
         return ()
     try:
-        return parse_obstacles(sim_status["obstacles"])
+        obs = parse_obstacles(sim_status["obstacles"])
     except ScenarioError:
         return ()
+    if age_s <= 0.0:
+        return obs
+    return tuple(replace(ob, position=tuple(ob.position_at(age_s).tolist())) for ob in obs)
