@@ -47,6 +47,15 @@ def test_eval_rejects_unknown_controller_and_bad_scenario(tmp_path):
     assert r.returncode == 2 and "duration" in r.stderr and "Traceback" not in r.stderr
 
 
+def test_send_and_status_say_when_no_system_runs():
+    """Nothing on the bus: `send` does not claim "sent" for a command nobody receives, `status` says so."""
+    env = dict(os.environ, COBOTGUARD_ZENOH_CONNECT=f"tcp/127.0.0.1:{free_port()}")
+    r = run("send", "goal", "0.5", "0.1", "0.3", env=env, timeout=60)
+    assert r.returncode == 1 and "nobody subscribes" in r.stderr and "sent" not in r.stdout, r
+    r = run("status", env=env, timeout=60)
+    assert r.returncode == 1 and "no answer" in r.stderr, r
+
+
 def _child_pid(parent: int, service: str, missing_ok: bool = False) -> int | None:
     """The pid of ``cobotguard <service>`` started by process ``parent`` (from /proc)."""
     for d in Path("/proc").iterdir():
@@ -76,6 +85,9 @@ def test_launch_send_status_and_clean_shutdown(tmp_path):
             return r.returncode == 0 and json.loads(r.stdout)["services"].get("sim")
 
         wait_until(status_ok, 60, 0.5, "status from the launched system")
+        # each call is a fresh session that must not give up before it has learnt the routes
+        fails = [r.stderr for r in (run("status", env=env, timeout=30) for _ in range(6)) if r.returncode != 0]
+        assert not fails, fails
         r = run("send", "goal", "0.5", "0.1", "0.3", env=env)
         assert r.returncode == 0, r.stderr
         r = run("send", "goal", "0.5", "0.1", "5.0", env=env)

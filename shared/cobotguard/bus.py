@@ -15,6 +15,7 @@ import json
 import logging
 import os
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -140,14 +141,31 @@ def declare_alive(session: zenoh.Session, keys: Keys, service: str) -> zenoh.Liv
 
 def query_json(session: zenoh.Session, key: str, timeout_s: float = 2.0, payload: bytes | None = None) -> dict | None:
     """Ask a JSON queryable (optionally with a payload); first good reply as a dict, or None if nobody
-    answered in time."""
-    for reply in session.get(key, timeout=timeout_s, payload=payload or None):
-        if reply.ok is not None:
-            try:
-                return json.loads(reply.ok.payload.to_bytes())
-            except ValueError:
-                continue
-    return None
+    answered in ``timeout_s``. A get that finds no queryable returns at once (e.g. from a session that
+    has just opened and has not yet learnt the routes), so it is asked again until the deadline."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        remaining = deadline - time.monotonic()
+        for reply in session.get(key, timeout=max(remaining, 0.01), payload=payload or None):
+            if reply.ok is not None:
+                try:
+                    return json.loads(reply.ok.payload.to_bytes())
+                except ValueError:
+                    continue
+        if deadline - time.monotonic() < 0.05:
+            return None
+        time.sleep(0.05)
+
+
+def wait_matching(publisher: zenoh.Publisher, timeout_s: float) -> bool:
+    """Wait until some subscriber matches ``publisher`` (the routes are known): a put sent before that,
+    e.g. right after a session opens, may reach nobody."""
+    deadline = time.monotonic() + timeout_s
+    while not publisher.matching_status.matching:
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.02)
+    return True
 
 
 def reply_json(query: zenoh.Query, obj: dict) -> None:

@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from cobotguard.bus import BusConfig, open_session, query_json
+from cobotguard.bus import BusConfig, command_publisher, open_session, query_json, wait_matching
 from cobotguard.scenario import ScenarioError, load_scenario
 
 
@@ -35,18 +35,22 @@ def main(argv: list[str]) -> int:
     k = cfg.keys
     session = open_session(cfg)
     try:
-        time.sleep(0.3)
+        goal_pub = command_publisher(session, k.goal)
+        if not wait_matching(goal_pub, 5.0):
+            print(f"cobotguard play: nobody subscribes to {k.goal}: is the system running (`make demo`)?",
+                  file=sys.stderr)
+            return 1
         session.put(k.mode, json.dumps({"mode": sc.mode}))
         session.put(k.tool, json.dumps({"size": list(sc.tool.size), "offset": list(sc.tool.offset)}))
         p0, rpy0 = sc.goal_path.target_at(0.0)
-        session.put(k.goal, json.dumps({"position": p0.tolist(), "rpy": rpy0.tolist()}))
+        goal_pub.put(json.dumps({"position": p0.tolist(), "rpy": rpy0.tolist()}))
         time.sleep(3.0)  # let the arm reach the start of the path before the obstacles appear
         before = (query_json(session, k.sim_status) or {}).get("collisions", {})
         session.put(k.scenario, json.dumps({"obstacles": [o.to_dict() for o in sc.obstacles]}))
         t0 = time.monotonic()
         while (t := time.monotonic() - t0) < sc.duration_s:
             p, rpy = sc.goal_path.target_at(t)
-            session.put(k.goal, json.dumps({"position": p.tolist(), "rpy": rpy.tolist()}))
+            goal_pub.put(json.dumps({"position": p.tolist(), "rpy": rpy.tolist()}))
             time.sleep(1.0 / a.rate)
         sim = query_json(session, k.sim_status) or {}
         st = query_json(session, k.status) or {}

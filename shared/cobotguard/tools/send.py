@@ -7,7 +7,9 @@
     cobotguard send scenario crossing_0.2        # sim only: a packaged name or a file
     cobotguard status
 
-``send`` waits briefly for an ``events`` error caused by the command and exits 1 if the system rejected it.
+``send`` waits (up to 5 s) until a service subscribes to the key, then briefly for an ``events`` error
+caused by the command; it exits 1 if nobody subscribes (the system is not running) or the system rejected
+the command. ``status`` exits 1 if nobody answers in 3 s.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import json
 import sys
 import time
 
-from cobotguard.bus import BusConfig, open_session, query_json
+from cobotguard.bus import BusConfig, command_publisher, open_session, query_json, wait_matching
 
 
 def _scenario_payload(arg: str) -> bytes:
@@ -87,11 +89,18 @@ def main(argv: list[str]) -> int:
             errors.append(ev)
 
     sub = session.declare_subscriber(cfg.keys.events, on_event)
-    time.sleep(0.3)  # let the subscription propagate through the router
-    session.put(key, payload)
-    time.sleep(0.7)
-    sub.undeclare()
-    session.close()
+    pub = command_publisher(session, key)
+    try:
+        if not wait_matching(pub, 5.0):
+            print(f"nobody subscribes to {key}: is the system running (`make demo`)?", file=sys.stderr)
+            return 1
+        time.sleep(0.2)  # our events subscription reaches the services through the same router
+        pub.put(payload)
+        time.sleep(0.7)  # a rejection comes back as an error event within a few ticks
+    finally:
+        sub.undeclare()
+        pub.undeclare()
+        session.close()
     if errors:
         for ev in errors:
             print(f"rejected by {ev.get('service')}: {ev.get('message')}", file=sys.stderr)
