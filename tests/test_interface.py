@@ -105,3 +105,16 @@ def test_mode_tool_stop():
     assert parse_stop(b"{}") is None and parse_stop(b"") is None
     with pytest.raises(CommandError):
         parse_stop(b"nope")
+
+
+def test_event_budget_limits_each_kind_and_counts_the_rest():
+    from cobotguard.bus import EventBudget
+
+    b = EventBudget(burst=3, window_s=1.0)
+    got = [b.admit("bad_joint_state", 0.01 * i) for i in range(10)]
+    assert [g[0] for g in got] == [True] * 3 + [False] * 7
+    assert [g[2] for g in got].count(True) == 1 and got[3][2]  # one notice, at the first suppressed event
+    assert b.admit("bad_critic", 0.2)[0]  # kinds have their own budget
+    send, suppressed_before, _ = b.admit("bad_joint_state", 1.05)  # next window: reports what it held back
+    assert send and suppressed_before == 7
+    assert b.admit("bad_joint_state", 1.06)[1] == 0

@@ -237,6 +237,27 @@ def test_policy_target_passes_through_the_safety_filter(system, session, bus):
     reach(system, session, keys, (0.45, 0.0, 0.35))
 
 
+def test_flood_of_bad_joint_state_is_reported_within_budget(system, session, bus):
+    """500 garbage joint states in a burst: a bounded number of error events plus one suppression notice,
+    the next one after the window says how many were held back, and control carries on."""
+    keys = bus.keys
+    reach(system, session, keys, (0.5, 0.1, 0.3))
+    n = len(system.events)
+    pub = session.declare_publisher(keys.joint_state)
+    for _ in range(500):
+        pub.put(b"\x01\x02garbage")
+    wait_until(lambda: any(e["kind"] == "events_suppressed" for e in system.events[n:]), 5, what="suppression")
+    time.sleep(1.2)  # the window ends
+    pub.put(b"\x01\x02garbage")
+    later = wait_until(lambda: [e for e in system.events[n:] if e.get("suppressed_before")], 5,
+                       what="event with the suppressed count")
+    pub.undeclare()
+    bad = [e for e in system.events[n:] if e["kind"] == "bad_joint_state"]
+    assert 2 <= len(bad) <= 2 * 10 + 1, len(bad)  # at most one burst per window (the flood may span two)
+    assert sum(e["suppressed_before"] for e in later) + len(bad) <= 501
+    reach(system, session, keys, (0.45, 0.0, 0.35))  # ik kept control through it
+
+
 def test_stop_holds_until_next_goal(system, session, bus):
     keys = bus.keys
     reach(system, session, keys, (0.5, 0.2, 0.3))

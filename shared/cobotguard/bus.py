@@ -83,19 +83,57 @@ def command_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
 
 
-class Events:
-    """Publishes JSON events on ``<prefix>/events`` and logs them; keeps the last error."""
+class EventBudget:
+    """At most ``burst`` events of one kind per ``window_s``: a rogue publisher flooding bad samples must not
+    flood ``events`` and the log at its own rate. Pure; thread-safe."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, service: str):
+    def __init__(self, burst: int = 10, window_s: float = 1.0):
+        self.burst, self.window_s = burst, window_s
+        self._windows: dict[str, list] = {}  # kind -> [window start, sent, suppressed]
+        self._lock = threading.Lock()
+
+    def admit(self, kind: str, now_s: float) -> tuple[bool, int, bool]:
+        """(send this event?, events of this kind suppressed in its previous window, first suppressed one?)"""
+        with self._lock:
+            w = self._windows.get(kind)
+            closed = 0
+            if w is None or now_s - w[0] >= self.window_s:
+                closed = 0 if w is None else w[2]
+                w = self._windows[kind] = [now_s, 0, 0]
+            if w[1] < self.burst:
+                w[1] += 1
+                return True, closed, False
+            w[2] += 1
+            return False, closed, w[2] == 1
+
+
+class Events:
+    """Publishes JSON events on ``<prefix>/events`` and logs them; keeps the last error. Each kind is
+    limited to ``budget.burst`` events per second; the excess is counted and reported, not sent."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, service: str, budget: EventBudget | None = None):
         self._pub = command_publisher(session, keys.events)
         self.service = service
         self.last_error: str | None = None
+        self.budget = budget or EventBudget()
         self._log = logging.getLogger(f"cobotguard.{service}")
 
     def publish(self, level: str, kind: str, message: str, **extra) -> None:
-        getattr(self._log, {"error": "error", "warn": "warning"}.get(level, "info"))("%s: %s", kind, message)
         if level == "error":
             self.last_error = message
+        send, suppressed_before, first_suppressed = self.budget.admit(kind, time.monotonic())
+        if not send:
+            if first_suppressed:
+                self._put("warn", "events_suppressed", f"more than {self.budget.burst} {kind!r} events in "
+                          f"{self.budget.window_s:g} s: further ones are counted, not sent, until the window ends")
+            return
+        if suppressed_before:
+            extra["suppressed_before"] = suppressed_before
+            message = f"{message} ({suppressed_before} more {kind!r} events suppressed before this one)"
+        self._put(level, kind, message, **extra)
+
+    def _put(self, level: str, kind: str, message: str, **extra) -> None:
+        getattr(self._log, {"error": "error", "warn": "warning"}.get(level, "info"))("%s: %s", kind, message)
         try:
             self._pub.put(event(self.service, level, kind, message, **extra))
         except zenoh.ZError as exc:  # the bus may be going down; the log line above stays
