@@ -22,12 +22,12 @@ setup: $(STAMP) system-deps
 SYSTEM_PKGS = $(if $(shell command -v chromium),,chromium) \
   $(if $(shell docker info >/dev/null 2>&1 && echo y),$(if $(shell command -v debootstrap),,debootstrap),)
 system-deps:
-	@if [ -n "$(strip $(SYSTEM_PKGS))" ]; then \
+	@pkgs="$(strip $(SYSTEM_PKGS))"; if [ -n "$$pkgs" ]; then \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
-	    echo "== installing Debian packages: $(strip $(SYSTEM_PKGS))"; \
+	    echo "== installing Debian packages: $$pkgs"; \
 	    DEBIAN_FRONTEND=noninteractive apt-get update -qq && \
-	    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(SYSTEM_PKGS) >/dev/null; \
-	  else echo "!! missing $(strip $(SYSTEM_PKGS)) and cannot install them: browser / docker tests will skip or fail"; fi; \
+	    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$pkgs >/dev/null; \
+	  else echo "!! missing $$pkgs and cannot install them: browser / docker tests will skip or fail"; fi; \
 	fi
 
 demo: setup

@@ -47,9 +47,12 @@ class Watch:
         with self._lock:
             self.events.append(json.loads(s.payload.to_bytes()))
 
-    def errors_since(self, n: int) -> list[dict]:
+    def events_since(self, n: int) -> list[dict]:
         with self._lock:
-            return [e for e in self.events[n:] if e.get("level") == "error"]
+            return self.events[n:]
+
+    def errors_since(self, n: int) -> list[dict]:
+        return [e for e in self.events_since(n) if e.get("level") == "error"]
 
     def tcp(self) -> np.ndarray:
         return KIN.tcp_position(self.q)
@@ -246,13 +249,13 @@ def test_flood_of_bad_joint_state_is_reported_within_budget(system, session, bus
     pub = session.declare_publisher(keys.joint_state)
     for _ in range(500):
         pub.put(b"\x01\x02garbage")
-    wait_until(lambda: any(e["kind"] == "events_suppressed" for e in system.events[n:]), 5, what="suppression")
+    wait_until(lambda: any(e["kind"] == "events_suppressed" for e in system.events_since(n)), 5, what="suppression")
     time.sleep(1.2)  # the window ends
     pub.put(b"\x01\x02garbage")
-    later = wait_until(lambda: [e for e in system.events[n:] if e.get("suppressed_before")], 5,
+    later = wait_until(lambda: [e for e in system.events_since(n) if e.get("suppressed_before")], 5,
                        what="event with the suppressed count")
     pub.undeclare()
-    bad = [e for e in system.events[n:] if e["kind"] == "bad_joint_state"]
+    bad = [e for e in system.events_since(n) if e["kind"] == "bad_joint_state"]
     assert 2 <= len(bad) <= 2 * 10 + 1, len(bad)  # at most one burst per window (the flood may span two)
     assert sum(e["suppressed_before"] for e in later) + len(bad) <= 501
     reach(system, session, keys, (0.45, 0.0, 0.35))  # ik kept control through it
@@ -326,7 +329,7 @@ def test_scenario_reset_resyncs_without_errors(system, session, bus):
     from cobotguard.scenario import load_scenario
 
     put_json(session, keys.scenario, load_scenario("free_space").to_dict())
-    wait_until(lambda: any(e.get("kind") == "resync" for e in system.events[n:]), 10, what="ik resync")
+    wait_until(lambda: any(e.get("kind") == "resync" for e in system.events_since(n)), 10, what="ik resync")
     reach(system, session, keys, (0.45, -0.2, 0.35), timeout_s=20)
     kinds = {e.get("kind") for e in system.errors_since(n)}
     assert "joint_command_jump" not in kinds, kinds
