@@ -41,7 +41,7 @@ class Collector:
 
 @pytest.fixture(scope="module")
 def sim(bus, session):
-    bus.start("sim", "--error-event-interval-s", "0")
+    bus.start("sim")
     wait_alive(session, bus.keys, ["sim"])
     k = bus.keys
     streams = {
@@ -182,16 +182,18 @@ class FakeEvents:
 
 
 def test_sim_node_without_zenoh():
-    """The shell's input handling, scripted (no bus): bad input is reported, throttled, and ignored."""
+    """The shell's input handling, scripted (no bus): bad input is reported and ignored (bounding a flood
+    of reports is bus.EventBudget's job, tested with the events)."""
+    from cobotguard.robot.guards import GuardConfig
     from cobotguard_services.sim.main import SimConfig, SimNode
 
     ev = FakeEvents()
-    cfg = SimConfig(scenario="static_center", camera=False, error_event_interval_s=60.0, reset_grace_s=0.0)
+    cfg = SimConfig(scenario="static_center", camera=False, guards=GuardConfig(reset_grace_s=0.0))
     node = SimNode(cfg, ev)
     q0 = node.world.q_cmd
     for _ in range(3):
         node.on_joint_command(_command([float("nan")] * 6))
-    assert len(ev.errors) == 1 and ev.errors[0][0] == "joint_command"  # throttled: one event per interval
+    assert [e[0] for e in ev.errors] == ["joint_command"] * 3  # each bad command is reported
     np.testing.assert_array_equal(node.world.q_cmd, q0)
     node.on_joint_command(_command(q0 + 0.1, gripper_m=0.02))
     np.testing.assert_allclose(node.world.q_cmd, q0 + 0.1)
@@ -205,6 +207,11 @@ def test_sim_node_without_zenoh():
     assert node.world.mode == "engage"
     node.on_command_state(b"[1, 2]")
     assert ev.errors[-1][0] == "command_state"
+    deep = b"[" * 100_000 + b"]" * 100_000  # RecursionError in json.loads (issue 15): reported, never raised
+    node.on_scenario(deep)
+    node.on_command_state(deep)
+    assert [e[0] for e in ev.errors[-2:]] == ["scenario", "command_state"]
+    assert node.world.obstacles == () and node.world.mode == "engage"
     js = node.joint_state(seq=3)
     assert js.header.seq == 3 and len(js.q_cmd_rad) == 6 and js.gripper_m >= 0
     assert node.status()["scenario"] == "static_center"
