@@ -25,7 +25,9 @@ Format (units: m, s, rad; frame: ``base``, origin at the robot base on the table
 
 Obstacles are 2.5D vertical extrusions (Section III-A): boxes rotate about z only, cylinders stand
 upright. Left/right in scenario names are seen from behind the robot looking along +x: left = +y.
-Unknown fields are errors, so a typo never silently falls back to a default.
+Unknown fields are errors, so a typo never silently falls back to a default. Bounds: at most
+``SCENARIO_MAX_OBSTACLES`` obstacles and ``GOAL_PATH_MAX_WAYPOINTS`` waypoints (``interface.keys``), obstacle
+sizes in (0, ``OBSTACLE_SIZE_MAX_M``], centres within +-``OBSTACLE_POSITION_MAX_M`` of the base.
 """
 
 from __future__ import annotations
@@ -38,11 +40,17 @@ from pathlib import Path
 import numpy as np
 
 from cobotguard.interface.commands import DEFAULT_RPY, MODES, TOOL_OFFSET_MAX_M, TOOL_SIZE_MAX_M, Tool
+from cobotguard.interface.keys import GOAL_PATH_MAX_WAYPOINTS, SCENARIO_MAX_OBSTACLES
+from cobotguard.interface.payload import brief, guarded, load_json
 from cobotguard.robot.table import INDY7
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 SHAPES = ("box", "cylinder")
 OBSTACLE_SPEED_MAX_M_S = 2.0
+# An obstacle is something in the cell: a box the size of the cell spawned over the arm makes MuJoCo's
+# contact solver fling the arm (a 1e6 m box: q0 at -27 rad after one step).
+OBSTACLE_SIZE_MAX_M = 2.0
+OBSTACLE_POSITION_MAX_M = 3.0
 DURATION_MAX_S = 600.0
 
 
@@ -52,7 +60,9 @@ class ScenarioError(ValueError):
 
 def _num(v, where: str) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise ScenarioError(f"{where}: expected a number, got {v!r}")
+        raise ScenarioError(f"{where}: expected a number, got {brief(v)}")
+    if isinstance(v, int) and abs(v) > 1e300:  # math.isfinite would raise OverflowError
+        raise ScenarioError(f"{where}: value too large for a float")
     if not math.isfinite(v):
         raise ScenarioError(f"{where}: non-finite value {v!r}")
     return float(v)
@@ -60,7 +70,7 @@ def _num(v, where: str) -> float:
 
 def _vec(v, n: int, where: str) -> tuple[float, ...]:
     if not isinstance(v, (list, tuple)) or len(v) != n:
-        raise ScenarioError(f"{where}: expected a list of {n} numbers, got {v!r}")
+        raise ScenarioError(f"{where}: expected a list of {n} numbers, got {brief(v)}")
     return tuple(_num(x, f"{where}[{i}]") for i, x in enumerate(v))
 
 
@@ -98,8 +108,12 @@ class Obstacle:
         if self.shape not in SHAPES:
             raise ScenarioError(f"obstacle shape {self.shape!r} unknown; expected one of {list(SHAPES)}")
         n = 3 if self.shape == "box" else 2
-        if len(self.size) != n or not all(math.isfinite(s) and s > 0 for s in self.size):
-            raise ScenarioError(f"{self.shape} size must be {n} positive numbers, got {list(self.size)}")
+        if len(self.size) != n or not all(math.isfinite(s) and 0 < s <= OBSTACLE_SIZE_MAX_M for s in self.size):
+            raise ScenarioError(f"{self.shape} size must be {n} numbers in (0, {OBSTACLE_SIZE_MAX_M}] m "
+                                f"(OBSTACLE_SIZE_MAX_M), got {list(self.size)}")
+        if not all(math.isfinite(x) and abs(x) <= OBSTACLE_POSITION_MAX_M for x in self.position):
+            raise ScenarioError(f"obstacle position must be within +-{OBSTACLE_POSITION_MAX_M} m of the base "
+                                f"(OBSTACLE_POSITION_MAX_M), got {list(self.position)}")
         if float(np.linalg.norm(self.velocity)) > OBSTACLE_SPEED_MAX_M_S:
             raise ScenarioError(f"obstacle speed {np.linalg.norm(self.velocity):.2f} m/s > {OBSTACLE_SPEED_MAX_M_S}")
 
@@ -134,8 +148,9 @@ class GoalPath:
     speed_m_s: float = 0.25
 
     def __post_init__(self) -> None:
-        if len(self.waypoints) < 1:
-            raise ScenarioError("goal_path.waypoints: need at least one waypoint")
+        if not 1 <= len(self.waypoints) <= GOAL_PATH_MAX_WAYPOINTS:
+            raise ScenarioError(f"goal_path.waypoints: need 1 .. {GOAL_PATH_MAX_WAYPOINTS} waypoints "
+                                f"(GOAL_PATH_MAX_WAYPOINTS), got {len(self.waypoints)}")
         if not (math.isfinite(self.speed_m_s) and self.speed_m_s > 0):
             raise ScenarioError(f"goal_path.speed must be > 0 m/s, got {self.speed_m_s}")
 
@@ -221,6 +236,7 @@ class Scenario:
             raise ScenarioError(f"success.position_tol must be in (0, 0.2] m, got {self.position_tol_m}")
         for i, p in enumerate(self.goal_path.waypoints):
             _in_goal_box(p, f"goal_path.waypoints[{i}]")
+        _check_obstacle_count(len(self.obstacles), "obstacles")
 
     def randomized(self, seed: int) -> Scenario:
         """This scenario with the ``randomize`` jitter drawn from ``seed`` applied (same seed, same trial).
@@ -266,9 +282,16 @@ def parse_obstacle(obj, where: str = "obstacle") -> Obstacle:
         raise ScenarioError(f"{where}: {exc}") from None
 
 
+def _check_obstacle_count(n: int, where: str) -> None:
+    if n > SCENARIO_MAX_OBSTACLES:
+        raise ScenarioError(f"{where}: {n} obstacles, over the limit of {SCENARIO_MAX_OBSTACLES} per scenario "
+                            "(SCENARIO_MAX_OBSTACLES)")
+
+
 def parse_obstacles(items, where: str = "obstacles") -> tuple[Obstacle, ...]:
     if not isinstance(items, list):
         raise ScenarioError(f"{where}: expected a list, got {type(items).__name__}")
+    _check_obstacle_count(len(items), where)  # before parsing any of them
     return tuple(parse_obstacle(o, f"{where}[{i}]") for i, o in enumerate(items))
 
 
@@ -283,15 +306,19 @@ def _tool(obj) -> Tool:
     return Tool(size, offset)  # type: ignore[arg-type]
 
 
+@guarded("scenario", ScenarioError)
 def parse_scenario(obj) -> Scenario:
     """A scenario mapping (the file format) -> :class:`Scenario`, or :class:`ScenarioError` with the field."""
     top = {"name", "duration", "mode", "tool", "robot", "goal_path", "obstacles", "success", "randomize"}
     s = _obj(obj, "scenario", top, {"name", "duration", "goal_path"})
     if not isinstance(s["name"], str) or not s["name"]:
-        raise ScenarioError(f"name: expected a non-empty string, got {s['name']!r}")
+        raise ScenarioError(f"name: expected a non-empty string, got {brief(s['name'])}")
     g = _obj(s["goal_path"], "goal_path", {"waypoints", "rpy", "speed"}, {"waypoints"})
     if not isinstance(g["waypoints"], list) or not g["waypoints"]:
         raise ScenarioError("goal_path.waypoints: expected a non-empty list of [x, y, z]")
+    if len(g["waypoints"]) > GOAL_PATH_MAX_WAYPOINTS:  # before parsing any of them
+        raise ScenarioError(f"goal_path.waypoints: {len(g['waypoints'])} waypoints, over the limit of "
+                            f"{GOAL_PATH_MAX_WAYPOINTS} (GOAL_PATH_MAX_WAYPOINTS)")
     wps = tuple(_vec(p, 3, f"goal_path.waypoints[{i}]") for i, p in enumerate(g["waypoints"]))
     speed = _num(g.get("speed", 0.25), "goal_path.speed")
     if speed <= 0:
@@ -304,8 +331,8 @@ def parse_scenario(obj) -> Scenario:
     randomize = Randomize(*(_num(rnd.get(k, 0.0), f"randomize.{k}")
                             for k in ("obstacle_position", "obstacle_speed", "goal_position")))
     mode = s.get("mode", "engage")
-    if mode not in MODES:
-        raise ScenarioError(f"mode: unknown mode {mode!r}; expected one of {list(MODES)}")
+    if not isinstance(mode, str) or mode not in MODES:
+        raise ScenarioError(f"mode: unknown mode {brief(mode)}; expected one of {list(MODES)}")
     return Scenario(
         name=s["name"],
         duration_s=_num(s["duration"], "duration"),
@@ -317,6 +344,17 @@ def parse_scenario(obj) -> Scenario:
         position_tol_m=_num(success.get("position_tol", 0.01), "success.position_tol"),
         randomize=randomize,
     )
+
+
+@guarded("scenario", ScenarioError)
+def parse_scenario_payload(payload: bytes | str, seed: int = 0) -> tuple[tuple[Obstacle, ...] | None,
+                                                                        Scenario | None]:
+    """A ``sim/scenario`` payload -> (obstacles, None) for ``{"obstacles": [...]}``, else (None, the scenario
+    with its ``randomize`` jitter for ``seed`` applied). Size limit first; :class:`ScenarioError`, nothing else."""
+    obj = load_json(payload, "scenario", ScenarioError)
+    if isinstance(obj, dict) and set(obj) == {"obstacles"}:
+        return parse_obstacles(obj["obstacles"]), None
+    return None, parse_scenario(obj).randomized(seed)
 
 
 def _resolve(path_or_name: str | Path) -> Path:

@@ -1,7 +1,9 @@
 """JSON commands (any Zenoh client can operate the system) and their validation.
 
 Every parser takes raw bytes and returns a frozen value or raises :class:`CommandError` with a reason
-a user can act on. Nothing downstream sees an unvalidated command. Reachability of a goal is checked by
+a user can act on, and nothing else: the payload size is checked first (``keys.PAYLOAD_MAX_BYTES``) and
+whatever a hostile payload makes Python raise becomes a :class:`CommandError` (``interface.payload``).
+Nothing downstream sees an unvalidated command. Reachability of a goal is checked by
 the IK service (it needs the kinematics); everything that can be checked from the message alone is here.
 """
 
@@ -11,6 +13,8 @@ import json
 import math
 from dataclasses import asdict, dataclass
 
+from cobotguard.interface.keys import EVENT_MESSAGE_MAX_CHARS
+from cobotguard.interface.payload import brief, guarded, json_object
 from cobotguard.robot.table import INDY7, RobotTable
 
 MODES = ("engage", "protective")
@@ -22,14 +26,9 @@ class CommandError(ValueError):
     """A rejected command; ``str(err)`` is the reason published on ``events`` and kept in ``last_error``."""
 
 
-def _load(payload: bytes | str, what: str) -> dict:
-    try:
-        obj = json.loads(payload)
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise CommandError(f"{what}: malformed JSON ({exc})") from None
-    if not isinstance(obj, dict):
-        raise CommandError(f"{what}: expected a JSON object, got {type(obj).__name__}")
-    return obj
+def _load(payload: bytes | str, what: str, attr: str | None = None) -> dict:
+    """The JSON object of a command on key ``attr`` (default: the key named ``what``), size-checked first."""
+    return json_object(payload, attr or what, CommandError, what)
 
 
 def _vec(obj: dict, field: str, n: int, what: str, default=None) -> tuple[float, ...]:
@@ -39,11 +38,13 @@ def _vec(obj: dict, field: str, n: int, what: str, default=None) -> tuple[float,
         raise CommandError(f"{what}: missing field {field!r}")
     v = obj[field]
     if not isinstance(v, list) or len(v) != n:
-        raise CommandError(f"{what}: {field!r} must be a list of {n} numbers, got {v!r}")
+        raise CommandError(f"{what}: {field!r} must be a list of {n} numbers, got {brief(v)}")
     out = []
     for x in v:
         if isinstance(x, bool) or not isinstance(x, (int, float)):
-            raise CommandError(f"{what}: {field!r} must hold numbers, got {x!r}")
+            raise CommandError(f"{what}: {field!r} must hold numbers, got {brief(x)}")
+        if isinstance(x, int) and abs(x) > 1e300:  # a 4000-digit integer: math.isfinite raises OverflowError
+            raise CommandError(f"{what}: {field!r} has a value too large for a float")
         if not math.isfinite(x):
             raise CommandError(f"{what}: {field!r} has a non-finite value {x!r}")
         out.append(float(x))
@@ -76,6 +77,7 @@ class Tool:
 DEFAULT_RPY = (math.pi, 0.0, math.pi)
 
 
+@guarded("goal", CommandError)
 def parse_goal(payload: bytes | str, robot: RobotTable = INDY7) -> Goal:
     obj = _load(payload, "goal")
     unknown = set(obj) - {"position", "rpy"}
@@ -92,14 +94,16 @@ def parse_goal(payload: bytes | str, robot: RobotTable = INDY7) -> Goal:
     return Goal(pos, rpy)  # type: ignore[arg-type]
 
 
+@guarded("mode", CommandError)
 def parse_mode(payload: bytes | str) -> str:
     obj = _load(payload, "mode")
     mode = obj.get("mode")
-    if mode not in MODES:
-        raise CommandError(f"mode: unknown mode {mode!r}; expected one of {list(MODES)}")
+    if not isinstance(mode, str) or mode not in MODES:
+        raise CommandError(f"mode: unknown mode {brief(mode)}; expected one of {list(MODES)}")
     return mode
 
 
+@guarded("tool", CommandError)
 def parse_tool(payload: bytes | str) -> Tool:
     obj = _load(payload, "tool")
     unknown = set(obj) - {"size", "offset"}
@@ -114,6 +118,7 @@ def parse_tool(payload: bytes | str) -> Tool:
     return Tool(size, offset)  # type: ignore[arg-type]
 
 
+@guarded("stop", CommandError)
 def parse_stop(payload: bytes | str) -> None:
     if payload in (b"", ""):
         return None
@@ -121,10 +126,23 @@ def parse_stop(payload: bytes | str) -> None:
     return None
 
 
+@guarded("command_state", CommandError)
+def parse_command_state(payload: bytes | str) -> tuple[str | None, Tool | None]:
+    """``state/command`` (ik's accepted goal/mode/tool/stop) -> (mode, tool), each None when absent; the
+    mode and tool pass the same validation as ``cmd/mode`` and ``cmd/tool``."""
+    obj = _load(payload, "command_state")
+    mode = parse_mode(json.dumps({"mode": obj["mode"]})) if obj.get("mode") is not None else None
+    tool = parse_tool(json.dumps(obj["tool"])) if obj.get("tool") is not None else None
+    return mode, tool
+
+
 def event(service: str, level: str, kind: str, message: str, **extra) -> bytes:
-    """An ``events`` message: ``{"service", "level" (info|warn|error), "kind", "message", "stamp_ns", ...}``."""
+    """An ``events`` message: ``{"service", "level" (info|warn|error), "kind", "message", "stamp_ns", ...}``;
+    the message is cut to ``EVENT_MESSAGE_MAX_CHARS`` (it may quote hostile input)."""
     import time
 
+    if len(message) > EVENT_MESSAGE_MAX_CHARS:
+        message = message[: EVENT_MESSAGE_MAX_CHARS - 3] + "..."
     return json.dumps(
         {"service": service, "level": level, "kind": kind, "message": message, "stamp_ns": time.time_ns(), **extra}
     ).encode()

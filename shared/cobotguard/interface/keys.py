@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from cobotguard.robot.table import INDY7
+
 DEFAULT_ROBOT = "indy7"
 
 # Nominal rates (Hz) of the streams; services take their own configurable rates, these are defaults.
@@ -38,6 +40,55 @@ TABLE: tuple[tuple[str, str, str, str, str, str], ...] = (
     ("recorder_status", "recorder/status", "query", "json", "recorder", "recording?, files, messages per key"),
     ("events", "events", "event", "json", "every service", "errors and notable events"),
     ("alive", "alive", "token", "-", "every service", "liveliness tokens alive/<service>"),
+)
+
+# ---------------------------------------------------------------- limits (docs/interface.md, "Limits")
+# What a service accepts from the bus. The payload size of a key is checked before anything is parsed
+# (``interface.payload``); the counts when the payload is validated. Over a limit: refused, with a reason
+# naming the limit. Each size is the largest valid message of its key plus headroom, so JSON commands stay
+# three orders of magnitude below a depth frame.
+DEPTH_MAX_WIDTH_PX = 1280  # the largest depth mode of the D435 (1280 x 720); the sim publishes 424 x 240
+DEPTH_MAX_HEIGHT_PX = 720
+VOXEL_DIMS: tuple[int, int, int] = INDY7.workspace.dims  # the one workspace grid (Section IV-A): 12 x 20 x 12
+LATENT_MAX_VALUES = 1024  # no encoder is deployed yet; the paper's latent is far smaller
+SCENARIO_MAX_OBSTACLES = 32  # the sim steps 32 mocap obstacles in ~1 ms of its 4 ms tick (512: 14 ms)
+GOAL_PATH_MAX_WAYPOINTS = 256
+EVENT_MESSAGE_MAX_CHARS = 1000  # an event's message is cut to this, so every event fits the events limit
+_HEADROOM = 1024  # bytes for a protobuf message's header, scalars and short repeated fields
+
+# TABLE attribute -> the most bytes of one payload on that key (a put, a query's payload or its reply).
+PAYLOAD_MAX_BYTES: dict[str, int] = {
+    "joint_state": 1024,
+    "depth": 2 * DEPTH_MAX_WIDTH_PX * DEPTH_MAX_HEIGHT_PX + _HEADROOM,
+    "joint_command": 1024,
+    "command_state": 4096,
+    "voxels": VOXEL_DIMS[0] * VOXEL_DIMS[1] * VOXEL_DIMS[2] + _HEADROOM,
+    "occupancy": VOXEL_DIMS[0] * VOXEL_DIMS[1] * VOXEL_DIMS[2] + _HEADROOM,
+    "latent": 4 * LATENT_MAX_VALUES + _HEADROOM,
+    "critic": 1024,
+    "policy_target": 1024,
+    "goal": 1024,
+    "mode": 1024,
+    "tool": 1024,
+    "stop": 1024,
+    "scenario": 64 * 1024,
+    "status": 64 * 1024,
+    "sim_status": 64 * 1024,
+    "recorder_start": 64 * 1024,
+    "recorder_stop": 64 * 1024,
+    "recorder_status": 64 * 1024,
+    "events": 16 * 1024,
+}
+
+# (limit, value, where it is enforced) for the docs; the payload sizes are listed per key.
+COUNT_LIMITS: tuple[tuple[str, str, str], ...] = (
+    ("depth frame size", f"<= {DEPTH_MAX_WIDTH_PX} x {DEPTH_MAX_HEIGHT_PX} px (uint16)", "`sensor/depth`"),
+    ("voxel grid dims", f"== {' x '.join(map(str, VOXEL_DIMS))} (the robot table's workspace grid)",
+     "`perception/voxels`, `perception/occupancy`"),
+    ("latent length", f"1 .. {LATENT_MAX_VALUES} values", "`perception/latent`"),
+    ("obstacles per scenario", f"<= {SCENARIO_MAX_OBSTACLES}", "`sim/scenario` (and scenario files)"),
+    ("waypoints per goal path", f"<= {GOAL_PATH_MAX_WAYPOINTS}", "`sim/scenario` (and scenario files)"),
+    ("event message", f"<= {EVENT_MESSAGE_MAX_CHARS} characters (longer ones are cut)", "`events`"),
 )
 
 
@@ -83,4 +134,28 @@ def markdown_table(robot: str = DEFAULT_ROBOT) -> str:
         key = k.key(rel) + ("/<service>" if kind == "token" else "")
         cell = desc.replace("|", "\\|")
         rows.append(f"| `{key}` | {kind} | {enc} | {producer} | {cell} |")
+    return "\n".join(rows) + "\n"
+
+
+def attr_of(key: str) -> str | None:
+    """The TABLE attribute of a full key (``cobotguard/<robot>/<relative>``, any robot), or None."""
+    parts = key.split("/", 2)
+    if len(parts) != 3 or parts[0] != "cobotguard":
+        return None
+    rel = parts[2]
+    for attr, r, kind, *_ in TABLE:
+        if rel == r or (kind == "token" and rel.startswith(r + "/")):
+            return attr
+    return None
+
+
+def limits_markdown_table(robot: str = DEFAULT_ROBOT) -> str:
+    """The limits of ``docs/interface.md``: the payload size of every key, then the counts."""
+    k = Keys(robot)
+    rows = ["| key | payload at most |", "|---|---|"]
+    for attr, rel, *_ in TABLE:
+        if attr in PAYLOAD_MAX_BYTES:
+            rows.append(f"| `{k.key(rel)}` | {PAYLOAD_MAX_BYTES[attr]} bytes |")
+    rows += ["", "| limit | value | on |", "|---|---|---|"]
+    rows += [f"| {name} | {value} | {where} |" for name, value, where in COUNT_LIMITS]
     return "\n".join(rows) + "\n"

@@ -16,10 +16,21 @@ Units are in field names: ``_rad``, ``_m``, ``_s``, ``_ns``. Poses are position 
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+from cobotguard.interface.keys import (
+    DEPTH_MAX_HEIGHT_PX,
+    DEPTH_MAX_WIDTH_PX,
+    LATENT_MAX_VALUES,
+    PAYLOAD_MAX_BYTES,
+    TABLE,
+    VOXEL_DIMS,
+)
+from cobotguard.interface.payload import check_size, guarded
 
 PACKAGE = "cobotguard.v1"
 
@@ -157,16 +168,28 @@ def stamp(msg, seq: int, origin_stamp_ns: int | None = None, now_ns: int | None 
     return msg
 
 
-def decode(cls, payload: bytes):
-    """Parse ``payload`` as ``cls``; raise :class:`DecodeError` with a reason instead of protobuf's errors."""
+# message name -> the stream keys that carry it (their size limit applies to ``decode`` of that message)
+_STREAM_KEYS = {name: [attr for attr, _rel, _kind, enc, *_ in TABLE if enc == name] for name in SCHEMAS}
+
+
+def decode(cls, payload: bytes, attr: str | None = None):
+    """Parse ``payload`` as ``cls``; raise :class:`DecodeError` with a reason, never protobuf's errors.
+
+    The size is checked first: against key ``attr``'s limit, or else the largest limit of the keys that carry
+    ``cls`` (``keys.PAYLOAD_MAX_BYTES``)."""
+    name = cls.DESCRIPTOR.name
+    attrs = [attr] if attr else _STREAM_KEYS.get(name, [])
+    if attrs:
+        check_size(max(attrs, key=PAYLOAD_MAX_BYTES.__getitem__), payload, DecodeError, name)
     msg = cls()
     try:
         msg.ParseFromString(payload)
-    except Exception as exc:  # protobuf raises DecodeError / RuntimeWarning subclasses
-        raise DecodeError(f"undecodable {cls.DESCRIPTOR.name}: {exc}") from None
+    except Exception as exc:  # protobuf's DecodeError, TypeError (not bytes), RecursionError, MemoryError...
+        raise DecodeError(f"undecodable {name}: {type(exc).__name__}: {str(exc)[:120]}") from None
     return msg
 
 
+@guarded("decode", DecodeError)
 def finite_vector(values, n: int, what: str) -> np.ndarray:
     """Repeated field -> (n,) float64 array, or :class:`DecodeError` if the shape is wrong or values not finite."""
     a = np.asarray(values, dtype=np.float64)
@@ -177,18 +200,108 @@ def finite_vector(values, n: int, what: str) -> np.ndarray:
     return a
 
 
+@guarded(DepthFrame, DecodeError)
 def depth_image(frame) -> np.ndarray:
     """DepthFrame -> (height, width) float32 depth in metres (0 = no return), checking the size."""
     w, h = int(frame.width), int(frame.height)
+    if w > DEPTH_MAX_WIDTH_PX or h > DEPTH_MAX_HEIGHT_PX:
+        raise DecodeError(f"DepthFrame: {w}x{h} is over the largest depth mode "
+                          f"{DEPTH_MAX_WIDTH_PX}x{DEPTH_MAX_HEIGHT_PX} (DEPTH_MAX_WIDTH_PX/HEIGHT_PX)")
     if w <= 0 or h <= 0 or len(frame.data) != 2 * w * h:
         raise DecodeError(f"DepthFrame: {len(frame.data)} bytes for {w}x{h} uint16")
     raw = np.frombuffer(frame.data, dtype="<u2").reshape(h, w)
     return raw.astype(np.float32) * np.float32(frame.depth_scale_m)
 
 
+@guarded(VoxelGrid, DecodeError)
 def voxel_array(grid) -> np.ndarray:
-    """VoxelGrid -> (nx, ny, nz) uint8, checking the size."""
+    """VoxelGrid -> (nx, ny, nz) uint8, checking the size (any dims: recordings and tools; the bus keys
+    accept only the workspace grid, see :func:`decode_stream`)."""
     dims = tuple(int(d) for d in grid.dims)
-    if len(dims) != 3 or int(np.prod(dims)) != len(grid.data) or min(dims) <= 0:
+    # math.prod of Python ints: np.prod wraps around in int64, so (2**31, 2**31, 4) "holds" 0 bytes
+    if len(dims) != 3 or min(dims) <= 0 or math.prod(dims) != len(grid.data):
         raise DecodeError(f"VoxelGrid: {len(grid.data)} bytes for dims {dims}")
     return np.frombuffer(grid.data, dtype=np.uint8).reshape(dims)
+
+
+# ---------------------------------------------------------------- the bus streams, decoded and validated
+def _finite_scalars(what: str, **values: float) -> None:
+    for name, v in values.items():
+        if not math.isfinite(v):
+            raise DecodeError(f"{what}.{name}: non-finite value {v}")
+
+
+def _check_joint_state(m) -> None:
+    finite_vector(m.q_rad, 6, "JointState.q_rad")
+    for name in ("qd_rad_s", "q_cmd_rad"):  # optional (a bridge may not send them), else (6,) finite
+        if len(getattr(m, name)):
+            finite_vector(getattr(m, name), 6, f"JointState.{name}")
+    _finite_scalars("JointState", gripper_m=m.gripper_m, sim_time_s=m.sim_time_s)
+
+
+def _check_joint_command(m) -> None:
+    finite_vector(m.q_rad, 6, "JointCommand.q_rad")
+    _finite_scalars(JointCommand, gripper_m=m.gripper_m)
+
+
+def _check_policy_target(m) -> None:
+    finite_vector(m.q_rad, 6, "PolicyTarget.q_rad")
+
+
+def _check_critic(m) -> None:
+    v = finite_vector([m.body, m.tool], 2, "Critic")
+    if np.any(v < 0) or np.any(v > 1):
+        raise DecodeError(f"Critic values must be in [0, 1], got {v.tolist()}")
+
+
+def _check_depth(m) -> None:
+    depth_image(m)
+    _finite_scalars(DepthFrame, fx=m.fx, fy=m.fy, cx=m.cx, cy=m.cy, depth_scale_m=m.depth_scale_m)
+
+
+def _check_voxels(m) -> None:
+    dims = tuple(int(d) for d in m.dims)
+    if dims != VOXEL_DIMS:
+        raise DecodeError(f"VoxelGrid: dims {list(dims)[:8]} are not the workspace grid {list(VOXEL_DIMS)} "
+                          "(VOXEL_DIMS)")
+    voxel_array(m)
+    finite_vector(m.origin_m, 3, "VoxelGrid.origin_m")
+    if not (math.isfinite(m.voxel_m) and m.voxel_m > 0):
+        raise DecodeError(f"VoxelGrid.voxel_m must be > 0, got {m.voxel_m}")
+
+
+def latent_values(m) -> np.ndarray:
+    """Latent -> (n,) float32, 1 <= n <= ``LATENT_MAX_VALUES``, all finite."""
+    a = np.asarray(m.values, dtype=np.float32)
+    if not 1 <= a.size <= LATENT_MAX_VALUES:
+        raise DecodeError(f"Latent: {a.size} values, expected 1 .. {LATENT_MAX_VALUES} (LATENT_MAX_VALUES)")
+    if not np.all(np.isfinite(a)):
+        raise DecodeError("Latent: non-finite value")
+    return a
+
+
+# stream key (Keys attribute) -> (message class, validator of the decoded message); a validator raises only
+# DecodeError (guarded), whatever the message holds.
+_STREAM_CHECKS = {
+    attr: (cls, guarded(cls.DESCRIPTOR.name, DecodeError)(check))
+    for attr, cls, check in (
+        ("joint_state", JointState, _check_joint_state),
+        ("joint_command", JointCommand, _check_joint_command),
+        ("policy_target", PolicyTarget, _check_policy_target),
+        ("critic", Critic, _check_critic),
+        ("depth", DepthFrame, _check_depth),
+        ("voxels", VoxelGrid, _check_voxels),
+        ("occupancy", VoxelGrid, _check_voxels),
+        ("latent", Latent, latent_values),
+    )
+}
+
+
+def decode_stream(attr: str, payload: bytes):
+    """The one decoding path of the protobuf stream on key ``attr`` (``"joint_state"``, ``"depth"``, ...):
+    size limit, parse, and the checks every consumer relies on (shapes, finiteness, ranges, the limits of
+    ``keys``). Returns the message, or raises :class:`DecodeError` and nothing else."""
+    cls, check = _STREAM_CHECKS[attr]
+    msg = decode(cls, payload, attr)
+    check(msg)
+    return msg

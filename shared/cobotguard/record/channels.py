@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 from cobotguard.interface import messages as M
 from cobotguard.interface.keys import TABLE
+from cobotguard.interface.payload import load_json
 
 _VEC3 = {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}
 _TOOL = {"type": "object", "properties": {"size": _VEC3, "offset": _VEC3}}
@@ -106,9 +107,9 @@ def spec_for(key: str, first_payload: bytes = b"") -> ChannelSpec | None:
             name = f"cobotguard.json.{rel.replace('/', '.')}"
             return ChannelSpec("json", name, "jsonschema", json_schema_bytes(attr, name), attr)
     try:
-        json.loads(first_payload)
+        load_json(first_payload, "events", ValueError)  # an unknown key: JSON if it parses (events' limit)
         return ChannelSpec("json", "cobotguard.json.any", "jsonschema", json_schema_bytes("", "any"), "")
-    except (ValueError, UnicodeDecodeError):
+    except ValueError:
         return ChannelSpec(OCTET_STREAM, "", "", b"", "")
 
 
@@ -146,8 +147,8 @@ def header_of(payload: bytes) -> tuple[int, int, int] | None:
 def json_stamp_ns(payload: bytes) -> int | None:
     """``stamp_ns`` of a JSON object payload (events, status), or None."""
     try:
-        obj = json.loads(payload)
-    except (ValueError, UnicodeDecodeError):
+        obj = load_json(payload, "events", ValueError)
+    except ValueError:  # load_json turns whatever a hostile payload raises into ValueError
         return None
     v = obj.get("stamp_ns") if isinstance(obj, dict) else None
     return v if isinstance(v, int) and not isinstance(v, bool) else None

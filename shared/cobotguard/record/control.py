@@ -13,28 +13,24 @@ only place it writes to.
 from __future__ import annotations
 
 import dataclasses
-import json
 import re
 import threading
 import time
 
 from cobotguard.interface.commands import CommandError
+from cobotguard.interface.payload import guarded, json_object
 from cobotguard.record.writer import McapRecorder, RecorderConfig
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 START_FIELDS = ("key_expr", "name", "max_bytes", "max_seconds")
 
 
+@guarded("recorder/start", CommandError)
 def parse_start(payload: bytes | str | None, default_key_expr: str) -> tuple[str, dict]:
     """Start request -> (key expression, RecorderConfig overrides); :class:`CommandError` if malformed."""
     if payload in (None, b"", ""):
         return default_key_expr, {}
-    try:
-        obj = json.loads(payload)
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise CommandError(f"recorder/start: malformed JSON ({exc})") from None
-    if not isinstance(obj, dict):
-        raise CommandError("recorder/start: expected a JSON object")
+    obj = json_object(payload, "recorder_start", CommandError)
     unknown = set(obj) - set(START_FIELDS)
     if unknown:
         raise CommandError(f"recorder/start: unknown field(s) {sorted(unknown)}; known: {list(START_FIELDS)}")
