@@ -1,22 +1,24 @@
 """Recorder service: Zenoh samples of a key expression -> rotated MCAP files (``services/recorder/README.md``).
 
-Thin shell over :class:`cobotguard.record.control.Session` / :class:`cobotguard.record.writer.McapRecorder`.
-Threads: the Zenoh subscriber callback only stamps the receive time and enqueues the bytes; one writer
-thread owns the MCAP files (serialisation, compression, disk); queryables answer start/stop/status.
+Thin shell over :class:`cobotguard.record.control.Session` / :class:`cobotguard.record.writer.McapRecorder`,
+run by a :class:`cobotguard.node.Node`. Threads: the Zenoh subscriber callback only stamps the receive time
+and enqueues the bytes; one supervised ``writer`` worker owns the MCAP files (serialisation, compression,
+disk); queryables answer start/stop/status. An exception in the writer ends the process (exit 70): the open
+file's state is unknown, launch / compose restart the recorder, and ``cobotguard recover`` rewrites the file.
 """
 
 from __future__ import annotations
 
 import logging
 import queue
-import signal
 import threading
 import time
 from dataclasses import dataclass
 
 import tyro
 import zenoh
-from cobotguard.bus import BusConfig, Events, declare_alive, open_session, reply_json
+from cobotguard.bus import BusConfig
+from cobotguard.node import Node
 from cobotguard.record.control import Session
 from cobotguard.record.writer import RecorderConfig
 
@@ -35,22 +37,22 @@ class RecorderServiceConfig:
     """stop and exit after this long (0 = until SIGINT / SIGTERM)"""
     queue_max: int = 8192
     """samples buffered between the Zenoh callback and the writer thread; beyond it samples are dropped"""
+    writer_deadline_s: float = 5.0
+    """the writer must come round at least this often [s], or the recorder withdraws its liveliness token"""
 
 
 class RecorderService:
-    def __init__(self, session: zenoh.Session, bus: BusConfig, cfg: RecorderServiceConfig):
-        self.session, self.keys, self.cfg = session, bus.keys, cfg
-        self.events = Events(session, self.keys, SERVICE)
+    def __init__(self, node: Node, bus: BusConfig, cfg: RecorderServiceConfig):
+        self.session, self.keys, self.cfg = node.session, bus.keys, cfg
+        self.events = node.events
         self.inbox: queue.Queue = queue.Queue(maxsize=cfg.queue_max)
         self._sub: zenoh.Subscriber | None = None
         meta = {"robot": bus.robot, "service": SERVICE}
         self.rec = Session(cfg.recorder, cfg.key_expr or self.keys.everything, meta, self._subscribe,
                            self._unsubscribe)
-        self._queryables = [
-            session.declare_queryable(self.keys.recorder_start, self._on_query(self._start)),
-            session.declare_queryable(self.keys.recorder_stop, self._on_query(self._stop)),
-            session.declare_queryable(self.keys.recorder_status, self._on_query(lambda _: self.rec.status())),
-        ]
+        node.queryable(self.keys.recorder_start, self._start)
+        node.queryable(self.keys.recorder_stop, self._stop)
+        node.queryable(self.keys.recorder_status, lambda _: self.rec.status())
 
     # ---------------------------------------------------------------- Zenoh side (callbacks: tiny)
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -69,13 +71,6 @@ class RecorderService:
         if sub is not None:
             sub.undeclare()
         self._drain()  # what arrived before the stop still goes into the file
-
-    def _on_query(self, handler):
-        def cb(query: zenoh.Query) -> None:
-            payload = None if query.payload is None else query.payload.to_bytes()
-            reply_json(query, handler(payload))
-
-        return cb
 
     def _start(self, payload) -> dict:
         out = self.rec.start(payload)
@@ -99,7 +94,8 @@ class RecorderService:
                 return
             self.rec.write(key, payload, t)
 
-    def run(self, stop: threading.Event) -> None:
+    def run(self, stop) -> None:
+        """The writer worker (``stop``: the node's :class:`~cobotguard.node.Heartbeat`)."""
         while not stop.is_set():
             try:
                 key, payload, t = self.inbox.get(timeout=0.1)
@@ -111,33 +107,27 @@ class RecorderService:
             self._stop(None)
 
 
-def run(cfg: RecorderServiceConfig, bus: BusConfig, stop: threading.Event) -> None:
-    session = open_session(bus)
-    try:
-        svc = RecorderService(session, bus, cfg)
-        token = declare_alive(session, bus.keys, SERVICE)
+def run(cfg: RecorderServiceConfig, bus: BusConfig, stop: threading.Event | None = None) -> int:
+    # Stopping waits for the writer to finish the file (index, summary), however long that takes.
+    with Node(SERVICE, bus, stop=stop, join_timeout_s=60.0) as node:
+        svc = RecorderService(node, bus, cfg)
         if cfg.autostart:
             out = svc._start(None)
             if not out.get("ok"):
-                raise SystemExit(f"recorder: {out.get('error')}")
+                log.error("recorder: %s", out.get("error"))
+                return 1
         if cfg.seconds > 0:
-            timer = threading.Timer(cfg.seconds, stop.set)
+            timer = threading.Timer(cfg.seconds, node.stop.set)
             timer.daemon = True  # a SIGTERM before it fires must not wait for it
             timer.start()
+        node.worker("writer", svc.run, on_crash="exit", deadline_s=cfg.writer_deadline_s)
         log.info("recorder on %s (%s)", bus.keys.prefix, "recording" if cfg.autostart else "idle until start")
-        svc.run(stop)
-        token.undeclare()
-    finally:
-        session.close()
+        return node.run()
 
 
 def _serve(argv: list[str] | None, default: RecorderServiceConfig, description: str) -> int:
     cfg = tyro.cli(RecorderServiceConfig, args=argv, default=default, description=description)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    run(cfg, BusConfig.from_env(), stop)
-    return 0
+    return run(cfg, BusConfig.from_env())
 
 
 def main(argv: list[str] | None = None) -> int:

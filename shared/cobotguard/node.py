@@ -316,10 +316,12 @@ class Node:
     SIGINT / SIGTERM or ``stop``, and supervises its workers (module docstring).
 
     ``alive=False`` for tools that are clients of the system rather than services (replay, rerun).
-    ``session``: use this session instead of opening one (tests; it is not closed by the node)."""
+    ``session``: use this session instead of opening one (tests; it is not closed by the node).
+    ``join_timeout_s``: how long stopping waits for the workers (the recorder's writer finishes its file)."""
 
     def __init__(self, name: str, bus, *, mode: str = "peer", alive: bool = True, stop: threading.Event | None = None,
-                 session=None, budget=None, watch_period_s: float = 0.1, supervisor: Supervisor | None = None):
+                 session=None, budget=None, watch_period_s: float = 0.1, join_timeout_s: float = 2.0,
+                 supervisor: Supervisor | None = None):
         from cobotguard.bus import Events, open_session
 
         self.name, self.bus, self.mode, self.alive = name, bus, mode, alive
@@ -329,7 +331,7 @@ class Node:
         self.session = open_session(bus, mode) if session is None else session
         self.events = Events(self.session, self.keys, name, budget)
         self.supervisor = supervisor or Supervisor(self.stop, self.events.publish, service=name)
-        self.watch_period_s = watch_period_s
+        self.watch_period_s, self.join_timeout_s = watch_period_s, join_timeout_s
         self.token = None
         self._declared: list = []
 
@@ -343,8 +345,8 @@ class Node:
     def close(self) -> None:
         """Stop, join the workers, withdraw the token, undeclare, close the session (idempotent)."""
         self.stop.set()
-        self.supervisor.join()
         self._set_token(False)
+        self.supervisor.join(self.join_timeout_s)
         for d in reversed(self._declared):
             try:
                 d.undeclare()

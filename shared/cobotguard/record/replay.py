@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import heapq
 import logging
-import signal
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -134,7 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(ReplayArgs, args=argv, description=__doc__.splitlines()[0])
     import zenoh
 
-    from cobotguard.bus import BusConfig, command_publisher, open_session, stream_publisher
+    from cobotguard.bus import BusConfig, command_publisher, stream_publisher
+    from cobotguard.node import Node
     from cobotguard.record.channels import table_row
 
     remap = Remap.parse(args.remap)
@@ -145,28 +145,27 @@ def main(argv: list[str] | None = None) -> int:
         ke = zenoh.KeyExpr(key)
         return (not inc or any(i.intersects(ke) for i in inc)) and not any(e.intersects(ke) for e in exc)
 
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    session = open_session(BusConfig.from_env())
-    pubs: dict[str, zenoh.Publisher] = {}
-    # Declare every publisher up front: the first put on a new publisher is slow (FIELD-NOTES).
-    for key in recorded_keys(args.paths):
-        if not keep(key):
-            continue
-        k = remap(key)
-        if k not in pubs:
-            row = table_row(key)
-            pubs[k] = (stream_publisher if row is not None and row[2] == "stream" else command_publisher)(session, k)
-    time.sleep(args.start_delay_s)
-    try:
-        while True:
-            report = play(schedule(merged(args.paths, keep), args.rate, remap),
-                          lambda k, p: pubs[k].put(p), stop)
-            log.info("replayed %s", report)
-            print(report, flush=True)
-            if not args.loop or stop.is_set():
-                break
-    finally:
-        session.close()
-    return 0
+    with Node("replay", BusConfig.from_env(), alive=False) as node:  # a client of the system: no token
+        pubs: dict[str, zenoh.Publisher] = {}
+        # Declare every publisher up front: the first put on a new publisher is slow.
+        for key in recorded_keys(args.paths):
+            if not keep(key):
+                continue
+            k = remap(key)
+            if k not in pubs:
+                row = table_row(key)
+                kind = stream_publisher if row is not None and row[2] == "stream" else command_publisher
+                pubs[k] = kind(node.session, k)
+
+        def replay(stop) -> None:  # a supervised worker: when it returns, the node (and the command) ends
+            if stop.wait(args.start_delay_s):
+                return
+            while True:
+                report = play(schedule(merged(args.paths, keep), args.rate, remap), lambda k, p: pubs[k].put(p), stop)
+                log.info("replayed %s", report)
+                print(report, flush=True)
+                if not args.loop or stop.is_set():
+                    return
+
+        node.worker("play", replay, on_crash="exit")
+        return node.run()

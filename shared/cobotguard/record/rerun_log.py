@@ -25,8 +25,6 @@ from __future__ import annotations
 import json
 import logging
 import queue
-import signal
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -181,7 +179,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if not (args.rrd or args.serve or args.spawn):
         raise SystemExit("cobotguard rerun: choose --rrd FILE, --serve or --spawn (or --mcap ... --rrd FILE)")
-    from cobotguard.bus import BusConfig, open_session
+    from cobotguard.bus import BusConfig
+    from cobotguard.node import Node
 
     rec = rr.RecordingStream("cobotguard")
     sinks = []
@@ -197,7 +196,6 @@ def main(argv: list[str] | None = None) -> int:
     rec.set_sinks(*sinks)
     lg = make_logger(rec, depth_stride=args.depth_stride)
     cfg = BusConfig.from_env()
-    session = open_session(cfg)
     # Latest-per-key inbox: the view may fall behind (point clouds are costly); it then skips, never lags.
     inbox: queue.Queue = queue.Queue(maxsize=256)
 
@@ -207,18 +205,19 @@ def main(argv: list[str] | None = None) -> int:
         except queue.Full:
             pass
 
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    sub = session.declare_subscriber(args.key_expr or cfg.keys.everything, on_sample)
-    t_end = time.monotonic() + args.seconds if args.seconds > 0 else float("inf")
-    while not stop.is_set() and time.monotonic() < t_end:
-        try:
-            lg.log(*inbox.get(timeout=0.1))
-        except queue.Empty:
-            pass
-    sub.undeclare()
-    session.close()
+    def view(stop) -> None:  # a supervised worker; returning at --seconds ends the command
+        t_end = time.monotonic() + args.seconds if args.seconds > 0 else float("inf")
+        while not stop.is_set() and time.monotonic() < t_end:
+            try:
+                lg.log(*inbox.get(timeout=0.1))
+            except queue.Empty:
+                pass
+
+    with Node("rerun", cfg, alive=False) as node:  # a client of the system: no token
+        node.subscribe(args.key_expr or cfg.keys.everything, on_sample)
+        node.worker("view", view, on_crash="exit")
+        code = node.run()
     rec.flush()
     print(f"{lg.logged} samples logged", flush=True)
-    return 0
+    return code
+
