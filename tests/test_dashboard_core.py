@@ -183,9 +183,9 @@ def test_format_ms():
 
 # ------------------------------------------------------------------ critic history
 def test_critic_threshold_is_the_ik_switch_threshold():
-    from cobotguard.control.ik import IkConfig
+    from cobotguard.control.pipeline import PipelineConfig
 
-    assert CRITIC_THRESHOLD == IkConfig().critic_threshold == 0.8
+    assert CRITIC_THRESHOLD == PipelineConfig().arbiter.critic_threshold == 0.8
 
 
 def test_critic_history_window_and_threshold():

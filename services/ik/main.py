@@ -1,6 +1,8 @@
 """IK service: the nominal controller, policy switching and the safety filter, at 50 Hz.
 
-Thin shell over :class:`cobotguard.control.ik.IkCore` (keys, rates and config: ``services/ik/README.md``).
+Thin shell over :class:`cobotguard.control.pipeline.ControlPipeline` (controller -> arbiter -> safety
+filter -> hold; keys, rates and config: ``services/ik/README.md``). The observation each tick is built by
+the same :class:`~cobotguard.control.observation.ObservationBuilder` that ``cobotguard eval`` uses.
 Threads: Zenoh callbacks only enqueue; a command worker validates JSON commands (goal reachability
 needs IK solves, which must not stall the control tick); the control loop owns the core.
 """
@@ -14,16 +16,18 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import tyro
 import zenoh
 from cobotguard.bus import BusConfig, Events, Health, declare_alive, open_session, reply_json, stream_publisher
-from cobotguard.control.ik import IkConfig, IkCore, TickInputs
-from cobotguard.control.kinematics import ArmKinematics
+from cobotguard.control import registry
+from cobotguard.control.nominal import NominalIk
+from cobotguard.control.observation import CommandState, ObservationBuilder, Stamped
+from cobotguard.control.pipeline import PipelineConfig, make_pipeline
 from cobotguard.interface import messages as M
-from cobotguard.interface.commands import CommandError, Tool, parse_goal, parse_mode, parse_stop, parse_tool
+from cobotguard.interface.commands import CommandError, parse_goal, parse_mode, parse_stop, parse_tool
 from cobotguard.interface.keys import Keys
 
 log = logging.getLogger("cobotguard.ik")
@@ -32,8 +36,16 @@ SERVICE = "ik"
 
 @dataclass(frozen=True)
 class IkServiceConfig:
-    ik: IkConfig = IkConfig()
+    """ik service configuration (``cobotguard ik --help``)."""
+
+    controller: str = "nominal"
+    """Controller of the pipeline (the registry: ``cobotguard.control.registry``)."""
+    pipeline: PipelineConfig = PipelineConfig()
+    """Rate, nominal IK, arbiter (critic threshold) and hold settings."""
     command_state_hz: float = 2.0  # republish rate of the accepted command state (and on every change)
+
+    def __post_init__(self) -> None:
+        registry.spec(self.controller)  # unknown name -> ValueError naming the known ones
 
 
 class Latest:
@@ -47,10 +59,15 @@ class Latest:
     def set(self, value, stamp_s: float, origin_ns: int) -> None:
         self.value, self.stamp_s, self.origin_ns = value, stamp_s, origin_ns
 
+    def stamped(self) -> Stamped | None:
+        return None if self.stamp_s is None else Stamped(self.value, self.stamp_s)
 
-def _joint_state(payload: bytes) -> tuple[np.ndarray, int]:
+
+def _joint_state(payload: bytes) -> tuple[tuple[np.ndarray, np.ndarray | None], int]:
     js = M.decode(M.JointState, payload)
-    return M.finite_vector(js.q_rad, 6, "JointState.q_rad"), js.header.origin_stamp_ns
+    q = M.finite_vector(js.q_rad, 6, "JointState.q_rad")
+    qd = M.finite_vector(js.qd_rad_s, 6, "JointState.qd_rad_s") if len(js.qd_rad_s) else None
+    return (q, qd), js.header.origin_stamp_ns
 
 
 def _policy_target(payload: bytes) -> tuple[np.ndarray, int]:
@@ -69,12 +86,13 @@ def _critic(payload: bytes) -> tuple[tuple[float, float], int]:
 class IkService:
     def __init__(self, session: zenoh.Session, keys: Keys, cfg: IkServiceConfig):
         self.session, self.keys, self.cfg = session, keys, cfg
-        self.core = IkCore(cfg.ik)
-        # the command worker's own core, with its own Pinocchio data (thread safety)
-        self.core_checker = IkCore(cfg.ik, kin=ArmKinematics())
+        self.core = make_pipeline(cfg.controller, cfg.pipeline)
+        self.observe = ObservationBuilder(self.core.controller.needs)
+        # the command worker's own nominal IK, with its own Pinocchio data (thread safety)
+        self.checker = NominalIk(cfg.pipeline.nominal, cfg.pipeline.dt_s)
+        self.command = CommandState()
         self.events = Events(session, keys, SERVICE)
         self.health = Health(keys).attach(session)
-        self.mode, self.tool = "engage", Tool()
         self.joint, self.policy, self.critic = Latest(), Latest(), Latest()
         self.last_error: str | None = None
         self._lock = threading.Lock()
@@ -156,7 +174,8 @@ class IkService:
             try:
                 if name == "goal":
                     goal = parse_goal(payload)
-                    reason = self.core_checker.check_goal(goal, self.joint.value)
+                    joints = self.joint.value
+                    reason = self.checker.check_goal(goal, None if joints is None else joints[0])
                     if reason:
                         raise CommandError(reason)
                     self._accepted.put(("goal", goal))
@@ -178,26 +197,27 @@ class IkService:
             except queue.Empty:
                 return
             if name == "goal":
-                self.core.set_goal(value)
+                self.command = replace(self.command, goal=value, stopped=False)
                 if time.monotonic() - self._last_goal_event > 1.0:  # streamed goals: at most 1 event/s
                     self.events.info("goal", f"goal accepted: {json.dumps(value.to_json())}")
                     self._last_goal_event = time.monotonic()
             elif name == "mode":
-                self.mode = value
+                self.command = replace(self.command, mode=value)
             elif name == "tool":
-                self.tool = value
+                self.command = replace(self.command, tool=value)
             else:
-                self.core.stop()
+                self.command = replace(self.command, stopped=True)
                 self.events.info("stop", "controlled stop: holding until the next goal")
             self._state_dirty = True
 
     def tick(self, now: float) -> None:
         self._apply_accepted()
         with self._stream_lock:  # one consistent snapshot of the three streams for this tick
-            q_meas, q_stamp, origin_ns = self.joint.value, self.joint.stamp_s, self.joint.origin_ns
-            policy, policy_stamp = self.policy.value, self.policy.stamp_s
-            critic, critic_stamp = self.critic.value, self.critic.stamp_s
-        out = self.core.step(TickInputs(now, q_meas, q_stamp, policy, policy_stamp, critic, critic_stamp))
+            joints, origin_ns = self.joint.stamped(), self.joint.origin_ns
+            policy, critic = self.policy.stamped(), self.critic.stamped()
+        obs = self.observe.build(now, self.command, joints, policy, critic, sources={"critic": lambda: critic})
+        out = self.core.step(obs)
+        q_meas = obs.q_rad
         for level, kind, message in out.events:
             self.events.publish(level, kind, message)
         if out.q_cmd_rad is not None:
@@ -206,16 +226,10 @@ class IkService:
             self._seq += 1
             M.stamp(msg, self._seq, origin_stamp_ns=origin_ns or None)
             self.pub_cmd.put(msg.SerializeToString())
-        self._update_status(q_meas, out.controller, critic)
+        self._update_status(q_meas, out.controller, None if critic is None else critic.value)
 
     def _command_state(self) -> dict:
-        g = self.core.goal
-        return {
-            "goal": None if g is None else g.to_json(),
-            "mode": self.mode,
-            "tool": self.tool.to_json(),
-            "stopped": self.core.stopped,
-        }
+        return self.command.to_json()
 
     def _update_status(self, q_meas, controller: str, critic) -> None:
         status = self._command_state()
@@ -224,6 +238,7 @@ class IkService:
             q_cmd=None if self.core.q_cmd is None else self.core.q_cmd.tolist(),
             tcp=None if q_meas is None else self.core.tcp(q_meas),
             controller=controller,
+            controller_name=self.cfg.controller,
             critic=None if critic is None else {"body": critic[0], "tool": critic[1]},
             ticks=self.ticks,
             missed_ticks=self.missed,
@@ -238,7 +253,7 @@ class IkService:
 
     def run(self, stop: threading.Event) -> None:
         """Tick on each joint state (at most at ``rate_hz``), or after 1.5 periods without one."""
-        dt = self.cfg.ik.dt_s
+        dt = self.cfg.pipeline.dt_s
         state_period = 1.0 / self.cfg.command_state_hz
         last_tick = time.monotonic() - dt
         next_state = last_tick
@@ -272,7 +287,7 @@ def run(cfg: IkServiceConfig, bus: BusConfig, stop: threading.Event) -> None:
         token = declare_alive(session, bus.keys, SERVICE)
         worker = threading.Thread(target=svc.command_worker, args=(stop,), name="ik-commands", daemon=True)
         worker.start()
-        log.info("ik running at %.0f Hz on %s", cfg.ik.rate_hz, bus.keys.prefix)
+        log.info("ik running at %.0f Hz on %s", cfg.pipeline.rate_hz, bus.keys.prefix)
         svc.run(stop)
         token.undeclare()
         worker.join(timeout=1.0)

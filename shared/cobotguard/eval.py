@@ -1,6 +1,7 @@
 """``cobotguard eval``: run scenarios in the MuJoCo sim, headless and faster than real time, and score them.
 
     cobotguard eval --scenario crossing_0.2 static_center --controller nominal --trials 10 --seed 0 [--detail]
+    cobotguard eval --scenario crossing_0.2 --realtime      # on the live services over Zenoh (eval_live.py)
 
 Prints one JSON object: ``trials``, ``success_rate``, ``collision_rate``, ``tool_collision_rate`` (and
 per-scenario figures; per-trial detail with ``--detail``). The loop is the paper's evaluation loop
@@ -9,8 +10,9 @@ per-scenario figures; per-trial detail with ``--detail``). The loop is the paper
 Trials of a scenario differ by seed: ``scenario.randomized(seed)`` jitters obstacles and goals, and the
 seed drives sensor noise. Success = TCP within the scenario's ``position_tol`` of the final target at the
 end, with no body collision during the episode and, in protective mode, no tool-region violation.
-Controllers are a registry (:data:`CONTROLLERS`): ``nominal`` (differential IK) now; later issues add
-``ours``, ``apf`` and ``mppi``.
+Controllers come from the one registry (:mod:`cobotguard.control.registry`) and run through the very
+pipeline and observation builder of the ik service (:class:`EvalRunner`); each report names the
+perception inputs the controller declared (``perception``).
 """
 
 from __future__ import annotations
@@ -18,14 +20,14 @@ from __future__ import annotations
 import json
 import sys
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 import tyro
 
-from cobotguard.control.ik import IkConfig, IkCore, TickInputs
+from cobotguard.control import registry
+from cobotguard.control.observation import CommandState, ObservationBuilder, Stamped
+from cobotguard.control.pipeline import ControlPipeline, PipelineConfig, make_pipeline
 from cobotguard.interface.commands import Goal
 from cobotguard.scenario import Scenario, ScenarioError, load_scenario
 from cobotguard.sim.world import SimWorld
@@ -33,36 +35,31 @@ from cobotguard.sim.world import SimWorld
 CONTROL_HZ = 50.0
 
 
-class Controller(Protocol):
-    name: str
+class EvalRunner:
+    """Runs a registry controller through the very pipeline and observation builder the ik service uses.
 
-    def reset(self, world: SimWorld, scenario: Scenario) -> None: ...
+    The sim plays the bus's part: its joints are the joint state (received "now"), the scenario gives the
+    command, and perception inputs come from sources the builder calls only for declared inputs (ground
+    truth from the sim's own obstacles, for a controller that declares ``ground_truth``)."""
 
-    def act(self, world: SimWorld, t_s: float, goal: Goal) -> np.ndarray | None:
-        """Return the (6,) joint target for this tick, or None to hold."""
+    def __init__(self, controller: str, cfg: PipelineConfig | None = None):
+        self.controller_name = controller
+        self.pipeline: ControlPipeline = make_pipeline(controller, cfg or PipelineConfig(rate_hz=CONTROL_HZ))
+        self.observe = ObservationBuilder(self.pipeline.controller.needs)
 
+    @property
+    def perception(self) -> list[str]:
+        return sorted(self.observe.needs)
 
-class NominalController:
-    """The paper's nominal controller: differential IK toward the goal through the IK core (+ safety filter)."""
+    def reset(self) -> None:
+        self.pipeline.reset()
 
-    name = "nominal"
-
-    def __init__(self, cfg: IkConfig | None = None):
-        self.core = IkCore(cfg or IkConfig())
-        self._last_goal: Goal | None = None
-
-    def reset(self, world: SimWorld, scenario: Scenario) -> None:
-        self.core = IkCore(self.core.cfg, kin=self.core.kin)
-        self._last_goal = None
-
-    def act(self, world: SimWorld, t_s: float, goal: Goal) -> np.ndarray | None:
-        if goal != self._last_goal:
-            self.core.set_goal(goal)
-            self._last_goal = goal
-        return self.core.step(TickInputs(t_s, world.q, t_s)).q_cmd_rad
-
-
-CONTROLLERS: dict[str, Callable[[], Controller]] = {"nominal": NominalController}
+    def act(self, world: SimWorld, t_s: float, command: CommandState) -> np.ndarray | None:
+        """One tick at sim time ``t_s``: the (6,) safe joint command, or None (no command yet)."""
+        joints = Stamped((world.q, world.qd), t_s)
+        sources = {"ground_truth": lambda: Stamped(world.current_obstacles(), t_s)}
+        obs = self.observe.build(t_s, command, joints, sources=sources)
+        return self.pipeline.step(obs).q_cmd_rad
 
 
 @dataclass(frozen=True)
@@ -79,10 +76,10 @@ class TrialResult:
     wall_s: float
 
 
-def run_trial(scenario: Scenario, controller: Controller, seed: int) -> TrialResult:
+def run_trial(scenario: Scenario, runner: EvalRunner, seed: int) -> TrialResult:
     sc = scenario.randomized(seed)
     world = SimWorld(sc, seed=seed)  # loading the scenario sets its mode and tool
-    controller.reset(world, sc)
+    runner.reset()
     dt = 1.0 / CONTROL_HZ
     n = int(round(sc.duration_s * CONTROL_HZ))
     t0 = time.perf_counter()
@@ -90,7 +87,8 @@ def run_trial(scenario: Scenario, controller: Controller, seed: int) -> TrialRes
     for k in range(n):
         t = k * dt
         p, rpy = sc.goal_path.target_at(t)
-        q_cmd = controller.act(world, t, Goal(tuple(map(float, p)), tuple(map(float, rpy))))  # type: ignore[arg-type]
+        goal = Goal(tuple(map(float, p)), tuple(map(float, rpy)))  # type: ignore[arg-type]
+        q_cmd = runner.act(world, t, CommandState(goal, world.mode, world.tool))
         if q_cmd is not None:
             world.apply_command(q_cmd)
         world.step(dt)
@@ -121,30 +119,54 @@ class EvalArgs:
     scenario: tuple[str, ...] = field(default=("static_center",))
     """scenario files or packaged names"""
     controller: str = "nominal"
+    """a name from the controller registry (cobotguard.control.registry)"""
     trials: int = 10
     seed: int = 0
     detail: bool = False
+    realtime: bool = False
+    """run on the live services over Zenoh (router, sim, ik launched for the run), in real time: late
+    answers count as late. Default: headless, faster than real time, the sim waiting for each tick."""
+    goal_rate_hz: float = 10.0
+    """--realtime only: rate at which the goal path is streamed on cmd/goal (as `cobotguard play` does)"""
 
     def __post_init__(self) -> None:
-        if self.controller not in CONTROLLERS:
-            raise ValueError(f"unknown controller {self.controller!r}; known: {sorted(CONTROLLERS)}")
+        registry.spec(self.controller)  # unknown -> ValueError naming the known ones
         if self.trials < 1:
             raise ValueError("trials must be >= 1")
+        if self.goal_rate_hz <= 0:
+            raise ValueError("goal_rate_hz must be > 0")
+
+
+def run_live_trial(scenario: Scenario, live, seed: int, goal_rate_hz: float) -> TrialResult:
+    sc = scenario.randomized(seed)
+    r = live.run_trial(sc, goal_rate_hz)
+    return TrialResult(sc.name, seed, r["success"], r["final_error_m"], r["body_collision"], r["tool_violation"],
+                       r["counts_body_steps"], r["counts_tool_steps"], float("nan"), r["wall_s"])
 
 
 def evaluate(args: EvalArgs) -> dict:
-    controller = CONTROLLERS[args.controller]()
     scenarios = [load_scenario(s) for s in args.scenario]
     t0 = time.perf_counter()
     results: list[TrialResult] = []
     per_scenario = {}
-    for sc in scenarios:
-        rs = [run_trial(sc, controller, args.seed + i) for i in range(args.trials)]
-        per_scenario[sc.name] = summarize(rs)
-        results += rs
+    if args.realtime:
+        from cobotguard.eval_live import LiveSystem
+
+        with LiveSystem(args.controller) as live:
+            for sc in scenarios:
+                rs = [run_live_trial(sc, live, args.seed + i, args.goal_rate_hz) for i in range(args.trials)]
+                per_scenario[sc.name] = summarize(rs)
+                results += rs
+    else:
+        runner = EvalRunner(args.controller)
+        for sc in scenarios:
+            rs = [run_trial(sc, runner, args.seed + i) for i in range(args.trials)]
+            per_scenario[sc.name] = summarize(rs)
+            results += rs
     wall = time.perf_counter() - t0
     sim_s = sum(sc.duration_s for sc in scenarios) * args.trials
-    out = {"controller": args.controller, "seed": args.seed, **summarize(results),
+    out = {"controller": args.controller, "perception": sorted(registry.spec(args.controller).needs),
+           "backend": "live" if args.realtime else "headless", "seed": args.seed, **summarize(results),
            "scenarios": per_scenario, "wall_s": round(wall, 2), "real_time_factor": round(sim_s / wall, 2)}
     if args.detail:
         out["detail"] = [r.__dict__ for r in results]
@@ -159,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         report = evaluate(args)
-    except ScenarioError as exc:
+    except (ScenarioError, RuntimeError) as exc:
         print(f"cobotguard eval: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(report, indent=2))

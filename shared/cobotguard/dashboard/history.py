@@ -1,17 +1,18 @@
 """Scrolling history of the safety critic (body, tool) for the dashboard's uPlot, with the switch threshold.
 
-The ik switches to the RL policy when max(body, tool) >= 0.8 (paper Sections I-B and IV-B, Fig. 4E;
-``IkConfig.critic_threshold``), so the plot draws that line too. The value is restated here rather than
-imported so that the dashboard does not load Pinocchio; ``tests/test_dashboard_core.py`` pins the two together.
+The ik switches to the RL policy when V = max(V_body, V_tool) >= 0.8 (V_tool in Protective mode only; paper
+Eq. 3, Sections I-B and IV-B, Fig. 4E), so the plot draws that line too: the arbiter's default threshold.
 """
 
 from __future__ import annotations
 
 from collections import deque
 
+from cobotguard.control.arbiter import ArbiterConfig
+
 import numpy as np
 
-CRITIC_THRESHOLD = 0.8
+CRITIC_THRESHOLD = ArbiterConfig().critic_threshold
 
 
 class CriticHistory:

@@ -11,9 +11,10 @@ import time
 from collections import deque
 from dataclasses import dataclass
 
+from cobotguard.control.registry import ACTIVE_LABELS
+
 # Services a running system has (the launcher's graph); others that show up on the bus are listed too.
 EXPECTED_SERVICES = ("router", "sim", "ik", "perception", "policy", "dashboard", "recorder")
-CONTROLLERS = {"ik": "IK (nominal)", "policy": "RL policy (critic ≥ 0.8)", "hold": "hold (stopped / no state)"}
 
 
 @dataclass(frozen=True)
@@ -106,7 +107,7 @@ def health_html(alive: dict[str, bool]) -> str:
 def state_markdown(controller: str | None, command_state: dict | None, critic: tuple[float, float] | None,
                    sim_time_s: float | None = None) -> str:
     """The headline: active controller, accepted mode / goal / tool / stopped (``state/command``), critic."""
-    ctl = CONTROLLERS.get(controller or "", "— (no joint command)")
+    ctl = ACTIVE_LABELS.get(controller or "", "— (no joint command)")
     lines = [f"**Controller:** {ctl}"]
     cs = command_state or {}
     mode = cs.get("mode")

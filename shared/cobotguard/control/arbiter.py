@@ -1,0 +1,56 @@
+"""The paper's switch (Fig. 2, Eq. 3) between the precise IK and the reactive policy.
+
+V = max(V_body, V_tool), where V_tool counts only in Protective mode (in Engage the tool may touch the
+environment). With a fresh policy target and a fresh critic:
+- V < threshold (0.8): the state is safe, the policy's target *seeds* the iterative IK (precision);
+- V >= threshold: the policy's target is used directly (reactive avoidance).
+Without both (no policy running, or either stream stale), the pipeline's own controller drives the arm.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+from cobotguard.control.observation import Observation
+
+
+@dataclass(frozen=True)
+class ArbiterConfig:
+    critic_threshold: float = 0.8  # paper Section I-B
+    policy_stale_ticks: int = 3  # policy target / critic older than this many periods are ignored
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.critic_threshold < 1.0:
+            raise ValueError(f"critic_threshold must be in (0, 1), got {self.critic_threshold}")
+        if self.policy_stale_ticks < 1:
+            raise ValueError("policy_stale_ticks must be >= 1")
+
+
+class Decision(Enum):
+    CONTROLLER = "controller"  # no usable policy input: the pipeline's controller drives
+    REFINE = "refine"  # V < threshold: the policy target seeds the iterative IK
+    POLICY = "policy"  # V >= threshold: the policy target passes through
+
+
+def critic_value(critic: tuple[float, float], mode: str) -> float:
+    """Eq. 3: V = max(V_body, V_tool); V_tool counts only in Protective mode."""
+    body, tool = critic
+    return max(body, tool) if mode == "protective" else body
+
+
+class Arbiter:
+    def __init__(self, cfg: ArbiterConfig, dt_s: float):
+        self.cfg, self.dt_s = cfg, dt_s
+
+    def decide(self, obs: Observation) -> tuple[Decision, np.ndarray | None, float | None]:
+        """(decision, (6,) policy target or None, V or None)."""
+        max_age = self.cfg.policy_stale_ticks * self.dt_s + 1e-9
+        pt, cr = obs.policy_target, obs.critic
+        if pt is None or cr is None or pt.age_s(obs.now_s) > max_age or cr.age_s(obs.now_s) > max_age:
+            return Decision.CONTROLLER, None, None
+        v = critic_value(cr.value, obs.command.mode)
+        q = np.asarray(pt.value, dtype=float)
+        return (Decision.POLICY if v >= self.cfg.critic_threshold else Decision.REFINE), q, v

@@ -1,0 +1,83 @@
+"""The one controller registry: ``cobotguard ik --controller``, ``cobotguard eval --controller`` and the
+dashboard's display all read it. A name is registered only when a real controller stands behind it.
+
+Each entry declares the perception inputs its controller reads (``needs``, see
+:data:`cobotguard.control.observation.PERCEPTION_INPUTS`), so a result row can say which perception it
+used, and ground truth reaches only a controller that declares it. Factories import lazily: the registry
+itself stays light (the dashboard imports it; torch-backed controllers must not load there).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+
+from cobotguard.control.observation import Observation, check_needs
+
+if TYPE_CHECKING:  # the nominal IK loads Pinocchio; the dashboard reads this registry without it
+    from cobotguard.control.nominal import NominalIk
+
+
+class Controller(Protocol):
+    """Takes an observation, returns a (6,) joint target (absolute, rad), or None to hold this tick.
+
+    ``q_ref_rad`` is the previous safe command (what the arm tracks); the safety filter follows."""
+
+    name: str
+    active: str  # reported as the active controller while it drives the arm
+    needs: frozenset[str]
+
+    def reset(self) -> None: ...
+
+    def act(self, obs: Observation, q_ref_rad: np.ndarray) -> np.ndarray | None: ...
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    name: str
+    description: str
+    needs: frozenset[str]
+    factory: Callable[[NominalIk], Controller]  # gets the pipeline's nominal IK (the refiner)
+
+
+def _nominal(nominal: NominalIk) -> Controller:
+    from cobotguard.control.nominal import NominalController
+
+    return NominalController(nominal)
+
+
+CONTROLLERS: dict[str, ControllerSpec] = {
+    spec.name: spec
+    for spec in (
+        ControllerSpec("nominal", "differential IK with iterative refinement (no perception)", frozenset(), _nominal),
+    )
+}
+
+# Labels of the active-controller names the pipeline reports (JointCommand.controller, status).
+ACTIVE_LABELS: dict[str, str] = {
+    "ik": "IK (nominal, or refining the policy target)",
+    "policy": "RL policy (critic ≥ threshold)",
+    "hold": "hold (stopped / no state / no goal)",
+}
+
+
+def names() -> list[str]:
+    return sorted(CONTROLLERS)
+
+
+def spec(name: str) -> ControllerSpec:
+    try:
+        return CONTROLLERS[name]
+    except KeyError:
+        raise ValueError(f"unknown controller {name!r}; known: {names()}") from None
+
+
+def build(name: str, nominal: NominalIk) -> Controller:
+    s = spec(name)
+    controller = s.factory(nominal)
+    if check_needs(controller.needs) != s.needs:
+        raise RuntimeError(f"controller {name!r} declares {sorted(controller.needs)}, registry says {sorted(s.needs)}")
+    return controller

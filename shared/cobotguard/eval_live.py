@@ -1,0 +1,126 @@
+"""``cobotguard eval --realtime``: the scenarios on the live services over Zenoh (sim in the loop).
+
+A router, the sim and the ik service (with ``--controller``) are launched for the run on a free loopback
+port, as ``cobotguard launch`` would start them. Each trial is then played as a client would:
+1. the trial's scenario (jittered by its seed, so not jittered again) is sent on ``sim/scenario``: the sim
+   resets the episode (robot at the scenario's start, time 0, counters cleared); mode and tool go to the ik
+   on ``cmd/mode`` and ``cmd/tool``;
+2. the goal path is streamed on ``cmd/goal`` at ``goal_rate_hz``, timed by the sim's clock;
+3. the sim freezes the trial's outcome at the scenario's duration (``sim/status`` ``episode``: the same
+   success rule as the headless backend, ``SimWorld.episode_result``).
+Nothing waits for anybody: a late answer is late, so the deployed stack is measured as deployed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+from cobotguard.bus import BusConfig, command_publisher, open_session, query_json, wait_matching
+from cobotguard.control import registry
+from cobotguard.launch import free_port, start_service
+from cobotguard.scenario import Scenario
+
+LIVE_SERVICES = ("router", "sim", "ik")
+
+
+class LiveSystem:
+    """Router + sim + ik as processes on a free loopback port; a client session to drive them."""
+
+    def __init__(self, controller: str, log_dir: Path | None = None, camera: bool | None = None):
+        self.controller = controller
+        needs = registry.spec(controller).needs
+        self.camera = bool(needs - {"ground_truth"}) if camera is None else camera
+        self.log_dir = Path(log_dir or tempfile.mkdtemp(prefix="cobotguard-eval-"))
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.port = free_port()
+        endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.robot = f"eval{os.getpid()}"  # a key prefix of its own: never drives another running system
+        self.bus = BusConfig(robot=self.robot, connect=(endpoint,))
+        self.env = dict(os.environ, COBOTGUARD_ZENOH_CONNECT=endpoint, COBOTGUARD_ROBOT=self.robot,
+                        COBOTGUARD_ZENOH_LISTEN="tcp/127.0.0.1:0", PYTHONUNBUFFERED="1")
+        self.procs: dict = {}
+        self.session = None
+
+    def __enter__(self) -> LiveSystem:
+        endpoint = self.bus.connect[0]
+        self.procs["router"] = start_service("router", [], dict(self.env, COBOTGUARD_ZENOH_LISTEN=endpoint),
+                                             self.log_dir, "wb")
+        sim_args = [] if self.camera else ["--no-camera"]
+        self.procs["sim"] = start_service("sim", sim_args, self.env, self.log_dir, "wb")
+        self.procs["ik"] = start_service("ik", ["--controller", self.controller], self.env, self.log_dir, "wb")
+        self.session = open_session(self.bus)
+        k = self.bus.keys
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline:
+            st = query_json(self.session, k.status, timeout_s=1.0) or {}
+            alive = st.get("services") or {}
+            if all(alive.get(n) for n in ("sim", "ik")) and st.get("q") is not None:
+                break
+            self._check_procs()
+        else:
+            raise RuntimeError(f"live system did not come up in 60 s (logs: {self.log_dir})")
+        self.pub = {name: command_publisher(self.session, getattr(k, name))
+                    for name in ("goal", "mode", "tool", "scenario")}
+        for name, pub in self.pub.items():
+            if not wait_matching(pub, 10.0):
+                raise RuntimeError(f"nobody subscribes to {getattr(k, name)} (logs: {self.log_dir})")
+        return self
+
+    def _check_procs(self) -> None:
+        for name, p in self.procs.items():
+            if p.poll() is not None:
+                raise RuntimeError(f"{name} exited with {p.returncode} (log: {self.log_dir / (name + '.log')})")
+
+    def __exit__(self, *exc) -> None:
+        if self.session is not None:
+            self.session.close()
+        for p in reversed(list(self.procs.values())):
+            if p.poll() is None:
+                p.terminate()
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=5)
+            except Exception:  # noqa: BLE001 - a stuck process is killed, whatever went wrong
+                p.kill()
+
+    def sim_status(self, timeout_s: float = 2.0) -> dict:
+        return query_json(self.session, self.bus.keys.sim_status, timeout_s=timeout_s) or {}
+
+    def run_trial(self, sc: Scenario, goal_rate_hz: float) -> dict:
+        """Play one (already jittered) scenario; the sim's frozen ``episode`` result plus timing figures."""
+        self._check_procs()
+        self.pub["mode"].put(json.dumps({"mode": sc.mode}))
+        self.pub["tool"].put(json.dumps({"size": list(sc.tool.size), "offset": list(sc.tool.offset)}))
+        p0, rpy0 = sc.goal_path.target_at(0.0)
+        self.pub["goal"].put(json.dumps({"position": p0.tolist(), "rpy": rpy0.tolist()}))
+        self.pub["scenario"].put(json.dumps(sc.to_dict()))
+        # Wait for the reset: this scenario loaded and its clock restarted.
+        deadline = time.monotonic() + 10.0
+        while True:
+            st = self.sim_status(1.0)
+            if st.get("scenario") == sc.name and st.get("episode") is None and st.get("time_s", 1e9) < 1.0:
+                break
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"sim did not load scenario {sc.name!r} (log: {self.log_dir / 'sim.log'})")
+            time.sleep(0.02)
+        t_sim0, t_wall0 = float(st["time_s"]), time.monotonic()
+        period, n_goals, late = 1.0 / goal_rate_hz, 0, 0
+        while (t := t_sim0 + time.monotonic() - t_wall0) < sc.duration_s:
+            p, rpy = sc.goal_path.target_at(t)
+            self.pub["goal"].put(json.dumps({"position": p.tolist(), "rpy": rpy.tolist()}))
+            n_goals += 1
+            sleep = t_wall0 + n_goals * period - time.monotonic()
+            late += sleep < 0
+            time.sleep(max(0.0, sleep))
+        deadline = time.monotonic() + 10.0
+        while (episode := self.sim_status(1.0).get("episode")) is None:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"sim did not end scenario {sc.name!r} (log: {self.log_dir / 'sim.log'})")
+            time.sleep(0.02)
+        ik = query_json(self.session, self.bus.keys.status, timeout_s=2.0) or {}
+        return {**episode, "goals_sent": n_goals, "goals_late": late, "ik_missed_ticks": ik.get("missed_ticks"),
+                "wall_s": time.monotonic() - t_wall0}

@@ -1,0 +1,273 @@
+"""The controller pipeline without Zenoh, stage by stage and together: nominal IK convergence, the safety
+filter's limits, hold, the arbiter's switch (Eq. 3), the observation builder, the registry."""
+
+import numpy as np
+import pytest
+from cobotguard.control import registry
+from cobotguard.control.arbiter import Arbiter, ArbiterConfig, Decision, critic_value
+from cobotguard.control.hold import HoldConfig
+from cobotguard.control.kinematics import ArmKinematics
+from cobotguard.control.nominal import NominalConfig, NominalIk
+from cobotguard.control.observation import CommandState, ObservationBuilder, Stamped, UndeclaredInput
+from cobotguard.control.pipeline import ControlPipeline, PipelineConfig, make_pipeline
+from cobotguard.control.safety import SafetyFilter, SafetyLimits
+from cobotguard.interface.commands import Goal
+from cobotguard.robot.table import INDY7
+
+DT = 0.02
+HOME = np.array(INDY7.q_home_rad)
+
+
+@pytest.fixture(scope="module")
+def kin():
+    return ArmKinematics()
+
+
+class Core:
+    """The pipeline with a command state, driven like the ik service drives it (test helper)."""
+
+    def __init__(self, cfg: PipelineConfig | None = None, controller: str = "nominal"):
+        self.pipe = make_pipeline(controller, cfg)
+        self.observe = ObservationBuilder(self.pipe.controller.needs)
+        self.command = CommandState()
+
+    def set_goal(self, goal):
+        self.command = CommandState(goal, self.command.mode, self.command.tool, False)
+
+    def stop(self):
+        self.command = CommandState(self.command.goal, self.command.mode, self.command.tool, True)
+
+    @property
+    def q_cmd(self):
+        return self.pipe.q_cmd
+
+    def check_goal(self, goal, q):
+        return self.pipe.nominal.check_goal(goal, q)
+
+    def step(self, now, q=None, q_stamp=None, policy=None, policy_stamp=None, critic=None, critic_stamp=None):
+        obs = self.observe.build(
+            now, self.command,
+            None if q is None or q_stamp is None else Stamped((np.asarray(q), None), q_stamp),
+            None if policy is None else Stamped(policy, policy_stamp),
+            None if critic is None else Stamped(critic, critic_stamp))
+        return self.pipe.step(obs)
+
+
+def run_ideal(core: Core, q0, ticks, t0=0.0, **inp):
+    """Closed loop with a perfect position-controlled arm (q_meas = last command)."""
+    q, outs = np.array(q0, dtype=float), []
+    for k in range(ticks):
+        t = t0 + k * DT
+        out = core.step(t, q, t, **inp)
+        outs.append(out)
+        if out.q_cmd_rad is not None:
+            q = out.q_cmd_rad
+    return q, outs
+
+
+def test_ik_solve_converges_sub_micron(kin):
+    T = kin.fk(np.array([0.3, -0.2, -1.4, 0.1, -1.2, 0.4]))
+    r = kin.solve(HOME, T, max_iters=100, pos_tol_m=1e-7, rot_tol_rad=1e-6)
+    assert r.position_error_m < 1e-6 and r.rotation_error_rad < 1e-5
+
+
+@pytest.mark.parametrize("position", [(0.5, 0.2, 0.3), (0.35, -0.4, 0.15), (0.6, 0.0, 0.55)])
+def test_nominal_reaches_goal_within_1mm(kin, position):
+    core = Core()
+    goal = Goal(position, (np.pi, 0.0, 0.0))
+    assert core.check_goal(goal, HOME) is None
+    core.set_goal(goal)
+    q, outs = run_ideal(core, HOME, 250)
+    assert np.linalg.norm(kin.fk(q)[:3, 3] - position) < 1e-3
+    assert outs[-1].controller == "ik"
+
+
+def test_unreachable_goal_rejected():
+    core = Core()
+    reason = core.check_goal(Goal((0.9, 0.7, 0.95), (np.pi, 0.0, 0.0)), HOME)
+    assert reason is not None and "unreachable" in reason
+
+
+def test_commands_respect_joint_and_tcp_speed(kin):
+    core = Core(PipelineConfig(nominal=NominalConfig(cartesian_speed_m_s=0.5)))
+    core.set_goal(Goal((0.3, 0.45, 0.1), (np.pi, 0.0, 0.0)))
+    q, outs = run_ideal(core, HOME, 200)
+    qs = np.array([HOME] + [o.q_cmd_rad for o in outs])
+    vmax = 0.8 * INDY7.vmax_rad_s
+    assert np.all(np.abs(np.diff(qs, axis=0)) / DT <= vmax + 1e-9)
+    p = np.array([kin.tcp_position(x) for x in qs])
+    assert np.all(np.linalg.norm(np.diff(p, axis=0), axis=1) / DT <= 0.5 + 1e-6)
+
+
+def test_safety_filter_clamps_positions_speeds_and_rejects_nan(kin):
+    lim = SafetyLimits.from_robot(INDY7, DT)
+    f = SafetyFilter(lim, kin.tcp_position)
+    q0 = HOME.copy()
+    # a huge jump: scaled to the joint speed limit, direction kept
+    q, rep = f.apply(q0, q0 + np.array([1.0, 0, 0, 0, 0, 0]))
+    assert rep.joint_speed_scaled or rep.tcp_speed_scaled
+    assert abs(q[0] - q0[0]) <= 0.8 * INDY7.vmax_rad_s[0] * DT + 1e-12
+    # beyond the joint limit: clamped inside the limits (minus margin)
+    near = INDY7.upper_rad - 0.005
+    q, rep = f.apply(near, near + 0.01)
+    assert rep.position_clamped and np.all(q <= INDY7.upper_rad - INDY7.joint_limit_margin_rad + 1e-12)
+    # TCP speed: a wrist-free shoulder move that would exceed 0.5 m/s is cut to exactly the limit
+    q, rep = f.apply(q0, q0 + np.array([0.0, 0.04, 0, 0, 0, 0]))
+    v = np.linalg.norm(kin.tcp_position(q) - kin.tcp_position(q0)) / DT
+    assert rep.tcp_speed_scaled and v <= 0.5 + 1e-6 and v > 0.45
+    # NaN / wrong shape -> hold the previous command
+    for bad in (np.full(6, np.nan), np.zeros(5), np.array([0, 0, np.inf, 0, 0, 0.0])):
+        q, rep = f.apply(q0, bad)
+        assert rep.rejected and np.array_equal(q, q0)
+
+
+def test_stale_joint_state_holds():
+    core = Core()
+    core.set_goal(Goal((0.5, 0.2, 0.3), (np.pi, 0.0, 0.0)))
+    q, _ = run_ideal(core, HOME, 10)
+    q_last = core.q_cmd.copy()
+    # joint state stamped 3 ticks ago -> hold with the last command
+    out = core.step(1.0, q, 1.0 - 3 * DT)
+    assert out.controller == "hold" and np.array_equal(out.q_cmd_rad, q_last)
+    assert any(kind == "stale_joint_state" for _, kind, _ in out.events)
+    out = core.step(2.5, q, 1.0 - 3 * DT)
+    assert any(kind == "joint_state_lost" and lvl == "error" for lvl, kind, _ in out.events)
+    # exactly 2 ticks old is still fresh
+    out = core.step(2.0, q, 2.0 - 2 * DT)
+    assert out.controller == "ik"
+
+
+def test_no_command_before_first_joint_state():
+    out = Core().step(0.0)
+    assert out.q_cmd_rad is None and out.controller == "hold"
+
+
+def test_stop_holds_until_next_goal():
+    core = Core()
+    core.set_goal(Goal((0.5, 0.2, 0.3), (np.pi, 0.0, 0.0)))
+    q, _ = run_ideal(core, HOME, 5)
+    core.stop()
+    q2, outs = run_ideal(core, q, 5, t0=1.0)
+    assert all(o.controller == "hold" for o in outs) and np.array_equal(q2, q)
+    core.set_goal(Goal((0.5, 0.2, 0.3), (np.pi, 0.0, 0.0)))
+    _, outs = run_ideal(core, q2, 2, t0=2.0)
+    assert outs[-1].controller == "ik"
+
+
+def test_resync_after_large_tracking_error():
+    core = Core()
+    core.set_goal(Goal((0.5, 0.2, 0.3), (np.pi, 0.0, 0.0)))
+    run_ideal(core, HOME, 3)
+    q_far = HOME + 0.5
+    out = core.step(1.0, q_far, 1.0)
+    assert any(kind == "resync" for _, kind, _ in out.events)
+    assert np.abs(out.q_cmd_rad - q_far).max() <= 0.8 * INDY7.vmax_rad_s.max() * DT + 1e-9
+
+
+def test_policy_switching_on_critic_threshold(kin):
+    core = Core()
+    goal = Goal((0.5, 0.2, 0.3), (np.pi, 0.0, 0.0))
+    core.set_goal(goal)
+    q, _ = run_ideal(core, HOME, 3)
+    policy_q = q + np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.0])
+    # high risk -> the policy target passes through (within the safety filter)
+    out = core.step(1.0, q, 1.0, policy_q, 1.0, (0.9, 0.1), 1.0)
+    assert out.controller == "policy" and np.allclose(out.q_cmd_rad, policy_q)
+    # low risk -> the policy target seeds the iterative IK: the result tracks the goal line, not the policy
+    out = core.step(1.02, out.q_cmd_rad, 1.02, policy_q, 1.02, (0.1, 0.79), 1.02)
+    assert out.controller == "ik"
+    # stale policy -> nominal
+    out = core.step(2.0, out.q_cmd_rad, 2.0, policy_q, 1.0, (0.95, 0.95), 1.0)
+    assert out.controller == "ik"
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="Table I"):
+        NominalConfig(cartesian_speed_m_s=0.8)
+    with pytest.raises(ValueError):
+        ArbiterConfig(critic_threshold=1.5)
+    with pytest.raises(ValueError):
+        PipelineConfig(rate_hz=0.5)
+    with pytest.raises(ValueError):
+        HoldConfig(stale_ticks=0)
+
+
+# ------------------------------------------------------------------ stages on their own
+def _obs(now, mode="engage", policy=None, critic=None, stamp=None):
+    stamp = now if stamp is None else stamp
+    return ObservationBuilder().build(
+        now, CommandState(Goal((0.5, 0.2, 0.3), (np.pi, 0.0, 0.0)), mode),
+        Stamped((HOME, None), now),
+        None if policy is None else Stamped(policy, stamp), None if critic is None else Stamped(critic, stamp))
+
+
+def test_arbiter_eq3_tool_counts_only_in_protective_mode():
+    assert critic_value((0.3, 0.95), "engage") == 0.3
+    assert critic_value((0.3, 0.95), "protective") == 0.95
+    arb = Arbiter(ArbiterConfig(critic_threshold=0.8), DT)
+    target = HOME + 0.01
+    # the same critic: refine in Engage (the tool may touch), pass the policy through in Protective
+    assert arb.decide(_obs(1.0, "engage", target, (0.3, 0.95)))[0] is Decision.REFINE
+    d, q, v = arb.decide(_obs(1.0, "protective", target, (0.3, 0.95)))
+    assert d is Decision.POLICY and np.array_equal(q, target) and v == 0.95
+    # the threshold itself switches to the policy (V >= threshold)
+    assert arb.decide(_obs(1.0, "engage", target, (0.8, 0.0)))[0] is Decision.POLICY
+    assert arb.decide(_obs(1.0, "engage", target, (0.7999, 0.0)))[0] is Decision.REFINE
+
+
+def test_arbiter_needs_both_policy_and_critic_fresh():
+    arb = Arbiter(ArbiterConfig(policy_stale_ticks=3), DT)
+    target = HOME + 0.01
+    assert arb.decide(_obs(1.0, policy=target))[0] is Decision.CONTROLLER  # no critic
+    assert arb.decide(_obs(1.0, critic=(0.9, 0.9)))[0] is Decision.CONTROLLER  # no policy
+    assert arb.decide(_obs(1.0, policy=target, critic=(0.9, 0.9), stamp=1.0 - 3 * DT))[0] is Decision.POLICY
+    assert arb.decide(_obs(1.0, policy=target, critic=(0.9, 0.9), stamp=1.0 - 4 * DT))[0] is Decision.CONTROLLER
+
+
+def test_refine_seeds_the_ik_with_the_policy_and_lands_on_the_nominal_line(kin):
+    """V < threshold: the result is the nominal law's intermediate pose, whatever (nearby) seed the policy gave."""
+    nominal = NominalIk(NominalConfig(), DT, kin=kin)
+    nominal.set_goal(Goal((0.5, 0.2, 0.3), (np.pi, 0.0, 0.0)))
+    T_step = nominal.intermediate_target(HOME)
+    seed = HOME + np.array([0.02, -0.01, 0.01, 0.0, 0.01, 0.0])
+    assert np.linalg.norm(kin.fk(seed)[:3, 3] - T_step[:3, 3]) > 5e-3  # the seed alone is off by mm
+    q_refined = nominal.solve(seed, HOME)
+    assert np.linalg.norm(kin.fk(q_refined)[:3, 3] - T_step[:3, 3]) < 1e-5
+
+
+def test_observation_holds_only_declared_inputs():
+    calls = []
+
+    def ground_truth():
+        calls.append(1)
+        return Stamped(("box",), 0.0)
+
+    plain = ObservationBuilder().build(0.0, CommandState(), sources={"ground_truth": ground_truth})
+    with pytest.raises(UndeclaredInput, match="ground_truth"):
+        plain.input("ground_truth")
+    assert calls == []  # an undeclared input is never even computed
+    privileged = ObservationBuilder({"ground_truth"}).build(0.0, CommandState(), sources={"ground_truth": ground_truth})
+    assert privileged.input("ground_truth").value == ("box",) and calls == [1]
+    assert ObservationBuilder({"voxels"}).build(0.0, CommandState()).input("voxels") is None  # not arrived
+    with pytest.raises(ValueError, match="unknown perception input"):
+        ObservationBuilder({"x-ray"})
+
+
+def test_registry_names_real_controllers_only():
+    assert registry.names() == ["nominal"]
+    assert registry.spec("nominal").needs == frozenset()
+    with pytest.raises(ValueError, match="known: \\['nominal'\\]"):
+        registry.spec("ours")
+    pipe = make_pipeline("nominal")
+    assert isinstance(pipe, ControlPipeline) and pipe.controller.name == "nominal"
+    assert set(registry.ACTIVE_LABELS) >= {"ik", "policy", "hold", pipe.controller.active}
+
+
+def test_controller_returning_none_holds():
+    core = Core()
+    core.set_goal(Goal((0.5, 0.2, 0.3), (np.pi, 0.0, 0.0)))
+    run_ideal(core, HOME, 3)
+    q_last = core.q_cmd.copy()
+    core.pipe.controller.act = lambda obs, q_ref: None  # e.g. a perception input it needs is stale
+    out = core.step(1.0, q_last, 1.0)
+    assert out.controller == "hold" and np.array_equal(out.q_cmd_rad, q_last)

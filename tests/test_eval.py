@@ -1,0 +1,51 @@
+"""``cobotguard eval``: it runs the ik service's own pipeline, headless and on the live services."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from cobotguard import eval as ev
+from cobotguard.control.observation import CommandState, ObservationBuilder, Stamped
+from cobotguard.control.pipeline import make_pipeline
+from cobotguard.interface.commands import Goal
+from cobotguard.scenario import load_scenario
+from cobotguard.sim.world import SimWorld
+
+
+def test_eval_runner_issues_exactly_the_pipelines_commands():
+    """The eval runner is the ik service's pipeline fed by the same builder: same inputs, same commands."""
+    sc = load_scenario("free_space")
+    world = SimWorld(sc, seed=0)
+    runner = ev.EvalRunner("nominal")
+    reference = make_pipeline("nominal")
+    goal = Goal(*map(lambda v: tuple(map(float, v)), sc.goal_path.target_at(0.0)))
+    for k in range(30):
+        t = k * 0.02
+        command = CommandState(goal, world.mode, world.tool)
+        q_eval = runner.act(world, t, command)
+        obs = ObservationBuilder().build(t, command, Stamped((world.q, world.qd), t))
+        q_ref = reference.step(obs).q_cmd_rad
+        assert np.array_equal(q_eval, q_ref)
+        world.apply_command(q_eval)
+        world.step(0.02)
+
+
+def test_report_names_the_perception_used():
+    report = ev.evaluate(ev.EvalArgs(scenario=("free_space",), trials=1))
+    assert report["perception"] == [] and report["backend"] == "headless"
+    assert report["success_rate"] == 1.0 and report["mean_final_error_mm"] < 0.01
+
+
+@pytest.mark.slow
+def test_realtime_eval_on_live_services():
+    """--realtime launches router + sim + ik, plays the scenario over Zenoh and scores it with the same rule."""
+    r = subprocess.run([sys.executable, "-m", "cobotguard.cli", "eval", "--realtime", "--scenario", "free_space",
+                        "--trials", "1", "--detail"], capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stderr[-2000:]
+    report = json.loads(r.stdout)
+    assert report["backend"] == "live" and report["trials"] == 1
+    trial = report["detail"][0]
+    assert trial["success"] and not trial["body_collision"], trial
+    assert trial["final_error_m"] < 1e-3
