@@ -10,7 +10,6 @@ The dashboard publishes only JSON commands on request, so its death or lag chang
 
 from __future__ import annotations
 
-import json
 import logging
 import queue
 import signal
@@ -24,6 +23,7 @@ import zenoh
 from cobotguard.bus import BusConfig, Health, command_publisher, declare_alive, open_session, query_json
 from cobotguard.dashboard.commands import Outgoing
 from cobotguard.interface.keys import Keys
+from cobotguard.interface.payload import load_json
 
 log = logging.getLogger("cobotguard.dashboard")
 SERVICE = "dashboard"
@@ -111,7 +111,7 @@ class Bus:
         out = []
         while self.events:
             try:
-                ev = json.loads(self.events.popleft())
+                ev = load_json(self.events.popleft(), "events", ValueError)
             except ValueError:
                 continue
             if isinstance(ev, dict):

@@ -7,7 +7,6 @@ Frames: the viser world frame is the robot ``base`` (z up), metres.
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
@@ -33,6 +32,7 @@ from cobotguard.dashboard.scene import (
 from cobotguard.geometry import matrix_to_quat, rot_z
 from cobotguard.interface import messages as M
 from cobotguard.interface.commands import DEFAULT_RPY, CommandError, Tool
+from cobotguard.interface.payload import load_json
 from cobotguard.robot.gen import URDF_PATH
 from cobotguard.robot.table import INDY7
 from cobotguard.scenario import list_scenarios
@@ -255,7 +255,7 @@ class DashboardView:
             return None
         payload, recv_ns = item
         try:
-            msg = M.decode(cls, payload)
+            msg = M.decode_stream(name, payload)  # the bus key's limits and checks
         except M.DecodeError as exc:
             log.debug("%s: %s", name, exc)
             return None
@@ -293,7 +293,7 @@ class DashboardView:
         if item is None:
             return
         try:
-            cs = json.loads(item[0])
+            cs = load_json(item[0], "command_state", ValueError)
         except ValueError:
             return
         if not isinstance(cs, dict):

@@ -22,7 +22,8 @@ from dataclasses import dataclass, field
 import zenoh
 
 from cobotguard.interface.commands import event
-from cobotguard.interface.keys import DEFAULT_ROBOT, Keys
+from cobotguard.interface.keys import DEFAULT_ROBOT, Keys, attr_of
+from cobotguard.interface.payload import load_json
 
 log = logging.getLogger("cobotguard.bus")
 
@@ -187,8 +188,8 @@ def query_json(session: zenoh.Session, key: str, timeout_s: float = 2.0, payload
         for reply in session.get(key, timeout=max(remaining, 0.01), payload=payload or None):
             if reply.ok is not None:
                 try:
-                    return json.loads(reply.ok.payload.to_bytes())
-                except ValueError:
+                    return load_json(reply.ok.payload.to_bytes(), attr_of(key) or "status", ValueError)
+                except ValueError:  # malformed, too deep or over the limit: a hostile queryable
                     continue
         if deadline - time.monotonic() < 0.05:
             return None

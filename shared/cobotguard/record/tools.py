@@ -24,6 +24,8 @@ import numpy as np
 import tyro
 
 from cobotguard.interface import messages as M
+from cobotguard.interface.keys import attr_of
+from cobotguard.interface.payload import load_json
 from cobotguard.record.channels import OCTET_STREAM, header_of, spec_for, table_row
 
 
@@ -95,7 +97,7 @@ def decode(key: str, payload: bytes, full: bool = False):
             out[fd.name] = value
         return _bytes_to_summary(out, full)
     if spec.message_encoding == "json":
-        return json.loads(payload)
+        return load_json(payload, attr_of(key) or "events", ValueError)  # ValueError, never RecursionError
     return _bytes_to_summary(payload, full)
 
 
