@@ -29,6 +29,7 @@ from cobotguard.control.pipeline import PipelineConfig, make_pipeline
 from cobotguard.interface import messages as M
 from cobotguard.interface.commands import CommandError, parse_goal, parse_mode, parse_stop, parse_tool
 from cobotguard.interface.keys import Keys
+from cobotguard.interface.payload import load_json
 
 log = logging.getLogger("cobotguard.ik")
 SERVICE = "ik"
@@ -64,19 +65,19 @@ class Latest:
 
 
 def _joint_state(payload: bytes) -> tuple[tuple[np.ndarray, np.ndarray | None], int]:
-    js = M.decode(M.JointState, payload)
+    js = M.decode_stream("joint_state", payload)
     q = M.finite_vector(js.q_rad, 6, "JointState.q_rad")
     qd = M.finite_vector(js.qd_rad_s, 6, "JointState.qd_rad_s") if len(js.qd_rad_s) else None
     return (q, qd), js.header.origin_stamp_ns
 
 
 def _policy_target(payload: bytes) -> tuple[np.ndarray, int]:
-    pt = M.decode(M.PolicyTarget, payload)
+    pt = M.decode_stream("policy_target", payload)
     return M.finite_vector(pt.q_rad, 6, "PolicyTarget.q_rad"), pt.header.origin_stamp_ns
 
 
 def _critic(payload: bytes) -> tuple[tuple[float, float], int]:
-    c = M.decode(M.Critic, payload)
+    c = M.decode_stream("critic", payload)
     v = M.finite_vector([c.body, c.tool], 2, "Critic")
     if np.any(v < 0) or np.any(v > 1):
         raise M.DecodeError(f"Critic values must be in [0, 1], got {v.tolist()}")
@@ -151,8 +152,8 @@ class IkService:
 
     def _on_event(self, sample: zenoh.Sample) -> None:
         try:
-            ev = json.loads(sample.payload.to_bytes())
-        except ValueError:
+            ev = load_json(sample.payload.to_bytes(), "events", ValueError)
+        except ValueError:  # whatever a hostile payload raises (load_json)
             return
         if isinstance(ev, dict) and ev.get("level") == "error":
             self.last_error = f"{ev.get('service', '?')}: {ev.get('message', '')}"
