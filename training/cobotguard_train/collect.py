@@ -20,11 +20,12 @@ from pathlib import Path
 import numpy as np
 import torch
 import tyro
+from cobotguard.control.nominal import NominalConfig
 from tqdm import tqdm
 
 from .sim.config import CONFIGS
 from .sim.env import BatchedSim, State
-from .sim.nominal import NominalConfig, nominal_action
+from .sim.nominal import BatchedNominal, nominal_action
 
 FORMAT = "cobotguard-perception-v1"
 COSTS = ("collision", "tool_violation", "ee_speed", "joint_speed")
@@ -110,6 +111,7 @@ def run(cfg: CollectConfig, progress: bool = True) -> Path:
     cfg.out.mkdir(parents=True, exist_ok=True)
     scenario = CONFIGS[cfg.scenario]
     sim = BatchedSim(scenario, cfg.num_envs, cfg.device)
+    nominal = BatchedNominal(sim.kin, cfg.nominal, scenario.control_dt_s)
     manifest_path, ckpt_path = cfg.out / "manifest.json", cfg.out / "resume.pt"
     gen = torch.Generator(device=cfg.device).manual_seed(cfg.seed)
     if manifest_path.exists():
@@ -136,7 +138,7 @@ def run(cfg: CollectConfig, progress: bool = True) -> Path:
     for k in todo:
         frames: list[dict[str, np.ndarray]] = []
         for _ in range(cfg.steps_per_chunk):
-            state = sim.step(state, nominal_action(sim, state, cfg.nominal), gen, auto_reset=False)
+            state = sim.step(state, nominal_action(sim, state, nominal), gen, auto_reset=False)
             frames.append(frame_arrays(state, episode))
             if bool(state.done.any()):
                 n_new = int(state.done.sum().item())

@@ -12,21 +12,28 @@ torch controller must implement this same law (train-deploy parity).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from cobotguard.control.kinematics import ArmKinematics
 from cobotguard.control.observation import Observation
 from cobotguard.geometry import make_T, rotation_error, rpy_to_matrix
 from cobotguard.interface.commands import Goal
 from cobotguard.robot.table import INDY7, RobotTable
+
+if TYPE_CHECKING:  # Pinocchio is imported when a NominalIk is built: the config stays importable without it
+    from cobotguard.control.kinematics import ArmKinematics
 
 
 @dataclass(frozen=True)
 class NominalConfig:
     cartesian_speed_m_s: float = 0.25  # approach speed along the line (the Table I limit is 0.5)
     angular_speed_rad_s: float = 1.0
-    solve_iters: int = 30  # DLS iterations per tick
+    solve_iters: int = 30  # DLS iterations per tick (at most: a solve stops once within the tolerances)
+    dls_damping: float = 1e-3  # lambda^2 = dls_damping + 1e-2 ||e||^2 (ArmKinematics.solve)
+    dls_max_step_rad: float = 0.2  # largest joint change of one DLS iteration
+    solve_tol_m: float = 1e-5  # a solve stops when within these of the intermediate pose
+    solve_tol_rad: float = 1e-4
     reach_tol_m: float = 1e-3  # a goal whose best IK solution misses by more is unreachable
     reach_tol_rad: float = 1e-2
 
@@ -45,7 +52,11 @@ class NominalIk:
     def __init__(self, cfg: NominalConfig, dt_s: float, kin: ArmKinematics | None = None,
                  robot: RobotTable = INDY7):
         self.cfg, self.dt_s, self.robot = cfg, dt_s, robot
-        self.kin = kin or ArmKinematics(robot=robot)
+        if kin is None:
+            from cobotguard.control.kinematics import ArmKinematics
+
+            kin = ArmKinematics(robot=robot)
+        self.kin = kin
         self.goal: Goal | None = None
         self._T_goal: np.ndarray | None = None
 
@@ -90,7 +101,10 @@ class NominalIk:
     def solve(self, seed_rad: np.ndarray, q_ref_rad: np.ndarray) -> np.ndarray:
         """(6,) joints reaching this tick's intermediate pose (from ``q_ref``), iterated from ``seed``."""
         T_step = self.intermediate_target(q_ref_rad)
-        return self.kin.solve(np.asarray(seed_rad, dtype=float), T_step, max_iters=self.cfg.solve_iters).q_rad
+        c = self.cfg
+        return self.kin.solve(np.asarray(seed_rad, dtype=float), T_step, max_iters=c.solve_iters,
+                              pos_tol_m=c.solve_tol_m, rot_tol_rad=c.solve_tol_rad, damping=c.dls_damping,
+                              max_step_rad=c.dls_max_step_rad).q_rad
 
 
 class NominalController:

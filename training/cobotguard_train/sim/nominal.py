@@ -1,58 +1,104 @@
-"""The nominal controller of Section III-D-3: batched damped-least-squares differential IK toward the target.
+"""The deployed nominal controller, batched in torch: the same law as ``cobotguard.control.nominal`` (the ik
+service's), so that the safety critic learns the future violations of the controller that is deployed (Eq. 1)
+and the batched evaluator refines policy targets exactly as the ik service does.
 
-It runs in the data-collection rollouts (the safety critic estimates *its* future violations, Eq. 1) and
-knows nothing about obstacles. It commands the residual joint target the env expects (``q_des = q + a``),
-pre-compensating the first-order joint lag so that the joints move at the velocity it asks for, and keeps
-that velocity inside the Table I speed limits (a margin below 0.8 x the joint limits and 0.5 m/s at the TCP).
+Per env and tick: the pose one step along the straight Cartesian line from FK(q_ref) to the target
+(``cartesian_speed_m_s``; ``angular_speed_rad_s`` along the rotation geodesic), solved by iterative
+damped-least-squares IK from a seed (lambda^2 = damping + 1e-2 ||e||^2, steps capped at ``dls_max_step_rad``,
+joint limits minus the table's margin after every iteration, an env stops iterating once within the
+tolerances). The numbers come from the one :class:`cobotguard.control.nominal.NominalConfig`.
+``tests/test_train_nominal.py`` pins this to the Pinocchio implementation (1e-4 rad).
+Shapes: E envs, dof = 6.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
+from cobotguard.control.nominal import NominalConfig
 
-from .env import BatchedSim, State
-from .kinematics import orientation_error
-
-
-@dataclass(frozen=True)
-class NominalConfig:
-    """Gains [1/s], DLS damping (dimensionless, on a Jacobian in m and rad) and speed caps."""
-
-    gain_pos: float = 3.0
-    gain_rot: float = 2.0
-    damping: float = 0.05
-    joint_speed_fraction: float = 0.7
-    tcp_speed_max_m_s: float = 0.4
-
-    def __post_init__(self) -> None:
-        if min(self.gain_pos, self.gain_rot, self.damping, self.tcp_speed_max_m_s) <= 0:
-            raise ValueError("nominal: gains, damping and speed cap must be positive")
-        if not 0 < self.joint_speed_fraction <= 1:
-            raise ValueError("nominal: joint_speed_fraction must be in (0, 1]")
+from .kinematics import TorchKinematics, axis_angle_to_matrix
 
 
-def nominal_action(sim: BatchedSim, state: State, cfg: NominalConfig = NominalConfig()) -> torch.Tensor:
-    """State of E envs -> residual joint targets (E, dof) [rad] driving the TCP toward its target pose."""
-    kin, dt = sim.kin, sim.cfg.control_dt_s
-    T = kin.link_transforms(state.q)
-    J = kin.jacobian(T)  # (E, 6, dof)
-    # Desired TCP twist (E, 6): proportional to the pose error.
-    err = torch.cat([cfg.gain_pos * (state.target_pos - T[:, -1, :3, 3]),
-                     cfg.gain_rot * orientation_error(state.target_R, T[:, -1, :3, :3])], -1)
-    v = err[:, :3]
-    v = v * (cfg.tcp_speed_max_m_s / v.norm(dim=-1, keepdim=True).clamp_min(cfg.tcp_speed_max_m_s))
-    err = torch.cat([v, err[:, 3:]], -1)
-    # DLS: qdot = J^T (J J^T + lambda^2 I)^-1 twist
-    A = J @ J.transpose(1, 2) + cfg.damping**2 * torch.eye(6, device=J.device)
-    qdot = (J.transpose(1, 2) @ torch.linalg.solve(A, err.unsqueeze(-1))).squeeze(-1)
-    # Uniform scaling keeps the direction while meeting both speed caps.
-    vmax = cfg.joint_speed_fraction * kin.vmax
-    s_joint = (qdot.abs() / vmax).max(dim=-1).values
-    s_tcp = (J[:, :3] @ qdot.unsqueeze(-1)).squeeze(-1).norm(dim=-1) / cfg.tcp_speed_max_m_s
-    qdot = qdot / torch.maximum(torch.maximum(s_joint, s_tcp), torch.ones_like(s_joint)).unsqueeze(-1)
-    # The joints close (1 - exp(-dt / tau)) of the gap per step: command gap = wanted step / that fraction.
-    alpha = 1.0 - math.exp(-dt / sim.cfg.joint_tau_s)
-    return qdot * dt / alpha
+def log3(R: torch.Tensor) -> torch.Tensor:
+    """Rotations (..., 3, 3) -> rotation vectors (..., 3) [rad] (the matrix logarithm, any angle in [0, pi])."""
+    tr = R.diagonal(dim1=-2, dim2=-1).sum(-1)
+    angle = torch.arccos(((tr - 1.0) / 2.0).clamp(-1.0, 1.0))
+    v = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    sin = torch.sin(angle)
+    # angle / (2 sin angle) -> 1/2 as angle -> 0 (series beyond a tiny angle, where the division is exact enough)
+    small = angle < 1e-4
+    scale = torch.where(small, 0.5 + angle**2 / 12.0, angle / (2.0 * torch.where(small, torch.ones_like(sin), sin)))
+    w = v * scale.unsqueeze(-1)
+    # Near pi, v vanishes: the axis is the dominant column of (R + I) / 2, signed by v.
+    A = (R + torch.eye(3, dtype=R.dtype, device=R.device)) / 2.0
+    col = A.diagonal(dim1=-2, dim2=-1).argmax(-1)
+    axis = torch.gather(A, -1, col[..., None, None].expand(*A.shape[:-1], 1)).squeeze(-1)
+    axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    sign = torch.where((axis * v).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(R.dtype)
+    near_pi = (math.pi - angle) < 1e-3
+    return torch.where(near_pi.unsqueeze(-1), sign * axis * angle.unsqueeze(-1), w)
+
+
+class BatchedNominal:
+    """The nominal law on E envs at once (constant tensors only; no state)."""
+
+    def __init__(self, kin: TorchKinematics, cfg: NominalConfig | None = None, dt_s: float = 0.02):
+        self.kin, self.cfg, self.dt_s = kin, cfg or NominalConfig(), dt_s
+        margin = kin.robot.joint_limit_margin_rad
+        self.lower = kin.q_lower + margin
+        self.upper = kin.q_upper - margin
+
+    def intermediate_target(self, q_ref: torch.Tensor, p_goal: torch.Tensor, R_goal: torch.Tensor):
+        """(E, dof) previous command, goal (E, 3) and (E, 3, 3) -> this tick's pose: (E, 3), (E, 3, 3)."""
+        T = self.kin.tcp(self.kin.link_transforms(q_ref))
+        p, R = T[:, :3, 3], T[:, :3, :3]
+        dp = p_goal - p
+        n = dp.norm(dim=-1, keepdim=True)
+        step = self.cfg.cartesian_speed_m_s * self.dt_s
+        p_step = torch.where(n <= step, p_goal, p + dp * (step / n.clamp_min(1e-12)))
+        w = log3(R_goal @ R.transpose(-1, -2))
+        a = w.norm(dim=-1, keepdim=True)
+        a_step = self.cfg.angular_speed_rad_s * self.dt_s
+        R_partial = axis_angle_to_matrix(w * (a_step / a.clamp_min(1e-12))) @ R
+        R_step = torch.where((a <= a_step).unsqueeze(-1), R_goal, R_partial)
+        return p_step, R_step
+
+    def solve(self, seed: torch.Tensor, p_step: torch.Tensor, R_step: torch.Tensor,
+              iters: int | None = None) -> torch.Tensor:
+        """Iterative DLS from ``seed`` (E, dof) to the poses (E, 3), (E, 3, 3) -> joints (E, dof)."""
+        c = self.cfg
+        kin = self.kin
+        q = seed.clamp(self.lower, self.upper)
+        eye = torch.eye(6, dtype=q.dtype, device=q.device)
+        for _ in range(c.solve_iters if iters is None else iters):
+            T = kin.link_transforms(q)
+            T_tcp = T[:, -1]
+            e = torch.cat([p_step - T_tcp[:, :3, 3], log3(R_step @ T_tcp[:, :3, :3].transpose(-1, -2))], -1)
+            active = (e[:, :3].norm(dim=-1) > c.solve_tol_m) | (e[:, 3:].norm(dim=-1) > c.solve_tol_rad)
+            J = kin.jacobian(T)
+            lam2 = c.dls_damping + 1e-2 * (e * e).sum(-1)
+            A = J @ J.transpose(1, 2) + lam2[:, None, None] * eye
+            dq = (J.transpose(1, 2) @ torch.linalg.solve(A, e.unsqueeze(-1))).squeeze(-1)
+            big = dq.abs().amax(-1, keepdim=True)
+            dq = dq * torch.where(big > c.dls_max_step_rad, c.dls_max_step_rad / big.clamp_min(1e-12), 1.0)
+            q = torch.where(active.unsqueeze(-1), (q + dq).clamp(self.lower, self.upper), q)
+        return q
+
+    def __call__(self, q_ref: torch.Tensor, p_goal: torch.Tensor, R_goal: torch.Tensor,
+                 seed: torch.Tensor | None = None, iters: int | None = None) -> torch.Tensor:
+        """Absolute joint targets (E, dof) of this tick; ``seed`` defaults to ``q_ref`` (the nominal law),
+        a policy target makes it the arbiter's refinement."""
+        p_step, R_step = self.intermediate_target(q_ref, p_goal, R_goal)
+        return self.solve(q_ref if seed is None else seed, p_step, R_step, iters)
+
+
+def nominal_action(sim, state, nominal: BatchedNominal | None = None) -> torch.Tensor:
+    """The env's residual action (E, dof) [rad] that makes ``q_des`` the nominal law's target.
+
+    The law starts from the previous joint target (``state.q_des_1``: what the arm tracks, as the ik
+    service starts from its previous safe command)."""
+    nominal = nominal or BatchedNominal(sim.kin, dt_s=sim.cfg.control_dt_s)
+    q_target = nominal(state.q_des_1, state.target_pos, state.target_R)
+    return q_target - state.q
