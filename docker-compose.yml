@@ -1,3 +1,6 @@
+# GENERATED from shared/cobotguard/graph.py by `python -m cobotguard.graph --write`: edit the graph, not this
+# file (tests/test_graph.py fails when it is stale).
+#
 # cobotguard on Docker compose: `make docker-up` (builds what is missing, then `up -d`), or by hand:
 #   make docker-base docker-build && docker-compose up -d     (or `docker compose up -d`)
 # Works with both the `docker compose` plugin and the `docker-compose` 1.29 tool (no `version:` key, no
@@ -6,20 +9,17 @@
 #   COBOTGUARD_LOG            log level of every service (default INFO)
 #   COBOTGUARD_ROUTER_PORT    host port of the router, published on 127.0.0.1 only (default 7447): host tools
 #                             connect with COBOTGUARD_ZENOH_CONNECT=tcp/127.0.0.1:<port>
-#   COBOTGUARD_SIM_ARGS       extra `cobotguard sim` arguments (e.g. `--scenario crossing_0.2 --no-camera`)
-#   COBOTGUARD_IK_ARGS        extra `cobotguard ik` arguments
+#   COBOTGUARD_<NODE>_ARGS    extra `cobotguard <node>` arguments, e.g. COBOTGUARD_SIM_ARGS=`--scenario crossing_0.2
+#                             --no-camera`, COBOTGUARD_IK_ARGS, COBOTGUARD_DASHBOARD_ARGS, COBOTGUARD_RECORDER_ARGS
 #   COBOTGUARD_DASHBOARD_PORT host port of the dashboard, on 127.0.0.1 only (default 8080)
-#   COBOTGUARD_DASHBOARD_ARGS, COBOTGUARD_RECORDER_ARGS   extra arguments of those services
 #   BASE_IMAGE                base of every image (default: the public python:3.11-slim-bookworm; on machines
 #                             without a registry `make docker-base` builds a local image under that name)
-# Profiles: (none) router, sim, ik, dashboard, recorder; `gpu` adds the torch services (slots below);
-# `real` adds the hardware bridge (slot below).
+# Profiles: (none) the nodes of the graph that need no GPU; `gpu` adds the torch nodes (perception, policy) once
+# they exist; `real` adds the hardware bridge (slot at the end).
 #
-# Topology (FIELD-NOTES, Zenoh): the router is found by its service name; every other service is a peer that
-# connects to it, listens on all container interfaces (peers gossip their locators through the router and
-# connect to each other directly), multicast scouting off (it fails silently in containers).
-#
-# Adding a service = one block like `sim` below: a command, its health check line, what it waits for.
+# Topology (Zenoh): the router is found by its service name; every other service is a peer that connects to it,
+# listens on all container interfaces (peers gossip their locators through the router and connect to each
+# other directly), multicast scouting off (it fails silently in containers).
 
 x-build: &build
   context: .
@@ -35,7 +35,8 @@ x-env: &env
   COBOTGUARD_ZENOH_LISTEN: tcp/0.0.0.0:0
 
 # Health = the service's liveliness token on the bus (`cobotguard health <service>`: a Zenoh client that asks
-# the router for alive/<service>; ~0.25 s of CPU). Each service restates `test` with its own name.
+# the router for alive/<service>; ~0.25 s of CPU). A service holds it only while its loops meet their
+# deadlines (cobotguard.node). Each service restates `test` with its own name.
 x-health: &health
   interval: 5s
   timeout: 5s
@@ -46,7 +47,7 @@ x-service: &service
   image: cobotguard:core
   build: *build
   init: true  # a real PID 1 that forwards SIGTERM and reaps; services stop cleanly on `down`
-  restart: unless-stopped
+  restart: unless-stopped  # a node ends with exit 70 when a supervised loop crashes: compose starts it again
   stop_grace_period: 5s
   environment: *env
   logging:
@@ -57,18 +58,16 @@ x-needs-router: &needs-router
   router:
     condition: service_healthy
 
-# For the torch services (perception, policy): reserve one NVIDIA GPU (needs the NVIDIA container toolkit).
+# For the torch nodes (profile gpu, image learn): one NVIDIA GPU (needs the NVIDIA container toolkit). Spelled as
+# `deploy: *gpu` beside `<<: *service`, not as a merge of two anchors: which of `<<: [*a, *b]` wins differs
+# between YAML libraries (PyYAML 6.0 and 6.0.4 disagree).
 x-gpu: &gpu
-  image: cobotguard:learn
-  build: { <<: *build, target: learn }
-  profiles: ["gpu"]
-  deploy:
-    resources:
-      reservations:
-        devices:
-          - driver: nvidia
-            count: 1
-            capabilities: [gpu]
+  resources:
+    reservations:
+      devices:
+        - driver: nvidia
+          count: 1
+          capabilities: [gpu]
 
 services:
   router:
@@ -95,6 +94,10 @@ services:
     depends_on: *needs-router
     healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "ik", "--quiet"] }
 
+  # perception (planned; profile gpu, image learn): its block appears here when services/perception/main.py exists.
+
+  # policy (planned; profile gpu, image learn): its block appears here when services/policy/main.py exists.
+
   # The dashboard (viser) listens on all interfaces inside its container; the host sees it on 127.0.0.1 only.
   dashboard:
     <<: *service
@@ -106,8 +109,8 @@ services:
     depends_on: *needs-router
     healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "dashboard", "--quiet"] }
 
-  # The recorder waits for `recorder/start` (or `--autostart` in COBOTGUARD_RECORDER_ARGS); MCAP files go to
-  # the `recordings` volume (`docker cp` or `docker run -v cobotguard_recordings:/r ...` to get them out).
+  # The recorder waits for `recorder/start` (or `--autostart` in COBOTGUARD_RECORDER_ARGS); MCAP files go to the
+  # `recordings` volume (`docker cp` or `docker run -v cobotguard_recordings:/r ...` to get them out).
   recorder:
     <<: *service
     image: cobotguard:ui
@@ -118,15 +121,7 @@ services:
     depends_on: *needs-router
     healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "recorder", "--quiet"] }
 
-  # Slot, profile `gpu` (`docker-compose --profile gpu up -d`): the torch services.
-  # perception:
-  #   <<: [*gpu, *service]  # the first wins: gpu image, build and profile
-  #   command: ["perception"]
-  #   depends_on: *needs-router
-  #   healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "perception", "--quiet"] }
-  # policy: the same with "policy".
-
-  # Slot, profile `real`: the Indy7 hardware bridge, in place of the sim:
+  # Slot, profile `real`: the Indy7 hardware bridge, in place of the sim (a node of the graph once it exists):
   #   docker-compose --profile real up -d router ik bridge
   # bridge:
   #   <<: *service

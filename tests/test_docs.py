@@ -2,6 +2,7 @@
 
 from pathlib import Path
 
+from cobotguard import graph
 from cobotguard.interface.keys import limits_markdown_table, markdown_table
 from cobotguard.interface.messages import proto_text
 
@@ -13,6 +14,15 @@ def test_interface_doc_matches_code():
     assert markdown_table() in doc, "docs/interface.md key table is stale (regenerate from keys.markdown_table())"
     assert proto_text() in doc, "docs/interface.md proto schema is stale (messages.proto_text())"
     assert limits_markdown_table() in doc, "docs/interface.md limits are stale (keys.limits_markdown_table())"
+
+
+def test_interface_doc_shows_the_process_graph():
+    doc = (ROOT / "docs" / "interface.md").read_text()
+    assert graph.markdown() in doc, "docs/interface.md graph table is stale (graph.markdown())"
+    assert graph.mermaid() in doc, "docs/interface.md data-flow diagram is stale (graph.mermaid())"
+    supervision = doc.split("## Supervision and health", 1)[1]
+    for n in graph.available_nodes():  # the supervision section names the workers of every node that runs
+        assert f"| `{n.name}` |" in supervision, f"docs/interface.md: no supervision row for {n.name}"
 
 
 def test_readme_opens_with_the_two_commands():

@@ -1,49 +1,23 @@
 """``cobotguard launch``: run the whole system locally, one process per service (what ``make demo`` does).
 
-The graph is data: :data:`GRAPH` lists the services in start order with their arguments. Each is
-started as ``cobotguard <service>`` with the bus environment, supervised (restarted with back-off if it
-dies), and stopped with SIGTERM on Ctrl-C. Logs go to ``--log-dir`` (default ``runs/launch``).
+The graph is data (:data:`cobotguard.graph.NODES`): every node of it that exists is started, in its order,
+as ``cobotguard <node>`` with its bus environment (:func:`cobotguard.graph.environment`), supervised
+(restarted with back-off when it exits: a crash, or exit 70 from a node whose supervised loop crashed), and
+stopped with SIGTERM on Ctrl-C. Logs go to ``--log-dir`` (default ``runs/launch``).
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import signal
 import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
-
-@dataclass(frozen=True)
-class Node:
-    name: str
-    args: tuple[str, ...] = ()
-    module: str = ""  # only launched if this module is importable (a service that has landed)
-
-
-GRAPH: tuple[Node, ...] = (
-    Node("router"),
-    Node("sim"),
-    Node("ik"),
-    Node("perception", module="cobotguard_services.perception.main"),
-    Node("policy", module="cobotguard_services.policy.main"),
-    Node("dashboard", module="cobotguard_services.dashboard.main"),
-    Node("recorder", module="cobotguard_services.recorder.main"),  # idle until recorder/start
-)
-
-
-def available(node: Node) -> bool:
-    if not node.module:
-        return True
-    try:
-        return importlib.util.find_spec(node.module) is not None
-    except ModuleNotFoundError:
-        return False
+from cobotguard.graph import NODES, NodeSpec, environment
 
 
 def free_port() -> int:
@@ -75,19 +49,18 @@ class Launcher:
     """Starts the nodes and restarts any that exits: after 0.5 s, doubling per restart up to 10 s; a node
     that had run for ``healthy_s`` before it exited starts again from the shortest delay."""
 
-    def __init__(self, nodes: list[Node], env: dict, log_dir: Path, extra: dict[str, list[str]],
-                 node_env: dict[str, dict] | None = None, healthy_s: float = 60.0):
-        self.nodes, self.env, self.log_dir, self.extra = nodes, env, log_dir, extra
-        self.node_env = node_env or {}  # per-node environment in place of ``env`` (the router's listen endpoint)
+    def __init__(self, nodes: list[NodeSpec], node_env: dict[str, dict], log_dir: Path, extra: dict[str, list[str]],
+                 healthy_s: float = 60.0):
+        self.nodes, self.node_env, self.log_dir, self.extra = nodes, node_env, log_dir, extra
         self.healthy_s = healthy_s
         self.procs: dict[str, subprocess.Popen] = {}
         self.started: dict[str, float] = {}
         self.restarts: dict[str, int] = {}
         log_dir.mkdir(parents=True, exist_ok=True)
 
-    def start(self, node: Node) -> None:
-        args = [*node.args, *self.extra.get(node.name, [])]
-        self.procs[node.name] = start_service(node.name, args, self.node_env.get(node.name, self.env), self.log_dir)
+    def start(self, node: NodeSpec) -> None:
+        self.procs[node.name] = start_service(node.name, self.extra.get(node.name, []), self.node_env[node.name],
+                                              self.log_dir)
         self.started[node.name] = time.monotonic()
 
     def restart_delay(self, name: str, now: float) -> float:
@@ -134,12 +107,12 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--port", type=int, default=int(os.environ.get("COBOTGUARD_ROUTER_PORT", "7447")))
     ap.add_argument("--scenario", default=None, help="scenario the sim starts with (name or file)")
     a = ap.parse_args(argv)
-    nodes = [n for n in GRAPH if available(n) and (not a.only or n.name in a.only or n.name == "router")]
+    nodes = [n for n in NODES if n.available() and (not a.only or n.name in a.only or n.router)]
     endpoint = f"tcp/127.0.0.1:{a.port}"
-    env = dict(os.environ, COBOTGUARD_ZENOH_CONNECT=endpoint, PYTHONUNBUFFERED="1")
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    node_env = {n.name: dict(env, **environment(n, endpoint, listen="tcp/127.0.0.1:0")) for n in nodes}
     extra = {"sim": ["--scenario", a.scenario]} if a.scenario else {}
-    router_env = dict(env, COBOTGUARD_ZENOH_LISTEN=endpoint)
-    launcher = Launcher(nodes, env, Path(a.log_dir), extra, node_env={"router": router_env})
+    launcher = Launcher(nodes, node_env, Path(a.log_dir), extra)
     stop_flag = [False]
 
     def on_signal(*_):

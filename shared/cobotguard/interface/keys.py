@@ -17,29 +17,48 @@ RATE_JOINT_STATE_HZ = 50.0
 RATE_CONTROL_HZ = 50.0
 RATE_DEPTH_HZ = 15.0
 
-# (attribute, relative key, kind, encoding, producer, description). kind: stream | command | query | event | token
-TABLE: tuple[tuple[str, str, str, str, str, str], ...] = (
-    ("joint_state", "state/joints", "stream", "JointState", "sim / bridge", "measured joints, 50 Hz"),
-    ("depth", "sensor/depth", "stream", "DepthFrame", "sim / bridge", "depth frames, >= 15 Hz"),
-    ("joint_command", "control/joint_command", "stream", "JointCommand", "ik", "safe joint targets, 50 Hz"),
-    ("command_state", "state/command", "stream", "json", "ik", "accepted goal/mode/tool/stop (on change + 2 Hz)"),
-    ("voxels", "perception/voxels", "stream", "VoxelGrid", "perception", "measured occupancy input grid"),
-    ("occupancy", "perception/occupancy", "stream", "VoxelGrid", "perception", "predicted collidable occupancy"),
-    ("latent", "perception/latent", "stream", "Latent", "perception", "encoder latent for the policy"),
-    ("critic", "perception/critic", "stream", "Critic", "perception", "safety critic (body, tool)"),
-    ("policy_target", "policy/target", "stream", "PolicyTarget", "policy", "policy joint target, 50 Hz"),
-    ("goal", "cmd/goal", "command", "json", "any client", '{"position": [x,y,z], "rpy": [r,p,y]}'),
-    ("mode", "cmd/mode", "command", "json", "any client", '{"mode": "engage" | "protective"}'),
-    ("tool", "cmd/tool", "command", "json", "any client", '{"size": [sx,sy,sz], "offset": [ox,oy,oz]}'),
-    ("stop", "cmd/stop", "command", "json", "any client", "{} controlled stop, holds until the next goal"),
-    ("scenario", "sim/scenario", "command", "json", "any client", "sim only: scenario or {\"obstacles\": [...]}"),
-    ("status", "status", "query", "json", "ik", "system status"),
-    ("sim_status", "sim/status", "query", "json", "sim", "sim time, obstacles, collision counts"),
-    ("recorder_start", "recorder/start", "query", "json", "recorder", 'start MCAP recording {"key_expr", "name", ...}'),
-    ("recorder_stop", "recorder/stop", "query", "json", "recorder", "stop recording, finish the file (index)"),
-    ("recorder_status", "recorder/status", "query", "json", "recorder", "recording?, files, messages per key"),
-    ("events", "events", "event", "json", "every service", "errors and notable events"),
-    ("alive", "alive", "token", "-", "every service", "liveliness tokens alive/<service>"),
+# (attribute, relative key, kind, encoding, producer, consumers, description).
+# kind: stream | command | query | event | token. producer / consumers: nodes of the process graph
+# (``cobotguard.graph``, which tests/test_graph.py holds these two columns to), "any client", "bridge" (the
+# planned hardware bridge, in place of the sim), "every service"; ", " lists, " / " alternatives. The
+# recorder, which records every key, is not listed as a consumer.
+TABLE: tuple[tuple[str, str, str, str, str, str, str], ...] = (
+    ("joint_state", "state/joints", "stream", "JointState", "sim / bridge", "ik, perception, policy, dashboard",
+     "measured joints, 50 Hz"),
+    ("depth", "sensor/depth", "stream", "DepthFrame", "sim / bridge", "perception, dashboard",
+     "depth frames, >= 15 Hz"),
+    ("joint_command", "control/joint_command", "stream", "JointCommand", "ik", "sim / bridge, dashboard",
+     "safe joint targets, 50 Hz"),
+    ("command_state", "state/command", "stream", "json", "ik", "sim, perception, policy, dashboard",
+     "accepted goal/mode/tool/stop (on change + 2 Hz)"),
+    ("voxels", "perception/voxels", "stream", "VoxelGrid", "perception", "dashboard", "measured occupancy input grid"),
+    ("occupancy", "perception/occupancy", "stream", "VoxelGrid", "perception", "dashboard",
+     "predicted collidable occupancy"),
+    ("latent", "perception/latent", "stream", "Latent", "perception", "policy", "encoder latent for the policy"),
+    ("critic", "perception/critic", "stream", "Critic", "perception", "ik, dashboard", "safety critic (body, tool)"),
+    ("policy_target", "policy/target", "stream", "PolicyTarget", "policy", "ik, dashboard",
+     "policy joint target, 50 Hz"),
+    ("goal", "cmd/goal", "command", "json", "dashboard, any client", "ik", '{"position": [x,y,z], "rpy": [r,p,y]}'),
+    ("mode", "cmd/mode", "command", "json", "dashboard, any client", "ik", '{"mode": "engage" | "protective"}'),
+    ("tool", "cmd/tool", "command", "json", "dashboard, any client", "ik",
+     '{"size": [sx,sy,sz], "offset": [ox,oy,oz]}'),
+    ("stop", "cmd/stop", "command", "json", "dashboard, any client", "ik",
+     "{} controlled stop, holds until the next goal"),
+    ("scenario", "sim/scenario", "command", "json", "dashboard, any client", "sim",
+     "sim only: scenario or {\"obstacles\": [...]}"),
+    ("status", "status", "query", "json", "ik", "dashboard, any client", "system status"),
+    ("sim_status", "sim/status", "query", "json", "sim", "dashboard, any client",
+     "sim time, obstacles, collision counts"),
+    ("recorder_start", "recorder/start", "query", "json", "recorder", "dashboard, any client",
+     'start MCAP recording {"key_expr", "name", ...}'),
+    ("recorder_stop", "recorder/stop", "query", "json", "recorder", "dashboard, any client",
+     "stop recording, finish the file (index)"),
+    ("recorder_status", "recorder/status", "query", "json", "recorder", "dashboard, any client",
+     "recording?, files, messages per key"),
+    ("events", "events", "event", "json", "every service", "ik, dashboard, any client",
+     "errors and notable events"),
+    ("alive", "alive", "token", "-", "every service", "ik, dashboard, any client",
+     "liveliness tokens alive/<service>, held while the service works"),
 )
 
 # ---------------------------------------------------------------- limits (docs/interface.md, "Limits")
@@ -129,11 +148,11 @@ class Keys:
 
 def markdown_table(robot: str = DEFAULT_ROBOT) -> str:
     k = Keys(robot)
-    rows = ["| key | kind | encoding | producer | what |", "|---|---|---|---|---|"]
-    for _attr, rel, kind, enc, producer, desc in TABLE:
+    rows = ["| key | kind | encoding | producer | consumers | what |", "|---|---|---|---|---|---|"]
+    for _attr, rel, kind, enc, producer, consumers, desc in TABLE:
         key = k.key(rel) + ("/<service>" if kind == "token" else "")
         cell = desc.replace("|", "\\|")
-        rows.append(f"| `{key}` | {kind} | {enc} | {producer} | {cell} |")
+        rows.append(f"| `{key}` | {kind} | {enc} | {producer} | {consumers} | {cell} |")
     return "\n".join(rows) + "\n"
 
 

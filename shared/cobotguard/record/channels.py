@@ -78,7 +78,7 @@ def split_key(key: str) -> tuple[str, str] | None:
     return parts[1], parts[2]
 
 
-def table_row(key: str) -> tuple[str, str, str, str, str, str] | None:
+def table_row(key: str) -> tuple[str, ...] | None:
     """The keys.TABLE row of ``key`` (any robot chunk), or None."""
     parts = split_key(key)
     if parts is None:
