@@ -20,6 +20,8 @@ import numpy as np
 
 from cobotguard.robot.table import INDY7, RobotTable
 
+BISECTION_ITERS = 20  # halvings of the TCP-speed scale (resolution 1e-6 of the step)
+
 
 @dataclass(frozen=True)
 class SafetyLimits:
@@ -85,7 +87,7 @@ class SafetyFilter:
         if not ok(s):
             tcp_scaled = True
             lo, hi = 0.0, s
-            for _ in range(20):
+            for _ in range(BISECTION_ITERS):
                 mid = 0.5 * (lo + hi)
                 lo, hi = (mid, hi) if ok(mid) else (lo, mid)
             s = lo
