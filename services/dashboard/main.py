@@ -5,14 +5,15 @@ Threads, so that the dashboard can never slow the control loop (``services/dashb
 - the render thread (:class:`~cobotguard_services.dashboard.view.DashboardView`) decodes what it finds and
   updates the scene and panels at ``render_hz`` (<= 15 Hz);
 - a sender thread publishes the commands that GUI callbacks queue; a poller asks ``status`` / ``sim/status``.
-The dashboard publishes only JSON commands on request, so its death or lag changes nothing for the robot.
+The three are supervised workers of a :class:`cobotguard.node.Node`, each restarted if it raises (they hold
+nothing the next call cannot rebuild). The dashboard publishes only JSON commands on request, so its death or
+lag changes nothing for the robot.
 """
 
 from __future__ import annotations
 
 import logging
 import queue
-import signal
 import threading
 import time
 from collections import deque
@@ -20,10 +21,11 @@ from dataclasses import dataclass
 
 import tyro
 import zenoh
-from cobotguard.bus import BusConfig, Health, command_publisher, declare_alive, open_session, query_json
+from cobotguard.bus import BusConfig, Health, command_publisher, query_json
 from cobotguard.dashboard.commands import Outgoing
 from cobotguard.interface.keys import Keys
 from cobotguard.interface.payload import load_json
+from cobotguard.node import Node
 
 log = logging.getLogger("cobotguard.dashboard")
 SERVICE = "dashboard"
@@ -154,34 +156,25 @@ class Bus:
             stop.wait(max(0.0, period - (time.monotonic() - t0)))
 
 
-def run(cfg: DashboardConfig, bus_cfg: BusConfig, stop: threading.Event) -> None:
+def run(cfg: DashboardConfig, bus_cfg: BusConfig, stop: threading.Event | None = None) -> int:
     import viser
     from cobotguard_services.dashboard.view import DashboardView
 
-    session = open_session(bus_cfg)
-    server = viser.ViserServer(host=cfg.host, port=cfg.port, label="cobotguard", verbose=False)
-    try:
-        bus = Bus(session, bus_cfg.keys, cfg)
-        view = DashboardView(server, bus, cfg)
-        threads = [threading.Thread(target=f, args=(stop,), name=f"dashboard-{f.__name__}", daemon=True)
-                   for f in (bus.sender, bus.poller, view.render_loop)]
-        for t in threads:
-            t.start()
-        token = declare_alive(session, bus_cfg.keys, SERVICE)
-        log.info("dashboard on http://%s:%d (robot %s)", cfg.host, cfg.port, bus_cfg.robot)
-        stop.wait()
-        token.undeclare()
-        for t in threads:
-            t.join(timeout=2.0)
-    finally:
-        server.stop()
-        session.close()
+    with Node(SERVICE, bus_cfg, stop=stop) as node:
+        server = viser.ViserServer(host=cfg.host, port=cfg.port, label="cobotguard", verbose=False)
+        try:
+            bus = Bus(node.session, bus_cfg.keys, cfg)
+            view = DashboardView(server, bus, cfg)
+            # deadlines: a recorder query may take 3 s, a status poll up to 3 x 1 s, a render far less
+            node.worker("sender", bus.sender, deadline_s=10.0)
+            node.worker("poller", bus.poller, deadline_s=10.0)
+            node.worker("render", view.render_loop, deadline_s=5.0)
+            log.info("dashboard on http://%s:%d (robot %s)", cfg.host, cfg.port, bus_cfg.robot)
+            return node.run()
+        finally:
+            server.stop()
 
 
 def main(argv: list[str] | None = None) -> int:
     cfg = tyro.cli(DashboardConfig, args=argv, prog="cobotguard dashboard", description="cobotguard browser dashboard")
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    run(cfg, BusConfig.from_env(), stop)
-    return 0
+    return run(cfg, BusConfig.from_env())
