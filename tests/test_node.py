@@ -233,8 +233,13 @@ def test_bus_worker_crash_is_published_and_the_worker_restarted(bus, watch):
     wait_until(lambda: health.snapshot().get("flaky_node") is False, 10, what="token gone after stop")
 
 
-def test_bus_stalled_loop_drops_the_token_and_it_comes_back(bus, watch):
+def test_bus_stalled_loop_drops_the_token_and_it_comes_back(bus, session, watch):
+    """A loop stuck past its deadline withdraws the node's token (as `cobotguard status` shows, through ik's
+    status queryable) and declares it again once it ticks."""
+    from cobotguard.bus import query_json
+
     health, changes, ev = watch
+    bus.start("ik")  # answers `status`, whose "services" is read from liveliness
     stall = threading.Event()
     ticks = []
 
@@ -242,21 +247,30 @@ def test_bus_stalled_loop_drops_the_token_and_it_comes_back(bus, watch):
         ticks.append(now)
         if stall.is_set():
             stall.clear()
-            time.sleep(1.2)  # a stuck step: past the 0.4 s deadline
+            time.sleep(3.0)  # a stuck step: far past the 0.4 s deadline
+
+    def services() -> dict:
+        st = query_json(session, bus.keys.status, timeout_s=2.0)
+        return {} if st is None else st["services"]
 
     node = Node("stall_node", bus.config())
     node.loop("control", 0.02, step, deadline_s=0.4)
     th, code = _run_in_thread(node)
-    wait_until(lambda: health.snapshot().get("stall_node") is True, 10, what="stall_node alive")
-    stall.set()
-    wait_until(lambda: ("stall_node", False) in changes, 5, what="token withdrawn while stalled")
-    wait_until(lambda: changes.count(("stall_node", True)) >= 2, 5, what="token back after the stall")
-    assert ev.of("stall_node", "stalled") and "'control'" in ev.of("stall_node", "stalled")[0]["message"]
-    wait_until(lambda: ev.of("stall_node", "recovered"), 5, what="recovered event")
-    n = len(ticks)
-    wait_until(lambda: len(ticks) > n + 10, 5, what="the loop ticking on after the stall")
-    node.stop.set()
-    th.join(10)
+    try:
+        wait_until(lambda: services().get("stall_node") is True, 30, what="stall_node alive in ik's status")
+        stall.set()
+        wait_until(lambda: ("stall_node", False) in changes, 5, what="token withdrawn while stalled")
+        wait_until(lambda: services().get("stall_node") is False, 3, what="status shows the stalled node")
+        wait_until(lambda: changes.count(("stall_node", True)) >= 2, 5, what="token back after the stall")
+        assert ev.of("stall_node", "stalled") and "'control'" in ev.of("stall_node", "stalled")[0]["message"]
+        wait_until(lambda: ev.of("stall_node", "recovered"), 5, what="recovered event")
+        wait_until(lambda: services().get("stall_node") is True, 5, what="status shows it back")
+        n = len(ticks)
+        wait_until(lambda: len(ticks) > n + 10, 5, what="the loop ticking on after the stall")
+    finally:
+        node.stop.set()
+        th.join(10)
+        bus.stop("ik")
     assert code == [0]
 
 

@@ -4,7 +4,10 @@ Thin shell over :class:`cobotguard.control.pipeline.ControlPipeline` (controller
 filter -> hold; keys, rates and config: ``services/ik/README.md``). The observation each tick is built by
 the same :class:`~cobotguard.control.observation.ObservationBuilder` that ``cobotguard eval`` uses.
 Threads: Zenoh callbacks only enqueue; a command worker validates JSON commands (goal reachability
-needs IK solves, which must not stall the control tick); the control loop owns the core.
+needs IK solves, which must not stall the control tick); the control loop owns the core. Both are supervised
+workers of a :class:`cobotguard.node.Node`: the command worker is restarted if it raises (the command it was
+checking is dropped, with a ``worker_crashed`` error event); the control loop ends the process (exit 70) so
+that launch / compose start a fresh ik, which re-seeds from the measured joints.
 """
 
 from __future__ import annotations
@@ -12,7 +15,6 @@ from __future__ import annotations
 import json
 import logging
 import queue
-import signal
 import sys
 import threading
 import time
@@ -21,15 +23,15 @@ from dataclasses import dataclass, replace
 import numpy as np
 import tyro
 import zenoh
-from cobotguard.bus import BusConfig, Events, Health, declare_alive, open_session, reply_json, stream_publisher
+from cobotguard.bus import BusConfig, Health, stream_publisher
 from cobotguard.control import registry
 from cobotguard.control.nominal import NominalIk
 from cobotguard.control.observation import CommandState, ObservationBuilder, Stamped
 from cobotguard.control.pipeline import PipelineConfig, make_pipeline
 from cobotguard.interface import messages as M
 from cobotguard.interface.commands import CommandError, parse_goal, parse_mode, parse_stop, parse_tool
-from cobotguard.interface.keys import Keys
 from cobotguard.interface.payload import load_json
+from cobotguard.node import Latest, Node
 
 log = logging.getLogger("cobotguard.ik")
 SERVICE = "ik"
@@ -44,24 +46,21 @@ class IkServiceConfig:
     pipeline: PipelineConfig = PipelineConfig()
     """Rate, nominal IK, arbiter (critic threshold) and hold settings."""
     command_state_hz: float = 2.0  # republish rate of the accepted command state (and on every change)
+    loop_deadline_s: float = 0.5
+    """The control loop must come round at least this often [s] (it does every 1.5 periods even without
+    joint state), or ik withdraws its liveliness token ``alive/ik`` until it does again."""
+    command_deadline_s: float = 5.0
+    """The longest one command check (goal reachability: IK solves) may take before ik counts as stalled [s]."""
 
     def __post_init__(self) -> None:
         registry.spec(self.controller)  # unknown name -> ValueError naming the known ones
+        if not (self.loop_deadline_s > 0 and self.command_deadline_s > 0):
+            raise ValueError("loop_deadline_s and command_deadline_s must be > 0")
 
 
-class Latest:
-    """Latest valid stream sample with its local receive time (monotonic) and origin stamp."""
-
-    def __init__(self):
-        self.value = None
-        self.stamp_s: float | None = None
-        self.origin_ns = 0
-
-    def set(self, value, stamp_s: float, origin_ns: int) -> None:
-        self.value, self.stamp_s, self.origin_ns = value, stamp_s, origin_ns
-
-    def stamped(self) -> Stamped | None:
-        return None if self.stamp_s is None else Stamped(self.value, self.stamp_s)
+def _stamped(slot: Latest) -> Stamped | None:
+    """The last valid sample of ``slot`` with its receive time (read under the slot's lock)."""
+    return None if slot.stamp_s is None else Stamped(slot.value, slot.stamp_s)
 
 
 def _joint_state(payload: bytes) -> tuple[tuple[np.ndarray, np.ndarray | None], int]:
@@ -85,16 +84,16 @@ def _critic(payload: bytes) -> tuple[tuple[float, float], int]:
 
 
 class IkService:
-    def __init__(self, session: zenoh.Session, keys: Keys, cfg: IkServiceConfig):
+    def __init__(self, node: Node, cfg: IkServiceConfig):
+        session, keys = node.session, node.keys
         self.session, self.keys, self.cfg = session, keys, cfg
         self.core = make_pipeline(cfg.controller, cfg.pipeline)
         self.observe = ObservationBuilder(self.core.controller.needs)
         # the command worker's own nominal IK, with its own Pinocchio data (thread safety)
         self.checker = NominalIk(cfg.pipeline.nominal, cfg.pipeline.dt_s)
         self.command = CommandState()
-        self.events = Events(session, keys, SERVICE)
+        self.events = node.events
         self.health = Health(keys).attach(session)
-        self.joint, self.policy, self.critic = Latest(), Latest(), Latest()
         self.last_error: str | None = None
         self._lock = threading.Lock()
         self._status: dict = {}
@@ -112,18 +111,15 @@ class IkService:
         # Streams are decoded and validated in their callbacks (microseconds), so that every bad sample is
         # reported, none is hidden by a newer good one, and a bad one never replaces the last valid value.
         self._joint_arrived = threading.Event()
-        self._stream_lock = threading.Lock()
-        self.sub_joint = session.declare_subscriber(
-            keys.joint_state, self._stream(self.joint, _joint_state, "bad_joint_state", self._joint_arrived))
-        self.sub_policy = session.declare_subscriber(
-            keys.policy_target, self._stream(self.policy, _policy_target, "bad_policy_target"))
-        self.sub_critic = session.declare_subscriber(keys.critic, self._stream(self.critic, _critic, "bad_critic"))
-        self._subs = [
-            session.declare_subscriber(getattr(keys, name), self._enqueue(name))
-            for name in ("goal", "mode", "tool", "stop")
-        ]
-        self._subs.append(session.declare_subscriber(keys.events, self._on_event))
-        self.queryable = session.declare_queryable(keys.status, self._on_status)
+        self._stream_lock = threading.Lock()  # shared by the three holders: one snapshot of all per tick
+        self.joint = node.latest(keys.joint_state, _joint_state, "bad_joint_state", self._joint_arrived,
+                                 self._stream_lock)
+        self.policy = node.latest(keys.policy_target, _policy_target, "bad_policy_target", lock=self._stream_lock)
+        self.critic = node.latest(keys.critic, _critic, "bad_critic", lock=self._stream_lock)
+        for name in ("goal", "mode", "tool", "stop"):
+            node.subscribe(getattr(keys, name), self._enqueue(name))
+        node.subscribe(keys.events, self._on_event)
+        node.queryable(keys.status, self._status_reply)
 
     # ---------------------------------------------------------------- callbacks (Zenoh threads: tiny)
     def _enqueue(self, name: str):
@@ -135,21 +131,6 @@ class IkService:
 
         return cb
 
-    def _stream(self, slot: Latest, decode, kind: str, arrived: threading.Event | None = None):
-        def cb(sample: zenoh.Sample) -> None:
-            t_arrival = time.monotonic()  # staleness is judged from the arrival time
-            try:
-                value, origin_ns = decode(sample.payload.to_bytes())
-            except M.DecodeError as exc:
-                self.events.error(kind, str(exc))
-                return
-            with self._stream_lock:
-                slot.set(value, t_arrival, origin_ns)
-            if arrived is not None:
-                arrived.set()
-
-        return cb
-
     def _on_event(self, sample: zenoh.Sample) -> None:
         try:
             ev = load_json(sample.payload.to_bytes(), "events", ValueError)
@@ -158,12 +139,12 @@ class IkService:
         if isinstance(ev, dict) and ev.get("level") == "error":
             self.last_error = f"{ev.get('service', '?')}: {ev.get('message', '')}"
 
-    def _on_status(self, query: zenoh.Query) -> None:
+    def _status_reply(self, _payload: bytes | None) -> dict:
         with self._lock:
             status = dict(self._status)
         status["services"] = self.health.snapshot()
         status["last_error"] = self.last_error
-        reply_json(query, status)
+        return status
 
     # ---------------------------------------------------------------- command worker
     def command_worker(self, stop: threading.Event) -> None:
@@ -214,8 +195,8 @@ class IkService:
     def tick(self, now: float) -> None:
         self._apply_accepted()
         with self._stream_lock:  # one consistent snapshot of the three streams for this tick
-            joints, origin_ns = self.joint.stamped(), self.joint.origin_ns
-            policy, critic = self.policy.stamped(), self.critic.stamped()
+            joints, origin_ns = _stamped(self.joint), self.joint.origin_ns
+            policy, critic = _stamped(self.policy), _stamped(self.critic)
         obs = self.observe.build(now, self.command, joints, policy, critic, sources={"critic": lambda: critic})
         out = self.core.step(obs)
         q_meas = obs.q_rad
@@ -279,27 +260,17 @@ class IkService:
                 next_state = now + state_period
 
 
-def run(cfg: IkServiceConfig, bus: BusConfig, stop: threading.Event) -> None:
+def run(cfg: IkServiceConfig, bus: BusConfig, stop: threading.Event | None = None) -> int:
     # The command worker's IK solves hold the GIL; switch threads often so the 50 Hz tick never waits.
     sys.setswitchinterval(0.0005)
-    session = open_session(bus)
-    try:
-        svc = IkService(session, bus.keys, cfg)
-        token = declare_alive(session, bus.keys, SERVICE)
-        worker = threading.Thread(target=svc.command_worker, args=(stop,), name="ik-commands", daemon=True)
-        worker.start()
+    with Node(SERVICE, bus, stop=stop) as node:
+        svc = IkService(node, cfg)
+        node.worker("commands", svc.command_worker, on_crash="restart", deadline_s=cfg.command_deadline_s)
+        node.worker("control", svc.run, on_crash="exit", deadline_s=cfg.loop_deadline_s)
         log.info("ik running at %.0f Hz on %s", cfg.pipeline.rate_hz, bus.keys.prefix)
-        svc.run(stop)
-        token.undeclare()
-        worker.join(timeout=1.0)
-    finally:
-        session.close()
+        return node.run()
 
 
 def main(argv: list[str] | None = None) -> int:
     cfg = tyro.cli(IkServiceConfig, args=argv, description="cobotguard IK service")
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    run(cfg, BusConfig.from_env(), stop)
-    return 0
+    return run(cfg, BusConfig.from_env())
