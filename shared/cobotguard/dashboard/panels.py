@@ -12,9 +12,11 @@ from collections import deque
 from dataclasses import dataclass
 
 from cobotguard.control.registry import ACTIVE_LABELS
+from cobotguard.graph import NODES
 
-# Services a running system has (the launcher's graph); others that show up on the bus are listed too.
-EXPECTED_SERVICES = ("router", "sim", "ik", "perception", "policy", "dashboard", "recorder")
+# Services a running system has (the process graph, planned nodes included: "not started" until they land);
+# others that show up on the bus are listed too.
+EXPECTED_SERVICES = tuple(n.name for n in NODES)
 
 
 @dataclass(frozen=True)
