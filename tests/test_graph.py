@@ -114,3 +114,17 @@ def test_environment_per_role():
         "COBOTGUARD_ZENOH_CONNECT": "tcp/127.0.0.1:7000", "COBOTGUARD_ZENOH_LISTEN": "tcp/127.0.0.1:0"}
     with pytest.raises(KeyError, match="no node"):
         graph.by_name("bridge")
+
+
+def test_cli_commands_are_the_graph_nodes_that_exist(capsys):
+    from cobotguard import cli
+
+    assert cli.main(["--help"]) == 0
+    usage = capsys.readouterr().out
+    for n in graph.NODES:
+        assert cli.COMMANDS[n.name][0] == n.command
+        assert (f"  {n.name} " in usage) == n.available(), n.name
+    for n in graph.NODES:
+        if not n.available():
+            assert cli.main([n.name]) == 2
+            assert f"services/{n.name}/main.py does not exist yet" in capsys.readouterr().err

@@ -2,7 +2,8 @@
 
 Each command is a ``module:function`` taking ``argv`` (list of strings) and returning an exit code. The
 modules are imported only when their command runs, so ``cobotguard --help`` stays fast and a service
-never pulls in another one's dependencies (torch, viser, ...).
+never pulls in another one's dependencies (torch, viser, ...). The services are the nodes of the process
+graph (:data:`cobotguard.graph.NODES`, pure data): a planned node becomes a command when its module lands.
 """
 
 from __future__ import annotations
@@ -12,11 +13,10 @@ import logging
 import os
 import sys
 
+from cobotguard.graph import NODES
+
 COMMANDS: dict[str, tuple[str, str]] = {
-    "router": ("cobotguard_services.router.main:main", "Zenoh router for the cobotguard bus"),
-    "sim": ("cobotguard_services.sim.main:main", "MuJoCo Indy7 simulation service"),
-    "ik": ("cobotguard_services.ik.main:main", "IK service: nominal controller + safety filter"),
-    "dashboard": ("cobotguard_services.dashboard.main:main", "browser dashboard (viser) on http://127.0.0.1:8080"),
+    **{n.name: (n.command, n.what) for n in NODES},
     "launch": ("cobotguard.launch:main", "run the whole system locally (what `make demo` does)"),
     "eval": ("cobotguard.eval:main", "evaluate a controller on scenarios in the MuJoCo sim"),
     "send": ("cobotguard.tools.send:main", "send a JSON command (goal, mode, tool, stop, scenario)"),
@@ -25,7 +25,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "health": ("cobotguard.tools.health:main", "exit 0 iff a service's liveliness token is up (healthchecks)"),
     "bench-latency": ("cobotguard.bench.latency:main", "bus latency benchmark of the running system"),
     "gen-robot": ("cobotguard.robot.gen:main", "regenerate indy7.urdf / indy7.xml from the robot table"),
-    "recorder": ("cobotguard_services.recorder.main:main", "MCAP recorder service (start/stop/status queryables)"),
     "record": ("cobotguard_services.recorder.main:record_main", "record the bus to MCAP now (Ctrl-C stops)"),
     "replay": ("cobotguard.record.replay:main", "publish an MCAP recording back onto the keys"),
     "rerun": ("cobotguard.record.rerun_log:main", "rerun view (live or .rrd) of the bus or of an MCAP file"),
@@ -36,9 +35,15 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def _planned() -> set[str]:
+    """Graph nodes whose service module has not landed (no command yet)."""
+    return {n.name for n in NODES if not n.available()}
+
+
 def _usage() -> str:
     width = max(len(n) for n in COMMANDS)
-    rows = "\n".join(f"  {n.ljust(width)}  {d}" for n, (_, d) in COMMANDS.items())
+    planned = _planned()
+    rows = "\n".join(f"  {n.ljust(width)}  {d}" for n, (_, d) in COMMANDS.items() if n not in planned)
     return f"usage: cobotguard <command> [args]\n\ncommands:\n{rows}\n"
 
 
@@ -58,6 +63,11 @@ def main(argv: list[str] | None = None) -> int:
     name, rest = args[0], args[1:]
     if name not in COMMANDS:
         print(f"cobotguard: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    node = next((n for n in NODES if n.name == name), None)
+    if node is not None and not node.available():
+        print(f"cobotguard: {name} is a planned node of the graph; services/{name}/main.py does not exist yet",
+              file=sys.stderr)
         return 2
     module, func = COMMANDS[name][0].split(":")
     setup_logging()
