@@ -137,7 +137,22 @@ def test_a_finished_worker_stops_the_node_with_exit_0():
     sup.start()
     assert stop.wait(5)
     sup.join()
-    assert sup.exit_code == 0 and rep.items == []
+    assert sup.exit_code == 0 and rep.items == [] and sup.snapshot()["job"]["state"] == "done"
+
+
+@pytest.mark.parametrize("code, expected", [(0, 0), (None, 0), (3, 3), ("bad config", 1)])
+def test_system_exit_in_a_worker_ends_the_node_with_its_code(code, expected):
+    stop, rep = threading.Event(), Reports()
+    sup = Supervisor(stop, rep)
+
+    def job(hb):
+        raise SystemExit(code)
+
+    sup.add("job", job)
+    sup.start()
+    assert stop.wait(5)
+    sup.join()
+    assert sup.exit_code == expected and (rep.kinds() == ["worker_crashed"]) == bool(expected)
 
 
 def test_a_stalled_worker_is_reported_and_its_recovery_too():

@@ -226,20 +226,21 @@ class Supervisor:
                     return
                 w.state = "backoff"
                 if self.stop.wait(delay):
-                    return
+                    break
                 w.restarts += 1
                 w.state = "running"
                 w.heartbeat.beat()
                 continue
             except SystemExit as exc:  # a worker may end the process on purpose, with its own code
-                code = exc.code if isinstance(exc.code, int) else 1
-                self._fail(w, code, f"worker {w.name!r} exited with {code}: {exc.code}")
-                return
+                code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+                if code:
+                    self._fail(w, code, f"worker {w.name!r} exited with {code}: {exc.code}")
+                    return
             if not self.stop.is_set():
                 log.info("%s: worker %s finished: stopping", self.service, w.name)
                 self.stop.set()
             break
-        w.state = "done" if w.state != "failed" else w.state
+        w.state = "done"
 
     def _crashed(self, w: _Worker, exc: Exception) -> float | None:
         """Report a crash; the back-off before the restart [s], or None if the node must end."""
