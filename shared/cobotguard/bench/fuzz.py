@@ -42,6 +42,7 @@ from cobotguard.interface.commands import (
     parse_tool,
 )
 from cobotguard.interface.keys import PAYLOAD_MAX_BYTES, SCENARIO_MAX_OBSTACLES, VOXEL_DIMS, Keys
+from cobotguard.interface.payload import load_json
 from cobotguard.record.control import parse_start
 from cobotguard.scenario import ScenarioError, load_scenario, parse_scenario_payload
 
@@ -252,8 +253,8 @@ class Watch:
 
     def _on_event(self, sample) -> None:
         try:
-            ev = json.loads(sample.payload.to_bytes())
-        except Exception:  # our own fuzz on ``events`` arrives here too
+            ev = load_json(sample.payload.to_bytes(), "events", ValueError)
+        except ValueError:  # our own fuzz on ``events`` arrives here too
             return
         if isinstance(ev, dict) and isinstance(ev.get("service"), str) and ev.get("service") in self.procs:
             with self._lock:
@@ -279,8 +280,8 @@ class Watch:
             for r in self.session.get(getattr(self.keys, attr), payload=payload, timeout=timeout_s):
                 if r.ok is not None:
                     raw = r.ok.payload.to_bytes()
-                    try:
-                        return json.loads(raw), len(raw)
+                    try:  # a reply over its key's limit counts as no answer (and within_limits says so)
+                        return load_json(raw, attr, ValueError), len(raw)
                     except ValueError:
                         return None, len(raw)
             time.sleep(0.05)

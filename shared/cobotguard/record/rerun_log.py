@@ -22,7 +22,6 @@ Time: timeline ``log_time`` (receive time, the MCAP log_time when converting).
 
 from __future__ import annotations
 
-import json
 import logging
 import queue
 import time
@@ -35,6 +34,7 @@ import tyro
 
 from cobotguard.geometry import quat_to_matrix
 from cobotguard.interface import messages as M
+from cobotguard.interface.payload import load_json
 from cobotguard.record.channels import spec_for, split_key
 from cobotguard.robot.kinematics import link_transforms
 
@@ -83,7 +83,7 @@ class RerunLogger:
                 getattr(self, f"_log_{spec.message}", lambda m: None)(msg)
                 self._latency(parts[1], msg.header, recv_ns)
             elif spec.message == "events":
-                ev = json.loads(payload)
+                ev = load_json(payload, "events", ValueError)  # ValueError whatever a hostile payload raises
                 self.rec.log("events", rr.TextLog(f"{ev.get('service')}: {ev.get('kind')}: {ev.get('message')}",
                                                   level=_LEVELS.get(ev.get("level"), "INFO")))
             else:
