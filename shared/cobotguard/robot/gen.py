@@ -168,6 +168,25 @@ def _mjcf_geom(p: Primitive, name: str, rgba: str, cls: str) -> str:
 # the real 4 kHz joint controller; damping near critical for the link inertias.
 KP = (3000.0, 3000.0, 1500.0, 400.0, 400.0, 200.0)
 KV = (300.0, 300.0, 120.0, 30.0, 30.0, 15.0)
+ARMATURE = 0.1  # rotor inertia of each arm joint [kg m^2]
+JOINT_DAMPING = 1.0  # passive damping of each arm joint [N m s / rad]
+
+
+def arm_inertials(robot: RobotTable = INDY7) -> list[tuple[int, float, np.ndarray, np.ndarray]]:
+    """The moving rigid bodies of the MJCF as (frame, mass [kg], CoM (3,) and diagonal inertia (3,) in that
+    frame): frames 1..dof are link1..link6, frame dof + 1 is the tcp (the gripper: palm and closed fingers
+    lumped there). The training simulator's joint-space inertia is built from these (and pinned to MuJoCo's)."""
+    links = {lk.name: lk for lk in robot.links}
+    out = []
+    for i, j in enumerate(robot.joints):
+        com, diag = _link_inertia(links[j.child])
+        out.append((i + 1, links[j.child].mass_kg, com, diag))
+    palm, fingers = gripper_primitives(robot)
+    third = robot.gripper.mass_kg / 3.0
+    out.append((robot.dof + 1, third, np.asarray(palm.xyz, dtype=float), np.full(3, 1e-4)))
+    for pad in fingers:
+        out.append((robot.dof + 1, third, np.asarray(pad.xyz, dtype=float), np.full(3, 1e-5)))
+    return out
 
 
 def build_mjcf(robot: RobotTable = INDY7) -> str:
@@ -185,7 +204,7 @@ def build_mjcf(robot: RobotTable = INDY7) -> str:
         '  <option timestep="0.002" integrator="implicitfast"/>',
         "  <default>",
         '    <default class="robot"><geom contype="1" conaffinity="2" group="0"/>'
-        '<joint armature="0.1" damping="1"/></default>',
+        f'<joint armature="{_f(ARMATURE)}" damping="{_f(JOINT_DAMPING)}"/></default>',
         '    <default class="env"><geom contype="2" conaffinity="1" group="1"/></default>',
         '    <default class="viz"><geom contype="0" conaffinity="0" group="3"/></default>',
         "  </default>",
