@@ -1,8 +1,10 @@
 """``cobotguard health <service>``: exit 0 iff the service's liveliness token ``alive/<service>`` is on the bus.
 
 Used as the Docker healthcheck of every service (``docker-compose.yml``) and handy by hand. A token is declared
-by the service's own session, so it is present exactly while that session is up and connected to the router;
-a crashed or killed service loses it within Zenoh's lease (~10 s at worst, usually at once on a closed socket).
+by the service's own session while its supervised loops meet their deadlines (``cobotguard.node``: a stalled
+loop withdraws it until it ticks again), so it is present only while the service works and is connected to the
+router; a crashed or killed service loses it within Zenoh's lease (~10 s at worst, usually at once on a closed
+socket).
 
 The check opens a Zenoh *client* session, not a peer: a short-lived peer would make every other peer open a
 connection to it (gossip) on each healthcheck; a client talks to the router only. Bus config from the usual
