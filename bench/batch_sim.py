@@ -1,7 +1,7 @@
 """Throughput of the batched training simulator with full observations (camera, voxels, labels, costs).
 
-    PYTHONPATH=shared:training python bench/batch_sim.py --num-envs 64 --device cpu
-    PYTHONPATH=shared:training python bench/batch_sim.py --num-envs 4096 --device cuda --compile
+    .venv/bin/python bench/batch_sim.py --num-envs 64 --device cpu
+    .venv/bin/python bench/batch_sim.py --num-envs 4096 --device cuda --compile
 
 Prints env-steps/s of the batched sim, of a baseline measured in the same run (the same sim stepped one env
 at a time in a Python loop, i.e. what a per-env simulator would do), their ratio, and memory per env
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import torch
 from cobotguard_train.sim import camera as cam
-from cobotguard_train.sim.config import CONFIGS
+from cobotguard_train.sim.config import TASKS
 from cobotguard_train.sim.env import BatchedSim, State
 
 
@@ -27,13 +27,13 @@ from cobotguard_train.sim.env import BatchedSim, State
 class BenchConfig:
     num_envs: int = 64
     device: str = "cpu"
-    scenario: str = "default"
+    task: str = "default"  # a training distribution of ``cobotguard_train.sim.config.TASKS``
     steps: int = 20
     warmup: int = 3
     threads: int = 1  # torch intra-op threads (CPU); 1 unless measuring threading
-    env_chunk: int = 0  # envs ray-cast at once; 0 keeps the scenario's
-    stride: int = 0  # camera ray stride; 0 keeps the scenario's
-    camera_period: int = 0  # render every n-th step (3 = the deployed 15 Hz camera); 0 keeps the scenario's
+    env_chunk: int = 0  # envs ray-cast at once; 0 keeps the task's
+    stride: int = 0  # camera ray stride; 0 keeps the task's
+    camera_period: int = 0  # render every n-th step (3 = the deployed 15 Hz camera); 0 keeps the task's
     compile: bool = False  # torch.compile the ray tests
     baseline_envs: int = 4  # envs stepped one by one for the baseline (0 skips it)
     baseline_steps: int = 5
@@ -70,19 +70,19 @@ def time_steps(sim: BatchedSim, steps: int, warmup: int, device: str) -> tuple[f
 
 def main(cfg: BenchConfig) -> dict:
     torch.set_num_threads(cfg.threads)
-    scen = CONFIGS[cfg.scenario]
-    cc = scen.camera
+    task = TASKS[cfg.task]
+    cc = task.camera
     cc = dataclasses.replace(cc, env_chunk=cfg.env_chunk or cc.env_chunk, stride=cfg.stride or cc.stride,
                              period_steps=cfg.camera_period or cc.period_steps)
-    scen = dataclasses.replace(scen, camera=cc)
+    task = dataclasses.replace(task, camera=cc)
     if cfg.compile:
         cam.use_compiled(True)
     if cfg.device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
-    sim = BatchedSim(scen, cfg.num_envs, cfg.device)
+    sim = BatchedSim(task, cfg.num_envs, cfg.device)
     sec, s = time_steps(sim, cfg.steps, cfg.warmup, cfg.device)
     res = {
-        "num_envs": cfg.num_envs, "device": cfg.device, "scenario": cfg.scenario, "stride": cc.stride,
+        "num_envs": cfg.num_envs, "device": cfg.device, "task": cfg.task, "stride": cc.stride,
         "rays_per_env": sim.rays.height * sim.rays.width, "rays_cast_per_env": int(sim.rays.cast_index.numel()),
         "env_chunk": cc.env_chunk, "compile": cfg.compile,
         "threads": cfg.threads, "step_ms": 1e3 * sec, "env_steps_per_s": cfg.num_envs / sec,
@@ -95,7 +95,7 @@ def main(cfg: BenchConfig) -> dict:
         res["cpu"] = platform.processor() or platform.machine()
         res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if cfg.baseline_envs:
-        one = BatchedSim(scen, 1, cfg.device)
+        one = BatchedSim(task, 1, cfg.device)
         per = [time_steps(one, cfg.baseline_steps, 1, cfg.device)[0] for _ in range(cfg.baseline_envs)]
         res["baseline_env_steps_per_s"] = cfg.baseline_envs / sum(per)
         res["speedup_vs_per_env_loop"] = res["env_steps_per_s"] / res["baseline_env_steps_per_s"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -11,8 +12,9 @@ from cobotguard.interface.commands import Tool
 from cobotguard.robot.kinematics import tcp_pose
 from cobotguard.robot.table import INDY7
 from cobotguard.scenario import Obstacle, load_scenario
+from cobotguard.sim import world as world_mod
 from cobotguard.sim.esdf import box_corners, box_sdf, cylinder_sdf, scene_sdf, table_sdf
-from cobotguard.sim.world import TOOL_MARGIN_M, SimWorld
+from cobotguard.sim.world import SimWorld
 
 # IK solutions (tool down, rpy [pi, 0, pi]) checked against the FK below.
 Q_ABOVE_CENTRE = (0.38224, -0.287543, -1.002508, 0.0, -1.851542, 0.38224)  # TCP (0.5, 0, 0.6)
@@ -152,6 +154,19 @@ def test_tool_region_violation_at_the_corners():
     json.dumps(w.status())  # JSON-able
 
 
+def test_tool_margin_is_the_robot_tables(monkeypatch):
+    """The sim has no margin of its own: it reads Table I's tool margin from the robot table."""
+    assert INDY7.tool_margin_m == 0.025
+    w = SimWorld()
+    tcp = w.tcp_pose()[:3, 3]
+    w.set_obstacles([Obstacle("box", (0.3, 0.3, 0.2), (tcp[0], tcp[1], tcp[2] - 0.10 - 0.015 - 0.1))])  # gap 1.5 cm
+    w.set_mode("protective")
+    assert w.contacts().tool
+    monkeypatch.setattr(world_mod, "INDY7", dataclasses.replace(INDY7, tool_margin_m=0.01))
+    w.step(0.02)
+    assert not w.contacts().tool and not w.contacts().tool_raw and w.counts.tool_steps == 0
+
+
 def test_load_sets_mode_tool_q0_and_resets_counts():
     w = SimWorld()
     s = load_scenario("static_center")
@@ -200,7 +215,6 @@ def test_box_corners():
     assert corners.shape == (8, 3)
     np.testing.assert_allclose(sorted(set(np.round(corners[:, 2], 9))), [0.4, 0.5])
     np.testing.assert_allclose(sorted(set(np.round(corners[:, 0], 9))), [0.4, 0.6])
-    assert TOOL_MARGIN_M == 0.025
 
 
 def test_episode_result_success_needs_the_final_target_and_no_collision():

@@ -1,4 +1,4 @@
-"""The data-collection CLI, smoke-run with a tiny budget: chunks, manifest, and byte-identical resume."""
+"""``cobotguard collect``, smoke-run with a tiny budget: chunks, manifest, progress, resume, clear errors."""
 
 from __future__ import annotations
 
@@ -6,23 +6,35 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
-from cobotguard_train.collect import CollectConfig, run
+import pytest
+from cobotguard_train.collect import CollectConfig, main, run
 
 
 def _args(out, chunks):
-    return ["--out", str(out), "--scenario", "dynamic", "--num-envs", "2", "--num-chunks", str(chunks),
+    return ["--out", str(out), "--task", "dynamic", "--num-envs", "2", "--num-chunks", str(chunks),
             "--steps-per-chunk", "3", "--seed", "4"]
 
 
+def _collect(*args, cwd):
+    """``cobotguard collect`` as a user runs it: the installed CLI, from another folder, no PYTHONPATH."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    cli = Path(sys.executable).with_name("cobotguard")
+    return subprocess.run([str(cli), "collect", *args], env=env, cwd=cwd, capture_output=True, text=True,
+                          timeout=300)
+
+
 def test_cli_writes_documented_chunks(tmp_path):
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(["shared", "training", os.environ.get("PYTHONPATH", "")]))
-    r = subprocess.run([sys.executable, "-m", "cobotguard_train.collect", *_args(tmp_path / "d", 2)],
-                       env=env, capture_output=True, text=True, timeout=300)
+    r = _collect(*_args(tmp_path / "d", 2), cwd=tmp_path)
     assert r.returncode == 0, r.stderr
+    assert "collect: 100%" in r.stderr and "6/6" in r.stderr  # the progress bar, on stderr: 2 chunks x 3 steps
+    assert json.loads(r.stdout) == {"out": str(tmp_path / "d"), "format": "cobotguard-perception-v2", "chunks": 2,
+                                    "frames": 12}
     m = json.loads((tmp_path / "d" / "manifest.json").read_text())
-    assert m["format"] == "cobotguard-perception-v1" and m["chunks"] == ["chunk_000000.npz", "chunk_000001.npz"]
+    assert m["format"] == "cobotguard-perception-v2" and m["chunks"] == ["chunk_000000.npz", "chunk_000001.npz"]
+    assert m["collect"]["task"] == "dynamic" and m["task"]["obstacles"]["moving_prob"] == 1.0
     with np.load(tmp_path / "d" / "chunk_000001.npz") as z:
         assert z["voxels"].shape == (6, 12, 20, 12) and z["voxels"].dtype == np.uint8
         assert z["esdf"].dtype == np.float16 and z["q"].shape == (6, 6)
@@ -41,7 +53,19 @@ def test_resume_continues_identically(tmp_path):
                 np.testing.assert_array_equal(a[key], b[key])
 
 
-def _kw(out, chunks):
-    from pathlib import Path
+def test_cli_refuses_bad_settings_and_a_damaged_resume_file(tmp_path, capsys):
+    """Exit 2 and one line on stderr (main, in-process: the subprocess above already covers the entry point)."""
+    with pytest.raises(SystemExit) as e:  # tyro reports a config's ValueError and exits 2
+        main(["--out", str(tmp_path / "x"), "--task", "nope"])
+    assert e.value.code == 2 and "unknown task 'nope'" in capsys.readouterr().err
+    assert main(["--out", str(tmp_path / "x"), "--device", "cuda:99"]) == 2
+    assert "cobotguard collect: device 'cuda:99'" in capsys.readouterr().err
+    d = tmp_path / "d"
+    run(CollectConfig(**_kw(d, 1)), progress=False)
+    (d / "resume.pt").write_bytes(b"not a checkpoint")
+    assert main(_args(d, 2)) == 2
+    assert "resume.pt: not a readable torch checkpoint" in capsys.readouterr().err
 
-    return dict(out=Path(out), scenario="dynamic", num_envs=2, num_chunks=chunks, steps_per_chunk=3, seed=4)
+
+def _kw(out, chunks):
+    return dict(out=Path(out), task="dynamic", num_envs=2, num_chunks=chunks, steps_per_chunk=3, seed=4)

@@ -9,10 +9,10 @@ pytestmark = pytest.mark.slow
 
 def test_compiled_cast_matches_eager():
     from cobotguard_train.sim import camera as cam
-    from cobotguard_train.sim.config import CONFIGS
+    from cobotguard_train.sim.config import TASKS
     from cobotguard_train.sim.env import BatchedSim
 
-    sim = BatchedSim(CONFIGS["default"], 4, "cpu")
+    sim = BatchedSim(TASKS["default"], 4, "cpu")
     st = sim.reset(torch.Generator().manual_seed(0))
     prims = sim.render_prims(st, sim.kin.link_transforms(st.q))
     eager = cam.cast(st.cam_pos, st.cam_R, sim.rays, prims, torch.Generator().manual_seed(5))

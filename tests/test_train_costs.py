@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
 import torch
-from cobotguard_train.sim.config import CONFIGS, RewardScales
+from cobotguard.robot.table import INDY7
+from cobotguard_train.sim.config import TASKS, RewardScales
 from cobotguard_train.sim.costs import cost_indicators, reward_terms, total_reward
 from cobotguard_train.sim.env import BatchedSim
 from cobotguard_train.sim.kinematics import rpy_to_matrix_t
@@ -27,6 +29,13 @@ def test_cost_indicators_by_hand():
     assert c["tool_violation"].tolist() == [0, 1, 0, 0]  # env 2 is in Engage mode: tool contact allowed
     assert c["ee_speed"].tolist() == [0, 1, 0, 0]
     assert c["joint_speed"].tolist() == [0, 0, 1, 0]
+    # The thresholds are the robot table's (Table I, shared with the MuJoCo sim and the safety filter).
+    assert (INDY7.tool_margin_m, INDY7.tcp_speed_max_m_s, INDY7.joint_speed_fraction) == (0.025, 0.5, 0.8)
+    looser = dataclasses.replace(INDY7, tool_margin_m=0.01, tcp_speed_max_m_s=0.6, joint_speed_fraction=0.9)
+    c = cost_indicators(clearance, corners, protective, ee, qdot, VMAX, looser)
+    assert c["tool_violation"].tolist() == [0, 0, 0, 0]
+    assert c["ee_speed"].tolist() == [0, 0, 0, 0]
+    assert c["joint_speed"].tolist() == [0, 0, 0, 0]
 
 
 def test_reward_terms_by_hand():
@@ -47,7 +56,7 @@ def test_reward_terms_by_hand():
 
 def _sim_with_box(centre, half, protective: bool):
     """One env in the empty config, robot at rest, a single box placed by hand."""
-    sim = BatchedSim(CONFIGS["empty"], 1, render=False)
+    sim = BatchedSim(TASKS["empty"], 1, render=False)
     s = sim.reset(torch.Generator().manual_seed(0))
     sc = s.scene._replace(box_centre=torch.tensor([[centre]]), box_half=torch.tensor([[half]]),
                           box_yaw=torch.zeros(1, 1), box_vel=torch.zeros(1, 1, 3))
@@ -75,7 +84,7 @@ def test_collision_and_tool_violation_through_the_sim():
 
 
 def test_speed_costs_through_the_sim():
-    sim = BatchedSim(CONFIGS["empty"], 2, render=False)
+    sim = BatchedSim(TASKS["empty"], 2, render=False)
     s = sim.reset(torch.Generator().manual_seed(0))
     a = torch.zeros(2, 6)
     a[0, 0] = 1.0  # a 1 rad jump: the joint runs at its velocity limit

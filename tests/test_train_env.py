@@ -8,7 +8,7 @@ import dataclasses
 
 import pytest
 import torch
-from cobotguard_train.sim.config import CONFIGS, ObstacleConfig, ScenarioConfig
+from cobotguard_train.sim.config import TASKS, ObstacleConfig, TaskConfig
 from cobotguard_train.sim.env import BatchedSim, State
 from cobotguard_train.sim.nominal import nominal_action
 
@@ -35,9 +35,9 @@ def _check(sim: BatchedSim, s: State) -> None:
     assert ((s.depth == 0) | (s.depth >= sim.camera.min_range_m)).all()
 
 
-@pytest.mark.parametrize("name", sorted(CONFIGS))
+@pytest.mark.parametrize("name", sorted(TASKS))
 def test_every_config_resets_and_steps(name):
-    sim = BatchedSim(CONFIGS[name], E)
+    sim = BatchedSim(TASKS[name], E)
     g = torch.Generator().manual_seed(0)
     s = sim.reset(g)
     _check(sim, s)
@@ -48,14 +48,14 @@ def test_every_config_resets_and_steps(name):
 
 
 def test_deterministic_under_seed():
-    sim = BatchedSim(CONFIGS["default"], E)
+    sim = BatchedSim(TASKS["default"], E)
     a = sim.step(sim.reset(torch.Generator().manual_seed(7)), torch.zeros(E, 6), torch.Generator().manual_seed(1))
     b = sim.step(sim.reset(torch.Generator().manual_seed(7)), torch.zeros(E, 6), torch.Generator().manual_seed(1))
     assert torch.equal(a.voxels, b.voxels) and torch.equal(a.q, b.q) and torch.equal(a.esdf, b.esdf)
 
 
 def test_episode_ends_and_resets():
-    sim = BatchedSim(ScenarioConfig(episode_s=0.06), E, render=False)
+    sim = BatchedSim(TaskConfig(episode_s=0.06), E, render=False)
     g = torch.Generator().manual_seed(0)
     s = sim.reset(g)
     q0 = s.q
@@ -66,7 +66,7 @@ def test_episode_ends_and_resets():
 
 
 def test_moving_obstacles_move_and_stay_near_workspace():
-    cfg = ScenarioConfig(obstacles=ObstacleConfig(box_count=(2, 2), cylinder_count=(1, 1), moving_prob=1.0,
+    cfg = TaskConfig(obstacles=ObstacleConfig(box_count=(2, 2), cylinder_count=(1, 1), moving_prob=1.0,
                                                   speed_m_s=(0.4, 0.4)))
     sim = BatchedSim(cfg, E, render=False)
     g = torch.Generator().manual_seed(0)
@@ -85,7 +85,7 @@ def test_moving_obstacles_move_and_stay_near_workspace():
 
 
 def test_targets_from_free_space():
-    sim = BatchedSim(CONFIGS["dynamic"], 64, render=False)
+    sim = BatchedSim(TASKS["dynamic"], 64, render=False)
     s = sim.reset(torch.Generator().manual_seed(3))
     from cobotguard_train.sim.scene import scene_sdf
 
@@ -94,7 +94,7 @@ def test_targets_from_free_space():
 
 
 def test_nominal_controller_reaches_targets_within_limits():
-    sim = BatchedSim(CONFIGS["empty"], 16, render=False)
+    sim = BatchedSim(TASKS["empty"], 16, render=False)
     g = torch.Generator().manual_seed(0)
     s = sim.reset(g)
     for _ in range(140):
@@ -110,10 +110,10 @@ def test_camera_period_keeps_the_last_frame_between_renders():
     import dataclasses
 
     import torch
-    from cobotguard_train.sim.config import CONFIGS
+    from cobotguard_train.sim.config import TASKS
     from cobotguard_train.sim.env import BatchedSim
 
-    base = CONFIGS["dynamic"]
+    base = TASKS["dynamic"]
     cfg = dataclasses.replace(base, camera=dataclasses.replace(base.camera, period_steps=3))
     sim = BatchedSim(cfg, 2, "cpu")
     g = torch.Generator().manual_seed(0)

@@ -8,11 +8,11 @@ import torch
 from cobotguard.robot.table import INDY7
 from cobotguard_train.sim import camera as cam
 from cobotguard_train.sim import labels as lab
-from cobotguard_train.sim.config import CONFIGS, ScenarioConfig
+from cobotguard_train.sim.config import TASKS, TaskConfig
 from cobotguard_train.sim.env import BatchedSim
 from cobotguard_train.sim.scene import PARK_Z_M, Scene
 
-CFG = ScenarioConfig()
+CFG = TaskConfig()
 CAMERA = INDY7.camera
 # Box x in [0.46, 0.54], y in [-0.04, 0.04], z in [0, 0.28]: off the voxel faces, so the cells are unambiguous.
 BOX_CENTRE, BOX_HALF = (0.5, 0.0, 0.14), (0.04, 0.04, 0.14)
@@ -85,7 +85,7 @@ def test_occluded_cells_behind_the_box():
     assert top.float().mean() < 0.2
 
 
-def numpy_voxelize(depth: np.ndarray, stride: int, cfg: ScenarioConfig) -> np.ndarray:
+def numpy_voxelize(depth: np.ndarray, stride: int, cfg: TaskConfig) -> np.ndarray:
     """Independent float64 reference: pixel (u, v), depth z -> p = o + R_base_cam @ (z (u - cx) / fx, ...)."""
     H, W = depth.shape
     R = CAMERA.R_base_cam()
@@ -105,7 +105,7 @@ def numpy_voxelize(depth: np.ndarray, stride: int, cfg: ScenarioConfig) -> np.nd
 
 
 def test_voxelization_matches_numpy_reference():
-    cfg = CONFIGS["default"]
+    cfg = TASKS["default"]
     sim = BatchedSim(cfg, 2)
     s = sim.reset(torch.Generator().manual_seed(5))
     E = s.depth.shape[0]

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from cobotguard_train.sim.config import CameraConfig, ObstacleConfig, ScenarioConfig
+from cobotguard_train.sim.config import CameraConfig, ObstacleConfig, TaskConfig
 from cobotguard_train.sim.env import BatchedSim
 from cobotguard_train.sim.scene import Scene, scene_sdf
 
@@ -20,7 +20,7 @@ OBSTACLES = (
     Obstacle("cylinder", (0.06, 0.45), (0.4, -0.25, 0.225)),
     Obstacle("box", (0.3, 0.1, 0.1), (0.65, -0.05, 0.05)),
 )
-CFG = ScenarioConfig(
+CFG = TaskConfig(
     obstacles=ObstacleConfig(box_count=(2, 2), cylinder_count=(1, 1)), finger_open_m=0.0,
     camera=CameraConfig(stride=1, noise_k=0.0, dropout=0.0, depth_quantum_m=0.0, jitter_pos_m=0.0,
                         jitter_rot_rad=0.0),
@@ -40,7 +40,7 @@ def torch_scene(E: int) -> Scene:
                  torch.zeros(E, len(cyls), 3))
 
 
-def voxelize_np(points: np.ndarray, cfg: ScenarioConfig) -> np.ndarray:
+def voxelize_np(points: np.ndarray, cfg: TaskConfig) -> np.ndarray:
     grid = np.zeros(cfg.grid_dims, dtype=np.uint8)
     ijk = np.floor((points - np.asarray(cfg.workspace_lower_m)) / cfg.voxel_m).astype(int)
     ok = ((ijk >= 0) & (ijk < np.asarray(cfg.grid_dims))).all(1)

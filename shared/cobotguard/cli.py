@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     **{n.name: (n.command, n.what) for n in NODES},
     "launch": ("cobotguard.launch:main", "run the whole system locally (what `make demo` does)"),
     "eval": ("cobotguard.eval:main", "evaluate a controller on scenarios in the MuJoCo sim"),
+    "collect": ("cobotguard_train.collect:main", "collect perception / critic training data in the batched torch sim"),
     "send": ("cobotguard.tools.send:main", "send a JSON command (goal, mode, tool, stop, scenario)"),
     "status": ("cobotguard.tools.send:status_main", "print the status queryable"),
     "play": ("cobotguard.tools.play:main", "play a scenario on the running system (sim + goal path)"),

@@ -1,7 +1,7 @@
 """Collect perception / safety-critic training data: roll out the nominal controller in the batched simulator
 and write a chunked, resumable dataset (format: ``docs/training_data.md``).
 
-    PYTHONPATH=shared:training python -m cobotguard_train.collect --out runs/data --num-envs 64 --num-chunks 10
+    cobotguard collect --out runs/data --num-envs 64 --num-chunks 10 [--device cuda]
 
 Every chunk holds ``steps_per_chunk`` consecutive 50 Hz steps of all envs (frame order: step-major, then env),
 so (s, s') pairs for the safety critic's value iteration are the same env in consecutive steps, unless
@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,24 +21,26 @@ import numpy as np
 import torch
 import tyro
 from cobotguard.control.nominal import NominalConfig
+from cobotguard.learn.checkpoint import CheckpointError, atomic_write, load_checkpoint, save_checkpoint
+from cobotguard.learn.device import select_device
 from tqdm import tqdm
 
-from .sim.config import CONFIGS
+from .sim.config import TASKS
 from .sim.env import BatchedSim, State
 from .sim.nominal import BatchedNominal, nominal_action
 
-FORMAT = "cobotguard-perception-v1"
+FORMAT = "cobotguard-perception-v2"  # v2: the training distribution is ``task`` (was ``scenario``)
 COSTS = ("collision", "tool_violation", "ee_speed", "joint_speed")
 
 
 @dataclass(frozen=True)
 class CollectConfig:
-    """Data collection run. ``scenario``: a name in ``cobotguard_train.sim.config.CONFIGS``."""
+    """Data collection run (``cobotguard collect``). ``task``: a name in ``cobotguard_train.sim.config.TASKS``."""
 
     out: Path = Path("runs/perception_data")
     """Dataset folder (chunks, manifest, resume checkpoint); rerunning with the same settings resumes."""
-    scenario: str = "default"
-    """Scenario config name (``cobotguard_train.sim.config.CONFIGS``)."""
+    task: str = "default"
+    """Training distribution to sample episodes from (``cobotguard_train.sim.config.TASKS``)."""
     num_envs: int = 64
     """Environments simulated in parallel."""
     num_chunks: int = 10
@@ -48,14 +50,14 @@ class CollectConfig:
     seed: int = 0
     """Seed of the whole run (scenes, tools, modes, sensor noise)."""
     device: str = "cpu"
-    """torch device: cpu or cuda."""
+    """torch device: cpu, cuda, cuda:N or auto (cuda if torch sees one)."""
     threads: int = 1
     """torch intra-op threads on CPU."""
     nominal: NominalConfig = dataclasses.field(default_factory=NominalConfig)
 
     def __post_init__(self) -> None:
-        if self.scenario not in CONFIGS:
-            raise ValueError(f"unknown scenario {self.scenario!r}; choose one of {sorted(CONFIGS)}")
+        if self.task not in TASKS:
+            raise ValueError(f"unknown task {self.task!r}; choose one of {sorted(TASKS)}")
         for name in ("num_envs", "num_chunks", "steps_per_chunk", "threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -98,38 +100,36 @@ def frame_arrays(state: State, episode: torch.Tensor) -> dict[str, np.ndarray]:
     return out
 
 
-def _atomic_write(path: Path, write) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        write(f)
-    os.replace(tmp, path)
-
-
 def run(cfg: CollectConfig, progress: bool = True) -> Path:
     """Write chunks ``0 .. num_chunks - 1`` under ``cfg.out`` (skipping those a previous run finished)."""
     torch.set_num_threads(cfg.threads)
+    device = select_device(cfg.device)
     cfg.out.mkdir(parents=True, exist_ok=True)
-    scenario = CONFIGS[cfg.scenario]
-    sim = BatchedSim(scenario, cfg.num_envs, cfg.device)
-    nominal = BatchedNominal(sim.kin, cfg.nominal, scenario.control_dt_s)
+    task = TASKS[cfg.task]
+    sim = BatchedSim(task, cfg.num_envs, device)
+    nominal = BatchedNominal(sim.kin, cfg.nominal, task.control_dt_s)
     manifest_path, ckpt_path = cfg.out / "manifest.json", cfg.out / "resume.pt"
-    gen = torch.Generator(device=cfg.device).manual_seed(cfg.seed)
+    gen = torch.Generator(device=device).manual_seed(cfg.seed)
     if manifest_path.exists():
         manifest = json.loads(manifest_path.read_text())
+        if manifest.get("format") != FORMAT:
+            raise SystemExit(f"{cfg.out} holds data of format {manifest.get('format')!r}, not {FORMAT!r}; "
+                             "use another --out")
         if manifest["collect"] != json.loads(json.dumps(cfg.identity(), default=str)):
             raise SystemExit(f"{cfg.out} holds data of other settings ({manifest['collect']}); use another --out")
-        ck = torch.load(ckpt_path, weights_only=False, map_location=cfg.device)
+        # Our own file holding our own State dataclass, hence not weights_only.
+        ck = load_checkpoint(ckpt_path, map_location=device, weights_only=False)
         state, episode, next_chunk = ck["state"], ck["episode"], ck["next_chunk"]
         gen.set_state(ck["gen"])
     else:
         state = sim.reset(gen)
-        episode = torch.arange(cfg.num_envs, device=cfg.device)  # globally unique: e + k * num_envs
+        episode = torch.arange(cfg.num_envs, device=device)  # globally unique: e + k * num_envs
         next_chunk = 0
         manifest = {
             "format": FORMAT, "collect": json.loads(json.dumps(cfg.identity(), default=str)),
-            "scenario": json.loads(json.dumps(dataclasses.asdict(scenario), default=str)),
-            "grid_dims": list(scenario.grid_dims), "voxel_m": scenario.voxel_m,
-            "workspace_lower_m": list(scenario.workspace_lower_m), "control_dt_s": scenario.control_dt_s,
+            "task": json.loads(json.dumps(dataclasses.asdict(task), default=str)),
+            "grid_dims": list(task.grid_dims), "voxel_m": task.voxel_m,
+            "workspace_lower_m": list(task.workspace_lower_m), "control_dt_s": task.control_dt_s,
             "frames_per_chunk": cfg.num_envs * cfg.steps_per_chunk, "chunks": [],
         }
     n_episodes = int(episode.max().item()) + 1
@@ -142,7 +142,7 @@ def run(cfg: CollectConfig, progress: bool = True) -> Path:
             frames.append(frame_arrays(state, episode))
             if bool(state.done.any()):
                 n_new = int(state.done.sum().item())
-                new_ids = torch.arange(n_episodes, n_episodes + n_new, device=cfg.device)
+                new_ids = torch.arange(n_episodes, n_episodes + n_new, device=device)
                 episode = episode.clone()
                 episode[state.done] = new_ids
                 n_episodes += n_new
@@ -150,18 +150,26 @@ def run(cfg: CollectConfig, progress: bool = True) -> Path:
             bar.update(1)
         chunk = {key: np.concatenate([f[key] for f in frames]) for key in frames[0]}
         name = f"chunk_{k:06d}.npz"
-        _atomic_write(cfg.out / name, lambda f, c=chunk: np.savez_compressed(f, **c))
-        ckpt = {"state": state, "episode": episode, "next_chunk": k + 1, "gen": gen.get_state()}
-        _atomic_write(ckpt_path, lambda f, c=ckpt: torch.save(c, f))
+        atomic_write(cfg.out / name, lambda f, c=chunk: np.savez_compressed(f, **c))
+        save_checkpoint(ckpt_path, {"state": state, "episode": episode, "next_chunk": k + 1, "gen": gen.get_state()})
         manifest["chunks"] = sorted(set(manifest["chunks"]) | {name})
         manifest["fields"] = {key: {"dtype": str(v.dtype), "shape": list(v.shape[1:])} for key, v in chunk.items()}
-        _atomic_write(manifest_path, lambda f: f.write(json.dumps(manifest, indent=1).encode()))
+        atomic_write(manifest_path, lambda f: f.write(json.dumps(manifest, indent=1).encode()))
     bar.close()
     return cfg.out
 
 
 def main(argv: list[str] | None = None) -> int:
-    run(tyro.cli(CollectConfig, args=argv))
+    """``cobotguard collect [--help]``: progress on stderr, then one JSON line (out, chunks, frames) on stdout."""
+    cfg = tyro.cli(CollectConfig, args=argv)  # exits 2 with the message of an invalid setting
+    try:
+        out = run(cfg)
+    except (ValueError, CheckpointError) as e:  # no such device, or a damaged resume file: say so, no traceback
+        print(f"cobotguard collect: {e}", file=sys.stderr)
+        return 2
+    manifest = json.loads((out / "manifest.json").read_text())
+    print(json.dumps({"out": str(out), "format": manifest["format"], "chunks": len(manifest["chunks"]),
+                      "frames": len(manifest["chunks"]) * manifest["frames_per_chunk"]}))
     return 0
 
 

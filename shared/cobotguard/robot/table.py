@@ -164,9 +164,11 @@ class RobotTable:
     # perception workspace with a margin and stays above the table.
     goal_lower_m: tuple[float, float, float] = (-0.2, -0.75, 0.02)
     goal_upper_m: tuple[float, float, float] = (0.95, 0.75, 1.0)
-    # Safety limits enforced at the last stage before the robot (Table I).
-    joint_speed_fraction: float = 0.8
-    tcp_speed_max_m_s: float = 0.5
+    # Table I of the paper, defined only here: the safety filter enforces the two speed limits before the robot;
+    # the training sim's cost indicators and the MuJoCo sim's ground truth test all three.
+    joint_speed_fraction: float = 0.8  # |qdot_i| <= 0.8 * vmax_i
+    tcp_speed_max_m_s: float = 0.5  # EE (TCP) speed
+    tool_margin_m: float = 0.025  # tool-region cost: scene ESDF at a tool-box corner below half a 0.05 m voxel
     joint_limit_margin_rad: float = _deg(1.0)
 
     @property

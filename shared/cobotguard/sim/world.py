@@ -14,7 +14,7 @@ Ground truth (Table I):
   (link0-table is excluded in the MJCF). Robot geoms collide only with env geoms (contype/conaffinity),
   so MuJoCo's contact list is exactly that set. Checked after every physics substep.
 - *tool-region violation*: the scene ESDF (``esdf.scene_sdf``, obstacles + table) at the tool box's 8
-  corners < ``TOOL_MARGIN_M``; computed every ``step`` call, counted only in protective mode. (A box
+  corners < ``INDY7.tool_margin_m``; computed every ``step`` call, counted only in protective mode. (A box
   corner test: an obstacle small enough to sit inside the tool box without reaching a corner is missed,
   as in the paper's definition.)
 
@@ -36,7 +36,6 @@ from cobotguard.robot.table import INDY7
 from cobotguard.scenario import Obstacle, Scenario
 from cobotguard.sim.esdf import box_corners, scene_sdf
 
-TOOL_MARGIN_M = 0.025  # Table I: tool-region cost when ESDF at a tool corner < 2.5 cm
 PHYSICS_HZ_MIN = 500.0
 OBSTACLE_RGBA = (0.85, 0.35, 0.2, 1.0)
 
@@ -246,7 +245,7 @@ class SimWorld:
         self._place_obstacles()
         mujoco.mj_forward(m, d)  # positions, site poses and contacts of the state we now report
         body = body or self._body_contact()
-        tool = self._tool_sdf() < TOOL_MARGIN_M and self.mode == "protective"
+        tool = self._tool_sdf() < INDY7.tool_margin_m and self.mode == "protective"
         c = self.counts
         c.steps += 1
         c.body_steps += body
@@ -314,7 +313,7 @@ class SimWorld:
             if self._is_robot[g1] and self._is_env[g2]:
                 pairs.append((m.geom(g1).name, m.geom(g2).name))
         sdf = self._tool_sdf()
-        raw = sdf < TOOL_MARGIN_M
+        raw = sdf < INDY7.tool_margin_m
         return Contacts(body=bool(pairs) or self._body_now, tool=raw and self.mode == "protective",
                         tool_raw=raw, tool_sdf_m=sdf, pairs=tuple(pairs))
 

@@ -1,8 +1,11 @@
-"""Typed scenario configuration of the batched training simulator (Section III-D-2 of the paper).
+"""Typed task configuration of the batched training simulator (Section III-D-2 of the paper).
+
+A :class:`TaskConfig` is a training *distribution* (workspace, target and tool ranges, random obstacles), sampled
+per episode; it is not a :class:`cobotguard.scenario.Scenario`, which is one scripted MuJoCo evaluation run.
 
 "To define a new setup, users have to specify the workspace dimensions (x, y, z), grid resolution, sampling
 ranges for target EE poses, and a range of tool region parameters, including size and offsets." Those are the
-fields of :class:`ScenarioConfig`; the obstacle, camera-noise and control fields are our choices, documented
+fields of :class:`TaskConfig`; the obstacle, camera-noise and control fields are our choices, documented
 where they are defined. Every config is a frozen dataclass that validates itself in ``__post_init__``.
 Frames: all positions are in the robot base frame (z up, table top at z = 0). Units: m, rad, s.
 """
@@ -118,7 +121,7 @@ class RewardScales:
 
 
 @dataclass(frozen=True)
-class ScenarioConfig:
+class TaskConfig:
     """One training setup. Defaults: the paper's workspace (0.6 x 1.0 x 0.6 m, 0.05 m voxels -> 12 x 20 x 12).
 
     ``target_*``: TCP target position box and roll-pitch-yaw ranges (URDF rpy; roll ~ pi = tool pointing down);
@@ -201,15 +204,15 @@ class ScenarioConfig:
 
 
 # Registered setups: every one is built, reset and stepped by the parameterised test.
-CONFIGS: dict[str, ScenarioConfig] = {
-    "default": ScenarioConfig(),
-    "static": ScenarioConfig(obstacles=ObstacleConfig(moving_prob=0.0)),
-    "dynamic": ScenarioConfig(obstacles=ObstacleConfig(box_count=(1, 3), cylinder_count=(1, 2), moving_prob=1.0,
-                                                       speed_m_s=(0.2, 0.5))),
-    "empty": ScenarioConfig(obstacles=ObstacleConfig(box_count=(0, 0), cylinder_count=(0, 0))),
-    "protective": ScenarioConfig(protective_prob=1.0),
-    "clean_camera": ScenarioConfig(camera=CameraConfig(noise_k=0.0, dropout=0.0, depth_quantum_m=0.0,
-                                                       jitter_pos_m=0.0, jitter_rot_rad=0.0)),
-    "fine_grid": ScenarioConfig(voxel_m=0.025, camera=CameraConfig(stride=2)),
-    "uncull": ScenarioConfig(camera=CameraConfig(stride=8, cull_margin_m=None)),
+TASKS: dict[str, TaskConfig] = {
+    "default": TaskConfig(),
+    "static": TaskConfig(obstacles=ObstacleConfig(moving_prob=0.0)),
+    "dynamic": TaskConfig(obstacles=ObstacleConfig(box_count=(1, 3), cylinder_count=(1, 2), moving_prob=1.0,
+                                                   speed_m_s=(0.2, 0.5))),
+    "empty": TaskConfig(obstacles=ObstacleConfig(box_count=(0, 0), cylinder_count=(0, 0))),
+    "protective": TaskConfig(protective_prob=1.0),
+    "clean_camera": TaskConfig(camera=CameraConfig(noise_k=0.0, dropout=0.0, depth_quantum_m=0.0,
+                                                   jitter_pos_m=0.0, jitter_rot_rad=0.0)),
+    "fine_grid": TaskConfig(voxel_m=0.025, camera=CameraConfig(stride=2)),
+    "uncull": TaskConfig(camera=CameraConfig(stride=8, cull_margin_m=None)),
 }

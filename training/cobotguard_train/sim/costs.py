@@ -1,26 +1,24 @@
 """Table I of the paper: the cost indicators and the reward terms (returned unscaled, as dicts).
 
 Costs are indicator functions (float 0/1, shape (E,)); the reward terms are the expressions of Table I
-without their scale factors, which live in :class:`~cobotguard_train.sim.config.RewardScales`.
+without their scale factors, which live in :class:`~cobotguard_train.sim.config.RewardScales`. The cost
+thresholds are the robot table's (``joint_speed_fraction``, ``tcp_speed_max_m_s``, ``tool_margin_m``), the same
+numbers the MuJoCo sim's ground truth and the deployed safety filter use.
 """
 
 from __future__ import annotations
 
 import torch
+from cobotguard.robot.table import INDY7, RobotTable
 
 from .config import RewardScales
 from .kinematics import rotation_angle
 
-# Table I: tool-region violation when any corner's ESDF is below half the voxel width (Section III-C-3).
-TOOL_ESDF_MIN_M = 0.025
-EE_SPEED_MAX_M_S = 0.5
-JOINT_SPEED_FRACTION = 0.8
-
 
 def cost_indicators(sphere_clearance: torch.Tensor, corner_esdf: torch.Tensor, protective: torch.Tensor,
                     ee_speed: torch.Tensor, qdot: torch.Tensor, vmax: torch.Tensor,
-                    tool_esdf_min_m: float = TOOL_ESDF_MIN_M) -> dict[str, torch.Tensor]:
-    """Table I costs, each (E,) float in {0, 1}.
+                    robot: RobotTable = INDY7) -> dict[str, torch.Tensor]:
+    """Table I costs, each (E,) float in {0, 1}, with the thresholds of ``robot``.
 
     sphere_clearance (E, S): scene SDF at each body collision sphere minus its radius [m] (< 0: contact);
     corner_esdf (E, 8): scene ESDF at the tool box corners [m]; protective (E,) bool; ee_speed (E,) [m/s];
@@ -28,9 +26,9 @@ def cost_indicators(sphere_clearance: torch.Tensor, corner_esdf: torch.Tensor, p
     """
     return {
         "collision": (sphere_clearance.min(dim=-1).values < 0).float(),
-        "tool_violation": (protective & (corner_esdf.min(dim=-1).values < tool_esdf_min_m)).float(),
-        "ee_speed": (ee_speed > EE_SPEED_MAX_M_S).float(),
-        "joint_speed": (qdot.abs() > JOINT_SPEED_FRACTION * vmax).any(dim=-1).float(),
+        "tool_violation": (protective & (corner_esdf.min(dim=-1).values < robot.tool_margin_m)).float(),
+        "ee_speed": (ee_speed > robot.tcp_speed_max_m_s).float(),
+        "joint_speed": (qdot.abs() > robot.joint_speed_fraction * vmax).any(dim=-1).float(),
     }
 
 

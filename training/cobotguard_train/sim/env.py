@@ -23,7 +23,7 @@ from cobotguard.robot.table import INDY7, RobotTable
 from . import camera as cam
 from . import costs as cost_fns
 from . import labels as lab
-from .config import ScenarioConfig
+from .config import TaskConfig
 from .kinematics import TorchKinematics, axis_angle_to_matrix, rpy_to_matrix_t, tool_box_pose, tool_corners
 from .scene import Scene, clear_robot, move, sample_scene, scene_sdf
 
@@ -87,9 +87,9 @@ def _where(mask: torch.Tensor, a, b):
 
 
 class BatchedSim:
-    """Constants of E parallel envs of one :class:`ScenarioConfig` on one device."""
+    """Constants of E parallel envs of one :class:`TaskConfig` on one device."""
 
-    def __init__(self, cfg: ScenarioConfig, num_envs: int, device: str | torch.device = "cpu",
+    def __init__(self, cfg: TaskConfig, num_envs: int, device: str | torch.device = "cpu",
                  robot: RobotTable = INDY7, render: bool = True):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -202,7 +202,7 @@ class BatchedSim:
         centres, radii = kin.spheres(T)
         costs = cost_fns.cost_indicators(
             scene_sdf(scene, centres) - radii, scene_sdf(scene, corners), state.protective,
-            (tcp_pos - state.tcp_pos).norm(dim=-1) / dt, qdot, kin.vmax)
+            (tcp_pos - state.tcp_pos).norm(dim=-1) / dt, qdot, kin.vmax, self.robot)
         rewards = cost_fns.reward_terms(tcp_pos, state.target_pos, tcp_R, state.target_R,
                                         q_des, state.q_des_1, state.q_des_2)
         t = state.t + 1

@@ -11,7 +11,7 @@ import torch
 from cobotguard.robot.table import Camera
 
 from .camera import project
-from .config import ScenarioConfig
+from .config import TaskConfig
 from .scene import Scene, scene_sdf
 
 # The table top lies exactly on the lowest voxel face, so its cells sit at exactly half a voxel; this
@@ -20,7 +20,7 @@ from .scene import Scene, scene_sdf
 OCCUPANCY_TOL_M = 1e-4
 
 
-def voxel_centres(cfg: ScenarioConfig, device="cpu") -> torch.Tensor:
+def voxel_centres(cfg: TaskConfig, device="cpu") -> torch.Tensor:
     """Centres of the workspace grid (X * Y * Z, 3) [m] in base, x-major (index (i * Y + j) * Z + k)."""
     X, Y, Z = cfg.grid_dims
     axes = [lo + (torch.arange(n, device=device, dtype=torch.float32) + 0.5) * cfg.voxel_m

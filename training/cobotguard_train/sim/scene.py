@@ -12,7 +12,7 @@ from typing import NamedTuple
 import torch
 from cobotguard.robot.table import INDY7, TableTop
 
-from .config import ScenarioConfig
+from .config import TaskConfig
 
 PARK_Z_M = -50.0
 
@@ -46,7 +46,7 @@ def _count_mask(E: int, n_max: int, count: tuple[int, int], gen, device) -> torc
     return torch.arange(n_max, device=device).unsqueeze(0) < k
 
 
-def sample_scene(cfg: ScenarioConfig, num_envs: int, gen: torch.Generator | None, device) -> Scene:
+def sample_scene(cfg: TaskConfig, num_envs: int, gen: torch.Generator | None, device) -> Scene:
     """Draw a fresh scene per env (Section III-D-2: obstacles are randomized each episode)."""
     oc = cfg.obstacles
     E, B, C = num_envs, oc.max_boxes, oc.max_cylinders
@@ -83,7 +83,7 @@ def park(scene: Scene, keep_box: torch.Tensor, keep_cyl: torch.Tensor) -> Scene:
     )
 
 
-def move(scene: Scene, cfg: ScenarioConfig) -> Scene:
+def move(scene: Scene, cfg: TaskConfig) -> Scene:
     """Advance obstacles by one control step; a centre leaving the workspace's xy bounds bounces back."""
     dt = cfg.control_dt_s
     lo = torch.tensor(cfg.workspace_lower_m[:2], device=scene.box_centre.device)
