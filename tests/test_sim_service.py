@@ -95,6 +95,8 @@ def test_sim_status_answers(sim, bus, session):
     assert st["time_s"] > 0 and st["mode"] == "engage" and st["obstacles"] == []
     assert st["collisions"]["body"] == 0 and st["collisions"]["tool"] == 0
     assert st["rates"]["joint_state_hz"] > 0
+    assert st["workers"]["physics"]["state"] == "running" and st["workers"]["physics"]["on_crash"] == "exit"
+    assert st["workers"]["depth"]["state"] == "running" and st["workers"]["depth"]["restarts"] == 0
 
 
 def test_bad_joint_commands_are_rejected_and_do_not_move_the_robot(sim, bus, session):

@@ -86,7 +86,7 @@ def _critic(payload: bytes) -> tuple[tuple[float, float], int]:
 class IkService:
     def __init__(self, node: Node, cfg: IkServiceConfig):
         session, keys = node.session, node.keys
-        self.session, self.keys, self.cfg = session, keys, cfg
+        self.session, self.keys, self.cfg, self.supervisor = session, keys, cfg, node.supervisor
         self.core = make_pipeline(cfg.controller, cfg.pipeline)
         self.observe = ObservationBuilder(self.core.controller.needs)
         # the command worker's own nominal IK, with its own Pinocchio data (thread safety)
@@ -143,6 +143,7 @@ class IkService:
         with self._lock:
             status = dict(self._status)
         status["services"] = self.health.snapshot()
+        status["workers"] = self.supervisor.snapshot()
         status["last_error"] = self.last_error
         return status
 

@@ -212,7 +212,7 @@ def run(cfg: SimConfig, bus: BusConfig, stop: threading.Event | None = None) -> 
             (session.declare_subscriber(keys.command_state, zenoh.handlers.RingChannel(1)), sim.on_command_state),
             (session.declare_subscriber(keys.joint_command, zenoh.handlers.RingChannel(1)), sim.on_joint_command),
         ]
-        node.queryable(keys.sim_status, lambda _payload: sim.status())
+        node.queryable(keys.sim_status, lambda _payload: {**sim.status(), "workers": node.supervisor.snapshot()})
         physics = PhysicsStep(sim, stream_publisher(session, keys.joint_state), inputs)
         # 0.25 s behind real time (an overloaded machine): resync rather than race to catch up
         node.loop("physics", physics.dt, physics, on_crash="exit", deadline_s=cfg.loop_deadline_s, max_lag_s=0.25)
