@@ -25,7 +25,7 @@ from conftest import free_port, put_json, wait_alive, wait_until
 pytestmark = pytest.mark.browser
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-CHROMIUM_ARGS = [  # FIELD-NOTES: software WebGL in headless Chromium, running as root
+CHROMIUM_ARGS = [  # docs/libraries.md: software WebGL in headless Chromium, running as root
     "--enable-unsafe-swiftshader", "--use-angle=swiftshader", "--no-sandbox", "--disable-gpu",
     "--disable-background-networking", "--disable-component-update", "--no-first-run",
 ]

@@ -1,5 +1,5 @@
 """The robot table, the generated URDF/MJCF and every FK implementation agree with each other and with
-the published checks (indy7.md), to 0.1 mm."""
+the published checks (docs/robot.md), to 0.1 mm."""
 
 import mujoco
 import numpy as np
@@ -22,7 +22,7 @@ def test_generated_files_are_fresh():
 
 def test_urdf_has_no_capsules_and_loads_in_viser_parser():
     text = gen.URDF_PATH.read_text()
-    assert "<capsule" not in text  # yourdfpy rejects capsules (FIELD-NOTES)
+    assert "<capsule" not in text  # yourdfpy rejects capsules (docs/libraries.md)
     urdf = yourdfpy.URDF.load(str(gen.URDF_PATH))
     assert "tcp" in urdf.link_map and len(urdf.actuated_joint_names) == 8
 

@@ -1,6 +1,6 @@
 """Zenoh plumbing shared by every service shell: session config, stream publishers, events, health.
 
-Topology (FIELD-NOTES): one router (our ``cobotguard router`` service, a Python Zenoh session in router
+Topology (docs/libraries.md): one router (our ``cobotguard router`` service, a Python Zenoh session in router
 mode); every service is a *peer* that connects to it, multicast scouting off, gossip through the router.
 
 Environment (read by :meth:`BusConfig.from_env`, never at import time):

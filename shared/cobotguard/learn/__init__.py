@@ -1,9 +1,9 @@
 """The neural networks' home: model definitions and the torch plumbing that services and training share.
 
-Role (STYLE.md §8, imports flow one way): the perception encoder-decoder with its safety critic and the P3O
-policy's actor will be defined here, once, so that the training pipelines (``cobotguard_train``) train exactly
-the modules that the services (``services/perception``, ``services/policy``) load, and no service ever imports
-the training package. Until those models land, it holds what both sides already need:
+Role: the perception encoder-decoder with its safety critic and the P3O policy's actor are defined here, once.
+The training pipelines (``cobotguard_train``) train exactly the modules that the services (``services/perception``,
+``services/policy``) load, and no service imports the training package (imports flow one way: library <- services,
+library <- training). Beside the models, it holds what both sides need:
 
 - :func:`require_torch`: torch, or an error that names the ``learn`` extra (``pip install -e '.[learn]'``);
 - :mod:`cobotguard.learn.device`: ``select_device("auto" | "cpu" | "cuda[:N]")``, which refuses a CUDA device that
@@ -13,7 +13,7 @@ the training package. Until those models land, it holds what both sides already 
   fail at start-up on a bad model file, before it announces itself alive).
 
 torch is optional for the library: importing ``cobotguard.learn`` itself does not import torch (its submodules
-do), and router, sim and ik never import this package's submodules, so they stay torch-free
+do, at their top), and router, sim and ik never import its submodules, so they stay torch-free
 (``tests/test_learn.py`` checks both).
 """
 

@@ -4,7 +4,7 @@ Run ``cobotguard gen-robot`` (or ``python -m cobotguard.robot.gen``) after editi
 generated files are committed and ``tests/test_robot_model.py`` fails if they are stale.
 
 Geometry: the MJCF uses capsules as published; the URDF spells each capsule as a cylinder plus two
-spheres, because viser's URDF parser (yourdfpy) rejects ``<capsule>`` (FIELD-NOTES).
+spheres, because viser's URDF parser (yourdfpy) rejects ``<capsule>`` (docs/libraries.md).
 Contact filtering (MJCF): robot geoms have contype 1 / conaffinity 2, environment geoms contype 2 /
 conaffinity 1, so only robot-vs-environment pairs collide (self-collision is out of scope, as in the paper).
 """

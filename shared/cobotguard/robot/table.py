@@ -1,6 +1,6 @@
 """The one robot table: Neuromeka Indy7 + our two-finger gripper + table + fixed depth camera.
 
-Every number here is a published fact (``../shared/indy7.md``) or a documented choice of ours. The URDF
+Every number here is a published fact (``docs/robot.md``) or a documented choice of ours. The URDF
 (``gen.py`` -> ``assets/indy7.urdf``), the MJCF (``assets/indy7.xml``), the numpy kinematics
 (``kinematics.py``) and the torch kinematics of the training simulator all derive from this module, so
 they cannot drift; tests pin all of them to each other and to the published TCP checks.
@@ -246,7 +246,7 @@ def _indy7() -> RobotTable:
 
 INDY7: RobotTable = _indy7()
 
-# Published checks (indy7.md), used by tests of every kinematics implementation.
+# Published checks (docs/robot.md), used by tests of every kinematics implementation.
 TCP_CHECKS: tuple[tuple[tuple[float, ...], tuple[float, float, float]], ...] = (
     ((0.0,) * 6, (0.0, -0.1865, 1.3275)),
     (INDY7.q_home_rad, (0.350, -0.1865, 0.5215)),
