@@ -3,7 +3,7 @@
 Negative inside, positive outside, exact Euclidean distance for points outside (and exact depth for
 points inside) a box rotated about z (``yaw``), an upright cylinder and the table top. The scene is
 the union of shapes, so its distance is the minimum over them. Used for the Table I tool-region cost
-(ESDF at the tool box's 8 corners < 0.025 m) and as the reference for learned ESDFs later.
+(ESDF at the tool box's 8 corners < ``INDY7.tool_margin_m``) and as the reference for learned ESDFs later.
 """
 
 from __future__ import annotations
