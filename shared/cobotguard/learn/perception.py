@@ -1,0 +1,98 @@
+"""The perception model of the paper (Fig. 2 and 3, Sections III-B and III-D): a recurrent 3D-CNN
+encoder-decoder over the workspace grid with a safety critic for the body and the tool.
+
+Per step, for B robots:
+- ``voxels`` (B, X, Y, Z) in {0, 1}: the measured point cloud on the grid (robot, tool and obstacle points
+  alike: the model learns to filter out the robot and the tool, as in Section IV-D-3);
+- ``prev_occupancy`` (B, X, Y, Z) in [0, 1]: the model's own previous prediction (its memory of what the
+  camera no longer sees; zeros at the start of an episode);
+- ``proprio`` (B, P): :func:`proprio_vector` (joint history, goal, mode, tool box).
+Three 3D convolutions encode the two grids; the features are concatenated with the proprioception and an
+MLP gives the latent (the policy's input). A decoder reconstructs the *collidable* occupancy from the
+latent (logits, (B, X, Y, Z)); two heads give the safety critics V_body, V_tool in [0, 1] (Eq. 2).
+
+Imports torch: import this module lazily (services and training do; router, sim and ik never).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+from cobotguard.robot.table import INDY7
+
+JOINT_HISTORY = 3  # frames of joint positions in the proprioception (t, t-1, t-2)
+PROPRIO_DIM = 6 * JOINT_HISTORY + 3 + 6 + 1 + 6  # joints, goal position, goal rotation (6-D), protective, tool
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    grid_dims: tuple[int, int, int] = INDY7.workspace.dims
+    channels: tuple[int, int, int] = (16, 32, 64)
+    latent_dim: int = 128
+    hidden_dim: int = 512
+    critic_hidden: int = 256
+
+    def __post_init__(self) -> None:
+        if any(d % 4 for d in self.grid_dims):
+            raise ValueError(f"grid dims must be multiples of 4 (two stride-2 stages), got {self.grid_dims}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def rotation_6d(R: torch.Tensor) -> torch.Tensor:
+    """Rotations (..., 3, 3) -> the first two columns (..., 6): continuous, unlike Euler angles at roll = pi."""
+    return torch.cat([R[..., :, 0], R[..., :, 1]], -1)
+
+
+def proprio_vector(q_hist: torch.Tensor, goal_pos: torch.Tensor, goal_R: torch.Tensor, protective: torch.Tensor,
+                   tool_size: torch.Tensor, tool_offset: torch.Tensor) -> torch.Tensor:
+    """q_hist (B, JOINT_HISTORY, 6) [rad], newest first; goal (B, 3) [m] and (B, 3, 3); protective (B,) bool;
+    tool size and offset (B, 3) [m, TCP frame] -> (B, PROPRIO_DIM)."""
+    B = q_hist.shape[0]
+    return torch.cat([q_hist.reshape(B, -1), goal_pos, rotation_6d(goal_R), protective.to(q_hist.dtype)[:, None],
+                      tool_size, tool_offset], -1)
+
+
+class PerceptionNet(nn.Module):
+    def __init__(self, cfg: PerceptionConfig | None = None):
+        super().__init__()
+        self.cfg = cfg = cfg or PerceptionConfig()
+        c1, c2, c3 = cfg.channels
+        X, Y, Z = cfg.grid_dims
+        self.low = (X // 4, Y // 4, Z // 4)
+        flat = c3 * self.low[0] * self.low[1] * self.low[2]
+        self.encoder = nn.Sequential(
+            nn.Conv3d(2, c1, 3, padding=1), nn.ELU(),
+            nn.Conv3d(c1, c2, 3, stride=2, padding=1), nn.ELU(),
+            nn.Conv3d(c2, c3, 3, stride=2, padding=1), nn.ELU(),
+            nn.Flatten(),
+        )
+        self.proprio = nn.Sequential(nn.Linear(PROPRIO_DIM, 64), nn.ELU())
+        self.to_latent = nn.Sequential(nn.Linear(flat + 64, cfg.hidden_dim), nn.ELU(),
+                                       nn.Linear(cfg.hidden_dim, cfg.latent_dim))
+        self.from_latent = nn.Sequential(nn.Linear(cfg.latent_dim, flat), nn.ELU())
+        self.decoder = nn.Sequential(
+            nn.ConvTranspose3d(c3, c2, 4, stride=2, padding=1), nn.ELU(),
+            nn.ConvTranspose3d(c2, c1, 4, stride=2, padding=1), nn.ELU(),
+            nn.Conv3d(c1, 1, 3, padding=1),
+        )
+        self.critic = nn.Sequential(nn.Linear(cfg.latent_dim + PROPRIO_DIM, cfg.critic_hidden), nn.ELU(),
+                                    nn.Linear(cfg.critic_hidden, cfg.critic_hidden), nn.ELU(),
+                                    nn.Linear(cfg.critic_hidden, 2))
+
+    def forward(self, voxels: torch.Tensor, prev_occupancy: torch.Tensor, proprio: torch.Tensor):
+        """-> latent (B, latent_dim), occupancy logits (B, X, Y, Z), critic (B, 2) = (V_body, V_tool) in [0, 1]."""
+        x = torch.stack([voxels.to(proprio.dtype), prev_occupancy.to(proprio.dtype)], 1)
+        latent = self.to_latent(torch.cat([self.encoder(x), self.proprio(proprio)], -1))
+        h = self.from_latent(latent).view(-1, self.cfg.channels[2], *self.low)
+        logits = self.decoder(h).squeeze(1)
+        critic = torch.sigmoid(self.critic(torch.cat([latent, proprio], -1)))
+        return latent, logits, critic
+
+
+def parameter_count(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

@@ -1,0 +1,49 @@
+"""Perception training: the Eq. 2 targets against hand-computed values, a toy-scale run that learns, resumes."""
+
+import json
+
+import pytest
+import torch
+from cobotguard.learn.perception import PROPRIO_DIM, PerceptionNet, parameter_count
+from cobotguard_train.perception.train import PerceptionTrainConfig, lambda_targets, train
+
+
+def test_lambda_targets_hand_computed():
+    """Eq. 2: y = c + (1 - c) gamma [(1 - lam) V' + lam y'], y at the window's end from V' alone."""
+    g, lam = 0.9, 0.5
+    c = torch.tensor([[[0.0]], [[0.0]], [[1.0]]])  # (T=3, E=1, K=1): a violation at t = 2
+    v_next = torch.tensor([[[0.2]], [[0.4]], [[0.6]]])
+    end = torch.zeros(3, 1, dtype=torch.bool)
+    y = lambda_targets(c, v_next, end, torch.zeros_like(c), g, lam)
+    y2 = 1.0  # c = 1
+    y1 = 0.0 + 1.0 * g * (0.5 * 0.4 + 0.5 * y2)  # 0.63
+    y0 = 0.0 + 1.0 * g * (0.5 * 0.2 + 0.5 * y1)  # 0.3735
+    assert torch.allclose(y.flatten(), torch.tensor([y0, y1, y2]))
+    # an episode's last state bootstraps from itself, never from the next episode's first
+    end = torch.tensor([[False], [True], [False]])
+    v_self = torch.tensor([[[0.0]], [[0.3]], [[0.0]]])
+    y = lambda_targets(torch.zeros_like(c), v_next, end, v_self, g, lam)
+    assert torch.isclose(y[1, 0, 0], torch.tensor(g * 0.3))
+
+
+def test_model_shapes_and_ranges():
+    net = PerceptionNet()
+    assert 1e6 < parameter_count(net) < 4e6
+    vox = torch.zeros(3, 12, 20, 12)
+    with torch.no_grad():
+        latent, logits, critic = net(vox, vox, torch.zeros(3, PROPRIO_DIM))
+    assert latent.shape == (3, 128) and logits.shape == (3, 12, 20, 12) and critic.shape == (3, 2)
+    assert float(critic.min()) >= 0 and float(critic.max()) <= 1
+
+
+@pytest.mark.slow
+def test_toy_run_writes_curves_and_resumes(tmp_path):
+    cfg = PerceptionTrainConfig(out_dir=tmp_path, num_envs=2, unroll=2, iterations=2, device="cpu",
+                                checkpoint_every=1)
+    train(cfg, progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "curves.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [1, 2] and all(r["loss"] > 0 for r in rows)
+    train(PerceptionTrainConfig(**{**cfg.__dict__, "iterations": 3}), progress=False)  # resumes at 2
+    rows = [json.loads(line) for line in (tmp_path / "curves.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [1, 2, 3]
+    assert (tmp_path / "perception.pt").exists()

@@ -1,0 +1,273 @@
+"""``cobotguard train perception``: the encoder-decoder and safety critic (Section III-D-3), trained on rollouts
+of the deployed nominal controller simulated on the device as training goes (no dataset crosses machines).
+
+Each iteration rolls ``unroll`` control steps of ``num_envs`` envs of the batched simulator under the nominal
+controller (the critic estimates *its* future violations, Eq. 1), then trains the recurrent model over that
+window, its own occupancy prediction fed back step to step (BPTT within the window, carried detached across
+windows, zeroed when an episode starts):
+- occupancy: binary cross-entropy on the collidable-occupancy label (obstacles and table; robot and tool
+  never; occluded obstacles kept), the rare occupied cells weighted by ``occ_pos_weight``;
+- critics: value iteration on Eq. 2, V(s) = c(s) + (1 - c(s)) gamma V(s'), for the body (collision) and the tool
+  (tool-region violation: 0 in Engage, where the tool may touch), with lambda-returns over the window and a
+  Polyak-averaged target network; at an episode's end the target bootstraps from the final state itself.
+Resumable: a checkpoint (model, target, optimizer, generator, counters) after every ``checkpoint_every``
+iterations and when the ``budget_min`` wall-clock budget of a chunk runs out; curves go to ``curves.jsonl``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from cobotguard.learn.checkpoint import load_checkpoint, save_checkpoint
+from cobotguard.learn.device import select_device
+from cobotguard.learn.perception import JOINT_HISTORY, PerceptionConfig, PerceptionNet, proprio_vector
+from tqdm import tqdm
+
+from ..sim.config import TASKS
+from ..sim.env import BatchedSim
+from ..sim.nominal import BatchedNominal, nominal_action
+
+
+@dataclass(frozen=True)
+class PerceptionTrainConfig:
+    """Perception training run (``cobotguard train perception --help``)."""
+
+    out_dir: Path = Path("runs/perception")
+    task: str = "default"
+    """training distribution (cobotguard_train.sim.config.TASKS)"""
+    num_envs: int = 1024
+    unroll: int = 16
+    """control steps per iteration: the BPTT window of the recurrent prediction"""
+    iterations: int = 2000
+    """total iterations of the run (a resumed run continues to this number)"""
+    lr: float = 3e-4
+    gamma: float = 0.99
+    """critic discount per 50 Hz tick: V >= 0.8 then flags a violation ~0.44 s ahead (log 0.8 / log gamma ticks)"""
+    lam: float = 0.9
+    """lambda of the critic's lambda-returns over the window"""
+    target_tau: float = 0.01
+    occ_pos_weight: float = 4.0
+    critic_weight: float = 2.0
+    grad_clip: float = 1.0
+    seed: int = 0
+    device: str = "auto"
+    compile: bool = False
+    checkpoint_every: int = 100
+    budget_min: float = 0.0
+    """stop (after a checkpoint) once this many wall-clock minutes have passed; 0 = no limit"""
+    model: PerceptionConfig = field(default_factory=PerceptionConfig)
+
+    def __post_init__(self) -> None:
+        if self.task not in TASKS:
+            raise ValueError(f"unknown task {self.task!r}; known: {sorted(TASKS)}")
+        if self.num_envs < 1 or self.unroll < 2 or self.iterations < 1:
+            raise ValueError("num_envs >= 1, unroll >= 2 and iterations >= 1")
+        if not (0 < self.gamma < 1 and 0 <= self.lam <= 1 and 0 < self.target_tau <= 1):
+            raise ValueError("gamma in (0, 1), lam in [0, 1], target_tau in (0, 1]")
+
+
+class QHistory:
+    """Measured joint positions of the last JOINT_HISTORY ticks, newest first (E, H, dof); an env that starts an
+    episode is filled with its first position."""
+
+    def __init__(self, q: torch.Tensor):
+        self.buf = q.unsqueeze(1).repeat(1, JOINT_HISTORY, 1)
+
+    def push(self, q: torch.Tensor, new_episode: torch.Tensor) -> torch.Tensor:
+        rolled = torch.cat([q.unsqueeze(1), self.buf[:, :-1]], 1)
+        self.buf = torch.where(new_episode[:, None, None], q.unsqueeze(1).expand_as(self.buf), rolled)
+        return self.buf
+
+
+def observation(state, q_hist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """State -> (voxels (E, X, Y, Z) uint8, proprio (E, P))."""
+    prop = proprio_vector(q_hist, state.target_pos, state.target_R, state.protective, state.tool_size,
+                          state.tool_offset)
+    return state.voxels, prop
+
+
+def lambda_targets(c: torch.Tensor, v_next: torch.Tensor, end: torch.Tensor, v_self: torch.Tensor,
+                   gamma: float, lam: float) -> torch.Tensor:
+    """Eq. 2 with lambda-returns over a window, per critic.
+
+    c (T, E, K) costs of s_t; v_next (T, E, K) target-network values of s_{t+1}; end (T, E) bool: s_t is the
+    last state of its episode (then s_t bootstraps from itself, v_self (T, E, K)). Returns y (T, E, K):
+    y_t = c_t + (1 - c_t) gamma [(1 - lam) V(s_{t+1}) + lam y_{t+1}], and y_{T-1} uses V(s_T) alone."""
+    T = c.shape[0]
+    y = torch.empty_like(c)
+    nxt = v_next[T - 1]
+    for t in range(T - 1, -1, -1):
+        boot = v_next[t] if t == T - 1 else (1.0 - lam) * v_next[t] + lam * nxt
+        boot = torch.where(end[t].unsqueeze(-1), v_self[t], boot)
+        y[t] = c[t] + (1.0 - c[t]) * gamma * boot
+        nxt = y[t]
+    return y
+
+
+def iou(pred: torch.Tensor, label: torch.Tensor, mask: torch.Tensor | None = None) -> float:
+    """Intersection over union of two bool grids, over the cells in ``mask`` (all if None)."""
+    if mask is not None:
+        pred, label = pred & mask, label & mask
+    union = (pred | label).sum().item()
+    return float((pred & label).sum().item() / union) if union else float("nan")
+
+
+class PerceptionTrainer:
+    def __init__(self, cfg: PerceptionTrainConfig):
+        self.cfg = cfg
+        self.device = select_device(cfg.device)
+        self.gen = torch.Generator(device=self.device).manual_seed(cfg.seed)
+        torch.manual_seed(cfg.seed)
+        self.sim = BatchedSim(TASKS[cfg.task], cfg.num_envs, self.device)
+        self.nominal = BatchedNominal(self.sim.kin, dt_s=self.sim.cfg.control_dt_s)
+        self.model = PerceptionNet(cfg.model).to(self.device)
+        self.target = PerceptionNet(cfg.model).to(self.device)
+        self.target.load_state_dict(self.model.state_dict())
+        self.target.requires_grad_(False)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
+        self.iteration = 0
+        self.frames = 0
+        self.state = self.sim.reset(self.gen)
+        self.q_hist = QHistory(self.state.q)
+        self.prev_occ = torch.zeros(cfg.num_envs, *self.sim.dims, device=self.device)
+        self.step_fn = self.model
+        if cfg.compile:
+            self.step_fn = torch.compile(self.model)
+
+    # --------------------------------------------------------------------------------------- checkpoints
+    def save(self, path: Path) -> None:
+        save_checkpoint(path, {"model": self.model.state_dict(), "target": self.target.state_dict(),
+                               "opt": self.opt.state_dict(), "iteration": self.iteration, "frames": self.frames,
+                               "gen": self.gen.get_state(), "config": asdict(self.cfg),
+                               "model_config": self.cfg.model.to_dict()})
+
+    def load(self, path: Path) -> None:
+        ck = load_checkpoint(path, map_location=self.device, weights_only=False)
+        self.model.load_state_dict(ck["model"])
+        self.target.load_state_dict(ck["target"])
+        self.opt.load_state_dict(ck["opt"])
+        self.iteration, self.frames = ck["iteration"], ck["frames"]
+        self.gen.set_state(ck["gen"].to(self.gen.device) if hasattr(ck["gen"], "to") else ck["gen"])
+
+    # --------------------------------------------------------------------------------------- rollouts
+    @torch.no_grad()
+    def rollout(self) -> dict[str, torch.Tensor]:
+        """``unroll + 1`` steps of the nominal controller: observations, labels, costs and episode starts."""
+        cfg = self.cfg
+        keys = ("voxels", "proprio", "occupancy", "occluded", "cost", "start", "end")
+        buf: dict[str, list] = {k: [] for k in keys}
+        for _ in range(cfg.unroll + 1):
+            prev_done = self.state.done
+            self.state = self.sim.step(self.state, nominal_action(self.sim, self.state, self.nominal), self.gen,
+                                       auto_reset=False)
+            st = self.state
+            q_hist = self.q_hist.push(st.q, prev_done)
+            vox, prop = observation(st, q_hist)
+            c_body = st.costs["collision"]
+            c_tool = st.costs["tool_violation"] * st.protective.float()
+            for k, v in (("voxels", vox), ("proprio", prop), ("occupancy", st.occupancy),
+                         ("occluded", st.occluded), ("cost", torch.stack([c_body, c_tool], -1)),
+                         ("start", prev_done), ("end", st.done)):
+                buf[k].append(v)
+            self.state = self.sim.reset_done(st, self.gen)  # the next step starts the new episodes
+        self.frames += cfg.unroll * cfg.num_envs
+        return {k: torch.stack(v) for k, v in buf.items()}
+
+    # --------------------------------------------------------------------------------------- learning
+    def train_iteration(self) -> dict[str, float]:
+        cfg = self.cfg
+        d = self.rollout()
+        T = cfg.unroll
+        prev = self.prev_occ
+        logits_all, critic_all, v_tgt, occ_all = [], [], [], []
+        for t in range(T + 1):
+            prev = torch.where(d["start"][t][:, None, None, None], torch.zeros_like(prev), prev)
+            if t < T:
+                _, logits, critic = self.step_fn(d["voxels"][t], prev, d["proprio"][t])
+                logits_all.append(logits)
+                critic_all.append(critic)
+                occ = torch.sigmoid(logits)
+                occ_all.append(occ)
+            with torch.no_grad():
+                _, _, v = self.target(d["voxels"][t], prev.detach(), d["proprio"][t])
+                v_tgt.append(v)
+            if t < T:
+                prev = occ
+        self.prev_occ = prev.detach()
+        logits = torch.stack(logits_all)
+        critic = torch.stack(critic_all)
+        v_tgt = torch.stack(v_tgt)
+        label = d["occupancy"][:T].float()
+        pos_weight = torch.tensor(cfg.occ_pos_weight, device=self.device)
+        loss_occ = F.binary_cross_entropy_with_logits(logits, label, pos_weight=pos_weight)
+        with torch.no_grad():
+            y = lambda_targets(d["cost"][:T], v_tgt[1:], d["end"][:T], v_tgt[:T], cfg.gamma, cfg.lam)
+        loss_critic = F.binary_cross_entropy(critic.clamp(1e-6, 1 - 1e-6), y)
+        loss = loss_occ + cfg.critic_weight * loss_critic
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+        self.opt.step()
+        with torch.no_grad():
+            for p_t, p in zip(self.target.parameters(), self.model.parameters()):
+                p_t.lerp_(p, cfg.target_tau)
+        self.iteration += 1
+        with torch.no_grad():
+            pred = logits > 0
+            lab = label > 0.5
+            occl = d["occluded"][:T]
+            return {
+                "iteration": self.iteration, "frames": self.frames, "loss": loss.item(),
+                "loss_occupancy": loss_occ.item(), "loss_critic": loss_critic.item(), "grad_norm": float(gnorm),
+                "iou": iou(pred, lab), "iou_visible": iou(pred, lab, ~occl), "iou_occluded": iou(pred, lab, occl),
+                "v_body_mean": critic[..., 0].mean().item(), "v_tool_mean": critic[..., 1].mean().item(),
+                "target_body_mean": y[..., 0].mean().item(), "collision_rate": d["cost"][:T, :, 0].mean().item(),
+                "tool_rate": d["cost"][:T, :, 1].mean().item(),
+            }
+
+
+def train(cfg: PerceptionTrainConfig, progress: bool = True) -> dict:
+    """Run (or resume) to ``cfg.iterations``; returns the last logged row."""
+    cfg.out_dir.mkdir(parents=True, exist_ok=True)
+    trainer = PerceptionTrainer(cfg)
+    ckpt = cfg.out_dir / "checkpoint.pt"
+    if ckpt.exists():
+        trainer.load(ckpt)
+    t0 = time.monotonic()
+    row: dict = {}
+    bar = tqdm(total=cfg.iterations, initial=trainer.iteration, desc="perception", unit="it", disable=not progress)
+    with open(cfg.out_dir / "curves.jsonl", "a") as log:
+        while trainer.iteration < cfg.iterations:
+            row = trainer.train_iteration()
+            row["wall_s"] = round(time.monotonic() - t0, 2)
+            log.write(json.dumps({k: (None if isinstance(v, float) and math.isnan(v) else v)
+                                  for k, v in row.items()}) + "\n")
+            log.flush()
+            bar.update(1)
+            bar.set_postfix(occ=f"{row['loss_occupancy']:.3f}", iou=f"{row['iou']:.2f}",
+                            critic=f"{row['loss_critic']:.3f}")
+            out_of_time = cfg.budget_min > 0 and time.monotonic() - t0 > 60 * cfg.budget_min
+            if trainer.iteration % cfg.checkpoint_every == 0 or out_of_time:
+                trainer.save(ckpt)
+            if out_of_time:
+                break
+    bar.close()
+    trainer.save(ckpt)
+    torch.save({"model": trainer.model.state_dict(), "model_config": cfg.model.to_dict(),
+                "iteration": trainer.iteration, "frames": trainer.frames}, cfg.out_dir / "perception.pt")
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    import tyro
+
+    cfg = tyro.cli(PerceptionTrainConfig, args=argv, prog="cobotguard train perception")
+    row = train(cfg)
+    print(json.dumps(row))
+    return 0
