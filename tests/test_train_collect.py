@@ -67,5 +67,14 @@ def test_cli_refuses_bad_settings_and_a_damaged_resume_file(tmp_path, capsys):
     assert "resume.pt: not a readable torch checkpoint" in capsys.readouterr().err
 
 
+def test_cli_names_the_extra_when_torch_is_missing():
+    """An install without the learn extra: one line naming it, no traceback (torch hidden from the import)."""
+    code = ("import sys; sys.modules['torch'] = None\n"
+            "from cobotguard import cli\nraise SystemExit(cli.main(['collect']))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert "needs the Python package 'torch'" in r.stderr and "pip install -e '.[learn]'" in r.stderr
+
+
 def _kw(out, chunks):
     return dict(out=Path(out), task="dynamic", num_envs=2, num_chunks=chunks, steps_per_chunk=3, seed=4)

@@ -9,8 +9,10 @@ graph (:data:`cobotguard.graph.NODES`, pure data): a planned node becomes a comm
 from __future__ import annotations
 
 import importlib
+import importlib.metadata
 import logging
 import os
+import re
 import sys
 
 from cobotguard.graph import NODES
@@ -72,7 +74,31 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     module, func = COMMANDS[name][0].split(":")
     setup_logging()
-    return int(getattr(importlib.import_module(module), func)(rest) or 0)
+    try:
+        entry = getattr(importlib.import_module(module), func)
+    except ModuleNotFoundError as e:  # an optional dependency (torch, viser, ...) that this install left out
+        missing = (e.name or "").split(".")[0]
+        if missing in ("", "cobotguard", "cobotguard_services", "cobotguard_train"):
+            raise
+        extra = _extra_providing(missing)
+        hint = f"install the {extra!r} extra: pip install -e '.[{extra}]'" if extra else "see pyproject.toml"
+        print(f"cobotguard {name}: needs the Python package {missing!r}, which is not installed; {hint}",
+              file=sys.stderr)
+        return 2
+    return int(entry(rest) or 0)
+
+
+def _extra_providing(module: str) -> str | None:
+    """The optional extra of this package (pyproject.toml) whose requirement provides ``module``, if any."""
+    try:
+        requires = importlib.metadata.requires("cobotguard") or []
+    except importlib.metadata.PackageNotFoundError:
+        return None
+    for req in requires:
+        m = re.match(r"([A-Za-z0-9_.-]+).*extra == \"(\w+)\"", req)
+        if m and re.split(r"[-_.]", m.group(1).lower())[0] == module.lower():  # warp-lang -> warp, rerun-sdk -> rerun
+            return m.group(2)
+    return None
 
 
 if __name__ == "__main__":
