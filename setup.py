@@ -2,7 +2,7 @@
 
 - ``shared/cobotguard``: the library (robot table, interface, pure cores);
 - ``services/<name>``: the service shells, installed as ``cobotguard_services.<name>``;
-- ``training/cobotguard_train``: training pipelines (the library plus the ``learn`` extra), run as ``cobotguard collect``;
+- ``training/cobotguard_train``: training pipelines (library + ``learn`` extra), run as ``cobotguard collect``.
 Imports flow one way: library <- services, library <- training.
 """
 
