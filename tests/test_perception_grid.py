@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from cobotguard.interface import messages as M
@@ -52,3 +54,10 @@ def test_one_threshold_reads_both_kinds():
     np.testing.assert_allclose(grid.occupancy_probability(b), np.clip(p, 0, 1), atol=0.5 / 255)
     # unknown sits just below the threshold, occupied above it
     np.testing.assert_array_equal(grid.occupied(np.array(grid.STATES, np.uint8)), [False, False, True])
+
+
+def test_interface_doc_states_the_encoding():
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "interface.md").read_text()
+    for value, word in ((grid.FREE, "free"), (grid.UNKNOWN, "unknown"), (grid.OCCUPIED, "occupied")):
+        assert f"| `perception/voxels` | {value} | {word}:" in doc, (value, word)
+    assert f"a byte >= {grid.OCCUPIED_THRESHOLD} is occupied" in doc

@@ -83,7 +83,7 @@ SCHEMAS: dict[str, list[tuple[str, str, bool]]] = {
         ("dims", "uint32", True),  # (3,) nx, ny, nz
         ("origin_m", "double", True),  # (3,) lower corner of the grid in the base frame
         ("voxel_m", "double", False),
-        ("data", "bytes", False),  # nx*ny*nz uint8 (C order, x slowest); occupancy in [0, 255]
+        ("data", "bytes", False),  # nx*ny*nz uint8 (C order, x slowest); encoding: cobotguard.perception.grid
     ],
     "Latent": [("header", "Header", False), ("values", "float", True)],
     "Critic": [
