@@ -6,8 +6,9 @@ For each size, renders depth frames of the MuJoCo cell (robot, table, the ``cros
 sensor model) with the sim camera's pose and field of view at that resolution, serialises them as the bus's
 ``DepthFrame`` and times, per frame, what perception does with one it has received: ``CameraFrame.from_message``
 then ``Voxelizer.voxelize`` (upload, both kernels, the grid back as numpy), and the same with
-``reference.voxelize``, in one run, interleaved per size; checks the two grids are equal. Prints the load
-average before and after (a shared machine: the figures move with it) and a table; ``--json`` for a file.
+``reference.voxelize``, in one run, per size; checks the two grids are equal. Prints the load average before
+and after (a shared machine: wall times move with it; the thread's CPU time per frame much less) and a table;
+``--json`` for a file. With ``--device cuda`` the CPU column is the host's share only.
 """
 
 from __future__ import annotations
@@ -43,16 +44,19 @@ def render_frames(width: int, height: int, n: int, seed: int = 0) -> list[bytes]
     return out
 
 
-def time_ms(fn, payloads: list[bytes], repeats: int) -> list[float]:
-    """Wall time [ms] of ``fn(CameraFrame.from_message(parsed payload))``, cycling over the payloads."""
+def time_ms(fn, payloads: list[bytes], repeats: int) -> tuple[list[float], float]:
+    """Wall times [ms] of ``fn(CameraFrame.from_message(parsed payload))``, cycling over the payloads, and the
+    mean CPU time [ms] of this thread per call: on a loaded machine the wall time also counts the time spent
+    waiting for a core, the CPU time mostly not (Warp runs CPU kernels in the calling thread)."""
     msgs = [M.decode_stream("depth", p) for p in payloads]
     fn(CameraFrame.from_message(msgs[0]))
     ts = []
+    c0 = time.thread_time()
     for i in range(repeats):
         t0 = time.perf_counter()
         fn(CameraFrame.from_message(msgs[i % len(msgs)]))
         ts.append(1e3 * (time.perf_counter() - t0))
-    return ts
+    return ts, 1e3 * (time.thread_time() - c0) / repeats
 
 
 def bench(device: str, sizes, frames: int, ref_frames: int) -> list[dict]:
@@ -66,13 +70,13 @@ def bench(device: str, sizes, frames: int, ref_frames: int) -> list[dict]:
         payloads = render_frames(w, h, 4)
         frame = CameraFrame.from_message(M.decode_stream("depth", payloads[0]))
         match = bool(np.array_equal(vox.voxelize(frame), reference.voxelize(frame)))
-        warp_ms = time_ms(vox.voxelize, payloads, frames)
-        ref_ms = time_ms(reference.voxelize, payloads, ref_frames)
+        warp_ms, warp_cpu_ms = time_ms(vox.voxelize, payloads, frames)
+        ref_ms, ref_cpu_ms = time_ms(reference.voxelize, payloads, ref_frames)
         q = statistics.quantiles(warp_ms, n=100)
         rows.append({"size": size, "device": device, "warp_mean_ms": statistics.fmean(warp_ms), "warp_p50_ms": q[49],
-                     "warp_p99_ms": q[98], "numpy_mean_ms": statistics.fmean(ref_ms),
-                     "ratio": statistics.fmean(ref_ms) / statistics.fmean(warp_ms), "grids_equal": match,
-                     "warmup_s": warmup_s})
+                     "warp_p99_ms": q[98], "warp_cpu_ms": warp_cpu_ms, "numpy_mean_ms": statistics.fmean(ref_ms),
+                     "numpy_cpu_ms": ref_cpu_ms, "ratio": statistics.fmean(ref_ms) / statistics.fmean(warp_ms),
+                     "cpu_ratio": ref_cpu_ms / warp_cpu_ms, "grids_equal": match, "warmup_s": warmup_s})
     return rows
 
 
@@ -89,11 +93,13 @@ def main() -> None:
     load1 = os.getloadavg()
     print(f"# {os.cpu_count()} CPUs; load average (1, 5, 15 min) before {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}, "
           f"after {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}; warmup {rows[0]['warmup_s']:.2f} s")
-    print("| size | device | Warp mean ms | Warp p50 ms | Warp p99 ms | numpy mean ms | numpy / Warp | grids equal |")
+    print("| size | device | Warp wall mean / p50 / p99 ms | Warp CPU ms | numpy wall ms | numpy CPU ms "
+          "| numpy / Warp (wall, CPU) | grids equal |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['size']} | {r['device']} | {r['warp_mean_ms']:.2f} | {r['warp_p50_ms']:.2f} | "
-              f"{r['warp_p99_ms']:.2f} | {r['numpy_mean_ms']:.1f} | {r['ratio']:.1f}x | {r['grids_equal']} |")
+        print(f"| {r['size']} | {r['device']} | {r['warp_mean_ms']:.2f} / {r['warp_p50_ms']:.2f} / "
+              f"{r['warp_p99_ms']:.2f} | {r['warp_cpu_ms']:.2f} | {r['numpy_mean_ms']:.1f} | {r['numpy_cpu_ms']:.1f} "
+              f"| {r['ratio']:.1f}x, {r['cpu_ratio']:.1f}x | {r['grids_equal']} |")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"load_before": load0, "load_after": load1, "rows": rows}, f, indent=1)

@@ -283,5 +283,5 @@ def test_bench_script_runs(tmp_path):
                         "--json", str(out)], capture_output=True, text=True, timeout=300,
                        cwd=Path(__file__).resolve().parents[1])
     assert r.returncode == 0, r.stderr
-    assert "| 64x48 | cpu |" in r.stdout and "load average" in r.stdout
+    assert "| 64x48 | cpu |" in r.stdout and "load average" in r.stdout and "| True |" in r.stdout
     assert json.loads(out.read_text())["rows"][0]["grids_equal"] is True
