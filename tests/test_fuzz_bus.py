@@ -53,11 +53,13 @@ def _errors(w: Watch, service: str, since: int) -> list[dict]:
 
 def test_reported_bugs_over_the_bus(watch, bus):
     """Issue 15: deep nesting on cmd/goal (ik's command thread died) and on sim/scenario (the sim crashed), and
-    5000 obstacles (accepted; the sim fell 250-470 ms behind real time)."""
+    5000 obstacles (accepted; the sim fell 250-470 ms behind real time); found on the way: deep nesting on
+    events ended the recorder (its writer read the event's stamp with json.loads)."""
     sim_pid = bus.procs["sim"].pid
     n = len(watch.events)
     watch.pubs["goal"].put(DEEP)
     watch.pubs["scenario"].put(DEEP)
+    watch.pubs["events"].put(DEEP)
     far = {"shape": "box", "size": [0.1, 0.1, 0.1], "position": [2.5, 2.5, 0.05]}
     time.sleep(0.3)
     watch.pubs["scenario"].put(json.dumps({"obstacles": [far] * 5000}))
@@ -68,6 +70,7 @@ def test_reported_bugs_over_the_bus(watch, bus):
     assert any("nested too deeply" in m for m in sim_err), sim_err
     assert any("PAYLOAD_MAX_BYTES" in m or "SCENARIO_MAX_OBSTACLES" in m for m in sim_err[1:]), sim_err
     assert bus.procs["sim"].pid == sim_pid and bus.procs["sim"].poll() is None
+    assert bus.procs["recorder"].poll() is None
     assert watch.sim_status()["obstacles"] == []
     failures, _ = watch.check()
     assert not failures, failures
@@ -88,7 +91,7 @@ def test_fuzz_batch_every_key(watch, batch):
 
 def test_floods_keep_the_control_loop_and_memory(watch, bus):
     """2000 goals in one second, then 500 Hz of garbage on every stream together: ik keeps 50 Hz (its missed
-    ticks no more than in a quiet window of the same length just before, plus 5 %: the machine is shared), and no
+    ticks no more than in a quiet window of the same length just before, plus 10 %: the machine is shared), and no
     service's memory grows from one flood to the next (the first one warms up the code paths); a normal goal
     is reached afterwards."""
     flood_goals(watch, 2000, 1.0)
@@ -105,8 +108,10 @@ def test_floods_keep_the_control_loop_and_memory(watch, bus):
     ik, base, loop = mon.summary(), quiet.summary(), watch.loop_stats(t0, time.monotonic())
     print(f"\nflood {flood}\nik under flood {ik}\nik quiet {base}\ncommands {loop}\nrss kB {rss0} -> {rss1}")
     assert flood["rate_hz_per_key"] > 250, flood  # the flood itself ran (2 cores shared with the services)
-    assert ik["tick_rate_hz"] > 45 and loop["rate_hz"] > 45, (ik, loop)
-    assert ik["missed_ticks"] <= base["missed_ticks"] + 0.05 * ik["ticks"], (ik, base)
+    # Loose bounds for a shared 2-core machine (one 0.1 s stall there is 5 missed ticks); a service that spent
+    # even 0.5 ms per garbage sample would miss most of them (1500 samples/s reach ik). Figures: bench/fuzz_bus.py.
+    assert ik["tick_rate_hz"] > 40 and loop["rate_hz"] > 40, (ik, loop)
+    assert ik["missed_ticks"] <= base["missed_ticks"] + 0.1 * ik["ticks"], (ik, base)
     for name in watch.procs:
         assert rss1[name] - rss0[name] < 8 * 1024, f"{name} grew {rss1[name] - rss0[name]} kB in one flood"
     watch.reach(HOME_GOAL)

@@ -11,8 +11,10 @@ import pytest
 from cobotguard.interface import messages as M
 from cobotguard.interface.commands import (
     CommandError,
+    command_state_json,
     event,
     parse_command_state,
+    parse_event,
     parse_goal,
     parse_mode,
     parse_stop,
@@ -39,6 +41,7 @@ from hypothesis import strategies as st
 DEEP = b"[" * 10000 + b"]" * 10000  # issue 15: RecursionError in json.loads
 BIG_INT = b"1" + b"0" * 900  # 1e900: parses (under the 4300-digit limit), then math.isfinite overflows
 JSON_PARSERS = {
+    "events": parse_event,
     "goal": parse_goal,
     "mode": parse_mode,
     "tool": parse_tool,
@@ -251,3 +254,39 @@ def test_load_json_reasons():
         load_json(b"1" * 5000, "events", ValueError)  # over Python's 4300-digit limit
     with pytest.raises(ValueError, match="nested too deeply"):
         load_json(DEEP, "scenario", ValueError)
+
+
+def test_events_and_command_state_as_the_dashboard_reads_them():
+    # (found by bench/fuzz_bus.py: one event with a list for its level, or a command state with a list for its
+    # tool, made every dashboard render step fail until the event scrolled out of its log)
+    from cobotguard.dashboard.panels import EventLog
+
+    log = EventLog()
+    for bad in (b'{"level": [1], "service": "x", "kind": "k", "message": "m"}', b'{"level": "error"}',
+                b'{"level": "error", "service": "s", "kind": "k", "message": "m", "stamp_ns": 1e300}'):
+        with pytest.raises(CommandError, match="events"):
+            parse_event(bad)
+    ev = parse_event(event("ik", "error", "rejected_command", "goal: ...", key="cobotguard/indy7/cmd/goal"))
+    log.add_event(ev)
+    assert "rejected_command" in log.markdown() and "REJECTED" in log.alert_html()
+    with pytest.raises(CommandError, match="tool"):
+        command_state_json(b'{"mode": "engage", "tool": [1, 2]}')
+    cs = command_state_json(b'{"goal": {"position": [0.5, 0, 0.3]}, "tool": {"size": [0.1, 0.1, 0.1]}}')
+    assert cs["tool"] == {"size": [0.1, 0.1, 0.1], "offset": [0.0, 0.0, 0.0]} and cs["mode"] is None
+    assert cs["goal"]["position"] == [0.5, 0.0, 0.3] and cs["stopped"] is False
+
+
+@FUZZ
+@given(value=json_values, level=st.sampled_from(["error", "warn", "info"]))
+def test_any_event_that_parses_renders_in_the_dashboard_log(value, level):
+    from cobotguard.dashboard.panels import EventLog
+
+    for obj in ({"level": level, "service": value, "kind": "k", "message": "m"},
+                {"level": level, "service": "s", "kind": "k", "message": "m", "stamp_ns": value}, value):
+        try:
+            ev = parse_event(_dumps(obj))
+        except CommandError:
+            continue
+        log = EventLog()
+        log.add_event(ev)
+        assert log.markdown() and log.alert_html()

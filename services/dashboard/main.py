@@ -23,8 +23,8 @@ import tyro
 import zenoh
 from cobotguard.bus import BusConfig, Health, command_publisher, query_json
 from cobotguard.dashboard.commands import Outgoing
+from cobotguard.interface.commands import parse_event
 from cobotguard.interface.keys import Keys
-from cobotguard.interface.payload import load_json
 from cobotguard.node import Node
 
 log = logging.getLogger("cobotguard.dashboard")
@@ -113,7 +113,7 @@ class Bus:
         out = []
         while self.events:
             try:
-                ev = load_json(self.events.popleft(), "events", ValueError)
+                ev = parse_event(self.events.popleft())  # checked: any client may publish events
             except ValueError:
                 continue
             if isinstance(ev, dict):

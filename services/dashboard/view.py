@@ -31,8 +31,7 @@ from cobotguard.dashboard.scene import (
 )
 from cobotguard.geometry import matrix_to_quat, rot_z
 from cobotguard.interface import messages as M
-from cobotguard.interface.commands import DEFAULT_RPY, CommandError, Tool
-from cobotguard.interface.payload import load_json
+from cobotguard.interface.commands import DEFAULT_RPY, CommandError, Tool, command_state_json
 from cobotguard.robot.gen import URDF_PATH
 from cobotguard.robot.table import INDY7
 from cobotguard.scenario import list_scenarios
@@ -293,7 +292,7 @@ class DashboardView:
         if item is None:
             return
         try:
-            cs = load_json(item[0], "command_state", ValueError)
+            cs = command_state_json(item[0])  # validated and normalised (a CommandError is a ValueError)
         except ValueError:
             return
         if not isinstance(cs, dict):

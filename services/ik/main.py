@@ -29,8 +29,7 @@ from cobotguard.control.nominal import NominalIk
 from cobotguard.control.observation import CommandState, ObservationBuilder, Stamped
 from cobotguard.control.pipeline import PipelineConfig, make_pipeline
 from cobotguard.interface import messages as M
-from cobotguard.interface.commands import CommandError, parse_goal, parse_mode, parse_stop, parse_tool
-from cobotguard.interface.payload import load_json
+from cobotguard.interface.commands import CommandError, parse_event, parse_goal, parse_mode, parse_stop, parse_tool
 from cobotguard.node import Latest, Node
 
 log = logging.getLogger("cobotguard.ik")
@@ -133,8 +132,8 @@ class IkService:
 
     def _on_event(self, sample: zenoh.Sample) -> None:
         try:
-            ev = load_json(sample.payload.to_bytes(), "events", ValueError)
-        except ValueError:  # whatever a hostile payload raises (load_json)
+            ev = parse_event(sample.payload.to_bytes())
+        except CommandError:  # not an event of the interface, or whatever a hostile payload raises
             return
         if isinstance(ev, dict) and ev.get("level") == "error":
             self.last_error = f"{ev.get('service', '?')}: {ev.get('message', '')}"

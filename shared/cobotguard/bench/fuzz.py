@@ -37,6 +37,7 @@ from cobotguard.interface import messages as M
 from cobotguard.interface.commands import (
     CommandError,
     parse_command_state,
+    parse_event,
     parse_goal,
     parse_mode,
     parse_tool,
@@ -253,8 +254,8 @@ class Watch:
 
     def _on_event(self, sample) -> None:
         try:
-            ev = load_json(sample.payload.to_bytes(), "events", ValueError)
-        except ValueError:  # our own fuzz on ``events`` arrives here too
+            ev = parse_event(sample.payload.to_bytes())
+        except CommandError:  # our own fuzz on ``events`` arrives here too
             return
         if isinstance(ev, dict) and isinstance(ev.get("service"), str) and ev.get("service") in self.procs:
             with self._lock:

@@ -127,13 +127,55 @@ def parse_stop(payload: bytes | str) -> None:
 
 
 @guarded("command_state", CommandError)
-def parse_command_state(payload: bytes | str) -> tuple[str | None, Tool | None]:
-    """``state/command`` (ik's accepted goal/mode/tool/stop) -> (mode, tool), each None when absent; the
-    mode and tool pass the same validation as ``cmd/mode`` and ``cmd/tool``."""
+def command_state_json(payload: bytes | str) -> dict:
+    """``state/command`` (ik's accepted goal/mode/tool/stop), validated like the commands themselves and
+    normalised: ``{"goal": {"position": [3], "rpy": [3]} | None, "mode": str | None,
+    "tool": {"size": [3], "offset": [3]} | None, "stopped": bool}`` (absent fields are None / False)."""
     obj = _load(payload, "command_state")
+    goal = obj.get("goal")
+    if goal is not None:
+        g = parse_goal(json.dumps(goal))
+        goal = {"position": list(g.position), "rpy": list(g.rpy)}
     mode = parse_mode(json.dumps({"mode": obj["mode"]})) if obj.get("mode") is not None else None
-    tool = parse_tool(json.dumps(obj["tool"])) if obj.get("tool") is not None else None
-    return mode, tool
+    tool = obj.get("tool")
+    if tool is not None:
+        t = parse_tool(json.dumps(tool))
+        tool = {"size": list(t.size), "offset": list(t.offset)}
+    stopped = obj.get("stopped", False)
+    if not isinstance(stopped, bool):
+        raise CommandError(f"command_state: 'stopped' must be true or false, got {brief(stopped)}")
+    return {"goal": goal, "mode": mode, "tool": tool, "stopped": stopped}
+
+
+def parse_command_state(payload: bytes | str) -> tuple[str | None, Tool | None]:
+    """``state/command`` -> (mode, tool), each None when absent (what the sim follows)."""
+    cs = command_state_json(payload)
+    tool = cs["tool"]
+    return cs["mode"], None if tool is None else Tool(tuple(tool["size"]), tuple(tool["offset"]))  # type: ignore[arg-type]
+
+
+EVENT_LEVELS = ("info", "warn", "error")
+
+
+@guarded("events", CommandError)
+def parse_event(payload: bytes | str) -> dict:
+    """An ``events`` message read from the bus, where any client may publish: ``level`` one of
+    ``EVENT_LEVELS``; ``service``, ``kind``, ``message`` strings (the message cut to EVENT_MESSAGE_MAX_CHARS);
+    ``stamp_ns`` an int64 >= 0; ``key`` a string and ``suppressed_before`` an int >= 0 where present.
+    Other fields are passed on as they are. :class:`CommandError` otherwise."""
+    ev = _load(payload, "events")
+    if not isinstance(ev.get("level"), str) or ev["level"] not in EVENT_LEVELS:
+        raise CommandError(f"events: level must be one of {list(EVENT_LEVELS)}, got {brief(ev.get('level'))}")
+    for name in ("service", "kind", "message") + (("key",) if "key" in ev else ()):
+        if not isinstance(ev.get(name), str):
+            raise CommandError(f"events: {name!r} must be a string, got {brief(ev.get(name))}")
+    for name, hi in (("stamp_ns", 2**63), ("suppressed_before", 2**63)):
+        v = ev.get(name, 0)
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v < hi:
+            raise CommandError(f"events: {name!r} must be an integer >= 0, got {brief(v)}")
+    ev.setdefault("stamp_ns", 0)
+    ev["message"] = ev["message"][:EVENT_MESSAGE_MAX_CHARS]
+    return ev
 
 
 def event(service: str, level: str, kind: str, message: str, **extra) -> bytes:

@@ -34,7 +34,7 @@ import tyro
 
 from cobotguard.geometry import quat_to_matrix
 from cobotguard.interface import messages as M
-from cobotguard.interface.payload import load_json
+from cobotguard.interface.commands import parse_event
 from cobotguard.record.channels import spec_for, split_key
 from cobotguard.robot.kinematics import link_transforms
 
@@ -83,7 +83,7 @@ class RerunLogger:
                 getattr(self, f"_log_{spec.message}", lambda m: None)(msg)
                 self._latency(parts[1], msg.header, recv_ns)
             elif spec.message == "events":
-                ev = load_json(payload, "events", ValueError)  # ValueError whatever a hostile payload raises
+                ev = parse_event(payload)  # a CommandError (ValueError) whatever a hostile payload holds
                 self.rec.log("events", rr.TextLog(f"{ev.get('service')}: {ev.get('kind')}: {ev.get('message')}",
                                                   level=_LEVELS.get(ev.get("level"), "INFO")))
             else:

@@ -20,7 +20,7 @@ import sys
 import time
 
 from cobotguard.bus import BusConfig, command_publisher, open_session, query_json, wait_matching
-from cobotguard.interface.payload import json_object
+from cobotguard.interface.commands import parse_event
 
 
 def _scenario_payload(arg: str) -> bytes:
@@ -83,7 +83,7 @@ def main(argv: list[str]) -> int:
 
     def on_event(sample) -> None:
         try:
-            ev = json_object(sample.payload.to_bytes(), "events", ValueError)
+            ev = parse_event(sample.payload.to_bytes())
         except ValueError:  # not a JSON object, or whatever a hostile payload raises
             return
         if ev.get("level") == "error" and ev.get("key") in (key, None):
