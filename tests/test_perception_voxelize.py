@@ -285,3 +285,28 @@ def test_bench_script_runs(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "| 64x48 | cpu |" in r.stdout and "load average" in r.stdout and "| True |" in r.stdout
     assert json.loads(out.read_text())["rows"][0]["grids_equal"] is True
+
+
+def test_strided_frames_see_what_the_training_sim_renders_at_that_stride(vox):
+    """A full-resolution render, every 3rd pixel (odd: the training sim's block-centre rays exactly), against the
+    training sim rendering at stride 3; noise-free, so both cast the very same rays (the mm quantisation of the
+    bus frame is all that differs)."""
+    torch = pytest.importorskip("torch")
+    from cobotguard_train.sim.config import CameraConfig, TaskConfig
+    from cobotguard_train.sim.env import BatchedSim
+
+    clean = dict(noise_k=0.0, dropout=0.0, depth_quantum_m=0.0)
+    full = BatchedSim(TaskConfig(camera=CameraConfig(stride=1, **clean)), 2)
+    strided = BatchedSim(TaskConfig(camera=CameraConfig(stride=3, **clean)), 2)
+    # the tool box is volumetric and random (tool_fill: where a ray stops inside it), so leave it out
+    state = full.reset(torch.Generator().manual_seed(3))
+    state = full.observe(state.replace(tool_fill=torch.zeros(2)))
+    theirs = strided.observe(state).voxels.numpy()
+    for e in range(2):
+        frame = CameraFrame.from_message(fill_depth_frame(M.DepthFrame(), state.depth[e].numpy(), full.camera, e))
+        sub = frame.strided(3)
+        assert sub.shape == (strided.rays.height, strided.rays.width)
+        agree = ((vox.voxelize(sub) == OCCUPIED) == (theirs[e] > 0)).mean()
+        assert agree >= 0.995, agree
+    with pytest.raises(ValueError):
+        frame.strided(0)

@@ -10,7 +10,7 @@ the depth along the optical axis (z), as a D435 reports it.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -87,6 +87,20 @@ class CameraFrame:
             p_base_cam_m=M.finite_vector(frame.p_base_cam_m, 3, "DepthFrame.p_base_cam_m"),
             origin_stamp_ns=int(frame.header.origin_stamp_ns),
         )
+
+    def strided(self, stride: int) -> CameraFrame:
+        """Every ``stride``-th pixel in u and v, as the training sim renders (``CameraConfig.stride``): its ray j is
+        the centre of pixel block j, u = (j + 0.5) * stride - 0.5; here pixel u = j * stride + (stride - 1) // 2,
+        the same ray for an odd stride, half a pixel from it for an even one. Intrinsics follow: fx / stride,
+        (cx - offset) / stride. A model trained on strided renders sees the point density it was trained on."""
+        if stride < 1:
+            raise ValueError(f"stride must be >= 1, got {stride}")
+        if stride == 1:
+            return self
+        off = (stride - 1) // 2
+        return replace(self, depth_raw=np.ascontiguousarray(self.depth_raw[off::stride, off::stride]),
+                       fx=self.fx / stride, fy=self.fy / stride, cx=(self.cx - off) / stride,
+                       cy=(self.cy - off) / stride)
 
     def kernel_constants(self) -> dict:
         """The frame's numbers in float32, as both voxelizers compute with them (one rounding, one place)."""
