@@ -406,10 +406,13 @@ class Watch:
                 out.append(f"{attr} reply of {n} bytes over its limit")
         if sim is not None and len(sim.get("obstacles", [])) > SCENARIO_MAX_OBSTACLES:
             out.append(f"sim holds {len(sim['obstacles'])} obstacles")
-        if ik is not None:
-            size = np.asarray(ik["tool"]["size"])
-            if np.any(size <= 0) or np.any(size > 0.4):
-                out.append(f"ik holds the tool {size.tolist()}")
+        if ik is not None:  # ik holds nothing its own parsers would refuse
+            try:
+                parse_tool(json.dumps(ik["tool"]))
+                if ik.get("goal") is not None:
+                    parse_goal(json.dumps(ik["goal"]))
+            except CommandError as exc:
+                out.append(f"ik holds {exc}")
         return out
 
     def check(self) -> tuple[list[str], dict]:
