@@ -287,6 +287,16 @@ def test_bench_script_runs(tmp_path):
     assert json.loads(out.read_text())["rows"][0]["grids_equal"] is True
 
 
+@pytest.mark.slow  # ~9 s of CPU (three 424 x 240 renders); test_agrees_with_the_training_voxelizer is the check
+def test_parity_bench_script_runs():
+    pytest.importorskip("torch")
+    r = subprocess.run([sys.executable, "bench/voxelize_parity.py", "--envs", "1"], capture_output=True, text=True,
+                       timeout=300, cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0, r.stderr
+    rows = [line for line in r.stdout.splitlines() if line.startswith("| 106x60 |")]
+    assert len(rows) == 2 and rows[0].split("|")[4].strip() == "0"  # table 1: no cell differs
+
+
 def test_strided_frames_see_what_the_training_sim_renders_at_that_stride(vox):
     """A full-resolution render, every 3rd pixel (odd: the training sim's block-centre rays exactly), against the
     training sim rendering at stride 3; noise-free, so both cast the very same rays (the mm quantisation of the
