@@ -200,6 +200,13 @@ def test_bad_depth_frames_are_decode_errors(field, value):
         CameraFrame.from_message(msg)
 
 
+def test_a_frame_needs_a_proper_rotation():
+    frame, _ = single_point()
+    for R in (np.diag([1.0, 1.0, -1.0]), 2 * np.eye(3), np.eye(2)):  # a reflection, not orthonormal, wrong shape
+        with pytest.raises(M.DecodeError, match="rotation"):
+            replace(frame, R_base_cam=R)
+
+
 def test_config_is_validated():
     for bad in ("gpu", "cuda:x", "CPU"):
         with pytest.raises(ValueError, match="device"):

@@ -61,7 +61,7 @@ class CameraFrame:
         if R.shape != (3, 3) or p.shape != (3,) or not (np.isfinite(R).all() and np.isfinite(p).all()):
             raise M.DecodeError(f"camera pose must be a finite (3, 3) rotation and (3,) position, got {R.shape}, "
                                 f"{p.shape}")
-        if np.abs(R.T @ R - np.eye(3)).max() > 1e-6:
+        if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
             raise M.DecodeError("R_base_cam is not a rotation")
 
     @property
