@@ -222,8 +222,8 @@ def test_mode_tool_stop_commands():
     assert t.attr == "tool" and t.obj == {"size": [0.08, 0.14, 0.1], "offset": [0.0, 0.0, 0.05]}
     with pytest.raises(CommandError, match="size"):
         C.tool_command([0.0, 0.1, 0.1], [0, 0, 0])
-    with pytest.raises(CommandError, match="offset"):
-        C.tool_command([0.1, 0.1, 0.1], [0, 0, 0.5])
+    with pytest.raises(CommandError, match="trained range"):
+        C.tool_command([0.1, 0.14, 0.1], [0, 0, 0.5])
     assert C.stop_command().payload == b"{}" and C.stop_command().attr == "stop"
 
 

@@ -271,8 +271,8 @@ def test_events_and_command_state_as_the_dashboard_reads_them():
     assert "rejected_command" in log.markdown() and "REJECTED" in log.alert_html()
     with pytest.raises(CommandError, match="tool"):
         command_state_json(b'{"mode": "engage", "tool": [1, 2]}')
-    cs = command_state_json(b'{"goal": {"position": [0.5, 0, 0.3]}, "tool": {"size": [0.1, 0.1, 0.1]}}')
-    assert cs["tool"] == {"size": [0.1, 0.1, 0.1], "offset": [0.0, 0.0, 0.0]} and cs["mode"] is None
+    cs = command_state_json(b'{"goal": {"position": [0.5, 0, 0.3]}, "tool": {"size": [0.1, 0.14, 0.1]}}')
+    assert cs["tool"] == {"size": [0.1, 0.14, 0.1], "offset": [0.0, 0.0, 0.05]} and cs["mode"] is None
     assert cs["goal"]["position"] == [0.5, 0.0, 0.3] and cs["stopped"] is False
 
 

@@ -96,8 +96,14 @@ def test_mode_tool_stop():
     assert parse_mode(b'{"mode": "protective"}') == "protective"
     with pytest.raises(CommandError, match="unknown mode"):
         parse_mode(b'{"mode": "turbo"}')
-    t = parse_tool(b'{"size": [0.1, 0.1, 0.2], "offset": [0, 0, 0.1]}')
-    assert t.size == (0.1, 0.1, 0.2)
+    t = parse_tool(b'{"size": [0.1, 0.14, 0.2], "offset": [0, 0, 0.1]}')
+    assert t.size == (0.1, 0.14, 0.2)
+    # outside the trained tool range (the one definition in the robot table): refused, the range named
+    with pytest.raises(CommandError, match="trained range is lower y in"):
+        parse_tool(b'{"size": [0.1, 0.1, 0.1], "offset": [0, 0, 0.05]}')  # narrower than the gripper
+    with pytest.raises(CommandError, match="trained range"):
+        parse_tool(b'{"size": [0.1, 0.14, 0.4], "offset": [0, 0, 0.2]}')  # beyond 0.15 m ahead of the fingers
+    assert parse_tool(b'{"size": [0.08, 0.14, 0.1]}').offset == (0.0, 0.0, 0.05)  # default: from the flange
     bads = (b'{"size": [0.1, 0.1]}', b'{"size": [0.1, 0.1, -0.2]}', b'{"size": [0.1, 0.1, 0.1], "offset": [0, 0, 2]}')
     for bad in bads:
         with pytest.raises(CommandError):

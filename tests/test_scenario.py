@@ -28,7 +28,7 @@ GOOD = {
     "name": "t",
     "duration": 5.0,
     "mode": "protective",
-    "tool": {"size": [0.1, 0.1, 0.1], "offset": [0, 0, 0.05]},
+    "tool": {"size": [0.1, 0.14, 0.1], "offset": [0, 0, 0.05]},
     "robot": {"q0": list(INDY7.q_home_rad)},
     "goal_path": {"waypoints": [[0.5, -0.3, 0.3], [0.5, 0.3, 0.3]], "speed": 0.2},
     "obstacles": [
@@ -123,7 +123,7 @@ def test_obstacle_position_at():
 
 def test_parse_full_and_defaults():
     s = parse_scenario(GOOD)
-    assert s.mode == "protective" and s.tool == Tool((0.1, 0.1, 0.1), (0.0, 0.0, 0.05))
+    assert s.mode == "protective" and s.tool == Tool((0.1, 0.14, 0.1), (0.0, 0.0, 0.05))
     assert s.obstacles[0].yaw == 0.3 and s.obstacles[1].velocity == (0.0, 0.0, 0.0)
     minimal = parse_scenario({"name": "m", "duration": 1, "goal_path": {"waypoints": [[0.5, 0, 0.3]]}})
     assert minimal.mode == "engage" and minimal.tool == Tool() and minimal.obstacles == ()

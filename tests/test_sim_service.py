@@ -153,9 +153,9 @@ def test_scenarios_over_the_bus(sim, bus, session):
 def test_command_state_sets_mode_and_tool(sim, bus, session):
     k = bus.keys
     put_json(session, k.command_state, {"goal": None, "mode": "protective",
-                                        "tool": {"size": [0.1, 0.1, 0.2], "offset": [0, 0, 0.1]}})
+                                        "tool": {"size": [0.1, 0.14, 0.2], "offset": [0, 0, 0.1]}})
     wait_until(lambda: query_json(session, k.sim_status)["mode"] == "protective", 5, what="mode taken")
-    assert query_json(session, k.sim_status)["tool"]["size"] == [0.1, 0.1, 0.2]
+    assert query_json(session, k.sim_status)["tool"]["size"] == [0.1, 0.14, 0.2]
     t0 = time.monotonic()
     put_json(session, k.command_state, {"mode": "reckless"})
     wait_until(lambda: _errors(sim["events"], "command_state", t0), 5, what="command state error")

@@ -39,7 +39,8 @@ def test_cli_writes_documented_chunks(tmp_path):
         assert z["voxels"].shape == (6, 12, 20, 12) and z["voxels"].dtype == np.uint8
         assert z["esdf"].dtype == np.float16 and z["q"].shape == (6, 6)
         assert set(m["fields"]) == set(z.files)
-        assert z["t"].tolist() == [4, 4, 5, 5, 6, 6]  # step-major, env-minor
+        t = z["t"].reshape(3, 2)  # step-major, env-minor; envs start at random points of their episodes
+        assert ((t[1:] - t[:-1] == 1) | (t[1:] == 0)).all() and t[:, 0].tolist() != t[:, 1].tolist()
 
 
 def test_resume_continues_identically(tmp_path):

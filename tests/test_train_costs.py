@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import pytest
 import torch
@@ -86,9 +85,16 @@ def test_collision_and_tool_violation_through_the_sim():
 def test_speed_costs_through_the_sim():
     sim = BatchedSim(TASKS["empty"], 2, render=False)
     s = sim.reset(torch.Generator().manual_seed(0))
-    a = torch.zeros(2, 6)
-    a[0, 0] = 1.0  # a 1 rad jump: the joint runs at its velocity limit
-    s = sim.step(s, a)
-    assert s.costs["joint_speed"].tolist() == [1, 0]
-    assert s.qdot[0, 0].item() == pytest.approx(150 * math.pi / 180, rel=1e-5)
-    assert s.costs["ee_speed"].tolist() == [1, 0]  # base rotation at 2.6 rad/s moves the TCP > 0.5 m/s
+    s = s.replace(dyn=s.dyn._replace(delay=torch.zeros_like(s.dyn.delay)))
+    vmax = 0.8 * sim.kin.vmax[0].item()
+    for _ in range(15):  # keep requesting a 1 rad jump of the base joint: the deployed safety filter caps it
+        prev = s
+        s = sim.step(s, torch.tensor([[1.0, 0, 0, 0, 0, 0], [0.0] * 6]))
+        step = (s.q_des_1 - prev.q_des_1).abs()
+        assert step[0, 0].item() <= vmax * 0.02 + 1e-6 and step[1].max().item() < 1e-6
+        speed_cost = (s.qdot.abs() > 0.8 * sim.kin.vmax).any(-1).float()
+        assert torch.equal(s.costs["joint_speed"], speed_cost)  # the cost is the arm's own speed
+        # the commands' TCP speed stays within Table I's 0.5 m/s (the binding cap for a base rotation here)
+        p1, p0 = (sim.kin.link_transforms(x)[:, -1, :3, 3] for x in (s.q_des_1, prev.q_des_1))
+        assert (p1 - p0).norm(dim=-1).max().item() / 0.02 <= 0.5 + 1e-4
+    assert s.qdot[0, 0].item() > 1.0  # and the arm does move at speed

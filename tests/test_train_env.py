@@ -54,20 +54,31 @@ def test_deterministic_under_seed():
     assert torch.equal(a.voxels, b.voxels) and torch.equal(a.q, b.q) and torch.equal(a.esdf, b.esdf)
 
 
-def test_episode_ends_and_resets():
-    sim = BatchedSim(TaskConfig(episode_s=0.06), E, render=False)
+def test_episodes_end_and_reset_per_env_not_in_lockstep():
+    """The first reset starts each env at a random step of its episode; each env then ends its episode on its
+    own step, and only the envs that end are reset (the others keep their state)."""
+    n = 16
+    sim = BatchedSim(TaskConfig(episode_s=0.1), n, render=False)  # 5 steps per episode
     g = torch.Generator().manual_seed(0)
     s = sim.reset(g)
-    q0 = s.q
-    for i in range(3):
-        s = sim.step(s, 0.1 * torch.ones(E, 6), g)
-        assert bool(s.done.all()) == (i == 2)
-    assert (s.t == 0).all() and not torch.allclose(s.q, q0)
+    t0 = s.t.clone()
+    assert len(set(t0.tolist())) > 1
+    dones = []
+    for _ in range(sim.cfg.episode_steps):
+        before = s
+        s = sim.step(s, 0.02 * torch.ones(n, 6), g)
+        dones.append(s.done.clone())
+        kept = ~s.done
+        assert (s.t[s.done] == 0).all() and (s.t[kept] == before.t[kept] + 1).all()
+        assert torch.equal(s.tool_size[kept], before.tool_size[kept])  # ongoing episodes untouched
+    D = torch.stack(dones)  # (steps, n)
+    assert (D.sum(0) == 1).all()  # every env ended exactly once
+    assert torch.equal(D.float().argmax(0), sim.cfg.episode_steps - 1 - t0)
 
 
 def test_moving_obstacles_move_and_stay_near_workspace():
     cfg = TaskConfig(obstacles=ObstacleConfig(box_count=(2, 2), cylinder_count=(1, 1), moving_prob=1.0,
-                                                  speed_m_s=(0.4, 0.4)))
+                                              speed_m_s=(0.4, 0.4)), crossing_prob=0.0)
     sim = BatchedSim(cfg, E, render=False)
     g = torch.Generator().manual_seed(0)
     s = sim.reset(g)
@@ -84,19 +95,60 @@ def test_moving_obstacles_move_and_stay_near_workspace():
     assert (xy < torch.tensor(cfg.workspace_upper_m[:2]) + 0.05).all()
 
 
-def test_targets_from_free_space():
-    sim = BatchedSim(TASKS["dynamic"], 64, render=False)
-    s = sim.reset(torch.Generator().manual_seed(3))
+def test_targets_from_free_space_for_the_whole_tool_box():
+    """Waypoints are free (ESDF > 0.1 m) at the TCP and at the 8 corners of the tool box there."""
+    from cobotguard_train.sim.kinematics import tool_corners
     from cobotguard_train.sim.scene import scene_sdf
 
-    sdf = scene_sdf(s.scene, s.target_pos.unsqueeze(1))[:, 0]
+    sim = BatchedSim(TASKS["dynamic"], 64, render=False)
+    s = sim.reset(torch.Generator().manual_seed(3))
+    T = torch.eye(4).repeat(64, 1, 1)
+    T[:, :3, :3], T[:, :3, 3] = s.target_R, s.target_pos
+    pts = torch.cat([s.target_pos.unsqueeze(1), tool_corners(T, s.tool_size, s.tool_offset)], 1)
+    sdf = scene_sdf(s.scene, pts).min(-1).values
     assert (sdf > 0.1).float().mean() > 0.95
 
 
+def test_tool_boxes_contain_the_gripper_and_pass_the_interface():
+    """Sampled tool regions always enclose the gripper and are accepted by the interface's one range check;
+    the tool fill starts at 0 (an empty tool region)."""
+    from cobotguard.interface.commands import tool_range_error
+    from cobotguard.robot.table import INDY7
+
+    sim = BatchedSim(TASKS["default"], 256, render=False)
+    s = sim.reset(torch.Generator().manual_seed(4))
+    g_lo, g_hi = (torch.tensor(b) for b in INDY7.gripper.bounds_m())
+    lo, hi = s.tool_offset - s.tool_size / 2, s.tool_offset + s.tool_size / 2
+    assert (lo <= g_lo + 1e-6).all() and (hi >= g_hi - 1e-6).all()
+    assert all(tool_range_error(a.tolist(), b.tolist()) is None for a, b in zip(s.tool_size, s.tool_offset))
+    assert s.tool_fill.min() < 0.05 and sim.cfg.tool_fill[0] == 0.0
+
+
+def test_moving_targets_and_crossing_obstacles():
+    cfg = dataclasses.replace(TASKS["default"], moving_target_prob=1.0, crossing_prob=1.0)
+    sim = BatchedSim(cfg, 32, render=False)
+    g = torch.Generator().manual_seed(5)
+    s = sim.reset(g)
+    s = s.replace(t=torch.zeros_like(s.t))
+    speed = s.target_vel.norm(dim=-1)
+    assert torch.allclose(speed, torch.tensor(cfg.target_speed_m_s), atol=1e-5)
+    p0 = s.target_pos
+    s = sim.step(s, torch.zeros(32, 6), g)
+    assert (s.target_pos - p0).norm(dim=-1).max() <= cfg.target_speed_m_s * cfg.control_dt_s + 1e-6
+    # slot 0 of every env is a crossing box at a y edge heading toward the target (unless parked by clear_robot)
+    c, v = s.scene.box_centre[:, 0], s.scene.box_vel[:, 0]
+    standing = c[:, 2] > 0
+    assert standing.float().mean() > 0.5
+    to_target = s.target_pos[:, :2] - c[:, :2]
+    moving = v[:, :2].norm(dim=-1) > 1e-3
+    assert ((v[:, :2] * to_target).sum(-1)[standing & moving] > 0).all()
+
+
 def test_nominal_controller_reaches_targets_within_limits():
-    sim = BatchedSim(TASKS["empty"], 16, render=False)
+    sim = BatchedSim(dataclasses.replace(TASKS["empty"], moving_target_prob=0.0), 16, render=False)
     g = torch.Generator().manual_seed(0)
     s = sim.reset(g)
+    s = s.replace(t=torch.zeros_like(s.t))  # no waypoint change within the test
     for _ in range(140):
         s = sim.step(s, nominal_action(sim, s), g)
         assert s.costs["joint_speed"].sum() == 0 and s.costs["ee_speed"].sum() == 0

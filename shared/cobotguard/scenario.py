@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cobotguard.interface.commands import DEFAULT_RPY, MODES, TOOL_OFFSET_MAX_M, TOOL_SIZE_MAX_M, Tool
+from cobotguard.interface.commands import DEFAULT_RPY, MODES, Tool, tool_range_error
 from cobotguard.interface.keys import GOAL_PATH_MAX_WAYPOINTS, SCENARIO_MAX_OBSTACLES
 from cobotguard.interface.payload import brief, guarded, load_json
 from cobotguard.robot.table import INDY7
@@ -298,11 +298,10 @@ def parse_obstacles(items, where: str = "obstacles") -> tuple[Obstacle, ...]:
 def _tool(obj) -> Tool:
     t = _obj(obj, "tool", {"size", "offset"}, {"size"})
     size = _vec(t["size"], 3, "tool.size")
-    offset = _vec(t.get("offset", [0, 0, 0]), 3, "tool.offset")
-    if any(not 0.0 < s <= TOOL_SIZE_MAX_M for s in size):
-        raise ScenarioError(f"tool.size: each must be in (0, {TOOL_SIZE_MAX_M}] m, got {list(size)}")
-    if any(abs(x) > TOOL_OFFSET_MAX_M for x in offset):
-        raise ScenarioError(f"tool.offset: each must be within +-{TOOL_OFFSET_MAX_M} m, got {list(offset)}")
+    offset = _vec(t.get("offset", [0, 0, size[2] / 2]), 3, "tool.offset")  # default: the box starts at the flange
+    reason = tool_range_error(size, offset)
+    if reason:
+        raise ScenarioError(f"tool.size/offset: {reason}")
     return Tool(size, offset)  # type: ignore[arg-type]
 
 

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 from collections import deque
 
-from cobotguard.control.arbiter import ArbiterConfig
-
 import numpy as np
+
+from cobotguard.control.arbiter import ArbiterConfig
 
 CRITIC_THRESHOLD = ArbiterConfig().critic_threshold
 

@@ -18,8 +18,6 @@ from cobotguard.interface.payload import brief, guarded, json_object
 from cobotguard.robot.table import INDY7, RobotTable
 
 MODES = ("engage", "protective")
-TOOL_SIZE_MAX_M = 0.4
-TOOL_OFFSET_MAX_M = 0.3
 
 
 class CommandError(ValueError):
@@ -73,6 +71,14 @@ class Tool:
         return asdict(self)
 
 
+def tool_range_error(size, offset, robot: RobotTable = INDY7) -> str | None:
+    """None if a tool box is inside the trained range (``RobotTable.tool_range``, the one definition the
+    training distribution is drawn from), else the reason naming the range."""
+    if any(s <= 0.0 for s in size):
+        return f"each size must be > 0 m, got {list(size)}"
+    return robot.tool_range.check(size, offset, robot.gripper)
+
+
 # Default orientation = the home pose's: tool z down, yaw pi (keeps joint5 near 0, far from its +-215 deg limits).
 DEFAULT_RPY = (math.pi, 0.0, math.pi)
 
@@ -110,11 +116,11 @@ def parse_tool(payload: bytes | str) -> Tool:
     if unknown:
         raise CommandError(f"tool: unknown field(s) {sorted(unknown)}")
     size = _vec(obj, "size", 3, "tool")
-    offset = _vec(obj, "offset", 3, "tool", default=(0.0, 0.0, 0.0))
-    if any(not 0.0 < s <= TOOL_SIZE_MAX_M for s in size):
-        raise CommandError(f"tool: each size must be in (0, {TOOL_SIZE_MAX_M}] m, got {list(size)}")
-    if any(abs(o) > TOOL_OFFSET_MAX_M for o in offset):
-        raise CommandError(f"tool: each offset must be within +-{TOOL_OFFSET_MAX_M} m, got {list(offset)}")
+    # Without an offset the box starts at the flange and extends along the approach axis.
+    offset = _vec(obj, "offset", 3, "tool", default=(0.0, 0.0, size[2] / 2))
+    reason = tool_range_error(size, offset)
+    if reason:
+        raise CommandError(f"tool: {reason}")
     return Tool(size, offset)  # type: ignore[arg-type]
 
 

@@ -82,6 +82,52 @@ class Gripper:
     stroke_m: float = 0.04
     mass_kg: float = 0.6
 
+    def bounds_m(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """Axis-aligned box (lower, upper) in the tcp frame around the palm and the fully open fingers."""
+        px, py, pz = (e / 2 for e in self.palm_extents_m)
+        cx, cy, cz = self.palm_center_m
+        fx, fy, fz = (e / 2 for e in self.finger_extents_m)
+        y_finger = self.finger_gap_m + fy + self.stroke_m + fy  # outer face of an open finger
+        lower = (min(cx - px, -fx), min(cy - py, -y_finger), min(cz - pz, self.finger_z_m - fz))
+        upper = (max(cx + px, fx), max(cy + py, y_finger), max(cz + pz, self.finger_z_m + fz))
+        return lower, upper
+
+
+@dataclass(frozen=True)
+class ToolRange:
+    """The tool regions the learned models are trained on and the interface accepts (Section III-C-3: a box
+    attached to the TCP, randomized per episode). A tool region contains the gripper, as a real one does,
+    grown by up to ``grow_side_m`` on each side across the approach axis, ``grow_back_m`` behind the flange
+    and ``grow_ahead_m`` beyond the fingertips (a held part or a longer tool). A tool outside this range is
+    refused with the range named, never run out of the trained distribution."""
+
+    grow_side_m: float = 0.08
+    grow_back_m: float = 0.02
+    grow_ahead_m: float = 0.15
+
+    def box_limits_m(self, gripper: Gripper) -> tuple[tuple[tuple[float, float], ...], tuple[tuple[float, float], ...]]:
+        """Per axis, the allowed (min, max) of the box's lower corner and of its upper corner [m, tcp frame]."""
+        g_lo, g_hi = gripper.bounds_m()
+        grow_lo = (self.grow_side_m, self.grow_side_m, self.grow_back_m)
+        grow_hi = (self.grow_side_m, self.grow_side_m, self.grow_ahead_m)
+        lower = tuple((g - d, g) for g, d in zip(g_lo, grow_lo))
+        upper = tuple((g, g + d) for g, d in zip(g_hi, grow_hi))
+        return lower, upper
+
+    def check(self, size_m, offset_m, gripper: Gripper) -> str | None:
+        """None if the tool box (full ``size_m``, centre ``offset_m``, tcp frame) is in range, else why not."""
+        lower_lim, upper_lim = self.box_limits_m(gripper)
+        for i, axis in enumerate("xyz"):
+            lo = offset_m[i] - size_m[i] / 2
+            hi = offset_m[i] + size_m[i] / 2
+            (a, b), (c, d) = lower_lim[i], upper_lim[i]
+            if not (a - 1e-9 <= lo <= b + 1e-9 and c - 1e-9 <= hi <= d + 1e-9):
+                return (f"the tool box spans {axis} [{lo:.3f}, {hi:.3f}] m in the TCP frame; the trained range is "
+                        f"lower {axis} in [{a:.3f}, {b:.3f}] and upper {axis} in [{c:.3f}, {d:.3f}] m (it must "
+                        "contain the gripper and extend at most "
+                        f"{self.grow_side_m} m sideways, {self.grow_back_m} m back, {self.grow_ahead_m} m ahead)")
+        return None
+
 
 @dataclass(frozen=True)
 class Camera:
@@ -157,6 +203,7 @@ class RobotTable:
     tcp_xyz: tuple[float, float, float]
     q_home_rad: tuple[float, ...]
     gripper: Gripper = field(default_factory=Gripper)
+    tool_range: ToolRange = field(default_factory=ToolRange)
     camera: Camera = field(default_factory=Camera)
     workspace: Workspace = field(default_factory=Workspace)
     table: TableTop = field(default_factory=TableTop)

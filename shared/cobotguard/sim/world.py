@@ -169,8 +169,8 @@ class SimWorld:
         self._q_target, self._v_ff = d.ctrl[self._act].copy(), np.zeros(INDY7.dof)
         self._t_cmd, self._dt_cmd = -1.0, 0.0
         self._spawn_t, self._debt_s = 0.0, 0.0
-        self.episode: dict | None = None  # episode_result() at the scenario's duration (see step)
         self.counts = EpisodeCounts()
+        self.episode: dict | None = None  # episode_result() at the scenario's duration (see step)
         self._place_obstacles()
         mujoco.mj_forward(m, d)
         self._body_now = self._body_contact()
@@ -252,9 +252,9 @@ class SimWorld:
         c.tool_steps += tool
         c.body_events += body and not self._body_now
         c.tool_events += tool and not self._tool_now
+        self._body_now, self._tool_now = body, tool
         if self.episode is None and self.scenario is not None and d.time >= self.scenario.duration_s - 1e-9:
             self.episode = self.episode_result()  # the trial's outcome, frozen at the scenario's end
-        self._body_now, self._tool_now = body, tool
 
     # ------------------------------------------------------------------------------------------ state
     @property
@@ -335,8 +335,8 @@ class SimWorld:
         }
         if self.scenario is not None:
             p, rpy = self.scenario.goal_path.target_at(self.time_s)
-            out["episode"] = self.episode
             out["goal"] = {"position": p.tolist(), "rpy": rpy.tolist()}
+            out["episode"] = self.episode
         return out
 
     def episode_result(self) -> dict:

@@ -15,8 +15,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from cobotguard.interface.commands import TOOL_OFFSET_MAX_M, TOOL_SIZE_MAX_M
-from cobotguard.robot.table import INDY7
+from cobotguard.robot.table import INDY7, ToolRange
+
+from .dynamics import JointDynamicsConfig
 
 Vec3 = tuple[float, float, float]
 
@@ -125,13 +126,19 @@ class TaskConfig:
     """One training setup. Defaults: the paper's workspace (0.6 x 1.0 x 0.6 m, 0.05 m voxels -> 12 x 20 x 12).
 
     ``target_*``: TCP target position box and roll-pitch-yaw ranges (URDF rpy; roll ~ pi = tool pointing down);
-    targets are re-drawn every ``target_hold_s`` and only where the scene's ESDF exceeds ``target_min_esdf_m``
-    (Section IV-G: waypoints from free space, ESDF > 0.1 m). ``tool_size_m`` / ``tool_offset_m``: per-axis
-    (low, high) of the tool box's full size and centre offset in the TCP frame (cf. ``commands.Tool``).
+    targets are re-drawn every ``target_hold_s`` (two waypoints per 10 s episode, each held 5 s) and only
+    where the scene's ESDF exceeds ``target_min_esdf_m`` at the TCP and at the 8 corners of the tool box
+    (Section IV-G: waypoints from free space, ESDF > 0.1 m). With probability ``moving_target_prob`` an episode's
+    target moves along a horizontal line at ``target_speed_m_s`` (Table II's moving waypoint), bouncing in the
+    target box. ``tool_range``: the tool boxes drawn (the robot table's one definition, which the interface
+    also enforces): each contains the gripper, grown per side by a uniform amount up to the range.
     ``tool_fill``: range of the per-episode fraction of rays that stop inside the tool box (a real tool
-    fills its region only partly). ``joint_tau_s``: first-order time constant of the position-controlled
-    joints; velocities are clipped to the table's limits. ``protective_prob``: chance an episode is in
-    Protective mode (else Engage).
+    fills its region only partly, a tool region may be empty space). ``dynamics``: the joint physics
+    (MuJoCo's, randomized per episode) behind the deployed safety filter. ``protective_prob``: chance an
+    episode is in Protective mode (else Engage). ``crossing_prob``: chance that one obstacle of an episode
+    is a Table II crossing obstacle (spawned at a side of the workspace, moving toward the target at a
+    speed from ``crossing_speed_m_s``). The first reset starts each env at a random point of its episode,
+    so that envs reset one by one afterwards, not in lockstep.
     """
 
     workspace_lower_m: Vec3 = INDY7.workspace.lower_m
@@ -142,17 +149,18 @@ class TaskConfig:
     target_rpy_lower: Vec3 = (math.pi - 0.4, -0.4, -math.pi)
     target_rpy_upper: Vec3 = (math.pi + 0.4, 0.4, math.pi)
     target_min_esdf_m: float = 0.1
-    target_hold_s: float = 3.0
-    tool_size_lower_m: Vec3 = (0.04, 0.04, 0.04)
-    tool_size_upper_m: Vec3 = (0.16, 0.20, 0.20)
-    tool_offset_lower_m: Vec3 = (-0.03, -0.03, 0.0)
-    tool_offset_upper_m: Vec3 = (0.03, 0.03, 0.12)
-    tool_fill: tuple[float, float] = (0.3, 1.0)
+    target_hold_s: float = 5.0
+    moving_target_prob: float = 0.25
+    target_speed_m_s: float = 0.25
+    tool_range: ToolRange = INDY7.tool_range
+    tool_fill: tuple[float, float] = (0.0, 1.0)
+    crossing_prob: float = 0.25
+    crossing_speed_m_s: tuple[float, float] = (0.0, 0.5)
+    dynamics: JointDynamicsConfig = field(default_factory=JointDynamicsConfig)
     obstacles: ObstacleConfig = field(default_factory=ObstacleConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     rewards: RewardScales = field(default_factory=RewardScales)
     control_dt_s: float = 0.02  # 50 Hz (Section IV-C)
-    joint_tau_s: float = 0.05
     episode_s: float = 10.0  # Section IV-G: each episode runs for 10 s
     init_q_noise_rad: float = 0.3
     protective_prob: float = 0.5
@@ -168,16 +176,16 @@ class TaskConfig:
                 raise ValueError(f"workspace extent {hi - lo:.3f} m is not a whole number of {self.voxel_m} m voxels")
         _check_range("target position", self.target_lower_m, self.target_upper_m)
         _check_range("target rpy", self.target_rpy_lower, self.target_rpy_upper)
-        _check_range("tool size", self.tool_size_lower_m, self.tool_size_upper_m, min_value=1e-3)
-        _check_range("tool offset", self.tool_offset_lower_m, self.tool_offset_upper_m)
-        if max(self.tool_size_upper_m) > TOOL_SIZE_MAX_M:
-            raise ValueError(f"tool size above the interface's limit {TOOL_SIZE_MAX_M} m: {self.tool_size_upper_m}")
-        if max(abs(v) for v in self.tool_offset_lower_m + self.tool_offset_upper_m) > TOOL_OFFSET_MAX_M:
-            raise ValueError(f"tool offset beyond the interface's limit +-{TOOL_OFFSET_MAX_M} m")
+        for name in ("moving_target_prob", "crossing_prob"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        _check_range("crossing_speed_m_s", *self.crossing_speed_m_s, min_value=0.0)
+        if self.target_speed_m_s < 0:
+            raise ValueError("target_speed_m_s must be >= 0")
         _check_range("tool_fill", *self.tool_fill, min_value=0.0)
         if self.tool_fill[1] > 1.0:
             raise ValueError(f"tool_fill must lie in [0, 1], got {self.tool_fill}")
-        for name in ("control_dt_s", "joint_tau_s", "episode_s", "target_hold_s"):
+        for name in ("control_dt_s", "episode_s", "target_hold_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.episode_s < self.control_dt_s:

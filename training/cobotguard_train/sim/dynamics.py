@@ -18,6 +18,7 @@ Shapes: E envs, dof = 6.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -41,8 +42,7 @@ class JointDynamicsConfig:
                 raise ValueError("dynamics: scale ranges must be 0 < lo <= hi")
 
 
-@dataclass(frozen=True)
-class DynamicsParams:
+class DynamicsParams(NamedTuple):
     """Per-env physical parameters of one episode: mass scale (E,), kp and kv (E, dof), delay (E,) ticks."""
 
     mass_scale: torch.Tensor

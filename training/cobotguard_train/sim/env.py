@@ -2,17 +2,21 @@
 
 :class:`BatchedSim` holds only constants (robot tensors, rays, config); everything that changes lives in the
 immutable :class:`State`. Randomness comes from the ``torch.Generator`` passed in (or torch's global one).
-The action is the residual joint target of Section III-C-2: ``q_des = q + a`` (rad), clipped to the joint
-limits; each joint follows ``q_des`` as a first-order lag with time constant ``joint_tau_s`` and the table's
-velocity limits, at 50 Hz. Episodes end after ``episode_s``; finished envs are reset inside ``step`` (the
-returned state then shows the new episode, while ``costs``/``rewards``/``done`` describe the transition that
-ended the old one). Shapes: E = num_envs, dof = 6, grid (X, Y, Z).
+
+It models the deployed system (train-deploy parity, docs/training_sim.md): the action is the residual joint
+target of Section III-C-2, ``q_req = q + a`` (rad); it passes the deployed safety filter against the previous
+safe command (``safety.py``), waits 0-2 ticks (the episode's action delay), and drives MuJoCo's joint physics
+(``dynamics.py``, randomized per episode), at 50 Hz. Each env runs its own episodes: finished envs are reset
+inside ``step`` one by one (only they are re-rendered; the returned state then shows the new episode, while
+``costs``/``rewards``/``done`` describe the transition that ended the old one), and the first reset starts
+every env at a random point of its episode so that they never reset in lockstep. The camera renders every
+``camera.period_steps`` ticks on one clock for all envs (16.7 Hz at period 3: the deployed camera's rate).
+Shapes: E = num_envs, dof = 6, grid (X, Y, Z).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,15 +28,20 @@ from . import camera as cam
 from . import costs as cost_fns
 from . import labels as lab
 from .config import TaskConfig
+from .dynamics import ArmDynamics, DynamicsParams
 from .kinematics import TorchKinematics, axis_angle_to_matrix, rpy_to_matrix_t, tool_box_pose, tool_corners
-from .scene import Scene, clear_robot, move, sample_scene, scene_sdf
+from .safety import BatchedSafetyFilter
+from .scene import Scene, add_crossing, clear_robot, move, sample_scene, scene_sdf
 
 
 @dataclass(frozen=True)
 class State:
     """Everything that changes, batched over E envs (a frozen value; ``step`` returns a new one).
 
-    q, qdot (E, dof) [rad, rad/s]; q_des_1, q_des_2 (E, dof): joint targets of the last two steps;
+    q, qdot (E, dof) [rad, rad/s]; q_des_1, q_des_2 (E, dof): the safe joint commands of the last two steps;
+    q_hist (E, 3, dof): measured joints of the last 3 steps, newest first; cmd_hist (E, D + 2, dof): safe commands,
+    newest first (the arm acts on ``cmd_hist[delay]``); dyn: the episode's physics (mass scale, gains, delay);
+    target_vel (E, 3) [m/s]: the moving target's velocity (0 when static); clock (): control steps since reset;
     tcp_pos (E, 3), tcp_R (E, 3, 3): T_base_tcp; tool_size, tool_offset (E, 3) [m, TCP frame]; tool_fill (E,);
     tool_corners (E, 8, 3) [base]; protective (E,) bool (else Engage); target_pos (E, 3), target_R (E, 3, 3);
     scene: obstacles; cam_pos (E, 3), cam_R (E, 3, 3): the true (jittered) camera pose; t (E,) step in episode;
@@ -47,6 +56,9 @@ class State:
     qdot: torch.Tensor
     q_des_1: torch.Tensor
     q_des_2: torch.Tensor
+    q_hist: torch.Tensor
+    cmd_hist: torch.Tensor
+    dyn: DynamicsParams
     tcp_pos: torch.Tensor
     tcp_R: torch.Tensor
     tool_size: torch.Tensor
@@ -56,6 +68,7 @@ class State:
     protective: torch.Tensor
     target_pos: torch.Tensor
     target_R: torch.Tensor
+    target_vel: torch.Tensor
     scene: Scene
     cam_pos: torch.Tensor
     cam_R: torch.Tensor
@@ -68,6 +81,7 @@ class State:
     costs: dict[str, torch.Tensor]
     rewards: dict[str, torch.Tensor]
     done: torch.Tensor
+    clock: torch.Tensor
 
     def replace(self, **kw) -> State:
         return dataclasses.replace(self, **kw)
@@ -86,6 +100,19 @@ def _where(mask: torch.Tensor, a, b):
     return type(a)(*(_where(mask, x, y) for x, y in zip(a, b)))
 
 
+def _put(full, idx: torch.Tensor, sub, E: int):
+    """``full`` (E envs) with the envs ``idx`` replaced by ``sub`` (len(idx) envs), over the State's tree."""
+    if isinstance(full, torch.Tensor):
+        if full.dim() == 0 or full.shape[0] != E or sub.dim() == 0 or sub.shape[0] != idx.shape[0]:
+            return full  # scalars and placeholders of unrendered observations
+        return full.index_copy(0, idx, sub.to(full.dtype))
+    if isinstance(full, dict):
+        return {k: _put(full[k], idx, sub[k], E) for k in full}
+    if isinstance(full, State):
+        return State(*(_put(getattr(full, f.name), idx, getattr(sub, f.name), E) for f in dataclasses.fields(State)))
+    return type(full)(*(_put(x, idx, y, E) for x, y in zip(full, sub)))
+
+
 class BatchedSim:
     """Constants of E parallel envs of one :class:`TaskConfig` on one device."""
 
@@ -96,12 +123,17 @@ class BatchedSim:
         self.cfg, self.num_envs, self.robot, self.render = cfg, num_envs, robot, render
         self.device = torch.device(device)
         self.kin = TorchKinematics(robot, self.device)
+        self.safety = BatchedSafetyFilter(self.kin, cfg.control_dt_s)
+        self.dynamics = ArmDynamics(self.kin, cfg.dynamics)
         self.camera = robot.camera
         ws = None if cfg.camera.cull_margin_m is None else (cfg.workspace_lower_m, cfg.workspace_upper_m)
         self.rays = cam.make_rays(self.camera, cfg.camera.stride, self.device, ws, cfg.camera.cull_margin_m or 0.0)
         self.cam_pos0, self.cam_R0 = cam.nominal_pose(self.camera, self.device)
         self.centres = lab.voxel_centres(cfg, self.device)
         self.dims = cfg.grid_dims
+        lower, upper = robot.tool_range.box_limits_m(robot.gripper)
+        self._tool_lower = torch.tensor(lower, device=self.device, dtype=torch.float32)  # (3, 2): per axis min, max
+        self._tool_upper = torch.tensor(upper, device=self.device, dtype=torch.float32)
         self._build_render_constants()
 
     # ------------------------------------------------------------------------------------------ constants
@@ -135,47 +167,79 @@ class BatchedSim:
         lo_t, hi_t = (torch.as_tensor(x, device=self.device, dtype=torch.float32) for x in (lo, hi))
         return lo_t + (hi_t - lo_t) * torch.rand(shape, generator=gen, device=self.device)
 
-    def _sample_targets(self, scene: Scene, gen, candidates: int = 16) -> tuple[torch.Tensor, torch.Tensor]:
-        """Target TCP poses (E, 3), (E, 3, 3) from free space: the first of ``candidates`` draws whose ESDF
-        exceeds ``target_min_esdf_m`` (else the freest draw)."""
-        cfg, E = self.cfg, self.num_envs
-        cand = self._uniform((E, candidates, 3), cfg.target_lower_m, cfg.target_upper_m, gen)
-        sdf = scene_sdf(scene, cand)
+    def _sample_tool(self, n: int, gen) -> tuple[torch.Tensor, torch.Tensor]:
+        """Tool boxes (n, 3) size and offset [m, TCP frame] from the robot table's tool range: each contains
+        the gripper, its lower and upper corner drawn uniformly in their allowed intervals."""
+        lo = self._uniform((n, 3), self._tool_lower[:, 0], self._tool_lower[:, 1], gen)
+        hi = self._uniform((n, 3), self._tool_upper[:, 0], self._tool_upper[:, 1], gen)
+        return hi - lo, (hi + lo) / 2
+
+    def _sample_targets(self, scene: Scene, tool_size: torch.Tensor, tool_offset: torch.Tensor, gen,
+                        candidates: int = 64) -> tuple[torch.Tensor, torch.Tensor]:
+        """Target TCP poses (n, 3), (n, 3, 3) from free space: the first of ``candidates`` draws whose ESDF exceeds
+        ``target_min_esdf_m`` at the TCP and at the 8 corners of the tool box there (else the freest draw)."""
+        cfg = self.cfg
+        n = tool_size.shape[0]
+        cand = self._uniform((n, candidates, 3), cfg.target_lower_m, cfg.target_upper_m, gen)
+        R = rpy_to_matrix_t(self._uniform((n, candidates, 3), cfg.target_rpy_lower, cfg.target_rpy_upper, gen))
+        T = torch.eye(4, device=self.device).repeat(n * candidates, 1, 1)
+        T[:, :3, :3], T[:, :3, 3] = R.reshape(-1, 3, 3), cand.reshape(-1, 3)
+        corners = tool_corners(T, tool_size.repeat_interleave(candidates, 0),
+                               tool_offset.repeat_interleave(candidates, 0))
+        pts = torch.cat([cand.reshape(-1, 1, 3), corners], 1).reshape(n, candidates * 9, 3)
+        sdf = scene_sdf(scene, pts).reshape(n, candidates, 9).min(-1).values
         ok = sdf > cfg.target_min_esdf_m
         idx = torch.where(ok.any(1), ok.float().argmax(1), sdf.argmax(1))
-        pos = cand[torch.arange(E, device=self.device), idx]
-        rpy = self._uniform((E, 3), cfg.target_rpy_lower, cfg.target_rpy_upper, gen)
-        return pos, rpy_to_matrix_t(rpy)
+        ar = torch.arange(n, device=self.device)
+        return cand[ar, idx], R[ar, idx]
+
+    def _sample_target_vel(self, n: int, gen) -> torch.Tensor:
+        """Velocities (n, 3) [m/s] of moving targets (a random horizontal direction), 0 for static ones."""
+        heading = self._uniform((n,), 0.0, 2 * torch.pi, gen)
+        moving = torch.rand(n, generator=gen, device=self.device) < self.cfg.moving_target_prob
+        v = torch.stack([heading.cos(), heading.sin(), torch.zeros_like(heading)], -1)
+        return v * (self.cfg.target_speed_m_s * moving.float())[:, None]
 
     def reset(self, gen: torch.Generator | None = None) -> State:
-        """A fresh episode in every env: scene, tool, mode, camera jitter, start pose near home, target."""
-        cfg, E, kin = self.cfg, self.num_envs, self.kin
-        n = cfg.init_q_noise_rad
-        q = (kin.q_home + self._uniform((E, kin.dof), -n, n, gen)).clamp(kin.q_lower, kin.q_upper)
+        """A fresh episode in every env, each started at a random step of it (envs then reset one by one)."""
+        state = self._fresh(self.num_envs, gen)
+        t0 = torch.randint(0, self.cfg.episode_steps, (self.num_envs,), generator=gen, device=self.device)
+        return state.replace(t=t0)
+
+    def _fresh(self, n: int, gen: torch.Generator | None) -> State:
+        """n new episodes, rendered: scene, tool, mode, physics, camera jitter, start pose near home, target."""
+        cfg, kin = self.cfg, self.kin
+        noise = cfg.init_q_noise_rad
+        q = (kin.q_home + self._uniform((n, kin.dof), -noise, noise, gen)).clamp(kin.q_lower, kin.q_upper)
         T = kin.link_transforms(q)
-        tool_size = self._uniform((E, 3), cfg.tool_size_lower_m, cfg.tool_size_upper_m, gen)
-        tool_offset = self._uniform((E, 3), cfg.tool_offset_lower_m, cfg.tool_offset_upper_m, gen)
+        tool_size, tool_offset = self._sample_tool(n, gen)
         corners = tool_corners(T[:, -1], tool_size, tool_offset)
         centres, radii = kin.spheres(T)
-        scene = clear_robot(sample_scene(cfg, E, gen, self.device), centres, radii, corners)
-        target_pos, target_R = self._sample_targets(scene, gen)
-        jp = cfg.camera.jitter_pos_m * torch.randn((E, 3), generator=gen, device=self.device)
-        jr = cfg.camera.jitter_rot_rad * torch.randn((E, 3), generator=gen, device=self.device)
-        zeros = torch.zeros(E, device=self.device)
+        scene = sample_scene(cfg, n, gen, self.device)
+        target_pos, target_R = self._sample_targets(scene, tool_size, tool_offset, gen)
+        scene = add_crossing(scene, cfg, target_pos, gen)
+        scene = clear_robot(scene, centres, radii, corners)
+        jp = cfg.camera.jitter_pos_m * torch.randn((n, 3), generator=gen, device=self.device)
+        jr = cfg.camera.jitter_rot_rad * torch.randn((n, 3), generator=gen, device=self.device)
+        zeros = torch.zeros(n, device=self.device)
+        hist = self.cfg.dynamics.max_delay_ticks + 2
         state = State(
             q=q, qdot=torch.zeros_like(q), q_des_1=q, q_des_2=q,
+            q_hist=q.unsqueeze(1).repeat(1, 3, 1), cmd_hist=q.unsqueeze(1).repeat(1, hist, 1),
+            dyn=self.dynamics.sample_params(n, gen),
             tcp_pos=T[:, -1, :3, 3], tcp_R=T[:, -1, :3, :3],
             tool_size=tool_size, tool_offset=tool_offset,
-            tool_fill=self._uniform((E,), *cfg.tool_fill, gen), tool_corners=corners,
-            protective=torch.rand(E, generator=gen, device=self.device) < cfg.protective_prob,
-            target_pos=target_pos, target_R=target_R, scene=scene,
+            tool_fill=self._uniform((n,), *cfg.tool_fill, gen), tool_corners=corners,
+            protective=torch.rand(n, generator=gen, device=self.device) < cfg.protective_prob,
+            target_pos=target_pos, target_R=target_R, target_vel=self._sample_target_vel(n, gen), scene=scene,
             cam_pos=self.cam_pos0 + jp, cam_R=self.cam_R0 @ axis_angle_to_matrix(jr),
-            t=torch.zeros(E, device=self.device, dtype=torch.long),
+            t=torch.zeros(n, device=self.device, dtype=torch.long),
             depth=torch.empty(0), voxels=torch.empty(0), esdf=torch.empty(0),
             occupancy=torch.empty(0), occluded=torch.empty(0),
             costs={k: zeros for k in ("collision", "tool_violation", "ee_speed", "joint_speed")},
             rewards={k: zeros for k in ("position_tracking", "orientation_tracking", "smoothness_1", "smoothness_2")},
-            done=torch.zeros(E, device=self.device, dtype=torch.bool),
+            done=torch.zeros(n, device=self.device, dtype=torch.bool),
+            clock=torch.zeros((), device=self.device, dtype=torch.long),
         )
         return self.observe(state, T, gen)
 
@@ -189,12 +253,13 @@ class BatchedSim:
         """
         cfg, kin = self.cfg, self.kin
         dt = cfg.control_dt_s
-        margin = self.robot.joint_limit_margin_rad
-        q_des = (state.q + action).clamp(kin.q_lower + margin, kin.q_upper - margin)
-        # First-order lag, exact over one step: q += (1 - exp(-dt / tau)) (q_des - q), then the speed limit.
-        alpha = 1.0 - math.exp(-dt / cfg.joint_tau_s)
-        dq = torch.maximum(torch.minimum(alpha * (q_des - state.q), kin.vmax * dt), -kin.vmax * dt)
-        q, qdot = state.q + dq, dq / dt
+        E = state.q.shape[0]
+        # The deployed chain: safety filter against the previous safe command, action delay, joint physics.
+        q_des, _ = self.safety(state.q_des_1, state.q + action)
+        cmd_hist = torch.cat([q_des.unsqueeze(1), state.cmd_hist[:, :-1]], 1)
+        ar = torch.arange(E, device=self.device)
+        applied, applied_prev = cmd_hist[ar, state.dyn.delay], cmd_hist[ar, state.dyn.delay + 1]
+        q, qdot = self.dynamics.step(state.q, state.qdot, applied, applied_prev, state.dyn, dt)
         scene = move(state.scene, cfg)
         T = kin.link_transforms(q)
         tcp_pos, tcp_R = T[:, -1, :3, 3], T[:, -1, :3, :3]
@@ -207,28 +272,45 @@ class BatchedSim:
                                         q_des, state.q_des_1, state.q_des_2)
         t = state.t + 1
         done = t >= cfg.episode_steps
-        new = state.replace(q=q, qdot=qdot, q_des_1=q_des, q_des_2=state.q_des_1, tcp_pos=tcp_pos, tcp_R=tcp_R,
-                            tool_corners=corners, scene=scene, t=t, costs=costs, rewards=rewards, done=done)
+        target_pos, target_vel = self._move_target(state.target_pos, state.target_vel)
+        new = state.replace(q=q, qdot=qdot, q_des_1=q_des, q_des_2=state.q_des_1,
+                            q_hist=torch.cat([q.unsqueeze(1), state.q_hist[:, :-1]], 1), cmd_hist=cmd_hist,
+                            tcp_pos=tcp_pos, tcp_R=tcp_R, tool_corners=corners, scene=scene, t=t, costs=costs,
+                            rewards=rewards, done=done, target_pos=target_pos, target_vel=target_vel,
+                            clock=state.clock + 1)
         resample = (t % cfg.target_hold_steps == 0) & ~done
         if bool(resample.any()):
-            pos, R = self._sample_targets(scene, gen)
+            pos, R = self._sample_targets(scene, state.tool_size, state.tool_offset, gen)
+            vel = self._sample_target_vel(E, gen)
             new = new.replace(target_pos=_where(resample, pos, new.target_pos),
-                              target_R=_where(resample, R, new.target_R))
-        frame = cfg.camera.period_steps == 1 or bool((t % cfg.camera.period_steps == 0).any())
+                              target_R=_where(resample, R, new.target_R),
+                              target_vel=_where(resample, vel, new.target_vel))
+        frame = cfg.camera.period_steps == 1 or int(new.clock) % cfg.camera.period_steps == 0
         new = self.observe(new, T, gen, camera=frame)
         return self.reset_done(new, gen) if auto_reset else new
 
+    def _move_target(self, pos: torch.Tensor, vel: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Moving targets advance one step and bounce off the target box."""
+        lo = torch.tensor(self.cfg.target_lower_m, device=self.device)
+        hi = torch.tensor(self.cfg.target_upper_m, device=self.device)
+        pos = pos + vel * self.cfg.control_dt_s
+        out = ((pos < lo) & (vel < 0)) | ((pos > hi) & (vel > 0))
+        return pos.clamp(lo, hi), torch.where(out, -vel, vel)
+
     def reset_done(self, state: State, gen: torch.Generator | None = None) -> State:
-        """Start a new episode in the envs where ``state.done``; ``costs``, ``rewards`` and ``done`` are kept."""
+        """New episodes in the envs where ``state.done`` (only they are sampled and rendered); ``costs``,
+        ``rewards`` and ``done`` of the ended transition are kept."""
         if not bool(state.done.any()):
             return state
-        merged = _where(state.done, self.reset(gen), state)
-        return merged.replace(costs=state.costs, rewards=state.rewards, done=state.done)
+        idx = state.done.nonzero().squeeze(-1)
+        fresh = self._fresh(idx.shape[0], gen)
+        merged = _put(state, idx, fresh, state.q.shape[0])
+        return merged.replace(costs=state.costs, rewards=state.rewards, done=state.done, clock=state.clock)
 
     # ------------------------------------------------------------------------------------------ observing
     def render_prims(self, state: State, T: torch.Tensor) -> cam.RenderPrims:
         """Primitives the camera sees, in base (E envs): table, obstacles, robot links, gripper, tool."""
-        E, sc = self.num_envs, state.scene
+        E, sc = state.q.shape[0], state.scene
         eye = torch.eye(3, device=self.device)
         c, s = sc.box_yaw.cos(), sc.box_yaw.sin()
         z, o = torch.zeros_like(c), torch.ones_like(c)
@@ -266,10 +348,10 @@ class BatchedSim:
         prims = self.render_prims(state, T)
         clean = torch.cat([
             cam.cast(state.cam_pos[sl], state.cam_R[sl], self.rays, prims.chunk(sl), gen)
-            for sl in (slice(i, i + cc.env_chunk) for i in range(0, self.num_envs, cc.env_chunk))
+            for sl in (slice(i, i + cc.env_chunk) for i in range(0, state.q.shape[0], cc.env_chunk))
         ])
         depth = cam.sensor_effects(clean, self.camera, cc.noise_k, cc.dropout, cc.depth_quantum_m, gen)
-        E = self.num_envs
+        E = state.q.shape[0]
         # The point cloud is built with the calibrated (nominal) pose, as on the real system.
         voxels = cam.voxelize(depth, self.cam_pos0.expand(E, 3), self.cam_R0.expand(E, 3, 3), self.rays,
                               cfg.workspace_lower_m, cfg.voxel_m, self.dims)

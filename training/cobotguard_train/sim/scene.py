@@ -73,6 +73,37 @@ def sample_scene(cfg: TaskConfig, num_envs: int, gen: torch.Generator | None, de
     return park(scene, _count_mask(E, B, oc.box_count, gen, device), _count_mask(E, C, oc.cylinder_count, gen, device))
 
 
+def add_crossing(scene: Scene, cfg: TaskConfig, target_pos: torch.Tensor, gen: torch.Generator | None) -> Scene:
+    """With probability ``cfg.crossing_prob`` per env, box slot 0 becomes a Table II crossing obstacle: a
+    0.08-0.16 m wide, 0.3-0.6 m tall box spawned at the y edge of the workspace farther from the target, level
+    with it in x,
+    moving toward the target (E, 3) at a speed from ``cfg.crossing_speed_m_s``."""
+    E, B = scene.box_centre.shape[:2]
+    if B == 0 or cfg.crossing_prob <= 0:
+        return scene
+    dev = scene.box_centre.device
+    lo, hi = cfg.workspace_lower_m, cfg.workspace_upper_m
+    on = torch.rand(E, generator=gen, device=dev) < cfg.crossing_prob
+    side = torch.where(target_pos[:, 1] > 0, -1.0, 1.0)  # the y edge farther from the target
+    x = (target_pos[:, 0] + _uniform((E,), -0.05, 0.05, gen, dev)).clamp(lo[0], hi[0])
+    y = torch.where(side < 0, torch.full_like(x, lo[1]), torch.full_like(x, hi[1]))
+    h = _uniform((E,), 0.3, 0.6, gen, dev)
+    centre = torch.stack([x, y, h / 2], -1)
+    half = torch.cat([_uniform((E, 2), 0.04, 0.08, gen, dev), (h / 2)[:, None]], -1)
+    d = target_pos[:, :2] - centre[:, :2]
+    speed = _uniform((E,), *cfg.crossing_speed_m_s, gen, dev)
+    v_xy = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-6) * speed[:, None]
+    vel = torch.cat([v_xy, torch.zeros(E, 1, device=dev)], -1)
+    m = on[:, None]
+    return scene._replace(
+        box_centre=torch.cat([torch.where(m, centre, scene.box_centre[:, 0]).unsqueeze(1), scene.box_centre[:, 1:]], 1),
+        box_half=torch.cat([torch.where(m, half, scene.box_half[:, 0]).unsqueeze(1), scene.box_half[:, 1:]], 1),
+        box_vel=torch.cat([torch.where(m, vel, scene.box_vel[:, 0]).unsqueeze(1), scene.box_vel[:, 1:]], 1),
+        box_yaw=torch.cat([torch.where(on, torch.zeros_like(x), scene.box_yaw[:, 0]).unsqueeze(1),
+                           scene.box_yaw[:, 1:]], 1),
+    )
+
+
 def park(scene: Scene, keep_box: torch.Tensor, keep_cyl: torch.Tensor) -> Scene:
     """Move the slots where ``keep_*`` (E, B) / (E, C) is False far below the table and stop them."""
     park_at = torch.tensor([0.0, 0.0, PARK_Z_M], device=scene.box_centre.device)
