@@ -72,23 +72,10 @@ class PerceptionTrainConfig:
             raise ValueError("gamma in (0, 1), lam in [0, 1], target_tau in (0, 1]")
 
 
-class QHistory:
-    """Measured joint positions of the last JOINT_HISTORY ticks, newest first (E, H, dof); an env that starts an
-    episode is filled with its first position."""
-
-    def __init__(self, q: torch.Tensor):
-        self.buf = q.unsqueeze(1).repeat(1, JOINT_HISTORY, 1)
-
-    def push(self, q: torch.Tensor, new_episode: torch.Tensor) -> torch.Tensor:
-        rolled = torch.cat([q.unsqueeze(1), self.buf[:, :-1]], 1)
-        self.buf = torch.where(new_episode[:, None, None], q.unsqueeze(1).expand_as(self.buf), rolled)
-        return self.buf
-
-
-def observation(state, q_hist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """State -> (voxels (E, X, Y, Z) uint8, proprio (E, P))."""
-    prop = proprio_vector(q_hist, state.target_pos, state.target_R, state.protective, state.tool_size,
-                          state.tool_offset)
+def observation(state) -> tuple[torch.Tensor, torch.Tensor]:
+    """State -> (voxels (E, X, Y, Z) uint8, proprio (E, P)); the joint history is the sim's (newest first)."""
+    prop = proprio_vector(state.q_hist[:, :JOINT_HISTORY], state.target_pos, state.target_R, state.protective,
+                          state.tool_size, state.tool_offset)
     return state.voxels, prop
 
 
@@ -134,26 +121,39 @@ class PerceptionTrainer:
         self.iteration = 0
         self.frames = 0
         self.state = self.sim.reset(self.gen)
-        self.q_hist = QHistory(self.state.q)
         self.prev_occ = torch.zeros(cfg.num_envs, *self.sim.dims, device=self.device)
         self.step_fn = self.model
         if cfg.compile:
             self.step_fn = torch.compile(self.model)
 
     # --------------------------------------------------------------------------------------- checkpoints
-    def save(self, path: Path) -> None:
-        save_checkpoint(path, {"model": self.model.state_dict(), "target": self.target.state_dict(),
-                               "opt": self.opt.state_dict(), "iteration": self.iteration, "frames": self.frames,
-                               "gen": self.gen.get_state(), "config": asdict(self.cfg),
-                               "model_config": self.cfg.model.to_dict()})
+    # A checkpoint is a folder of parts, each well under 16 MiB (what one device call can bring back per file):
+    # model, target, the two Adam moments, and the counters / generator / config.
+    def save(self, folder: Path) -> None:
+        folder.mkdir(parents=True, exist_ok=True)
+        opt = self.opt.state_dict()
+        moments = {k: {n: v[n] for n in ("exp_avg", "exp_avg_sq")} for k, v in opt["state"].items()}
+        steps = {k: v["step"] for k, v in opt["state"].items()}
+        save_checkpoint(folder / "model.pt", self.model.state_dict())
+        save_checkpoint(folder / "target.pt", self.target.state_dict())
+        for n in ("exp_avg", "exp_avg_sq"):
+            save_checkpoint(folder / f"adam_{n}.pt", {k: m[n] for k, m in moments.items()})
+        save_checkpoint(folder / "meta.pt", {"iteration": self.iteration, "frames": self.frames,
+                                             "gen": self.gen.get_state().cpu(), "config": asdict(self.cfg),
+                                             "model_config": self.cfg.model.to_dict(), "adam_steps": steps,
+                                             "param_groups": opt["param_groups"]})
 
-    def load(self, path: Path) -> None:
-        ck = load_checkpoint(path, map_location=self.device, weights_only=False)
-        self.model.load_state_dict(ck["model"])
-        self.target.load_state_dict(ck["target"])
-        self.opt.load_state_dict(ck["opt"])
-        self.iteration, self.frames = ck["iteration"], ck["frames"]
-        self.gen.set_state(ck["gen"].to(self.gen.device) if hasattr(ck["gen"], "to") else ck["gen"])
+    def load(self, folder: Path) -> None:
+        dev = self.device
+        meta = load_checkpoint(folder / "meta.pt", weights_only=False)
+        self.model.load_state_dict(load_checkpoint(folder / "model.pt", map_location=dev))
+        self.target.load_state_dict(load_checkpoint(folder / "target.pt", map_location=dev))
+        m = {n: load_checkpoint(folder / f"adam_{n}.pt", map_location=dev) for n in ("exp_avg", "exp_avg_sq")}
+        state = {k: {"step": meta["adam_steps"][k], "exp_avg": m["exp_avg"][k], "exp_avg_sq": m["exp_avg_sq"][k]}
+                 for k in meta["adam_steps"]}
+        self.opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+        self.iteration, self.frames = meta["iteration"], meta["frames"]
+        self.gen.set_state(meta["gen"])
 
     # --------------------------------------------------------------------------------------- rollouts
     @torch.no_grad()
@@ -167,8 +167,7 @@ class PerceptionTrainer:
             self.state = self.sim.step(self.state, nominal_action(self.sim, self.state, self.nominal), self.gen,
                                        auto_reset=False)
             st = self.state
-            q_hist = self.q_hist.push(st.q, prev_done)
-            vox, prop = observation(st, q_hist)
+            vox, prop = observation(st)
             c_body = st.costs["collision"]
             c_tool = st.costs["tool_violation"] * st.protective.float()
             for k, v in (("voxels", vox), ("proprio", prop), ("occupancy", st.occupancy),
@@ -236,8 +235,8 @@ def train(cfg: PerceptionTrainConfig, progress: bool = True) -> dict:
     """Run (or resume) to ``cfg.iterations``; returns the last logged row."""
     cfg.out_dir.mkdir(parents=True, exist_ok=True)
     trainer = PerceptionTrainer(cfg)
-    ckpt = cfg.out_dir / "checkpoint.pt"
-    if ckpt.exists():
+    ckpt = cfg.out_dir / "checkpoint"
+    if (ckpt / "meta.pt").exists():
         trainer.load(ckpt)
     t0 = time.monotonic()
     row: dict = {}
