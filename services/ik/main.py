@@ -30,6 +30,7 @@ from cobotguard.control.observation import CommandState, ObservationBuilder, Sta
 from cobotguard.control.pipeline import PipelineConfig, make_pipeline
 from cobotguard.interface import messages as M
 from cobotguard.interface.commands import CommandError, parse_event, parse_goal, parse_mode, parse_stop, parse_tool
+from cobotguard.interface.inbox import CommandInbox
 from cobotguard.node import Latest, Node
 
 log = logging.getLogger("cobotguard.ik")
@@ -96,7 +97,7 @@ class IkService:
         self.last_error: str | None = None
         self._lock = threading.Lock()
         self._status: dict = {}
-        self._inbox: queue.Queue = queue.Queue(maxsize=256)
+        self._inbox = CommandInbox(maxlen=256)  # goals coalesce; a burst never loses the latest goal or a stop
         self._accepted: queue.Queue = queue.Queue()
         self._seq = 0
         self._state_dirty = True
@@ -123,10 +124,7 @@ class IkService:
     # ---------------------------------------------------------------- callbacks (Zenoh threads: tiny)
     def _enqueue(self, name: str):
         def cb(sample: zenoh.Sample) -> None:
-            try:
-                self._inbox.put_nowait((name, sample.payload.to_bytes()))
-            except queue.Full:
-                log.warning("command inbox full, dropping %s", name)
+            self._inbox.put(name, sample.payload.to_bytes())
 
         return cb
 
@@ -149,10 +147,10 @@ class IkService:
     # ---------------------------------------------------------------- command worker
     def command_worker(self, stop: threading.Event) -> None:
         while not stop.is_set():
-            try:
-                name, payload = self._inbox.get(timeout=0.1)
-            except queue.Empty:
+            item = self._inbox.get(timeout=0.1)
+            if item is None:
                 continue
+            name, payload = item
             try:
                 if name == "goal":
                     goal = parse_goal(payload)
@@ -224,6 +222,8 @@ class IkService:
             critic=None if critic is None else {"body": critic[0], "tool": critic[1]},
             ticks=self.ticks,
             missed_ticks=self.missed,
+            commands_coalesced=self._inbox.coalesced,
+            commands_dropped=self._inbox.dropped,
             stamp_ns=time.time_ns(),
         )
         with self._lock:
