@@ -49,3 +49,20 @@ def test_realtime_eval_on_live_services():
     trial = report["detail"][0]
     assert trial["success"] and not trial["body_collision"], trial
     assert trial["final_error_m"] < 1e-3
+
+
+def test_batched_table3_evaluator_smoke():
+    """The batched backend (training sim, Table III protocol) through the one CLI: JSON with rates and CIs."""
+    r = subprocess.run([sys.executable, "-m", "cobotguard.cli", "eval", "--backend", "batched", "--controller",
+                        "nominal", "--mode", "engage", "--episodes", "3", "--batch", "3", "--device", "cpu",
+                        "--episode-s", "0.1"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    report = json.loads(r.stdout)
+    assert report["backend"] == "batched" and report["episodes"] == 3 and report["mode"] == "engage"
+    for k in ("success_rate", "collision_rate", "tool_collision_rate"):
+        lo, hi = report[k]["ci95"]
+        assert 0.0 <= lo <= report[k]["value"] <= hi <= 1.0
+    assert report["tool_collision_rate"]["count"] == 0  # Engage: the tool may touch
+    bad = subprocess.run([sys.executable, "-m", "cobotguard.cli", "eval", "--backend", "batched", "--controller",
+                          "nope"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "unknown controller" in bad.stderr

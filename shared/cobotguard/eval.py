@@ -2,6 +2,7 @@
 
     cobotguard eval --scenario crossing_0.2 static_center --controller nominal --trials 10 --seed 0 [--detail]
     cobotguard eval --scenario crossing_0.2 --realtime      # on the live services over Zenoh (eval_live.py)
+    cobotguard eval --backend batched --mode protective --episodes 2000   # Table III on the training sim
 
 Prints one JSON object: ``trials``, ``success_rate``, ``collision_rate``, ``tool_collision_rate`` (and
 per-scenario figures; per-trial detail with ``--detail``). The loop is the paper's evaluation loop
@@ -137,6 +138,19 @@ class EvalArgs:
             raise ValueError("goal_rate_hz must be > 0")
 
 
+def _pop_backend(argv: list[str]) -> str:
+    """Remove ``--backend X`` / ``--backend=X`` from argv; the backend (default ``mujoco``)."""
+    for i, a in enumerate(argv):
+        if a == "--backend" and i + 1 < len(argv):
+            value = argv[i + 1]
+            del argv[i:i + 2]
+            return value
+        if a.startswith("--backend="):
+            del argv[i]
+            return a.split("=", 1)[1]
+    return "mujoco"
+
+
 def run_live_trial(scenario: Scenario, live, seed: int, goal_rate_hz: float) -> TrialResult:
     sc = scenario.randomized(seed)
     r = live.run_trial(sc, goal_rate_hz)
@@ -174,6 +188,15 @@ def evaluate(args: EvalArgs) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    backend = _pop_backend(argv)
+    if backend == "batched":  # the Table III protocol on the batched training simulator (torch)
+        from cobotguard_train.eval_batched import main as batched_main
+
+        return batched_main(argv)
+    if backend != "mujoco":
+        print(f"cobotguard eval: unknown backend {backend!r}; expected mujoco or batched", file=sys.stderr)
+        return 2
     try:
         args = tyro.cli(EvalArgs, args=argv)
     except ValueError as exc:

@@ -206,6 +206,10 @@ class BatchedSim:
         t0 = torch.randint(0, self.cfg.episode_steps, (self.num_envs,), generator=gen, device=self.device)
         return state.replace(t=t0)
 
+    def reset_aligned(self, gen: torch.Generator | None = None) -> State:
+        """A fresh episode in every env, all starting at step 0 together (evaluation protocols)."""
+        return self._fresh(self.num_envs, gen)
+
     def _fresh(self, n: int, gen: torch.Generator | None) -> State:
         """n new episodes, rendered: scene, tool, mode, physics, camera jitter, start pose near home, target."""
         cfg, kin = self.cfg, self.kin

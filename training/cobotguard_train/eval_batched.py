@@ -1,0 +1,141 @@
+"""``cobotguard eval --backend batched``: the paper's Table III protocol (Section IV-G) on the batched training
+simulator, on CPU or GPU.
+
+    cobotguard eval --backend batched --controller nominal --mode protective --episodes 2000 --seed 0
+
+Protocol: random scenes of the task distribution (static and moving obstacles), waypoints from free space
+(ESDF > 0.1 m at the TCP and at the tool box's corners), 10 s episodes with two waypoints held 5 s each, the
+tool box randomized per episode, all envs starting their episode together from a pose near home. The arm
+is the deployed chain (safety filter, action delay, MuJoCo's joint physics randomized per episode).
+
+Per episode: *collision* = the body touched an obstacle or the table at any step; *tool collision* (Protective
+only) = a tool-region violation at any step; *success* = no collision, no tool collision, and the TCP within
+``position_tol_m`` (1 cm, the scenario files' default) of the final waypoint at the end. Rates are fractions
+of episodes with Wilson 95 % confidence intervals. Controllers come from the one registry; each has a
+batched implementation here (``BATCHED``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass
+
+import torch
+from cobotguard.control import registry
+from cobotguard.learn.device import select_device
+from tqdm import tqdm
+
+from .sim.config import TASKS
+from .sim.env import BatchedSim
+from .sim.nominal import BatchedNominal, nominal_action
+
+BATCHED = {"nominal"}  # registry names with a batched implementation
+
+
+@dataclass(frozen=True)
+class BatchedEvalArgs:
+    controller: str = "nominal"
+    mode: str = "protective"  # engage | protective
+    episodes: int = 1000
+    seed: int = 0
+    device: str = "auto"
+    batch: int = 1024  # envs simulated at once
+    task: str = "default"
+    position_tol_m: float = 0.01
+    episode_s: float = 10.0  # the paper's protocol; shorter only for smoke tests
+
+    def __post_init__(self) -> None:
+        registry.spec(self.controller)
+        if self.controller not in BATCHED:
+            raise ValueError(f"controller {self.controller!r} has no batched implementation yet; batched: "
+                             f"{sorted(BATCHED)}")
+        if self.mode not in ("engage", "protective"):
+            raise ValueError(f"mode must be engage or protective, got {self.mode!r}")
+        if self.task not in TASKS:
+            raise ValueError(f"unknown task {self.task!r}; known: {sorted(TASKS)}")
+        if self.episodes < 1 or self.batch < 1 or not 0 < self.position_tol_m <= 0.2:
+            raise ValueError("episodes >= 1, batch >= 1, position_tol_m in (0, 0.2]")
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a proportion k / n."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return (max(0.0, c - h), min(1.0, c + h))
+
+
+def _rate(k: int, n: int) -> dict:
+    lo, hi = wilson(k, n)
+    return {"value": k / n, "ci95": [round(lo, 5), round(hi, 5)], "count": k}
+
+
+def run_batch(sim: BatchedSim, controller, gen: torch.Generator, position_tol_m: float) -> dict[str, torch.Tensor]:
+    """One aligned episode in every env of ``sim``: per-env (E,) bool success, collision, tool collision."""
+    state = sim.reset_aligned(gen)
+    body = torch.zeros(sim.num_envs, dtype=torch.bool, device=sim.device)
+    tool = torch.zeros_like(body)
+    for _ in range(sim.cfg.episode_steps):
+        state = sim.step(state, controller(sim, state), gen, auto_reset=False)
+        body |= state.costs["collision"] > 0
+        tool |= state.costs["tool_violation"] > 0
+    err = (state.tcp_pos - state.target_pos).norm(dim=-1)
+    success = (err <= position_tol_m) & ~body & ~tool
+    return {"success": success, "collision": body, "tool_collision": tool, "final_error_m": err}
+
+
+def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
+    device = select_device(args.device)
+    base = TASKS[args.task]
+    task = dataclasses.replace(base, protective_prob=1.0 if args.mode == "protective" else 0.0,
+                               moving_target_prob=0.0, episode_s=args.episode_s,
+                               target_hold_s=min(base.target_hold_s, args.episode_s / 2))
+    gen = torch.Generator(device=device).manual_seed(args.seed)
+    out: dict[str, list] = {"success": [], "collision": [], "tool_collision": [], "final_error_m": []}
+    t0 = time.perf_counter()
+    done = 0
+    bar = tqdm(total=args.episodes, desc=f"eval {args.controller} {args.mode}", unit="ep", disable=not progress)
+    while done < args.episodes:
+        n = min(args.batch, args.episodes - done)
+        sim = BatchedSim(task, n, device)
+        nominal = BatchedNominal(sim.kin, dt_s=task.control_dt_s)
+
+        def controller(s, st, nominal=nominal):
+            return nominal_action(s, st, nominal)
+
+        r = run_batch(sim, controller, gen, args.position_tol_m)
+        for k in out:
+            out[k].append(r[k].cpu())
+        done += n
+        bar.update(n)
+    bar.close()
+    res = {k: torch.cat(v) for k, v in out.items()}
+    n = args.episodes
+    return {
+        "backend": "batched", "controller": args.controller, "perception": sorted(registry.spec(args.controller).needs),
+        "mode": args.mode, "task": args.task, "episodes": n, "seed": args.seed, "device": str(device),
+        "success_rate": _rate(int(res["success"].sum()), n),
+        "collision_rate": _rate(int(res["collision"].sum()), n),
+        "tool_collision_rate": _rate(int(res["tool_collision"].sum()), n),
+        "median_final_error_mm": round(1000 * float(res["final_error_m"].median()), 3),
+        "wall_s": round(time.perf_counter() - t0, 2),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    import tyro
+
+    try:
+        args = tyro.cli(BatchedEvalArgs, args=argv, prog="cobotguard eval --backend batched")
+    except ValueError as exc:
+        print(f"cobotguard eval: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(evaluate(args), indent=2))
+    return 0
