@@ -16,6 +16,7 @@ iterations and when the ``budget_min`` wall-clock budget of a chunk runs out; cu
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -42,6 +43,9 @@ class PerceptionTrainConfig:
     task: str = "default"
     """training distribution (cobotguard_train.sim.config.TASKS)"""
     num_envs: int = 1024
+    camera_period: int = 3
+    """render every n-th control step: 3 = 16.7 Hz, the deployed camera's ~15 Hz (the recurrent memory then
+    learns to hold between frames, as it must on the bus)"""
     unroll: int = 16
     """control steps per iteration: the BPTT window of the recurrent prediction"""
     iterations: int = 2000
@@ -66,8 +70,8 @@ class PerceptionTrainConfig:
     def __post_init__(self) -> None:
         if self.task not in TASKS:
             raise ValueError(f"unknown task {self.task!r}; known: {sorted(TASKS)}")
-        if self.num_envs < 1 or self.unroll < 2 or self.iterations < 1:
-            raise ValueError("num_envs >= 1, unroll >= 2 and iterations >= 1")
+        if self.num_envs < 1 or self.unroll < 2 or self.iterations < 1 or self.camera_period < 1:
+            raise ValueError("num_envs >= 1, unroll >= 2, iterations >= 1 and camera_period >= 1")
         if not (0 < self.gamma < 1 and 0 <= self.lam <= 1 and 0 < self.target_tau <= 1):
             raise ValueError("gamma in (0, 1), lam in [0, 1], target_tau in (0, 1]")
 
@@ -111,7 +115,9 @@ class PerceptionTrainer:
         self.device = select_device(cfg.device)
         self.gen = torch.Generator(device=self.device).manual_seed(cfg.seed)
         torch.manual_seed(cfg.seed)
-        self.sim = BatchedSim(TASKS[cfg.task], cfg.num_envs, self.device)
+        task = TASKS[cfg.task]
+        task = dataclasses.replace(task, camera=dataclasses.replace(task.camera, period_steps=cfg.camera_period))
+        self.sim = BatchedSim(task, cfg.num_envs, self.device)
         self.nominal = BatchedNominal(self.sim.kin, dt_s=self.sim.cfg.control_dt_s)
         self.model = PerceptionNet(cfg.model).to(self.device)
         self.target = PerceptionNet(cfg.model).to(self.device)
