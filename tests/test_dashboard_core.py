@@ -317,3 +317,11 @@ def test_recorder_controls_and_panel():
                               "bytes": 2_000_000, "started_ns": 1}, True)
     assert "recording" in text and "run42.mcap" in text and "12 messages" in text and "2.0 MB" in text
     assert "refused" in recorder_markdown({"ok": False, "recording": False, "error": "already recording"}, True)
+
+
+def test_state_panel_names_the_registry_controller():
+    from cobotguard.dashboard.panels import state_markdown
+
+    md = state_markdown("ik", {"mode": "engage"}, None, None, "nominal")
+    assert "IK (nominal" in md and "**Pipeline:** nominal — differential IK" in md
+    assert "Pipeline" not in state_markdown("ik", None, None, None, "not-registered")

@@ -418,7 +418,8 @@ class DashboardView:
         if critic is None and isinstance(st.get("critic"), dict):
             critic = (st["critic"].get("body", 0.0), st["critic"].get("tool", 0.0))
         self._set_text("state", self.md_state, state_markdown(self.controller or st.get("controller"),
-                                                              self.command_state, critic, self.sim_time_s))
+                                                              self.command_state, critic, self.sim_time_s,
+                                                              st.get("controller_name")))
 
     def _panels(self, now_ns: int) -> None:
         now = time.monotonic()
