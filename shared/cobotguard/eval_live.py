@@ -23,6 +23,7 @@ from cobotguard.bus import BusConfig, command_publisher, open_session, query_jso
 from cobotguard.control import registry
 from cobotguard.launch import free_port, start_service
 from cobotguard.scenario import Scenario
+from cobotguard.tools.play import stream_goal_path
 
 LIVE_SERVICES = ("router", "sim", "ik")
 
@@ -107,15 +108,8 @@ class LiveSystem:
             if time.monotonic() > deadline:
                 raise RuntimeError(f"sim did not load scenario {sc.name!r} (log: {self.log_dir / 'sim.log'})")
             time.sleep(0.02)
-        t_sim0, t_wall0 = float(st["time_s"]), time.monotonic()
-        period, n_goals, late = 1.0 / goal_rate_hz, 0, 0
-        while (t := t_sim0 + time.monotonic() - t_wall0) < sc.duration_s:
-            p, rpy = sc.goal_path.target_at(t)
-            self.pub["goal"].put(json.dumps({"position": p.tolist(), "rpy": rpy.tolist()}))
-            n_goals += 1
-            sleep = t_wall0 + n_goals * period - time.monotonic()
-            late += sleep < 0
-            time.sleep(max(0.0, sleep))
+        t_wall0 = time.monotonic()
+        n_goals, late = stream_goal_path(self.pub["goal"], sc, goal_rate_hz, t0_s=float(st["time_s"]))
         deadline = time.monotonic() + 10.0
         while (episode := self.sim_status(1.0).get("episode")) is None:
             if time.monotonic() > deadline:

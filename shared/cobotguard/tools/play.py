@@ -20,6 +20,20 @@ from cobotguard.bus import BusConfig, command_publisher, open_session, query_jso
 from cobotguard.scenario import ScenarioError, load_scenario
 
 
+def stream_goal_path(goal_pub, sc, rate_hz: float, t0_s: float = 0.0) -> tuple[int, int]:
+    """Stream the scenario's goal path on ``cmd/goal`` at ``rate_hz`` in real time until its duration, starting
+    at path time ``t0_s`` (e.g. the sim clock's reading at the start); (goals sent, ticks that were late)."""
+    t_wall0, period, n, late = time.monotonic(), 1.0 / rate_hz, 0, 0
+    while (t := t0_s + time.monotonic() - t_wall0) < sc.duration_s:
+        p, rpy = sc.goal_path.target_at(t)
+        goal_pub.put(json.dumps({"position": p.tolist(), "rpy": rpy.tolist()}))
+        n += 1
+        sleep = t_wall0 + n * period - time.monotonic()
+        late += sleep < 0
+        time.sleep(max(0.0, sleep))
+    return n, late
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="cobotguard play", description=__doc__.splitlines()[0])
     ap.add_argument("scenario", help="packaged scenario name or a YAML/JSON file")
@@ -47,11 +61,7 @@ def main(argv: list[str]) -> int:
         time.sleep(3.0)  # let the arm reach the start of the path before the obstacles appear
         before = (query_json(session, k.sim_status) or {}).get("collisions", {})
         session.put(k.scenario, json.dumps({"obstacles": [o.to_dict() for o in sc.obstacles]}))
-        t0 = time.monotonic()
-        while (t := time.monotonic() - t0) < sc.duration_s:
-            p, rpy = sc.goal_path.target_at(t)
-            goal_pub.put(json.dumps({"position": p.tolist(), "rpy": rpy.tolist()}))
-            time.sleep(1.0 / a.rate)
+        stream_goal_path(goal_pub, sc, a.rate)
         sim = query_json(session, k.sim_status) or {}
         st = query_json(session, k.status) or {}
     finally:
