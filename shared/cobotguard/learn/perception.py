@@ -78,7 +78,8 @@ class PerceptionNet(nn.Module):
         self.decoder = nn.Sequential(
             nn.ConvTranspose3d(c3, c2, 4, stride=2, padding=1), nn.ELU(),
             nn.ConvTranspose3d(c2, c1, 4, stride=2, padding=1), nn.ELU(),
-            nn.Conv3d(c1, 1, 3, padding=1),
+            nn.Conv3d(c1, 1, 1),  # pointwise: the transposed convolutions already mix space (a 3^3 kernel here
+            # cost half the CPU time of the whole model at batch 1)
         )
         self.critic = nn.Sequential(nn.Linear(cfg.latent_dim + PROPRIO_DIM, cfg.critic_hidden), nn.ELU(),
                                     nn.Linear(cfg.critic_hidden, cfg.critic_hidden), nn.ELU(),
