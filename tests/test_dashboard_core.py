@@ -325,3 +325,21 @@ def test_state_panel_names_the_registry_controller():
     md = state_markdown("ik", {"mode": "engage"}, None, None, "nominal")
     assert "IK (nominal" in md and "**Pipeline:** nominal — differential IK" in md
     assert "Pipeline" not in state_markdown("ik", None, None, None, "not-registered")
+
+
+def test_tool_sliders_span_the_trained_range():
+    """The default tool lies inside the sliders, and the sliders' corners reach the range's extremes."""
+    from cobotguard.interface.commands import Tool, tool_range_error
+
+    size, offset = C.tool_slider_ranges()
+    t = Tool()
+    assert all(lo <= v <= hi for (lo, hi), v in zip(size, t.size))
+    assert all(lo <= v <= hi for (lo, hi), v in zip(offset, t.offset))
+    from cobotguard.robot.table import INDY7
+
+    g_lo, g_hi = INDY7.gripper.bounds_m()
+    smallest = [lo for lo, _ in size]
+    centre = [(a + b) / 2 for a, b in zip(g_lo, g_hi)]
+    assert all(lo <= c <= hi for (lo, hi), c in zip(offset, centre))
+    assert tool_range_error(smallest, centre) is None  # the gripper's own box is accepted
+    assert tool_range_error([hi + 0.01 for _, hi in size], centre) is not None

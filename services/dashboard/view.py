@@ -144,8 +144,10 @@ class DashboardView:
             self.md_latency = g.add_markdown(latency_markdown({}))
         with g.add_folder("Tool box (TCP frame)"):
             t = Tool()
-            self.tool_size = [g.add_slider(f"size {a} (m)", 0.01, 0.4, 0.01, t.size[i]) for i, a in enumerate("xyz")]
-            self.tool_offset = [g.add_slider(f"offset {a} (m)", -0.3, 0.3, 0.01, t.offset[i])
+            size_rng, offset_rng = C.tool_slider_ranges()  # the trained tool range (the interface enforces it)
+            self.tool_size = [g.add_slider(f"size {a} (m)", *size_rng[i], 0.005, t.size[i])
+                              for i, a in enumerate("xyz")]
+            self.tool_offset = [g.add_slider(f"offset {a} (m)", *offset_rng[i], 0.005, t.offset[i])
                                 for i, a in enumerate("xyz")]
             self.btn_tool = g.add_button("Apply tool", icon=viser.Icon.TOOL)
         with g.add_folder("Simulation") as self.sim_folder:

@@ -12,6 +12,7 @@ import json
 from dataclasses import dataclass
 
 from cobotguard.interface.commands import CommandError, parse_goal, parse_mode, parse_stop, parse_tool
+from cobotguard.robot.table import INDY7, RobotTable
 from cobotguard.scenario import ScenarioError, load_scenario, parse_obstacles, parse_scenario
 
 # GUI floats (0.30000000000000004) are rounded to 0.1 mm / 0.1 mrad: exact enough, readable on the bus.
@@ -108,3 +109,12 @@ def recorder_start_command(name: str) -> Outgoing:
 
 def recorder_stop_command() -> Outgoing:
     return Outgoing("recorder_stop", b"")
+
+
+def tool_slider_ranges(robot: RobotTable = INDY7) -> tuple[list[tuple[float, float]], list[tuple[float, float]]]:
+    """Per axis (min, max) of the tool box's size and offset sliders, spanning the trained tool range
+    (``RobotTable.tool_range``); combinations outside it are still refused by ``parse_tool`` with the reason."""
+    lower, upper = robot.tool_range.box_limits_m(robot.gripper)
+    size = [(round(u[0] - lo[1], 3), round(u[1] - lo[0], 3)) for lo, u in zip(lower, upper)]
+    offset = [(round((lo[0] + u[0]) / 2, 3), round((lo[1] + u[1]) / 2, 3)) for lo, u in zip(lower, upper)]
+    return size, offset
