@@ -47,3 +47,18 @@ def test_toy_run_writes_curves_and_resumes(tmp_path):
     rows = [json.loads(line) for line in (tmp_path / "curves.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in rows] == [1, 2, 3]
     assert (tmp_path / "perception.pt").exists()
+
+
+def test_train_cli_lists_and_dispatches():
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "cobotguard.cli", "train", "--help"], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0 and "perception" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "cobotguard.cli", "train", "perception", "--help"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "--num-envs" in r.stdout and "--budget-min" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "cobotguard.cli", "train", "nope"], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2 and "unknown pipeline" in r.stderr

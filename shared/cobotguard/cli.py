@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("cobotguard_train.collect:main", "collect perception / critic training data in the batched torch sim"),
     "send": ("cobotguard.tools.send:main", "send a JSON command (goal, mode, tool, stop, scenario)"),
     "status": ("cobotguard.tools.send:status_main", "print the status queryable"),
+    "train": ("cobotguard_train.cli:main", "train a learned component (perception; `cobotguard train --help`)"),
     "play": ("cobotguard.tools.play:main", "play a scenario on the running system (sim + goal path)"),
     "health": ("cobotguard.tools.health:main", "exit 0 iff a service's liveliness token is up (healthchecks)"),
     "bench-latency": ("cobotguard.bench.latency:main", "bus latency benchmark of the running system"),
