@@ -6,6 +6,7 @@ install``). Set ``COBOTGUARD_DASHBOARD_SCREENSHOT=docs/dashboard.png`` to refres
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
@@ -93,6 +94,7 @@ def page(dashboard_url):
             pg.set_default_timeout(120_000)  # software WebGL on a shared 2-core machine can take its time
             pg.goto(dashboard_url)
             pg.get_by_text("Send goal").wait_for(timeout=60_000)
+            _show_scene(pg, False)
             yield pg
         finally:
             browser.close()
@@ -124,6 +126,51 @@ def _canvas_shot(page) -> bytes:
     return page.screenshot(clip=rect)
 
 
+def _show_scene(page, on: bool) -> None:
+    """Show or hide the 3D view: the largest box around three.js's canvas. Hidden, it costs the browser
+    nothing: software WebGL drew 1-4 frames/s here and starved every other action (4 dropdown picks: 30-90 s
+    drawn, 1-2 s hidden), so the tests of the panel keep it hidden and those that look at the scene show it."""
+    found = page.evaluate("""(on) => {
+        let el = document.querySelector('[data-cg-scene]');
+        if (!el) {
+            const c = document.querySelector('canvas[data-engine]');
+            if (!c) return false;
+            const r = c.getBoundingClientRect();
+            el = c;
+            while (el.parentElement) {
+                const p = el.parentElement.getBoundingClientRect();
+                if (p.width !== r.width || p.height !== r.height) break;
+                el = el.parentElement;
+            }
+            el.dataset.cgScene = '1';
+        }
+        el.style.display = on ? '' : 'none';
+        return true;
+    }""", on)
+    assert found, "no three.js canvas on the page"
+
+
+@contextlib.contextmanager
+def _scene_shown(page):
+    _show_scene(page, True)
+    try:
+        yield
+    finally:
+        _show_scene(page, False)
+
+
+def _poll_canvas(page, measure, ok, timeout_s: float, what: str):
+    """Canvas screenshots until ``ok(measure(pixels))`` (each shot takes a rendered frame, so no sleep between);
+    returns that measure, or fails with the last one after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        m = measure(_pixels(_canvas_shot(page)))
+        if ok(m):
+            return m
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what}: not within {timeout_s:g} s (last: {m})")
+
+
 def _pixels(png: bytes) -> np.ndarray:
     return np.asarray(PIL_Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.int16)
 
@@ -147,20 +194,20 @@ def _type_vector(page, label: str, values) -> None:
     inputs = _vector_inputs(page, label)
     for i, v in enumerate(values):
         inputs.nth(i).fill(str(v))
-        inputs.nth(i).press("Tab")
-    time.sleep(0.4)  # GUI updates and the click travel in order on one websocket; this is only slack
+        inputs.nth(i).press("Tab")  # the update goes out before any later click: in order on one websocket
 
 
 def test_page_shows_robot_on_a_non_blank_canvas(page):
     page.get_by_text("sim: up").wait_for(timeout=30_000)
     # joint commands reach the page (hold: no goal yet)
-    page.get_by_text(re.compile(r"IK \(nominal\)|hold \(stopped")).first.wait_for(timeout=30_000)
+    page.get_by_text(re.compile(r"IK \(nominal|hold \(stopped")).first.wait_for(timeout=30_000)
     page.get_by_text("joint state (sim/bridge)").wait_for(timeout=30_000)  # latency table
-    time.sleep(2.0)
-    img = _pixels(_canvas_shot(page))
-    assert img.shape[0] > 400 and img.shape[1] > 600
-    frac = _non_background_fraction(img)
-    assert img.std() > 15 and frac > 0.10, f"canvas looks blank: std {img.std():.1f}, non-background {frac:.3f}"
+    with _scene_shown(page):
+        shape, std, frac = _poll_canvas(page, lambda img: (img.shape, round(float(img.std()), 1),
+                                                           round(_non_background_fraction(img), 3)),
+                                        lambda m: m[1] > 15 and m[2] > 0.10, 60,
+                                        "robot drawn on the canvas (shape, std, non-background share)")
+    assert shape[0] > 400 and shape[1] > 600
 
 
 def test_mode_dropdown_publishes_mode_command(page, commands, session, bus):
@@ -176,6 +223,8 @@ def test_mode_dropdown_publishes_mode_command(page, commands, session, bus):
     page.get_by_role("combobox", name="Mode", exact=True).click()
     page.get_by_role("option", name="Engage").click()
     assert wait_until(lambda: commands.since(n, keys.mode), 10, what="mode command") == [{"mode": "engage"}]
+    # settled before the next test's client sets the mode: ik may take this one after that client's
+    wait_until(lambda: _status(session, keys).get("mode") == "engage", 10, what="ik accepts engage")
 
 
 def test_mode_set_by_another_client_shows_in_the_dropdown(page, session, bus):
@@ -198,7 +247,7 @@ def test_send_goal_publishes_goal_and_ik_accepts_it(page, commands, session, bus
     wait_until(lambda: (_status(session, keys).get("goal") or {}).get("position") == [0.5, 0.1, 0.3], 10,
                what="ik accepts the goal")
     page.get_by_text("Goal: (0.500, 0.100, 0.300) m").wait_for(timeout=10_000)
-    page.get_by_text("IK (nominal)").wait_for(timeout=10_000)
+    page.get_by_text(re.compile(r"IK \(nominal")).first.wait_for(timeout=10_000)
 
 
 def test_unreachable_goal_rejected_by_the_system_shows_on_the_page(page, commands, bus):
@@ -217,7 +266,10 @@ def test_goal_outside_the_workspace_is_not_sent_and_says_why(page, commands, bus
     n = len(commands)
     page.get_by_role("button", name="Send goal").click()
     page.get_by_text("not sent: goal: position x=1.500 m is outside the workspace").first.wait_for(timeout=10_000)
-    time.sleep(0.5)
+    # One sender thread publishes the commands in order: once a stop sent after it has arrived, a goal
+    # queued by that click would have arrived first.
+    page.get_by_role("button", name="Stop").click()
+    wait_until(lambda: commands.since(n, bus.keys.stop), 10, what="the stop sent after it")
     assert commands.since(n, bus.keys.goal) == []
 
 
@@ -260,8 +312,9 @@ def test_perception_views_scenario_and_screenshot(page, commands, session, bus, 
     page.get_by_role("button", name="Load scenario").click()
     got = wait_until(lambda: commands.since(n, keys.scenario), 10, what="scenario command")
     assert got[0]["name"] == "static_center" and got[0]["obstacles"]
-    time.sleep(1.5)
-    red_before = _red_pixels(_pixels(_canvas_shot(page)))
+    with _scene_shown(page):  # the scenario's box is drawn (from the sim status the dashboard polls)
+        red_before = _poll_canvas(page, lambda img: (int(_purple_mask(img).sum()), _red_pixels(img)),
+                                  lambda m: m[0] > 400, 60, "static_center's obstacle drawn (purple px, red px)")[1]
     stop = threading.Event()
     t = threading.Thread(target=_publish_perception, args=(session, keys, stop), daemon=True)
     t.start()
@@ -269,20 +322,25 @@ def test_perception_views_scenario_and_screenshot(page, commands, session, bus, 
         page.get_by_text("critic (perception)").wait_for(timeout=20_000)
         page.get_by_text("voxels (perception)").wait_for(timeout=20_000)
         page.get_by_text("Critic: body").wait_for(timeout=20_000)
-        time.sleep(4.0)  # let the critic plot scroll
-        red_after = _red_pixels(_pixels(_canvas_shot(page)))
-        # Hide the software-WebGL and rejection toasts for the picture, then keep it.
-        page.evaluate("document.querySelectorAll('.mantine-Notification-root').forEach(e => e.remove())")
-        page.evaluate("document.querySelectorAll('*').forEach(e => { if (e.scrollTop) e.scrollTop = 0; })")
-        time.sleep(0.5)
-        out = os.environ.get("COBOTGUARD_DASHBOARD_SCREENSHOT") or str(tmp_path / "dashboard.png")
-        page.screenshot(path=out)
-        img = _pixels(Path(out).read_bytes())
-        assert _non_background_fraction(img) > 0.10
-        assert red_after > red_before + 500, f"predicted occupancy not drawn ({red_before} -> {red_after} px)"
+        with _scene_shown(page):
+            _poll_canvas(page, _red_pixels, lambda red: red > red_before + 500, 60,
+                         f"predicted occupancy drawn (red px, {red_before} before)")
+            out = os.environ.get("COBOTGUARD_DASHBOARD_SCREENSHOT")
+            if out:
+                time.sleep(4.0)  # the picture in the docs: let the critic plot scroll
+            # Hide the software-WebGL and rejection toasts for the picture, then keep it.
+            page.evaluate("document.querySelectorAll('.mantine-Notification-root').forEach(e => e.remove())")
+            page.evaluate("document.querySelectorAll('*').forEach(e => { if (e.scrollTop) e.scrollTop = 0; })")
+            out = out or str(tmp_path / "dashboard.png")
+            page.screenshot(path=out)
+        assert _non_background_fraction(_pixels(Path(out).read_bytes())) > 0.10
     finally:
         stop.set()
         t.join(timeout=2)
+    # Perception stopped: its last grids are not drawn on as if still seen (they hid what is behind them).
+    with _scene_shown(page):
+        _poll_canvas(page, _red_pixels, lambda red: red < red_before + 500, 30,
+                     f"stale predicted occupancy hidden (red px, {red_before} before)")
 
 
 def test_recording_from_the_dashboard(page, session, bus, tmp_path_factory):
@@ -297,11 +355,11 @@ def test_recording_from_the_dashboard(page, session, bus, tmp_path_factory):
     row = page.locator("label", has_text="File name prefix").locator(
         "xpath=ancestor::div[contains(@class,'mantine-Flex-root')][1]")
     row.locator("input").first.fill("fromdash")
-    row.locator("input").first.press("Tab")
-    time.sleep(0.4)
+    row.locator("input").first.press("Tab")  # in order on the websocket, before the click
     page.get_by_role("button", name="Start recording").click()
     page.get_by_text("● recording").first.wait_for(timeout=30_000)
-    time.sleep(2.0)
+    wait_until(lambda: (query_json(session, bus.keys.recorder_status) or {}).get("messages", 0) > 0, 30,
+               what="messages in the recording")
     page.get_by_role("button", name="Stop recording").click()
     page.get_by_text("last:").first.wait_for(timeout=30_000)
     files = list(out_dir.glob("fromdash*.mcap"))
@@ -321,28 +379,36 @@ def _purple_mask(img: np.ndarray) -> np.ndarray:
     return (b > 120) & (b - g > 50) & (r - g > 25)
 
 
+def _purple_centroid(img: np.ndarray) -> tuple[float, float] | None:
+    """Centre (x, y) [px] of the obstacles' purple, or None where less than a small box of it is drawn."""
+    ys, xs = np.nonzero(_purple_mask(img))
+    return (float(xs.mean()), float(ys.mean())) if len(xs) > 400 else None
+
+
 def test_moving_obstacle_is_drawn_and_moves(page, session, bus):
-    """A moving obstacle from the sim status (2 Hz) is drawn and moves between polls (it was once re-added
-    every frame, which the client re-mounts and never draws)."""
+    """A moving obstacle from the sim status (polled at 2 Hz) is drawn, stays drawn and moves (it was once
+    re-added every frame, and once wiped by every late status answer: the browser drew it in neither case).
+    At 2 cm/s it stays in view for the whole of both polls, however slowly the browser draws."""
     keys = bus.keys
-    box = {"shape": "box", "size": [0.1, 0.1, 0.3], "position": [0.6, 0.4, 0.15], "velocity": [0.0, -0.2, 0.0]}
+    box = {"shape": "box", "size": [0.1, 0.1, 0.3], "position": [0.6, 0.4, 0.15], "velocity": [0.0, -0.02, 0.0]}
     put_json(session, keys.scenario, {"obstacles": [box]})
     try:
         wait_until(lambda: len((query_json(session, keys.sim_status) or {}).get("obstacles", [])) == 1, 10,
                    what="obstacle in the sim")
-        time.sleep(1.5)
-        centroids = []
-        for _ in range(2):
-            mask = _purple_mask(_pixels(_canvas_shot(page)))
-            assert mask.sum() > 400, f"obstacle not drawn ({mask.sum()} purple px)"
-            ys, xs = np.nonzero(mask)
-            centroids.append(np.array([xs.mean(), ys.mean()]))
-            time.sleep(1.0)
-        moved_px = float(np.linalg.norm(centroids[1] - centroids[0]))
-        assert moved_px > 10, f"obstacle drawn but not moving ({moved_px:.1f} px)"
+        with _scene_shown(page):
+            first = _poll_canvas(page, _purple_centroid, lambda c: c is not None, 60,
+                                 "obstacle drawn (purple centroid)")
+
+            def moved_px(img):
+                c = _purple_centroid(img)
+                assert c is not None, "the drawn obstacle vanished"
+                return round(float(np.hypot(c[0] - first[0], c[1] - first[1])), 1)
+
+            _poll_canvas(page, moved_px, lambda d: d > 10, 60, f"drawn obstacle moving (px from {first})")
     finally:
         put_json(session, keys.scenario, {"obstacles": []})
-    wait_until(lambda: not _purple_mask(_pixels(_canvas_shot(page))).sum() > 400, 10, what="obstacle removed")
+    with _scene_shown(page):
+        _poll_canvas(page, _purple_centroid, lambda c: c is None, 30, "obstacle removed (purple centroid)")
 
 
 def test_robot_keeps_running_when_the_dashboard_dies(page, session, bus):
@@ -351,7 +417,7 @@ def test_robot_keeps_running_when_the_dashboard_dies(page, session, bus):
     wait_until(lambda: _status(session, keys).get("services", {}).get("dashboard") is False, 20,
                what="dashboard token gone")
     t0 = _status(session, keys)["ticks"]
-    time.sleep(1.0)
-    st = _status(session, keys)
-    assert st["ticks"] - t0 >= 30, "the ik control loop slowed down without the dashboard"
+    # 30 ticks within 1 s (as asked before the last status query): the control loop keeps its rate
+    st = wait_until(lambda: (lambda st: st if st["ticks"] - t0 >= 30 else None)(_status(session, keys)), 1.0,
+                    interval_s=0.05, what="30 ik ticks within 1 s without the dashboard")
     assert st["controller"] in ("ik", "hold")

@@ -137,6 +137,16 @@ def test_obstacles_from_status():
     np.testing.assert_allclose(moved.position, [0.5, -0.1, 0.15], atol=1e-12)
     assert moved.velocity == (0.0, -0.4, 0.0) and moved.size == (0.1, 0.2, 0.3)
     assert obstacles_from_status(st, age_s=0.0)[0].position == (0.5, 0.0, 0.15)
+    # one moved on past the range an obstacle may have is dropped; the others are still drawn (it raised,
+    # and every later frame of the view failed)
+    from cobotguard.scenario import OBSTACLE_POSITION_MAX_M
+
+    st["obstacles"].append({"shape": "cylinder", "size": [0.05, 0.3], "position": [0.4, 0.3, 0.15]})
+    age_s = (OBSTACLE_POSITION_MAX_M + 0.1) / 0.4
+    assert [ob.shape for ob in obstacles_from_status(st, age_s=age_s)] == ["cylinder"]
+    # an answer older than max_age_s (the sim stopped answering): nothing is drawn from it
+    assert len(obstacles_from_status(st, age_s=2.9, max_age_s=3.0)) == 2
+    assert obstacles_from_status(st, age_s=3.1, max_age_s=3.0) == ()
 
 
 # ------------------------------------------------------------------ latency

@@ -86,7 +86,7 @@ class Bus:
         self.health = Health(keys).attach(session)
         self.status: dict | None = None
         self.sim_status: dict | None = None
-        self.sim_status_t = 0.0  # monotonic time of the last sim status answer
+        self.sim_status_t = -float("inf")  # monotonic time of the last sim status answer
         self.recorder_status: dict | None = None
         self.outbox: queue.Queue[Outgoing] = queue.Queue(maxsize=64)
         self._subs = [session.declare_subscriber(getattr(keys, s), self._stash(s)) for s in STREAMS]
@@ -148,8 +148,12 @@ class Bus:
         while not stop.is_set():
             t0 = time.monotonic()
             self.status = query_json(self.session, self.keys.status, timeout_s=min(1.0, period))
-            self.sim_status = query_json(self.session, self.keys.sim_status, timeout_s=min(1.0, period))
-            self.sim_status_t = time.monotonic()
+            sim_status = query_json(self.session, self.keys.sim_status, timeout_s=min(1.0, period))
+            # A late answer keeps the last one (the view stops drawing from it once it is too old): replaced
+            # by None, every sim status slower than the timeout wiped the obstacles, and the browser had not
+            # drawn their re-made nodes by the next wipe, so on a busy machine none was ever seen.
+            if sim_status is not None:
+                self.sim_status, self.sim_status_t = sim_status, time.monotonic()
             if self.health.snapshot().get("recorder"):
                 self.recorder_status = query_json(self.session, self.keys.recorder_status,
                                                   timeout_s=min(1.0, period))

@@ -42,6 +42,8 @@ HOME_GOAL_M = (0.45, 0.0, 0.35)
 VOXEL_COLOR = np.array([70, 130, 230], np.uint8)  # measured input: blue
 OCCUPANCY_COLOR = np.array([235, 80, 60], np.uint8)  # predicted collidable: red
 PANEL_PERIOD_S = 0.5  # text panels (health, latency) refresh
+SIM_STATUS_MAX_AGE_S = 3.0  # obstacles are drawn from a sim status answer at most this old (6 polls at 2 Hz)
+PERCEPTION_MAX_AGE_S = 2.0  # a voxel view is hidden when no grid came for this long (perception stopped)
 
 
 def _center_size(lower, upper) -> tuple[np.ndarray, np.ndarray]:
@@ -110,6 +112,7 @@ class DashboardView:
         self._voxel_digest: dict[str, int] = {}
         self._voxel_count = {"voxels": 0, "occupancy": 0}
         self._voxel_size = {"voxels": 0.0, "occupancy": 0.0}
+        self._voxel_t = {"voxels": -np.inf, "occupancy": -np.inf}  # monotonic time of the last grid
 
     def _build_gui(self) -> None:
         g = self.server.gui
@@ -335,9 +338,13 @@ class DashboardView:
 
     def _voxels(self, name: str) -> None:
         grid = self._decode(name, M.VoxelGrid)
+        now = time.monotonic()
+        if grid is not None:
+            self._voxel_t[name] = now
         handle = self.voxels[name]
-        if handle is not None:
-            handle.visible = self.show[name].value and self._voxel_count[name] > 0
+        if handle is not None:  # a stale grid is not drawn as if perception still saw it (it hides what is behind)
+            handle.visible = (self.show[name].value and self._voxel_count[name] > 0
+                              and now - self._voxel_t[name] < PERCEPTION_MAX_AGE_S)
         if grid is None or not self.show[name].value:
             return
         digest = hash((bytes(grid.data), tuple(grid.dims), tuple(grid.origin_m), grid.voxel_m))
@@ -376,10 +383,9 @@ class DashboardView:
         self._decode(name, cls)
 
     def _obstacles_now(self):
-        # Moved on from the last 2 Hz status poll by their velocity (at most two poll periods: a sim that
-        # stopped answering is not extrapolated further).
-        age_s = min(time.monotonic() - self.bus.sim_status_t, 2.0 / self.cfg.status_hz)
-        return obstacles_from_status(self.bus.sim_status, age_s)
+        # Moved on from the last sim status answer (2 Hz polls; a late one keeps the last) by their velocity.
+        return obstacles_from_status(self.bus.sim_status, time.monotonic() - self.bus.sim_status_t,
+                                     SIM_STATUS_MAX_AGE_S)
 
     def _obstacles(self) -> None:
         """Scene nodes are (re)made only when the obstacle set changes; moves only set their position (a

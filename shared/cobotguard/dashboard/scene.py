@@ -113,11 +113,13 @@ def goal_rpy(wxyz) -> np.ndarray:
     return matrix_to_rpy(quat_to_matrix(wxyz))
 
 
-def obstacles_from_status(sim_status: dict | None, age_s: float = 0.0) -> tuple[Obstacle, ...]:
+def obstacles_from_status(sim_status: dict | None, age_s: float = 0.0,
+                          max_age_s: float = float("inf")) -> tuple[Obstacle, ...]:
     """The sim status' ``obstacles`` (positions when it answered) -> validated obstacles moved on by their
-    constant velocity for ``age_s`` (the status' age), so moving obstacles are drawn between the status
-    polls where the sim has them now; () if absent or malformed."""
-    if not sim_status or not isinstance(sim_status.get("obstacles"), list):
+    constant velocity for ``age_s`` (the answer's age), so moving obstacles are drawn between the status
+    polls where the sim has them now; () if absent or malformed, or if the answer is older than
+    ``max_age_s`` (a sim that stopped answering is not guessed at)."""
+    if not sim_status or not isinstance(sim_status.get("obstacles"), list) or age_s > max_age_s:
         return ()
     try:
         obs = parse_obstacles(sim_status["obstacles"])
@@ -125,4 +127,10 @@ def obstacles_from_status(sim_status: dict | None, age_s: float = 0.0) -> tuple[
         return ()
     if age_s <= 0.0:
         return obs
-    return tuple(replace(ob, position=tuple(ob.position_at(age_s).tolist())) for ob in obs)
+    moved = []
+    for ob in obs:
+        try:
+            moved.append(replace(ob, position=tuple(ob.position_at(age_s).tolist())))
+        except ScenarioError:  # moved on out of the range an obstacle may have: far off the cell, not drawn
+            continue
+    return tuple(moved)
