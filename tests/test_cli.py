@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -24,6 +25,26 @@ def test_help_lists_commands():
     r = run("--help")
     assert r.returncode == 0 and "eval" in r.stdout and "launch" in r.stdout
     assert run("no-such-command").returncode == 2
+
+
+def into_closed_pipe(*args, env=None):
+    """Run a command whose stdout is a pipe with no reader left (``| head`` once it has what it wanted)."""
+    r, w = os.pipe()
+    os.close(r)
+    try:
+        return subprocess.run([*CLI, *args], stdout=w, stderr=subprocess.PIPE, text=True, timeout=60, env=env)
+    finally:
+        os.close(w)
+
+
+def pipe_clean(r) -> bool:
+    """Quiet, with the exit status of a tool that SIGPIPE ended (128 + 13), as ``cobotguard status | head`` must."""
+    return r.returncode == 141 and "Traceback" not in r.stderr and "Exception ignored" not in r.stderr
+
+
+def test_output_into_a_closed_pipe_is_quiet():
+    r = into_closed_pipe("--help")
+    assert pipe_clean(r) and r.stderr == "", r
 
 
 def test_gen_robot_check():
@@ -85,6 +106,11 @@ def test_launch_send_status_and_clean_shutdown(tmp_path):
             return r.returncode == 0 and json.loads(r.stdout)["services"].get("sim")
 
         wait_until(status_ok, 60, 0.5, "status from the launched system")
+        # pipe-clean output: the main thread's print (status) and a Zenoh callback's (echo, until Ctrl-C)
+        assert pipe_clean(into_closed_pipe("status", env=env))
+        sh = f"{shlex.join(CLI)} echo state/joints | head -c1; echo \" ${{PIPESTATUS[0]}}\""
+        r = subprocess.run(["bash", "-c", sh], env=env, capture_output=True, text=True, timeout=60)
+        assert r.stdout.endswith(" 141\n") and "Traceback" not in r.stderr and "Exception" not in r.stderr, r
         # each call is a fresh session that must not give up before it has learnt the routes
         fails = [r.stderr for r in (run("status", env=env, timeout=30) for _ in range(6)) if r.returncode != 0]
         assert not fails, fails

@@ -13,7 +13,9 @@ import importlib.metadata
 import logging
 import os
 import re
+import signal
 import sys
+import threading
 
 from cobotguard.graph import NODES
 
@@ -22,9 +24,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "launch": ("cobotguard.launch:main", "run the whole system locally (what `make demo` does)"),
     "eval": ("cobotguard.eval:main", "evaluate a controller on scenarios in the MuJoCo sim"),
     "collect": ("cobotguard_train.collect:main", "collect perception / critic training data in the batched torch sim"),
+    "train": ("cobotguard_train.cli:main", "train a learned component (perception; `cobotguard train --help`)"),
     "send": ("cobotguard.tools.send:main", "send a JSON command (goal, mode, tool, stop, scenario)"),
     "status": ("cobotguard.tools.send:status_main", "print the status queryable"),
-    "train": ("cobotguard_train.cli:main", "train a learned component (perception; `cobotguard train --help`)"),
     "play": ("cobotguard.tools.play:main", "play a scenario on the running system (sim + goal path)"),
     "health": ("cobotguard.tools.health:main", "exit 0 iff a service's liveliness token is up (healthchecks)"),
     "bench-latency": ("cobotguard.bench.latency:main", "bus latency benchmark of the running system"),
@@ -59,8 +61,68 @@ def setup_logging() -> None:
     )
 
 
+EXIT_BROKEN_PIPE = 128 + signal.SIGPIPE  # what a shell reports for a tool that SIGPIPE ended
+
+
+class _PipeGuard:
+    """``sys.stdout`` while a command runs, so every command is pipe-clean (``cobotguard status | head``).
+
+    When the reader of the pipe has gone, stdout is pointed at /dev/null (Python's recipe for EPIPE in the
+    ``signal`` module's docs: neither the flush at exit nor a later print raises again) and the command
+    stops as on Ctrl-C: at once where the main thread wrote, through SIGINT where another thread did
+    (``echo`` prints from Zenoh's callback threads), so a tool that runs until Ctrl-C ends too. Not SIGPIPE's
+    default action: that would also kill a service whose socket (a browser's websocket) drops."""
+
+    def __init__(self, stream):
+        self._stream, self.broken = stream, False
+
+    def __getattr__(self, name: str):
+        return getattr(self._stream, name)
+
+    def write(self, text: str) -> int:
+        try:
+            return self._stream.write(text)
+        except BrokenPipeError:
+            self._broke()
+            return len(text)
+
+    def flush(self) -> None:
+        try:
+            self._stream.flush()
+        except BrokenPipeError:
+            self._broke()
+
+    def _broke(self) -> None:
+        first, self.broken = not self.broken, True
+        if first:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, self._stream.fileno())
+            os.close(devnull)
+        if threading.current_thread() is threading.main_thread():
+            raise BrokenPipeError("stdout: the reading end of the pipe is closed")
+        if first:
+            signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = sys.argv[1:] if argv is None else argv
+    """Run ``cobotguard <command>``; exit code 141 (quietly) when stdout's reader has gone."""
+    stdout = sys.stdout
+    guard = sys.stdout = _PipeGuard(stdout)
+    try:
+        code = _run(sys.argv[1:] if argv is None else argv)
+        guard.flush()  # here, not at exit, where a broken pipe would print a traceback
+    except BrokenPipeError:
+        code = EXIT_BROKEN_PIPE
+    except KeyboardInterrupt:
+        if not guard.broken:
+            raise
+        code = EXIT_BROKEN_PIPE
+    finally:
+        sys.stdout = stdout
+    return EXIT_BROKEN_PIPE if guard.broken else code
+
+
+def _run(args: list[str]) -> int:
     if not args or args[0] in ("-h", "--help", "help"):
         print(_usage())
         return 0
