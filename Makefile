@@ -33,9 +33,10 @@ system-deps:
 demo: setup
 	$(BIN)/cobotguard launch
 
+# The 15 slowest tests close the report: where the time of `make test` goes.
 test: setup
 	$(BIN)/ruff check shared services tests training bench
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=15
 
 test-fast: setup
 	$(BIN)/python -m pytest -q -m "not slow and not docker and not browser"
