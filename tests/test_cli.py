@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -71,10 +72,14 @@ def test_eval_rejects_unknown_controller_and_bad_scenario(tmp_path):
 def test_send_and_status_say_when_no_system_runs():
     """Nothing on the bus: `send` does not claim "sent" for a command nobody receives, `status` says so."""
     env = dict(os.environ, COBOTGUARD_ZENOH_CONNECT=f"tcp/127.0.0.1:{free_port()}")
-    r = run("send", "goal", "0.5", "0.1", "0.3", env=env, timeout=60)
-    assert r.returncode == 1 and "nobody subscribes" in r.stderr and "sent" not in r.stdout, r
-    r = run("status", env=env, timeout=60)
-    assert r.returncode == 1 and "no answer" in r.stderr, r
+    # side by side: each waits out its own timeout (5 s for a subscriber, 3 s for an answer)
+    with ThreadPoolExecutor(2) as pool:
+        send = pool.submit(run, "send", "goal", "0.5", "0.1", "0.3", env=env, timeout=60)
+        status = pool.submit(run, "status", env=env, timeout=60)
+        r = send.result()
+        assert r.returncode == 1 and "nobody subscribes" in r.stderr and "sent" not in r.stdout, r
+        r = status.result()
+        assert r.returncode == 1 and "no answer" in r.stderr, r
 
 
 def _child_pid(parent: int, service: str, missing_ok: bool = False) -> int | None:
