@@ -62,3 +62,24 @@ def test_train_cli_lists_and_dispatches():
     r = subprocess.run([sys.executable, "-m", "cobotguard.cli", "train", "nope"], capture_output=True, text=True,
                        timeout=120)
     assert r.returncode == 2 and "unknown pipeline" in r.stderr
+
+
+def test_model_file_roundtrip_and_bad_files(tmp_path):
+    from cobotguard.learn.checkpoint import CheckpointError
+    from cobotguard.learn.perception import load_model, save_model
+
+    net = PerceptionNet().eval()
+    save_model(tmp_path / "m.pt", net, {"camera_stride": 4})
+    loaded, info = load_model(tmp_path / "m.pt")
+    assert info == {"camera_stride": 4}
+    vox = (torch.rand(2, 12, 20, 12) > 0.9).float()
+    with torch.no_grad():
+        a, b = net(vox, vox, torch.zeros(2, PROPRIO_DIM)), loaded(vox, vox, torch.zeros(2, PROPRIO_DIM))
+    assert torch.allclose(a[2], b[2], atol=2e-3)  # float16 weights, float32 inference
+    (tmp_path / "bad.pt").write_bytes(b"not a model")
+    for bad in (tmp_path / "bad.pt", tmp_path / "missing.pt"):
+        with pytest.raises(CheckpointError, match=bad.name):
+            load_model(bad)
+    torch.save({"format": "other"}, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="not a cobotguard perception model"):
+        load_model(tmp_path / "other.pt")

@@ -97,3 +97,36 @@ class PerceptionNet(nn.Module):
 
 def parameter_count(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
+
+
+# ----------------------------------------------------------------------------------------- model files
+# A model file (``models/perception.pt``, or ``perception.pt`` of a training run) holds {"model": state_dict,
+# "model_config": PerceptionConfig fields, "train": how it was trained (free-form)}. ``camera_stride`` in it
+# says at which pixel stride the training camera saw the scene: the deploy voxelizer strides the frame alike.
+MODEL_FORMAT = "cobotguard-perception-model-v1"
+
+
+def save_model(path, model: PerceptionNet, train_info: dict | None = None, half: bool = True) -> None:
+    """Write a model file (weights in float16 when ``half``: half the size, exact enough for inference)."""
+    from cobotguard.learn.checkpoint import save_checkpoint
+
+    sd = {k: (v.half() if half and v.is_floating_point() else v) for k, v in model.state_dict().items()}
+    save_checkpoint(path, {"format": MODEL_FORMAT, "model": sd, "model_config": model.cfg.to_dict(),
+                           "train": train_info or {}})
+
+
+def load_model(path, device="cpu") -> tuple[PerceptionNet, dict]:
+    """A model file -> (model in eval mode, float32, on ``device``; its train info). A missing, corrupt or
+    mismatched file raises :class:`cobotguard.learn.checkpoint.CheckpointError` naming the file."""
+    from cobotguard.learn.checkpoint import CheckpointError, load_checkpoint
+
+    obj = load_checkpoint(path, map_location="cpu", weights_only=True)
+    if not isinstance(obj, dict) or obj.get("format") != MODEL_FORMAT:
+        raise CheckpointError(f"{path}: not a cobotguard perception model file (format {MODEL_FORMAT})")
+    try:
+        cfg = obj["model_config"]
+        model = PerceptionNet(PerceptionConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()}))
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in obj["model"].items()})
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"{path}: perception model does not load: {exc}") from None
+    return model.to(device).eval(), dict(obj.get("train") or {})

@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from cobotguard.learn.checkpoint import load_checkpoint, save_checkpoint
 from cobotguard.learn.device import select_device
-from cobotguard.learn.perception import JOINT_HISTORY, PerceptionConfig, PerceptionNet, proprio_vector
+from cobotguard.learn.perception import JOINT_HISTORY, PerceptionConfig, PerceptionNet, proprio_vector, save_model
 from tqdm import tqdm
 
 from ..sim.config import TASKS
@@ -264,8 +264,11 @@ def train(cfg: PerceptionTrainConfig, progress: bool = True) -> dict:
                 break
     bar.close()
     trainer.save(ckpt)
-    torch.save({"model": trainer.model.state_dict(), "model_config": cfg.model.to_dict(),
-                "iteration": trainer.iteration, "frames": trainer.frames}, cfg.out_dir / "perception.pt")
+    info = {"iterations": trainer.iteration, "frames": trainer.frames, "task": cfg.task, "seed": cfg.seed,
+            "camera_stride": trainer.sim.cfg.camera.stride, "camera_period_steps": cfg.camera_period,
+            "gamma": cfg.gamma, "lam": cfg.lam, "num_envs": cfg.num_envs, "unroll": cfg.unroll, "lr": cfg.lr,
+            "device": str(trainer.device)}
+    save_model(cfg.out_dir / "perception.pt", trainer.model, info)
     return row
 
 
