@@ -32,7 +32,7 @@ class BenchConfig:
     warmup: int = 3
     threads: int = 1  # torch intra-op threads (CPU); 1 unless measuring threading
     env_chunk: int = 0  # envs ray-cast at once; 0 keeps the task's
-    stride: int = 0  # camera ray stride; 0 keeps the task's
+    stride: float = 0.0  # camera ray stride (a float); 0 keeps the task's
     camera_period: int = 0  # render every n-th step (3 = the deployed 15 Hz camera); 0 keeps the task's
     compile: bool = False  # torch.compile the ray tests
     baseline_envs: int = 4  # envs stepped one by one for the baseline (0 skips it)

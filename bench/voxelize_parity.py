@@ -82,7 +82,7 @@ def label_gap(stride: int, envs: int, seed: int) -> dict:
     state = sim.reset(torch.Generator().manual_seed(seed))
     prims = sim.render_prims(state, sim.kin.link_transforms(state.q))
     clean = tcam.cast(state.cam_pos, state.cam_R, sim.rays, prims, torch.Generator().manual_seed(seed + 1))
-    measured = tcam.sensor_effects(clean, sim.camera, cc.noise_k, cc.dropout, cc.depth_quantum_m,
+    measured = tcam.sensor_effects(clean, sim.camera, state.cam_noise, cc.depth_quantum_m,
                                    torch.Generator().manual_seed(seed + 2))
     o, R = sim.cam_pos0, sim.cam_R0
     label = occluded(sim, clean, state.cam_pos, state.cam_R)  # what the training label is

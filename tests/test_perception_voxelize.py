@@ -312,7 +312,7 @@ def test_strided_frames_see_what_the_training_sim_renders_at_that_stride(vox):
     from cobotguard_train.sim.config import CameraConfig, TaskConfig
     from cobotguard_train.sim.env import BatchedSim
 
-    clean = dict(noise_k=0.0, dropout=0.0, depth_quantum_m=0.0)
+    clean = dict(noise_base_m=(0.0, 0.0), noise_quad_per_m=(0.0, 0.0), dropout=(0.0, 0.0), depth_quantum_m=0.0)
     full = BatchedSim(TaskConfig(camera=CameraConfig(stride=1, **clean)), 2)
     strided = BatchedSim(TaskConfig(camera=CameraConfig(stride=3, **clean)), 2)
     # the tool box is volumetric and random (tool_fill: where a ray stops inside it), so leave it out

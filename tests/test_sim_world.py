@@ -95,19 +95,33 @@ def test_set_obstacles_keeps_the_robot_and_spawns_now():
     assert np.abs(w.q - q).max() < 1e-4  # the recompile did not disturb the arm
 
 
-def test_body_collision_when_driven_into_a_box_not_in_free_space():
+def test_gripper_contact_is_the_tool_and_link_contact_is_the_body():
+    """The one collision rule: the palm and fingers are the tool (a contact counts only in Protective mode);
+    links 1-6 are the body (in either mode)."""
     w = SimWorld()
     w.reset(Q_ABOVE_CENTRE)
     w.set_obstacles([Obstacle("box", (0.1, 0.1, 0.3), (0.5, 0.0, 0.15))])
+    w.set_tool(Tool((0.02, 0.02, 0.02), (0.0, 0.0, -0.3)))  # a tool box far behind the flange: contacts decide
     w.apply_command(Q_ABOVE_CENTRE)
     for _ in range(25):
         w.step(0.02)
-    assert not w.contacts().body and w.counts.body_steps == 0
-    for a in np.linspace(0.0, 1.0, 100):  # lower the TCP from 0.6 m to 0.25 m: fingers into the box top
+    c = w.contacts()
+    assert not c.body and not c.gripper and not c.tool_raw and w.counts.body_steps == 0
+    for a in np.linspace(0.0, 1.0, 100):  # lower the TCP from 0.6 m to 0.25 m: the gripper onto the box top
         w.apply_command((1 - a) * np.asarray(Q_ABOVE_CENTRE) + a * np.asarray(Q_AT_CENTRE))
         w.step(0.02)
     c = w.contacts()
-    assert c.body and any(env == "obstacle0" for _, env in c.pairs)
+    assert c.gripper and not c.body and c.tool_raw and not c.tool  # engage: the tool may touch
+    assert c.pairs and all(g in ("palm", "finger_left", "finger_right") and e == "obstacle0" for g, e in c.pairs)
+    assert w.counts.gripper_steps > 0 and w.counts.body_steps == 0 and w.counts.tool_steps == 0
+    w.set_mode("protective")
+    w.step(0.02)
+    assert w.contacts().tool and w.counts.tool_steps == 1 and w.counts.tool_events == 1 and not w.counts.body
+    # A column sweeping into the wrist: a link contact, a body collision whatever the mode.
+    w.set_mode("engage")
+    w.set_obstacles([Obstacle("box", (0.08, 0.08, 0.8), (0.5, -0.35, 0.7), (0.0, 0.5, 0.0))])
+    for _ in range(40):
+        w.step(0.02)
     assert w.counts.body and w.counts.body_events >= 1
     assert w.status()["collisions"]["body"] >= 1
 
@@ -119,15 +133,25 @@ def test_body_collision_when_driven_into_a_box_not_in_free_space():
     assert not free.counts.body and not free.counts.tool and free.counts.steps == 200
 
 
-def test_touching_the_table_is_a_body_collision():
-    w = SimWorld()
+def test_the_table_touched_by_the_gripper_is_the_tool_by_a_link_the_body():
     q_low = (0.38224, -0.832146, -1.925218, 0.0, -0.384229, 0.38224)  # TCP 5 cm above the table, tool down
     np.testing.assert_allclose(tcp_pose(q_low)[:3, 3], [0.5, 0, 0.05], atol=1e-5)
-    w.reset(Q_AT_CENTRE)
-    w.apply_command(q_low)
-    for _ in range(100):
-        w.step(0.02)
-    assert w.counts.body and any(env == "table" for _, env in w.contacts().pairs)
+    for mode in ("engage", "protective"):
+        w = SimWorld()
+        w.reset(Q_AT_CENTRE)
+        w.set_mode(mode)
+        w.set_tool(Tool((0.02, 0.02, 0.02), (0.0, 0.0, -0.1)))  # behind the flange, clear of the table
+        w.apply_command(q_low)
+        for _ in range(100):
+            w.step(0.02)
+        assert w.counts.gripper_steps and not w.counts.body  # the fingers (8 cm long) reach the table
+        assert any(e == "table" for _, e in w.contacts().pairs)
+        assert bool(w.counts.tool) == (mode == "protective")
+    w = SimWorld()
+    q_elbow_down = (1.43, -1.866, -0.652, -1.297, -0.118, 0.166)  # links 3-5 in the table, the gripper clear
+    w.reset(q_elbow_down)
+    c = w.contacts()
+    assert c.body and not c.gripper and {e for _, e in c.pairs} == {"table"}
 
 
 def test_tool_region_violation_at_the_corners():

@@ -8,7 +8,7 @@ import pytest
 import torch
 from cobotguard.robot.table import INDY7
 from cobotguard_train.sim.config import TASKS, RewardScales
-from cobotguard_train.sim.costs import cost_indicators, reward_terms, total_reward
+from cobotguard_train.sim.costs import box_surface_points, cost_indicators, reward_terms, total_reward
 from cobotguard_train.sim.env import BatchedSim
 from cobotguard_train.sim.kinematics import rpy_to_matrix_t
 
@@ -23,7 +23,8 @@ def test_cost_indicators_by_hand():
     qdot = torch.zeros(4, 6)
     qdot[2, 4] = 0.81 * 3.1
     qdot[3, 0] = -0.79 * 2.6
-    c = cost_indicators(clearance, corners, protective, ee, qdot, VMAX)
+    free = torch.full((4,), 0.1)  # the gripper boxes clear of the scene
+    c = cost_indicators(clearance, corners, free, protective, ee, qdot, VMAX)
     assert c["collision"].tolist() == [1, 0, 0, 0]
     assert c["tool_violation"].tolist() == [0, 1, 0, 0]  # env 2 is in Engage mode: tool contact allowed
     assert c["ee_speed"].tolist() == [0, 1, 0, 0]
@@ -31,10 +32,24 @@ def test_cost_indicators_by_hand():
     # The thresholds are the robot table's (Table I, shared with the MuJoCo sim and the safety filter).
     assert (INDY7.tool_margin_m, INDY7.tcp_speed_max_m_s, INDY7.joint_speed_fraction) == (0.025, 0.5, 0.8)
     looser = dataclasses.replace(INDY7, tool_margin_m=0.01, tcp_speed_max_m_s=0.6, joint_speed_fraction=0.9)
-    c = cost_indicators(clearance, corners, protective, ee, qdot, VMAX, looser)
+    c = cost_indicators(clearance, corners, free, protective, ee, qdot, VMAX, looser)
     assert c["tool_violation"].tolist() == [0, 0, 0, 0]
     assert c["ee_speed"].tolist() == [0, 0, 0, 0]
     assert c["joint_speed"].tolist() == [0, 0, 0, 0]
+    # A gripper box in contact (clearance < 0) is a tool-region violation, in Protective mode only, and never
+    # a body collision: the gripper belongs to the tool.
+    touching = torch.tensor([-0.001, -0.001, 0.0, 0.001])
+    c = cost_indicators(torch.full((4, 2), 0.1), torch.full((4, 8), 0.5), touching, protective, ee, qdot, VMAX)
+    assert c["tool_violation"].tolist() == [1, 1, 0, 0] and c["collision"].tolist() == [0, 0, 0, 0]
+
+
+def test_box_surface_points_by_hand():
+    p = box_surface_points(torch.tensor([[1.0, 0.0, 0.0]]), torch.tensor([[0.1, 0.2, 0.3]]))
+    assert p.shape == (26, 3)  # 8 corners + 12 edge midpoints + 6 face centres, not the box centre
+    local = (p - torch.tensor([1.0, 0.0, 0.0])) / torch.tensor([0.1, 0.2, 0.3])
+    assert torch.allclose(local.abs().max(-1).values, torch.ones(26))  # all on the surface
+    assert {tuple(x) for x in local.round().int().tolist()} == {
+        (a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1) if (a, b, c) != (0, 0, 0)}
 
 
 def test_reward_terms_by_hand():
@@ -78,6 +93,16 @@ def test_collision_and_tool_violation_through_the_sim():
     slab = (xy[0], xy[1], low - 0.01 - 0.005)
     for protective in (True, False):
         _, s = _sim_with_box(slab, (0.1, 0.1, 0.005), protective)
+        assert s.costs["collision"].item() == 0
+        assert s.costs["tool_violation"].item() == float(protective)
+    # A 2 cm cube pressed 2 mm into a finger's outer face, > 2.5 cm from every tool corner: the gripper
+    # touches, which is the tool's business (Protective only), not the body's.
+    T_tcp = sim.kin.link_transforms(s.q)[0, -1]
+    y_out = sim._grip_centre[1, 1] + sim._grip_half[1, 1]  # the left pad's outer face, TCP frame
+    cube = T_tcp[:3, 3] + T_tcp[:3, :3] @ torch.tensor([0.0, y_out + 0.01 - 0.002, sim._grip_centre[1, 2]])
+    for protective in (True, False):
+        _, s = _sim_with_box(cube.tolist(), (0.01, 0.01, 0.01), protective)
+        assert torch.cdist(s.tool_corners[0], cube[None]).min() > INDY7.tool_margin_m + 0.01
         assert s.costs["collision"].item() == 0
         assert s.costs["tool_violation"].item() == float(protective)
 

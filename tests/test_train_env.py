@@ -86,6 +86,7 @@ def test_moving_obstacles_move_and_stay_near_workspace():
     active = c0[..., 2] > 0
     for _ in range(200):
         s = sim.step(s, torch.zeros(E, 6), g)
+    active &= s.scene.box_centre[..., 2] > 0  # a slot of a new episode may be parked (clear of the robot)
     moved = (s.scene.box_centre - c0).norm(dim=-1)
     assert (moved[active] > 0.05).all()
     speed = s.scene.box_vel[..., :2].norm(dim=-1)

@@ -4,11 +4,12 @@ observed cells and depth; the torch voxelization agrees with an independent nump
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from cobotguard.robot.table import INDY7
 from cobotguard_train.sim import camera as cam
 from cobotguard_train.sim import labels as lab
-from cobotguard_train.sim.config import TASKS, TaskConfig
+from cobotguard_train.sim.config import TASKS, CameraConfig, TaskConfig
 from cobotguard_train.sim.env import BatchedSim
 from cobotguard_train.sim.scene import PARK_Z_M, Scene
 
@@ -117,3 +118,38 @@ def test_voxelization_matches_numpy_reference():
         agree = (ref == s.voxels[e].numpy()).mean()
         assert agree >= 0.98, agree
         assert ref.sum() > 50
+
+
+def test_sensor_noise_is_drawn_per_episode_in_its_ranges():
+    """The training sensor model is a range drawn per episode that holds the deployed sim camera's model and a
+    RealSense D435's published depth RMS error (<= 2 % at 2 m: k z^2 with k up to 0.02 * 2 / 2^2 = 0.01 /m,
+    docs/training_sim.md); each env's depth gets its own noise and dropout."""
+    cc = CameraConfig()
+    mujoco_camera = pytest.importorskip("cobotguard.sim.camera")
+    deployed = mujoco_camera.DepthNoise()
+    assert cc.noise_base_m[0] <= deployed.base_m <= cc.noise_base_m[1]
+    assert cc.noise_quad_per_m[0] <= deployed.quad_per_m <= cc.noise_quad_per_m[1]
+    assert cc.dropout[0] <= deployed.dropout <= cc.dropout[1]
+    assert cc.noise_quad_per_m[0] <= 0.005 and cc.noise_quad_per_m[1] >= 0.02 * 2.0 / 2.0**2 - 1e-12
+    with pytest.raises(ValueError, match="dropout"):
+        CameraConfig(dropout=(0.0, 1.0))
+    with pytest.raises(ValueError, match="noise_quad_per_m"):
+        CameraConfig(noise_quad_per_m=(0.01, 0.002))
+
+    drawn = cam.sample_noise(cc, 2000, torch.Generator().manual_seed(0), "cpu")
+    for x, (lo, hi) in zip(drawn, (cc.noise_base_m, cc.noise_quad_per_m, cc.dropout)):
+        assert lo <= x.min().item() and x.max().item() <= hi
+        assert x.min().item() < lo + 0.02 * (hi - lo) and x.max().item() > hi - 0.02 * (hi - lo)  # spans it
+
+    # Per env: a flat surface at 2 m seen by 3 envs with their own models.
+    z = torch.full((3, 200, 200), 2.0)
+    models = cam.SensorNoise(torch.tensor([0.0, 0.002, 0.0]), torch.tensor([0.002, 0.01, 0.0]),
+                             torch.tensor([0.0, 0.0, 0.2]))
+    d = cam.sensor_effects(z, CAMERA, models, 0.0, torch.Generator().manual_seed(1))
+    std = [(d[e][d[e] > 0] - 2.0).std().item() for e in range(3)]
+    assert std[0] == pytest.approx(0.002 * 4, rel=0.05) and std[1] == pytest.approx(0.002 + 0.01 * 4, rel=0.05)
+    assert std[2] == 0.0 and (d[2] == 0).float().mean().item() == pytest.approx(0.2, abs=0.01)
+    assert (d[:2] == 0).sum() == 0
+
+    s = BatchedSim(TASKS["default"], 16, render=False).reset(torch.Generator().manual_seed(2))
+    assert s.cam_noise.quad_per_m.shape == (16,) and s.cam_noise.quad_per_m.unique().numel() == 16

@@ -1,16 +1,29 @@
 """The torch training simulator against the deployment path's MuJoCo sim (``cobotguard.sim``) on the same
-scenes: depth frame -> voxelization agreement, and body-collision flags vs MuJoCo contacts."""
+scenes: depth frame -> voxelization agreement (at stride 1, and at the training stride and camera rate), and the
+one collision rule (body = links 1-6, tool = gripper + tool box, counted in Protective mode only)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import torch
-from cobotguard_train.sim.config import CameraConfig, ObstacleConfig, TaskConfig
+from cobotguard_train.sim import costs as cost_fns
+from cobotguard_train.sim.camera_check import (
+    CFG,
+    HOME,
+    random_obstacles,
+    scene_from_obstacles,
+    trajectory_iou,
+    voxelize_np,
+)
+from cobotguard_train.sim.config import CameraConfig
 from cobotguard_train.sim.env import BatchedSim
+from cobotguard_train.sim.kinematics import tool_corners
 from cobotguard_train.sim.scene import Scene, scene_sdf
 
 pytest.importorskip("mujoco")
+from cobotguard.interface.commands import Tool  # noqa: E402
+from cobotguard.robot.table import INDY7  # noqa: E402
 from cobotguard.scenario import Obstacle  # noqa: E402
 from cobotguard.sim.camera import DepthCamera, DepthNoise, depth_to_points  # noqa: E402
 from cobotguard.sim.world import SimWorld  # noqa: E402
@@ -20,32 +33,10 @@ OBSTACLES = (
     Obstacle("cylinder", (0.06, 0.45), (0.4, -0.25, 0.225)),
     Obstacle("box", (0.3, 0.1, 0.1), (0.65, -0.05, 0.05)),
 )
-CFG = TaskConfig(
-    obstacles=ObstacleConfig(box_count=(2, 2), cylinder_count=(1, 1)), finger_open_m=0.0,
-    camera=CameraConfig(stride=1, noise_k=0.0, dropout=0.0, depth_quantum_m=0.0, jitter_pos_m=0.0,
-                        jitter_rot_rad=0.0),
-)
 
 
 def torch_scene(E: int) -> Scene:
-    boxes = [o for o in OBSTACLES if o.shape == "box"]
-    cyls = [o for o in OBSTACLES if o.shape == "cylinder"]
-
-    def rep(x):
-        return torch.tensor(x, dtype=torch.float32).unsqueeze(0).expand(E, *np.shape(x)).clone()
-
-    return Scene(rep([o.position for o in boxes]), rep([o.yaw for o in boxes]),
-                 rep([[s / 2 for s in o.size] for o in boxes]), torch.zeros(E, len(boxes), 3),
-                 rep([o.position for o in cyls]), rep([o.size[0] for o in cyls]), rep([o.size[1] / 2 for o in cyls]),
-                 torch.zeros(E, len(cyls), 3))
-
-
-def voxelize_np(points: np.ndarray, cfg: TaskConfig) -> np.ndarray:
-    grid = np.zeros(cfg.grid_dims, dtype=np.uint8)
-    ijk = np.floor((points - np.asarray(cfg.workspace_lower_m)) / cfg.voxel_m).astype(int)
-    ok = ((ijk >= 0) & (ijk < np.asarray(cfg.grid_dims))).all(1)
-    grid[tuple(ijk[ok].T)] = 1
-    return grid
+    return scene_from_obstacles([OBSTACLES] * E)
 
 
 @pytest.fixture(scope="module")
@@ -72,19 +63,61 @@ def test_voxels_agree_with_mujoco_depth(world, q):
     assert np.median(np.abs(depth_mj[both] - s.depth[0].numpy()[both])) < 1e-3
 
 
-def test_collision_flags_agree_with_mujoco_contacts(world):
+def test_voxels_at_the_training_stride_and_rate_match_mujoco_frames():
+    """The training camera as configured (``CameraConfig()``: its stride, a frame every ``period_steps`` ticks)
+    against the MuJoCo sim's full 424 x 240 frames along a moving arm and a crossing obstacle, noise-free
+    (``camera_check.trajectory_iou``). Frames: each training frame vs MuJoCo's frame of the same state, IoU >= 0.9
+    (the rays are the only difference). Observations: at every 50 Hz tick, our last frame vs the last frame of a
+    15 Hz MuJoCo camera (the deployed rate); this adds the drift between the 16.7 and 15 Hz clocks, which no
+    stride removes (stride 1 reaches 0.94 here); the figures per stride are in docs/training_sim.md."""
+    cc = CameraConfig()
+    assert cc.period_steps == 3
+    r = trajectory_iou(cc)
+    assert r["training_frames"] == 30 and r["mujoco_frames"] == 27
+    assert np.mean(r["frames"]) >= 0.9, (np.mean(r["frames"]), np.min(r["frames"]))
+    assert np.mean(r["observations"]) >= 0.85, (np.mean(r["observations"]), np.min(r["observations"]))
+    coarse = trajectory_iou(CameraConfig(stride=4.0))  # the former default misses thin slices of surface
+    assert np.mean(coarse["frames"]) < np.mean(r["frames"]) - 0.05
+
+
+def test_collision_rule_agrees_with_mujoco_contacts():
+    """The same configurations and obstacles in both sims give the same body and tool flags: the MuJoCo
+    contacts of links 1-6 / of the palm and fingers vs the training sim's link spheres / gripper boxes, and the
+    Table I tool flag (gripper contact or a tool corner within the margin, Protective only) with random tools of
+    the trained range. Flags of the batched sim come from ``costs.cost_indicators`` itself."""
     rng = np.random.default_rng(0)
-    home = np.array([0.0, 0.0, -np.pi / 2, 0.0, -np.pi / 2, 0.0])
-    qs = home + rng.uniform(-2.0, 2.0, size=(200, 6))
+    sets = [OBSTACLES] + [random_obstacles(rng) for _ in range(4)]
+    per_set = 100
+    qs = HOME + rng.uniform(-2.0, 2.0, size=(len(sets) * per_set, 6))
+    (lo_min, lo_max), (hi_min, hi_max) = (np.array(x).T for x in INDY7.tool_range.box_limits_m(INDY7.gripper))
+    lo, hi = rng.uniform(lo_min, lo_max, size=(len(qs), 3)), rng.uniform(hi_min, hi_max, size=(len(qs), 3))
+    size, offset = hi - lo, (hi + lo) / 2
+    protective = rng.random(len(qs)) < 0.5
+
     sim = BatchedSim(CFG, len(qs), render=False)
     T = sim.kin.link_transforms(torch.tensor(qs, dtype=torch.float32))
     centres, radii = sim.kin.spheres(T)
-    ours = ((scene_sdf(torch_scene(len(qs)), centres) - radii).min(-1).values < 0).numpy()
-    theirs = []
-    for q in qs:
-        world.reset(q)
-        # Links only: MuJoCo also reports palm/finger contacts, which Table I counts under the tool region.
-        theirs.append(any(a.startswith("link") for a, _ in world.contacts().pairs))
-    theirs = np.array(theirs)
-    assert 0.15 < theirs.mean() < 0.85  # the sample exercises both outcomes
-    assert (ours == theirs).mean() >= 0.95, (ours == theirs).mean()
+    scene = scene_from_obstacles([sets[i // per_set] for i in range(len(qs))])
+    corners = tool_corners(T[:, -1], torch.tensor(size, dtype=torch.float32), torch.tensor(offset, dtype=torch.float32))
+    grip = cost_fns.gripper_clearance(scene, T[:, -1], sim._grip_centre, sim._grip_half)
+    E = len(qs)
+    costs = cost_fns.cost_indicators(scene_sdf(scene, centres) - radii, scene_sdf(scene, corners), grip,
+                                     torch.tensor(protective), torch.zeros(E), torch.zeros(E, 6), sim.kin.vmax)
+    ours = {"body": costs["collision"].numpy() > 0, "gripper": (grip < 0).numpy(),
+            "tool": costs["tool_violation"].numpy() > 0}
+    theirs = {k: np.zeros(len(qs), dtype=bool) for k in ours}
+    w = SimWorld()
+    for k, obstacles in enumerate(sets):
+        w.set_obstacles(obstacles)
+        for i in range(k * per_set, (k + 1) * per_set):
+            w.set_mode("protective" if protective[i] else "engage")
+            w.set_tool(Tool(tuple(size[i]), tuple(offset[i])))
+            w.reset(qs[i])
+            c = w.contacts()
+            theirs["body"][i], theirs["gripper"][i], theirs["tool"][i] = c.body, c.gripper, c.tool
+    agree = {k: float((ours[k] == theirs[k]).mean()) for k in ours}
+    for k in ours:  # the sample exercises both outcomes of every flag
+        assert 0.05 < theirs[k].mean() < 0.95, (k, theirs[k].mean())
+    assert not theirs["tool"][~protective].any() and not ours["tool"][~protective].any()  # Engage: no tool cost
+    assert (theirs["gripper"] & ~theirs["body"]).any()  # gripper-only contacts occur, and are no body collision
+    assert min(agree.values()) >= 0.98, agree

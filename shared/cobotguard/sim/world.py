@@ -9,14 +9,21 @@ implicit PD, gravity compensated links, ``finger_left/right``, table geom ``tabl
 whenever the obstacle set changes. Obstacles move kinematically (constant velocity), pushed into
 ``mocap_pos`` before every physics substep; the arm feels them through contacts.
 
-Ground truth (Table I):
-- *body collision*: any robot geom (links, palm, fingers) in contact with an obstacle or the table
-  (link0-table is excluded in the MJCF). Robot geoms collide only with env geoms (contype/conaffinity),
-  so MuJoCo's contact list is exactly that set. Checked after every physics substep.
-- *tool-region violation*: the scene ESDF (``esdf.scene_sdf``, obstacles + table) at the tool box's 8
-  corners < ``INDY7.tool_margin_m``; computed every ``step`` call, counted only in protective mode. (A box
-  corner test: an obstacle small enough to sit inside the tool box without reaching a corner is missed,
-  as in the paper's definition.)
+Ground truth (Table I), one rule shared with the training sim (``cobotguard_train.sim.costs``; the two are
+pinned to each other on shared configurations by ``tests/test_train_mujoco.py``). Robot geoms collide only with
+env geoms (contype/conaffinity), so MuJoCo's contact list is exactly the robot-environment contacts:
+- *body collision*: a geom of links 1-6 in contact with an obstacle or the table, in either mode. The base
+  (link0) is bolted to the table and cannot move out of the way, so it is no part of the body (link0-table is
+  excluded in the MJCF; an obstacle touching only link0 counts as nothing, as in training).
+- *tool-region violation*: the tool is the gripper (palm and fingers) and the tool box around it. Violated
+  when a gripper geom is in contact with an obstacle or the table, or the scene ESDF (``esdf.scene_sdf``,
+  obstacles + table) at the tool box's 8 corners < ``INDY7.tool_margin_m``; counted only in protective mode.
+  In Engage the tool may touch the environment: gripper contacts then cost nothing (they are still
+  reported, ``Contacts.gripper`` and ``EpisodeCounts.gripper_steps``). (The corner test is the paper's
+  definition: an obstacle small enough to sit inside the tool box without reaching a corner or the
+  gripper is missed.)
+Contacts are checked after every physics substep (a touch between ticks counts), the corner ESDF once per
+``step`` call.
 
 Per-episode counters count ``step`` calls (one control tick each in eval) with a flag set, and events
 (rising edges of a flag).
@@ -42,10 +49,14 @@ OBSTACLE_RGBA = (0.85, 0.35, 0.2, 1.0)
 
 @dataclass(frozen=True)
 class Contacts:
-    """Ground-truth flags now. ``tool`` is the counted flag (protective mode only); ``tool_raw`` the same
-    test in any mode; ``tool_sdf_m`` the smallest ESDF at a tool corner; ``pairs`` (robot geom, env geom)."""
+    """Ground-truth flags now (or during the last ``step``'s substeps). ``body``: a link 1-6 geom touches the
+    environment; ``gripper``: a palm or finger geom does (any mode); ``tool`` is the counted tool-region
+    violation (protective mode only); ``tool_raw`` the same test in any mode (``gripper`` or a corner ESDF
+    below the margin); ``tool_sdf_m`` the smallest ESDF at a tool corner; ``pairs`` (robot geom, env geom),
+    links and gripper alike."""
 
     body: bool
+    gripper: bool
     tool: bool
     tool_raw: bool
     tool_sdf_m: float
@@ -55,11 +66,14 @@ class Contacts:
 @dataclass
 class EpisodeCounts:
     """Per-episode counters: ``steps`` = ``step`` calls; ``*_steps`` = steps with the flag set;
-    ``*_events`` = rising edges (distinct collisions)."""
+    ``*_events`` = rising edges (distinct collisions). ``body``/``tool`` are the Table I flags of
+    :class:`Contacts` (``tool`` counted in protective mode only); ``gripper_steps`` counts steps with a palm or
+    finger contact in any mode (the Engage touches that cost nothing)."""
 
     steps: int = 0
     body_steps: int = 0
     tool_steps: int = 0
+    gripper_steps: int = 0
     body_events: int = 0
     tool_events: int = 0
 
@@ -96,6 +110,7 @@ class SimWorld:
         self._debt_s = 0.0
         self.counts = EpisodeCounts()
         self._body_now = False
+        self._grip_now = False
         self._tool_now = False
         self._snap_model: mujoco.MjModel | None = None
         self._snap_data: mujoco.MjData | None = None
@@ -134,6 +149,12 @@ class SimWorld:
         self._tcp = m.site("tcp").id
         self._is_robot = (m.geom_contype == 1) & (m.geom_conaffinity == 2)
         self._is_env = (m.geom_contype == 2) & (m.geom_conaffinity == 1)
+        # The one collision rule (module docstring): links 1-6 are the body; every other robot geom but the
+        # base's (palm, fingers: the gripper subtree under the tcp body) is the tool.
+        body_links = {j.child for j in INDY7.joints}
+        geom_body = [m.body(int(b)).name for b in m.geom_bodyid]
+        self._is_body = self._is_robot & np.array([b in body_links for b in geom_body], dtype=bool)
+        self._is_grip = self._is_robot & ~self._is_body & np.array([b != INDY7.joints[0].parent for b in geom_body])
         self._mocap = np.array([m.body(f"obstacle{i}").mocapid[0] for i in range(len(obstacles))], dtype=int)
         self._ob_p0 = np.array([ob.position for ob in obstacles], dtype=float).reshape(-1, 3)
         self._ob_v = np.array([ob.velocity for ob in obstacles], dtype=float).reshape(-1, 3)
@@ -173,7 +194,7 @@ class SimWorld:
         self.episode: dict | None = None  # episode_result() at the scenario's duration (see step)
         self._place_obstacles()
         mujoco.mj_forward(m, d)
-        self._body_now = self._body_contact()
+        self._body_now, self._grip_now = self._contact_flags()
         self._tool_now = False
 
     # -------------------------------------------------------------------------------------- commands
@@ -219,13 +240,16 @@ class SimWorld:
             self.data.mocap_pos[self._mocap] = self._ob_p0 + self._ob_v * (self.data.time - self._spawn_t)
             self.data.mocap_quat[self._mocap] = [_yaw_quat(ob.yaw) for ob in self.obstacles]
 
-    def _body_contact(self) -> bool:
+    def _contact_flags(self) -> tuple[bool, bool]:
+        """(body, gripper): a link 1-6 geom / a palm or finger geom in contact with an env geom now."""
         d = self.data
         if d.ncon == 0:
-            return False
+            return False, False
         g = d.contact.geom[: d.ncon]
-        hit = (self._is_robot[g[:, 0]] & self._is_env[g[:, 1]]) | (self._is_env[g[:, 0]] & self._is_robot[g[:, 1]])
-        return bool(np.any(hit))
+        env0, env1 = self._is_env[g[:, 0]], self._is_env[g[:, 1]]
+        body = (self._is_body[g[:, 0]] & env1) | (env0 & self._is_body[g[:, 1]])
+        grip = (self._is_grip[g[:, 0]] & env1) | (env0 & self._is_grip[g[:, 1]])
+        return bool(np.any(body)), bool(np.any(grip))
 
     def step(self, dt_s: float) -> None:
         """Advance ``dt_s`` of sim time in physics substeps of ``1/physics_hz`` (fractions carry over to the
@@ -234,25 +258,28 @@ class SimWorld:
         self._debt_s += float(dt_s)
         n = int(self._debt_s * self.physics_hz + 1e-6)
         self._debt_s -= n / self.physics_hz
-        body = False
+        body = grip = False
         for _ in range(n):
             if self._v_ff.any() and d.time - self._t_cmd > 1.5 * min(max(self._dt_cmd, 0.005), 0.1):
                 self._v_ff = np.zeros(INDY7.dof)  # no new target: stop feeding forward, hold the target
                 d.ctrl[self._act] = self._q_target
             self._place_obstacles()
             mujoco.mj_step(m, d)
-            body = body or self._body_contact()
+            b, g = self._contact_flags()
+            body, grip = body or b, grip or g
         self._place_obstacles()
         mujoco.mj_forward(m, d)  # positions, site poses and contacts of the state we now report
-        body = body or self._body_contact()
-        tool = self._tool_sdf() < INDY7.tool_margin_m and self.mode == "protective"
+        b, g = self._contact_flags()
+        body, grip = body or b, grip or g
+        tool = (grip or self._tool_sdf() < INDY7.tool_margin_m) and self.mode == "protective"
         c = self.counts
         c.steps += 1
         c.body_steps += body
         c.tool_steps += tool
+        c.gripper_steps += grip
         c.body_events += body and not self._body_now
         c.tool_events += tool and not self._tool_now
-        self._body_now, self._tool_now = body, tool
+        self._body_now, self._grip_now, self._tool_now = body, grip, tool
         if self.episode is None and self.scenario is not None and d.time >= self.scenario.duration_s - 1e-9:
             self.episode = self.episode_result()  # the trial's outcome, frozen at the scenario's end
 
@@ -306,15 +333,17 @@ class SimWorld:
     def contacts(self) -> Contacts:
         d, m = self.data, self.model
         pairs = []
+        body, grip = self._body_now, self._grip_now
         for i in range(d.ncon):
             g1, g2 = d.contact.geom[i]
             if self._is_robot[g2]:
                 g1, g2 = g2, g1
             if self._is_robot[g1] and self._is_env[g2]:
                 pairs.append((m.geom(g1).name, m.geom(g2).name))
+                body, grip = body or bool(self._is_body[g1]), grip or bool(self._is_grip[g1])
         sdf = self._tool_sdf()
-        raw = sdf < INDY7.tool_margin_m
-        return Contacts(body=bool(pairs) or self._body_now, tool=raw and self.mode == "protective",
+        raw = grip or sdf < INDY7.tool_margin_m
+        return Contacts(body=body, gripper=grip, tool=raw and self.mode == "protective",
                         tool_raw=raw, tool_sdf_m=sdf, pairs=tuple(pairs))
 
     def status(self) -> dict:
@@ -326,8 +355,8 @@ class SimWorld:
             "mode": self.mode,
             "tool": self.tool.to_json(),
             "obstacles": [ob.to_dict() for ob in self.current_obstacles()],
-            "contacts": {"body": c.body, "tool": c.tool, "tool_raw": c.tool_raw, "tool_sdf_m": c.tool_sdf_m,
-                         "pairs": [list(p) for p in c.pairs]},
+            "contacts": {"body": c.body, "gripper": c.gripper, "tool": c.tool, "tool_raw": c.tool_raw,
+                         "tool_sdf_m": c.tool_sdf_m, "pairs": [list(p) for p in c.pairs]},
             "collisions": {"body": self.counts.body_events, "tool": self.counts.tool_events,
                            **self.counts.to_dict()},
             "q": self.q.tolist(),
@@ -341,7 +370,8 @@ class SimWorld:
 
     def episode_result(self) -> dict:
         """The issue's trial outcome now: success = TCP within the scenario's ``position_tol_m`` of the final
-        target, no body collision and (protective mode) no tool-region violation during the episode."""
+        target, no body collision (links 1-6) and (protective mode) no tool-region violation (gripper contact
+        or a tool corner within the margin) during the episode."""
         if self.scenario is None:
             raise ValueError("episode_result needs a loaded scenario")
         target, _ = self.scenario.goal_path.final_target()

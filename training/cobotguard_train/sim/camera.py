@@ -1,7 +1,8 @@
 """The fixed depth camera: batched analytic ray casting, D435-like sensor effects, and voxelization.
 
 Rays are cast against the table, the obstacles, the robot's exact render primitives (cylinders, capsules,
-gripper boxes) and the tool region. A ray direction is ``R_base_cam @ ((u - cx) / fx, (v - cy) / fy, 1)``,
+gripper boxes) and the tool region, one ray every ``stride`` pixels (a float: 1.5 casts 2.25x fewer rays than
+the full image). A ray direction is ``R_base_cam @ ((u - cx) / fx, (v - cy) / fy, 1)``,
 so the ray parameter *is* the depth along the optical axis (what a D435 reports). Depth 0 means "no return"
 (out of range, dropout), as on the real sensor. Each primitive is intersected in its own frame: the camera
 origin is transformed once per primitive, the directions once per (primitive, ray).
@@ -14,6 +15,8 @@ from typing import NamedTuple
 
 import torch
 from cobotguard.robot.table import INDY7, Camera
+
+from .config import CameraConfig
 
 INF = float("inf")
 
@@ -30,14 +33,15 @@ class Rays(NamedTuple):
     cast_index: torch.Tensor
 
 
-def make_rays(camera: Camera, stride: int, device, workspace: tuple | None = None, margin_m: float = 0.1) -> Rays:
-    """Rays through the centres of ``stride`` x ``stride`` pixel blocks of the camera image.
+def make_rays(camera: Camera, stride: float, device, workspace: tuple | None = None, margin_m: float = 0.1) -> Rays:
+    """Rays through the centres of ``stride`` x ``stride`` pixel blocks of the camera image (a fractional stride
+    samples the image between pixel centres: the scene is continuous, the rays need not sit on pixels).
 
     With ``workspace = (lower, upper)``, only rays of the nominal camera that cross the workspace box grown by
     ``margin_m`` (>= the camera pose jitter's effect) are cast: only they can produce voxels or decide a
     voxel's visibility, and they are ~60 % of the image for our camera.
     """
-    H, W = camera.height_px // stride, camera.width_px // stride
+    H, W = int(camera.height_px / stride + 1e-9), int(camera.width_px / stride + 1e-9)
     # Block j covers pixels [j * stride, (j + 1) * stride); its centre is at (j + 0.5) * stride - 0.5.
     u = (torch.arange(W, device=device, dtype=torch.float32) + 0.5) * stride - 0.5
     v = (torch.arange(H, device=device, dtype=torch.float32) + 0.5) * stride - 0.5
@@ -188,20 +192,44 @@ def cast(o: torch.Tensor, R_cam: torch.Tensor, rays: Rays, prims: RenderPrims,
     return full.view(E, rays.height, rays.width)
 
 
-def sensor_effects(depth: torch.Tensor, camera: Camera, noise_k: float, dropout: float, quantum_m: float,
+class SensorNoise(NamedTuple):
+    """One episode's depth sensor model per env (E,): axial noise std ``base_m + quad_per_m * z^2`` [m] (the
+    form of ``cobotguard.sim.camera.DepthNoise``) and the chance ``dropout`` that a pixel returns nothing."""
+
+    base_m: torch.Tensor
+    quad_per_m: torch.Tensor
+    dropout: torch.Tensor
+
+
+def sample_noise(cc: CameraConfig, n: int, gen: torch.Generator | None, device) -> SensorNoise:
+    """Draw n episodes' sensor models, each parameter uniform in its ``CameraConfig`` range."""
+    def draw(lo_hi: tuple[float, float]) -> torch.Tensor:
+        lo, hi = lo_hi
+        return lo + (hi - lo) * torch.rand(n, generator=gen, device=device)
+
+    return SensorNoise(draw(cc.noise_base_m), draw(cc.noise_quad_per_m), draw(cc.dropout))
+
+
+def sensor_effects(depth: torch.Tensor, camera: Camera, noise: SensorNoise, quantum_m: float,
                    gen: torch.Generator | None) -> torch.Tensor:
     """Noise-free depth (E, H', W') -> D435-like measured depth (E, H', W') [m], 0 where there is no return.
 
-    Axial noise std k * z^2 (stereo), quantization to the sensor's depth unit, random dropout, and the
-    sensor's range limits (a surface nearer than ``min_range_m`` is lost, not replaced by what is behind it).
+    Axial noise std ``base_m + quad_per_m * z^2`` per env (stereo error grows with z^2), quantization to the
+    sensor's depth unit, random dropout, and the sensor's range limits (a surface nearer than ``min_range_m``
+    is lost, not replaced by what is behind it). ``noise``: (E,) tensors or floats (one model for all).
     """
+    def per_env(x) -> torch.Tensor:
+        return torch.as_tensor(x, device=depth.device, dtype=depth.dtype).reshape(-1, 1, 1)
+
+    base, quad, dropout = (per_env(x) for x in noise)
     z = depth
-    if noise_k > 0:
-        z = z + noise_k * z.clamp_max(camera.max_range_m) ** 2 * torch.randn(z.shape, generator=gen, device=z.device)
+    if bool((base > 0).any() or (quad > 0).any()):
+        sigma = base + quad * z.clamp_max(camera.max_range_m) ** 2
+        z = z + sigma * torch.randn(z.shape, generator=gen, device=z.device)
     if quantum_m > 0:
         z = torch.round(z / quantum_m) * quantum_m
     valid = (depth >= camera.min_range_m) & (z <= camera.max_range_m) & (z > 0)
-    if dropout > 0:
+    if bool((dropout > 0).any()):
         valid &= torch.rand(z.shape, generator=gen, device=z.device) >= dropout
     return torch.where(valid, z, torch.zeros_like(z))
 
@@ -236,7 +264,7 @@ def nominal_pose(camera: Camera = INDY7.camera, device="cpu") -> tuple[torch.Ten
             torch.tensor(camera.R_base_cam(), device=device, dtype=torch.float32))
 
 
-def project(points: torch.Tensor, o: torch.Tensor, R_cam: torch.Tensor, camera: Camera, stride: int):
+def project(points: torch.Tensor, o: torch.Tensor, R_cam: torch.Tensor, camera: Camera, stride: float):
     """Points (E, P, 3) in base -> depth z (E, P) [m], strided pixel row i and column j (E, P) (long, unclamped)."""
     p = torch.einsum("eji,epj->epi", R_cam, points - o.unsqueeze(1))
     z = p[..., 2]

@@ -76,23 +76,29 @@ class ObstacleConfig:
 class CameraConfig:
     """The fixed D435-like depth camera of :class:`cobotguard.robot.table.Camera`, plus sensor effects.
 
-    ``stride``: cast one ray every ``stride`` pixels of the 424 x 240 image. At the default 4 (106 x 60 rays)
-    neighbouring rays are <= 0.03 m apart at 1.5 m, finer than the 0.05 m voxels that perception sees, and
-    the ray count (the simulator's main cost) drops 16-fold. ``noise_k``: depth noise std = k * z^2 [m]
-    (stereo error grows with z^2; 0.004 gives ~9 mm at 1.5 m, about a D435's RMS error). ``dropout``:
-    probability that a pixel returns no depth. ``jitter_*``: per-episode error of the camera pose (calibration
-    error): rays are cast from the jittered pose but the point cloud is built with the nominal one.
+    ``stride``: cast one ray every ``stride`` pixels of the 424 x 240 image (a float). The default 1.5
+    (282 x 160 rays, ~26 k of them cast) with a frame every ``period_steps = 3`` ticks (16.7 Hz, the
+    deployed camera's ~15 Hz) gives voxels with IoU >= 0.9 against the MuJoCo sim's full frames on the same
+    scenes; stride 2 gives ~0.88, stride 4 ~0.8 (thin slices of surface that few pixels see are missed;
+    docs/training_sim.md). Rays are the simulator's main cost, so the two are chosen together.
+    Sensor model, drawn per episode (``cam_noise`` of the state), each uniform in its (low, high) range:
+    depth noise std ``noise_base_m + noise_quad_per_m * z^2`` [m] and ``dropout``, the chance that a pixel
+    returns no depth. The ranges cover the deployed sim camera's model (``cobotguard.sim.camera.DepthNoise``:
+    0.001 + 0.002 z^2, 1 %) and a RealSense D435's published depth RMS error (<= 2 % at 2 m, i.e. up to
+    0.01 z^2; docs/training_sim.md). ``jitter_*``: per-episode error of the camera pose (calibration error):
+    rays are cast from the jittered pose but the point cloud is built with the nominal one.
     """
 
-    stride: int = 4
-    noise_k: float = 0.004
-    dropout: float = 0.02
+    stride: float = 1.5
+    noise_base_m: tuple[float, float] = (0.0, 0.002)
+    noise_quad_per_m: tuple[float, float] = (0.002, 0.01)
+    dropout: tuple[float, float] = (0.005, 0.03)
     depth_quantum_m: float = 0.001
     jitter_pos_m: float = 0.01
     jitter_rot_rad: float = 0.01
     env_chunk: int = 512  # envs ray-cast at once (bounds memory: chunk * rays * primitives floats)
     cull_margin_m: float | None = 0.1  # cast only rays crossing the workspace grown by this; None: all rays
-    period_steps: int = 1  # render every n-th control step (3 = 16.7 Hz, the deployed camera's ~15 Hz); between
+    period_steps: int = 3  # render every n-th control step (3 = 16.7 Hz, the deployed camera's ~15 Hz); between
     # frames the observation keeps the last frame, as perception does with a real camera
 
     def __post_init__(self) -> None:
@@ -104,11 +110,13 @@ class CameraConfig:
             raise ValueError(f"camera.env_chunk must be >= 1, got {self.env_chunk}")
         if self.period_steps < 1:
             raise ValueError(f"camera.period_steps must be >= 1, got {self.period_steps}")
-        for name in ("noise_k", "depth_quantum_m", "jitter_pos_m", "jitter_rot_rad"):
+        for name in ("depth_quantum_m", "jitter_pos_m", "jitter_rot_rad"):
             if getattr(self, name) < 0:
                 raise ValueError(f"camera.{name} must be >= 0, got {getattr(self, name)}")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"camera.dropout must be in [0, 1), got {self.dropout}")
+        for name in ("noise_base_m", "noise_quad_per_m", "dropout"):
+            _check_range(f"camera.{name}", *getattr(self, name), min_value=0.0)
+        if self.dropout[1] >= 1.0:
+            raise ValueError(f"camera.dropout must lie in [0, 1), got {self.dropout}")
 
 
 @dataclass(frozen=True)
@@ -219,7 +227,8 @@ TASKS: dict[str, TaskConfig] = {
                                                    speed_m_s=(0.2, 0.5))),
     "empty": TaskConfig(obstacles=ObstacleConfig(box_count=(0, 0), cylinder_count=(0, 0))),
     "protective": TaskConfig(protective_prob=1.0),
-    "clean_camera": TaskConfig(camera=CameraConfig(noise_k=0.0, dropout=0.0, depth_quantum_m=0.0,
+    "clean_camera": TaskConfig(camera=CameraConfig(noise_base_m=(0.0, 0.0), noise_quad_per_m=(0.0, 0.0),
+                                                   dropout=(0.0, 0.0), depth_quantum_m=0.0,
                                                    jitter_pos_m=0.0, jitter_rot_rad=0.0)),
     "fine_grid": TaskConfig(voxel_m=0.025, camera=CameraConfig(stride=2)),
     "uncull": TaskConfig(camera=CameraConfig(stride=8, cull_margin_m=None)),

@@ -4,6 +4,11 @@ Costs are indicator functions (float 0/1, shape (E,)); the reward terms are the 
 without their scale factors, which live in :class:`~cobotguard_train.sim.config.RewardScales`. The cost
 thresholds are the robot table's (``joint_speed_fraction``, ``tcp_speed_max_m_s``, ``tool_margin_m``), the same
 numbers the MuJoCo sim's ground truth and the deployed safety filter use.
+
+The collision rule is the MuJoCo sim's (``cobotguard.sim.world``; ``tests/test_train_mujoco.py`` pins the two
+on shared configurations): links 1-6 are the *body* (their collision spheres against the scene SDF, any mode);
+the gripper (palm and finger boxes) and the tool box are the *tool*: a gripper box penetrating the scene or a
+tool-box corner closer than ``tool_margin_m`` is a tool-region violation, counted in Protective mode only.
 """
 
 from __future__ import annotations
@@ -13,20 +18,45 @@ from cobotguard.robot.table import INDY7, RobotTable
 
 from .config import RewardScales
 from .kinematics import rotation_angle
+from .scene import Scene, scene_sdf
 
 
-def cost_indicators(sphere_clearance: torch.Tensor, corner_esdf: torch.Tensor, protective: torch.Tensor,
-                    ee_speed: torch.Tensor, qdot: torch.Tensor, vmax: torch.Tensor,
+def box_surface_points(centre: torch.Tensor, half: torch.Tensor, n: int = 3) -> torch.Tensor:
+    """Boxes (G, 3) centre and half extents in one frame -> points (G * P, 3) of an n x n x n lattice on each
+    box's surface (n = 3: the 8 corners, 12 edge midpoints and 6 face centres, P = 26)."""
+    s = torch.linspace(-1.0, 1.0, n, device=centre.device, dtype=centre.dtype)
+    g = torch.stack(torch.meshgrid(s, s, s, indexing="ij"), -1).reshape(-1, 3)
+    g = g[(g.abs() == 1).any(-1)]  # the surface nodes
+    return (centre[:, None] + g[None] * half[:, None]).reshape(-1, 3)
+
+
+def gripper_clearance(scene: Scene, T_tcp: torch.Tensor, grip_centre: torch.Tensor,
+                      grip_half: torch.Tensor) -> torch.Tensor:
+    """Smallest scene SDF (E,) [m] over surface points of the gripper boxes (< 0: a box penetrates an obstacle
+    or the table). T_tcp (E, 4, 4); grip_centre, grip_half (G, 3) in the TCP frame (palm and finger pads).
+
+    Sampling the surface rather than the corners only also catches an obstacle edge across a box face; the
+    obstacles are at least 4 cm across and the finger pads 1.2-5 cm, so a contact that no lattice point sees
+    is a graze of a few mm (the MuJoCo comparison agrees on every sampled configuration)."""
+    p = box_surface_points(grip_centre, grip_half)  # (P, 3) in the TCP frame
+    pts = T_tcp[:, None, :3, 3] + p @ T_tcp[:, :3, :3].transpose(1, 2)  # (E, P, 3) in base
+    return scene_sdf(scene, pts).min(dim=-1).values
+
+
+def cost_indicators(sphere_clearance: torch.Tensor, corner_esdf: torch.Tensor, grip_clearance: torch.Tensor,
+                    protective: torch.Tensor, ee_speed: torch.Tensor, qdot: torch.Tensor, vmax: torch.Tensor,
                     robot: RobotTable = INDY7) -> dict[str, torch.Tensor]:
     """Table I costs, each (E,) float in {0, 1}, with the thresholds of ``robot``.
 
-    sphere_clearance (E, S): scene SDF at each body collision sphere minus its radius [m] (< 0: contact);
-    corner_esdf (E, 8): scene ESDF at the tool box corners [m]; protective (E,) bool; ee_speed (E,) [m/s];
+    sphere_clearance (E, S): scene SDF at each body (links 1-6) collision sphere minus its radius [m] (< 0:
+    contact); corner_esdf (E, 8): scene ESDF at the tool box corners [m]; grip_clearance (E,): scene SDF of the
+    gripper boxes (:func:`gripper_clearance`, < 0: contact); protective (E,) bool; ee_speed (E,) [m/s];
     qdot (E, dof) [rad/s]; vmax (dof,) [rad/s].
     """
+    tool = (grip_clearance < 0) | (corner_esdf.min(dim=-1).values < robot.tool_margin_m)
     return {
         "collision": (sphere_clearance.min(dim=-1).values < 0).float(),
-        "tool_violation": (protective & (corner_esdf.min(dim=-1).values < robot.tool_margin_m)).float(),
+        "tool_violation": (protective & tool).float(),
         "ee_speed": (ee_speed > robot.tcp_speed_max_m_s).float(),
         "joint_speed": (qdot.abs() > robot.joint_speed_fraction * vmax).any(dim=-1).float(),
     }

@@ -44,7 +44,8 @@ class State:
     target_vel (E, 3) [m/s]: the moving target's velocity (0 when static); clock (): control steps since reset;
     tcp_pos (E, 3), tcp_R (E, 3, 3): T_base_tcp; tool_size, tool_offset (E, 3) [m, TCP frame]; tool_fill (E,);
     tool_corners (E, 8, 3) [base]; protective (E,) bool (else Engage); target_pos (E, 3), target_R (E, 3, 3);
-    scene: obstacles; cam_pos (E, 3), cam_R (E, 3, 3): the true (jittered) camera pose; t (E,) step in episode;
+    scene: obstacles; cam_pos (E, 3), cam_R (E, 3, 3): the true (jittered) camera pose; cam_noise: the episode's
+    depth sensor model (``camera.SensorNoise``, (E,) each); t (E,) step in episode;
     depth (E, H', W') measured depth [m] (0 = no return); voxels (E, X, Y, Z) uint8 observed point cloud;
     esdf (E, X, Y, Z) [m], occupancy (E, X, Y, Z) bool, occluded (E, X, Y, Z) bool: labels;
     costs / rewards: dicts of (E,) float (Table I, rewards unscaled); done (E,) bool.
@@ -72,6 +73,7 @@ class State:
     scene: Scene
     cam_pos: torch.Tensor
     cam_R: torch.Tensor
+    cam_noise: cam.SensorNoise
     t: torch.Tensor
     depth: torch.Tensor
     voxels: torch.Tensor
@@ -244,6 +246,7 @@ class BatchedSim:
             rewards={k: zeros for k in ("position_tracking", "orientation_tracking", "smoothness_1", "smoothness_2")},
             done=torch.zeros(n, device=self.device, dtype=torch.bool),
             clock=torch.zeros((), device=self.device, dtype=torch.long),
+            cam_noise=cam.sample_noise(cfg.camera, n, gen, self.device),
         )
         return self.observe(state, T, gen)
 
@@ -270,7 +273,8 @@ class BatchedSim:
         corners = tool_corners(T[:, -1], state.tool_size, state.tool_offset)
         centres, radii = kin.spheres(T)
         costs = cost_fns.cost_indicators(
-            scene_sdf(scene, centres) - radii, scene_sdf(scene, corners), state.protective,
+            scene_sdf(scene, centres) - radii, scene_sdf(scene, corners),
+            cost_fns.gripper_clearance(scene, T[:, -1], self._grip_centre, self._grip_half), state.protective,
             (tcp_pos - state.tcp_pos).norm(dim=-1) / dt, qdot, kin.vmax, self.robot)
         rewards = cost_fns.reward_terms(tcp_pos, state.target_pos, tcp_R, state.target_R,
                                         q_des, state.q_des_1, state.q_des_2)
@@ -354,7 +358,7 @@ class BatchedSim:
             cam.cast(state.cam_pos[sl], state.cam_R[sl], self.rays, prims.chunk(sl), gen)
             for sl in (slice(i, i + cc.env_chunk) for i in range(0, state.q.shape[0], cc.env_chunk))
         ])
-        depth = cam.sensor_effects(clean, self.camera, cc.noise_k, cc.dropout, cc.depth_quantum_m, gen)
+        depth = cam.sensor_effects(clean, self.camera, state.cam_noise, cc.depth_quantum_m, gen)
         E = state.q.shape[0]
         # The point cloud is built with the calibrated (nominal) pose, as on the real system.
         voxels = cam.voxelize(depth, self.cam_pos0.expand(E, 3), self.cam_R0.expand(E, 3, 3), self.rays,

@@ -40,7 +40,7 @@ def occupancy(esdf: torch.Tensor, voxel_m: float) -> torch.Tensor:
 
 
 def occluded(depth_clean: torch.Tensor, o: torch.Tensor, R_cam: torch.Tensor, centres: torch.Tensor,
-             camera: Camera, stride: int, voxel_m: float, dims: tuple[int, int, int]) -> torch.Tensor:
+             camera: Camera, stride: float, voxel_m: float, dims: tuple[int, int, int]) -> torch.Tensor:
     """Cells the camera cannot observe (E, X, Y, Z) bool: outside the image or range, or whose centre lies
     more than half a voxel behind the first surface (noise-free depth (E, H', W')) on its line of sight.
     Uses the true (jittered) camera pose (E, 3), (E, 3, 3)."""
