@@ -34,9 +34,29 @@ demo: setup
 	$(BIN)/cobotguard launch
 
 # The 15 slowest tests close the report: where the time of `make test` goes.
-test: setup
+test: test-setup
 	$(BIN)/ruff check shared services tests training bench
 	$(BIN)/python -m pytest -q --durations=15
+
+# `setup`, with the docker e2e's images (tests/test_docker_e2e.py) built in the background while the virtualenv
+# installs, where a Docker engine answers: from nothing each takes 4-5 minutes on a 2-core machine, mostly
+# waiting on downloads and the image builder, so side by side `make test` is ~4 minutes shorter. The build
+# uses $(PYTHON)'s pip for the wheelhouse (the virtualenv's is being replaced meanwhile); where that pip is
+# missing or the build fails, the e2e's own `make docker-build` builds them and says why.
+DOCKER_BUILD_LOG ?= out/docker-build.log
+.PHONY: test-setup
+test-setup: system-deps
+	@bg=; if docker info >/dev/null 2>&1 && $(PYTHON) -m pip --version >/dev/null 2>&1; then \
+	  mkdir -p $(dir $(DOCKER_BUILD_LOG)); \
+	  echo "== building the docker e2e's images meanwhile (log: $(DOCKER_BUILD_LOG))"; \
+	  $(MAKE) --no-print-directory docker-build HOST_PIP="$(PYTHON) -m pip" >$(DOCKER_BUILD_LOG) 2>&1 & bg=$$!; \
+	fi; \
+	$(MAKE) --no-print-directory $(STAMP); rc=$$?; \
+	if [ -n "$$bg" ]; then \
+	  if wait $$bg; then echo "== docker e2e images ready"; \
+	  else echo "!! background docker build failed (see $(DOCKER_BUILD_LOG)); the docker e2e builds again"; fi; \
+	fi; \
+	exit $$rc
 
 test-fast: setup
 	$(BIN)/python -m pytest -q -m "not slow and not docker and not browser"
