@@ -87,8 +87,16 @@ class PerceptionNet(nn.Module):
 
     def forward(self, voxels: torch.Tensor, prev_occupancy: torch.Tensor, proprio: torch.Tensor):
         """-> latent (B, latent_dim), occupancy logits (B, X, Y, Z), critic (B, 2) = (V_body, V_tool) in [0, 1]."""
-        x = torch.stack([voxels.to(proprio.dtype), prev_occupancy.to(proprio.dtype)], 1)
-        latent = self.to_latent(torch.cat([self.encoder(x), self.proprio(proprio)], -1))
+        return self.head(self.encode(voxels, prev_occupancy, proprio.dtype), proprio)
+
+    def encode(self, voxels: torch.Tensor, prev_occupancy: torch.Tensor, dtype: torch.dtype = torch.float32):
+        """The two grids (B, X, Y, Z) -> encoder features (B, C3 * X/4 * Y/4 * Z/4). Split from :meth:`head` so
+        that a service can encode once per camera frame and run only the head at the control rate."""
+        return self.encoder(torch.stack([voxels.to(dtype), prev_occupancy.to(dtype)], 1))
+
+    def head(self, features: torch.Tensor, proprio: torch.Tensor):
+        """Encoder features (B, F) and proprioception (B, P) -> latent, occupancy logits, critic (as forward)."""
+        latent = self.to_latent(torch.cat([features, self.proprio(proprio)], -1))
         h = self.from_latent(latent).view(-1, self.cfg.channels[2], *self.low)
         logits = self.decoder(h).squeeze(1)
         critic = torch.sigmoid(self.critic(torch.cat([latent, proprio], -1)))
