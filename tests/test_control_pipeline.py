@@ -4,7 +4,7 @@ filter's limits, hold, the arbiter's switch (Eq. 3), the observation builder, th
 import numpy as np
 import pytest
 from cobotguard.control import registry
-from cobotguard.control.arbiter import Arbiter, ArbiterConfig, Decision, critic_value
+from cobotguard.control.arbiter import Arbiter, ArbiterConfig, Decision, critic_unknown, critic_value
 from cobotguard.control.hold import HoldConfig
 from cobotguard.control.kinematics import ArmKinematics
 from cobotguard.control.nominal import NominalConfig, NominalIk
@@ -222,6 +222,39 @@ def test_arbiter_needs_both_policy_and_critic_fresh():
     assert arb.decide(_obs(1.0, critic=(0.9, 0.9)))[0] is Decision.CONTROLLER  # no policy
     assert arb.decide(_obs(1.0, policy=target, critic=(0.9, 0.9), stamp=1.0 - 3 * DT))[0] is Decision.POLICY
     assert arb.decide(_obs(1.0, policy=target, critic=(0.9, 0.9), stamp=1.0 - 4 * DT))[0] is Decision.CONTROLLER
+
+
+def test_an_unknown_critic_counts_as_one(kin):
+    """No depth: perception reports (1.0, 1.0, unknown). The policy passes through if one runs; without one the
+    arm holds (default) or the controller drives (unknown_critic="controller"); a stale unknown is no critic."""
+    unknown = (1.0, 1.0, True)
+    assert critic_value(unknown, "engage") == 1.0 and critic_value((0.1, 0.2, True), "engage") == 1.0
+    assert critic_unknown(unknown) and not critic_unknown((1.0, 1.0)) and not critic_unknown((0.2, 0.3, False))
+    arb = Arbiter(ArbiterConfig(), DT)
+    target = HOME + 0.01
+    d, q, v = arb.decide(_obs(1.0, "engage", target, unknown))
+    assert d is Decision.POLICY and np.array_equal(q, target) and v == 1.0
+    assert arb.decide(_obs(1.0, "engage", None, unknown)) == (Decision.HOLD, None, 1.0)
+    assert arb.decide(_obs(1.0, critic=unknown, stamp=1.0 - 4 * DT))[0] is Decision.CONTROLLER  # stale
+    lenient = Arbiter(ArbiterConfig(unknown_critic="controller"), DT)
+    assert lenient.decide(_obs(1.0, "engage", None, unknown))[0] is Decision.CONTROLLER
+    with pytest.raises(ValueError, match="unknown_critic"):
+        ArbiterConfig(unknown_critic="ignore")
+    # the whole pipeline: with a goal and no policy, an unknown critic holds the last command; a known one resumes
+    core = Core()
+    core.set_goal(Goal((0.5, 0.2, 0.3), (np.pi, 0.0, 0.0)))
+    q, _ = run_ideal(core, HOME, 3)
+    held = core.step(1.0, q, 1.0, critic=unknown, critic_stamp=1.0)
+    assert held.controller == "hold" and np.array_equal(held.q_cmd_rad, q)
+    assert [e[:2] for e in held.events] == [("warn", "critic_unknown_hold")]
+    again = core.step(1.02, q, 1.02, critic=unknown, critic_stamp=1.02)
+    assert again.controller == "hold" and np.array_equal(again.q_cmd_rad, q) and not again.events
+    moving = core.step(1.04, q, 1.04, critic=(0.1, 0.1, False), critic_stamp=1.04)
+    assert moving.controller == "ik" and not np.allclose(moving.q_cmd_rad, q)
+    assert [e[:2] for e in moving.events] == [("info", "critic_unknown_resume")]
+    policy_q = moving.q_cmd_rad + np.array([0.01, 0, 0, 0, 0, 0])
+    out = core.step(1.06, moving.q_cmd_rad, 1.06, policy_q, 1.06, unknown, 1.06)
+    assert out.controller == "policy" and np.allclose(out.q_cmd_rad, policy_q)
 
 
 def test_refine_seeds_the_ik_with_the_policy_and_lands_on_the_nominal_line(kin):

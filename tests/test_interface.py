@@ -60,6 +60,17 @@ def test_decode_errors():
         M.finite_vector([1.0, math.nan, 0, 0, 0, 0], 6, "q")
 
 
+def test_critic_range_and_the_unknown_convention():
+    ok = M.decode_stream("critic", M.Critic(body=0.2, tool=0.9).SerializeToString())
+    assert (ok.body, ok.tool, ok.unknown) == (0.2, 0.9, False)  # a producer without the field: known
+    unknown = M.decode_stream("critic", M.Critic(body=1.0, tool=1.0, unknown=True).SerializeToString())
+    assert unknown.unknown
+    with pytest.raises(M.DecodeError, match="unknown critic reports body = tool = 1.0"):
+        M.decode_stream("critic", M.Critic(body=0.1, tool=1.0, unknown=True).SerializeToString())
+    with pytest.raises(M.DecodeError, match=r"\[0, 1\]"):
+        M.decode_stream("critic", M.Critic(body=1.5, tool=0.0).SerializeToString())
+
+
 def test_schema_descriptor_and_proto_text():
     assert len(M.file_descriptor_set()) > 100
     text = M.proto_text()

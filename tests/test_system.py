@@ -212,7 +212,7 @@ def test_policy_target_passes_through_the_safety_filter(system, session, bus):
         wait_until(lambda: status(session, keys)["controller"] == "policy", 5, what="policy controller")
         wait_until(lambda: np.abs(system.q - far).max() < 1e-3, 10, what="arm at the policy target")
         st = status(session, keys)
-        assert st["critic"] == {"body": 0.95, "tool": 0.1}
+        assert st["critic"] == {"body": 0.95, "tool": 0.1, "unknown": False}
         qs = np.array([c[1] for c in system.cmds[n_cmd:] if c[2] == "policy"])
         assert len(qs) > 5 and np.abs(qs[-1] - far).max() < 1e-9
         steps = np.abs(np.diff(np.vstack([q0, qs]), axis=0))

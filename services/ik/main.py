@@ -31,7 +31,7 @@ from cobotguard.control.pipeline import PipelineConfig, make_pipeline
 from cobotguard.interface import messages as M
 from cobotguard.interface.commands import CommandError, parse_event, parse_goal, parse_mode, parse_stop, parse_tool
 from cobotguard.interface.inbox import CommandInbox
-from cobotguard.node import Latest, Node
+from cobotguard.node import Latest, Node, triggered_ticks
 
 log = logging.getLogger("cobotguard.ik")
 SERVICE = "ik"
@@ -75,12 +75,10 @@ def _policy_target(payload: bytes) -> tuple[np.ndarray, int]:
     return M.finite_vector(pt.q_rad, 6, "PolicyTarget.q_rad"), pt.header.origin_stamp_ns
 
 
-def _critic(payload: bytes) -> tuple[tuple[float, float], int]:
+def _critic(payload: bytes) -> tuple[tuple[float, float, bool], int]:
+    """(V_body, V_tool, unknown): decode_stream checks the range and that an unknown one reads 1.0, 1.0."""
     c = M.decode_stream("critic", payload)
-    v = M.finite_vector([c.body, c.tool], 2, "Critic")
-    if np.any(v < 0) or np.any(v > 1):
-        raise M.DecodeError(f"Critic values must be in [0, 1], got {v.tolist()}")
-    return (float(v[0]), float(v[1])), c.header.origin_stamp_ns
+    return (float(c.body), float(c.tool), bool(c.unknown)), c.header.origin_stamp_ns
 
 
 class IkService:
@@ -219,7 +217,8 @@ class IkService:
             tcp=None if q_meas is None else self.core.tcp(q_meas),
             controller=controller,
             controller_name=self.cfg.controller,
-            critic=None if critic is None else {"body": critic[0], "tool": critic[1]},
+            critic=None if critic is None else {"body": critic[0], "tool": critic[1],
+                                                "unknown": bool(critic[2]) if len(critic) > 2 else False},
             ticks=self.ticks,
             missed_ticks=self.missed,
             commands_coalesced=self._inbox.coalesced,
@@ -234,30 +233,24 @@ class IkService:
         self._state_dirty = False
 
     def run(self, stop: threading.Event) -> None:
-        """Tick on each joint state (at most at ``rate_hz``), or after 1.5 periods without one."""
+        """Tick on each joint state (at most at ``rate_hz``), or after 1.5 periods without one
+        (``node.triggered_ticks``): without joint state the core then holds; with it, never faster than 0.9
+        periods, so the safety filter's per-tick limits stay per-period limits."""
         dt = self.cfg.pipeline.dt_s
         state_period = 1.0 / self.cfg.command_state_hz
-        last_tick = time.monotonic() - dt
-        next_state = last_tick
-        while not stop.is_set():
-            # Without joint state, tick every period anyway (the core then holds); with it, never
-            # faster than 0.9 periods, so the safety filter's per-tick limits stay per-period limits.
-            arrived = self._joint_arrived.wait(timeout=max(0.0, last_tick + 1.5 * dt - time.monotonic()))
-            now = time.monotonic()
-            if arrived and now - last_tick < 0.9 * dt:
-                time.sleep(last_tick + 0.9 * dt - now)
-                now = time.monotonic()
-            elif not arrived and now - last_tick < 1.5 * dt:
-                continue
-            self._joint_arrived.clear()
-            if now - last_tick > 1.5 * dt and self.ticks > 0 and self.joint.value is not None:
-                self.missed += int((now - last_tick) / dt + 0.5) - 1
-            last_tick = now
+        last = [time.monotonic() - dt, 0.0]  # last tick, next command state
+
+        def step(now: float) -> None:
+            if now - last[0] > 1.5 * dt and self.ticks > 0 and self.joint.value is not None:
+                self.missed += int((now - last[0]) / dt + 0.5) - 1
+            last[0] = now
             self.tick(now)
             self.ticks += 1
-            if self._state_dirty or now >= next_state:
+            if self._state_dirty or now >= last[1]:
                 self.publish_command_state()
-                next_state = now + state_period
+                last[1] = now + state_period
+
+        triggered_ticks(stop, self._joint_arrived, dt, step)
 
 
 def run(cfg: IkServiceConfig, bus: BusConfig, stop: threading.Event | None = None) -> int:

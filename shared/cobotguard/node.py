@@ -137,6 +137,25 @@ class Pacer:
         return max(0.0, self.due_s - now_s)
 
 
+def triggered_ticks(hb, arrived: threading.Event, period_s: float, step: Callable[[float], None]) -> None:
+    """Until ``hb`` (a :class:`Heartbeat` or event) is set: ``step(now_s)`` as soon as ``arrived`` is set, but never
+    sooner than 0.9 periods after the last tick (arrivals in between make one tick), and after 1.5 periods
+    without an arrival. For a node that ticks on joint state (lowest latency: compute as soon as the state is
+    there) and must still tick without it, to report that it is stale."""
+    last = time.monotonic() - period_s
+    while not hb.is_set():
+        got = arrived.wait(timeout=max(0.0, last + 1.5 * period_s - time.monotonic()))
+        now = time.monotonic()
+        if got and now - last < 0.9 * period_s:
+            hb.wait(last + 0.9 * period_s - now)
+            now = time.monotonic()
+        elif not got and now - last < 1.5 * period_s:
+            continue
+        arrived.clear()
+        last = now
+        step(now)
+
+
 # ---------------------------------------------------------------------------------------------- supervision
 class Heartbeat:
     """What a supervised worker runs on: the node's stop event, whose ``is_set()`` and ``wait()`` also

@@ -5,12 +5,18 @@ environment). With a fresh policy target and a fresh critic:
 - V < threshold (0.8): the state is safe, the policy's target *seeds* the iterative IK (precision);
 - V >= threshold: the policy's target is used directly (reactive avoidance).
 Without both (no policy running, or either stream stale), the pipeline's own controller drives the arm.
+
+An *unknown* critic (perception has no fresh depth: ``Critic.unknown``, a reading (V_body, V_tool, True)) counts
+as V = 1.0, the most dangerous value: a fresh policy target passes through; without one the arm holds
+(``unknown_critic = "hold"``, the default) or, if so configured, the pipeline's controller drives as without
+perception (``"controller"``). A critic stream that stops altogether is the staleness rule above.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import Enum
+from typing import Literal
 
 import numpy as np
 
@@ -21,23 +27,35 @@ from cobotguard.control.observation import Observation
 class ArbiterConfig:
     critic_threshold: float = 0.8  # paper Section I-B
     policy_stale_ticks: int = 3  # policy target / critic older than this many periods are ignored
+    unknown_critic: Literal["hold", "controller"] = "hold"
+    """A fresh unknown critic and no policy: ``hold`` the arm, or let the ``controller`` drive."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.critic_threshold < 1.0:
             raise ValueError(f"critic_threshold must be in (0, 1), got {self.critic_threshold}")
         if self.policy_stale_ticks < 1:
             raise ValueError("policy_stale_ticks must be >= 1")
+        if self.unknown_critic not in ("hold", "controller"):
+            raise ValueError(f"unknown_critic must be 'hold' or 'controller', got {self.unknown_critic!r}")
 
 
 class Decision(Enum):
     CONTROLLER = "controller"  # no usable policy input: the pipeline's controller drives
     REFINE = "refine"  # V < threshold: the policy target seeds the iterative IK
     POLICY = "policy"  # V >= threshold: the policy target passes through
+    HOLD = "hold"  # the critic is unknown and no policy runs: hold the arm
 
 
-def critic_value(critic: tuple[float, float], mode: str) -> float:
-    """Eq. 3: V = max(V_body, V_tool); V_tool counts only in Protective mode."""
-    body, tool = critic
+def critic_unknown(critic: tuple) -> bool:
+    """A critic reading (V_body, V_tool) or (V_body, V_tool, unknown): True if perception says it cannot tell."""
+    return len(critic) > 2 and bool(critic[2])
+
+
+def critic_value(critic: tuple, mode: str) -> float:
+    """Eq. 3: V = max(V_body, V_tool); V_tool counts only in Protective mode. Unknown: 1.0."""
+    if critic_unknown(critic):
+        return 1.0
+    body, tool = critic[:2]
     return max(body, tool) if mode == "protective" else body
 
 
@@ -49,7 +67,10 @@ class Arbiter:
         """(decision, (6,) policy target or None, V or None)."""
         max_age = self.cfg.policy_stale_ticks * self.dt_s + 1e-9
         pt, cr = obs.policy_target, obs.critic
-        if pt is None or cr is None or pt.age_s(obs.now_s) > max_age or cr.age_s(obs.now_s) > max_age:
+        policy_fresh = pt is not None and pt.age_s(obs.now_s) <= max_age
+        if cr is not None and cr.age_s(obs.now_s) <= max_age and critic_unknown(cr.value) and not policy_fresh:
+            return (Decision.HOLD if self.cfg.unknown_critic == "hold" else Decision.CONTROLLER), None, 1.0
+        if not policy_fresh or cr is None or cr.age_s(obs.now_s) > max_age:
             return Decision.CONTROLLER, None, None
         v = critic_value(cr.value, obs.command.mode)
         q = np.asarray(pt.value, dtype=float)

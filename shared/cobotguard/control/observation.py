@@ -65,7 +65,7 @@ class Observation:
     command: CommandState
     joints: Stamped | None = None  # value: (q_rad (6,), qd_rad_s (6,) or None)
     policy_target: Stamped | None = None  # value: (6,) joint target of the policy [rad]
-    critic: Stamped | None = None  # value: (V_body, V_tool), each in [0, 1]
+    critic: Stamped | None = None  # value: (V_body, V_tool[, unknown]), each V in [0, 1] (arbiter.critic_unknown)
     declared: frozenset[str] = frozenset()
     _inputs: Mapping[str, Stamped | None] = field(default_factory=dict, repr=False)
 

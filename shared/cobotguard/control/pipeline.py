@@ -9,6 +9,7 @@ Per tick:
    stopped or no goal -> hold;
 2. arbiter (Eq. 3): a fresh policy target + critic -> pass the policy through (V >= 0.8) or seed the
    nominal IK with it (V < 0.8); otherwise the pipeline's controller (registry) proposes the target;
+   an unknown critic (no depth) counts as V = 1.0: the policy passes through, or without one the arm holds;
 3. safety filter (the last stage before the robot): joint limits, joint and TCP speed, non-finite -> hold.
 """
 
@@ -70,11 +71,12 @@ class ControlPipeline:
         self.filter = SafetyFilter(SafetyLimits.from_robot(robot, cfg.dt_s), nominal.kin.tcp_position)
         self.q_cmd: np.ndarray | None = None
         self.active = HOLD
+        self.blind = False  # holding for an unknown critic (events on the way in and out)
 
     def reset(self) -> None:
         self.controller.reset()
         self.hold = Hold(self.cfg.hold, self.cfg.dt_s)
-        self.q_cmd, self.active = None, HOLD
+        self.q_cmd, self.active, self.blind = None, HOLD, False
 
     def step(self, obs: Observation) -> TickOutput:
         events: list[Event] = []
@@ -87,6 +89,14 @@ class ControlPipeline:
             return self._hold(events)
         self.nominal.set_goal(command.goal)
         decision, q_policy, v = self.arbiter.decide(obs)
+        if (decision is Decision.HOLD) != self.blind:
+            self.blind = decision is Decision.HOLD
+            events.append(("warn", "critic_unknown_hold", "perception reports the critic unknown (no depth) and "
+                           "no policy runs: holding the arm until it sees again") if self.blind else
+                          ("info", "critic_unknown_resume", "the critic is known again (or a policy runs): "
+                           "resuming"))
+        if decision is Decision.HOLD:
+            return self._hold(events)
         if decision is Decision.POLICY:
             active, q_req = POLICY, q_policy
         elif decision is Decision.REFINE:

@@ -90,6 +90,7 @@ SCHEMAS: dict[str, list[tuple[str, str, bool]]] = {
         ("header", "Header", False),
         ("body", "double", False),  # V_C_body in [0, 1]
         ("tool", "double", False),  # V_C_tool in [0, 1]
+        ("unknown", "bool", False),  # perception cannot tell (no fresh depth): body = tool = 1.0, docs/control.md
     ],
     "PolicyTarget": [
         ("header", "Header", False),
@@ -252,6 +253,8 @@ def _check_critic(m) -> None:
     v = finite_vector([m.body, m.tool], 2, "Critic")
     if np.any(v < 0) or np.any(v > 1):
         raise DecodeError(f"Critic values must be in [0, 1], got {v.tolist()}")
+    if m.unknown and not np.all(v == 1.0):
+        raise DecodeError(f"Critic: an unknown critic reports body = tool = 1.0, got {v.tolist()}")
 
 
 def _check_depth(m) -> None:
