@@ -104,7 +104,8 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
     bar = tqdm(total=args.episodes, desc=f"eval {args.controller} {args.mode}", unit="ep", disable=not progress)
     while done < args.episodes:
         n = min(args.batch, args.episodes - done)
-        sim = BatchedSim(task, n, device)
+        # A controller without perception inputs needs no camera: the sim then skips rendering.
+        sim = BatchedSim(task, n, device, render=bool(registry.spec(args.controller).needs))
         nominal = BatchedNominal(sim.kin, dt_s=task.control_dt_s)
 
         def controller(s, st, nominal=nominal):

@@ -46,6 +46,8 @@ class PerceptionTrainConfig:
     camera_period: int = 3
     """render every n-th control step: 3 = 16.7 Hz, the deployed camera's ~15 Hz (the recurrent memory then
     learns to hold between frames, as it must on the bus)"""
+    camera_stride: float = 0.0
+    """camera ray stride in pixels; 0 keeps the task's (1.5). A coarser one trains faster (see docs/training_sim.md)"""
     unroll: int = 16
     """control steps per iteration: the BPTT window of the recurrent prediction"""
     iterations: int = 2000
@@ -116,7 +118,10 @@ class PerceptionTrainer:
         self.gen = torch.Generator(device=self.device).manual_seed(cfg.seed)
         torch.manual_seed(cfg.seed)
         task = TASKS[cfg.task]
-        task = dataclasses.replace(task, camera=dataclasses.replace(task.camera, period_steps=cfg.camera_period))
+        cam_cfg = dataclasses.replace(task.camera, period_steps=cfg.camera_period)
+        if cfg.camera_stride > 0:
+            cam_cfg = dataclasses.replace(cam_cfg, stride=cfg.camera_stride)
+        task = dataclasses.replace(task, camera=cam_cfg)
         self.sim = BatchedSim(task, cfg.num_envs, self.device)
         self.nominal = BatchedNominal(self.sim.kin, dt_s=self.sim.cfg.control_dt_s)
         self.model = PerceptionNet(cfg.model).to(self.device)
