@@ -83,3 +83,20 @@ def test_model_file_roundtrip_and_bad_files(tmp_path):
     torch.save({"format": "other"}, tmp_path / "other.pt")
     with pytest.raises(CheckpointError, match="not a cobotguard perception model"):
         load_model(tmp_path / "other.pt")
+
+
+def test_quality_metrics_hand_checked_and_evaluate_smoke(tmp_path):
+    import numpy as np
+    from cobotguard.learn.perception import save_model
+    from cobotguard_train.perception.evaluate import auroc, evaluate, future_within, mc_values
+
+    assert auroc(np.array([0.1, 0.2, 0.8, 0.9]), np.array([False, False, True, True])) == 1.0
+    assert auroc(np.array([0.9, 0.8, 0.2, 0.1]), np.array([False, False, True, True])) == 0.0
+    assert auroc(np.array([0.5, 0.5, 0.5, 0.5]), np.array([False, True, False, True])) == 0.5
+    c = np.array([[0.0], [0.0], [1.0], [0.0]])
+    assert np.allclose(mc_values(c, 0.5)[:, 0], [0.25, 0.5, 1.0, 0.0])
+    assert future_within(c, 1)[:, 0].tolist() == [False, True, True, False]
+    save_model(tmp_path / "m.pt", PerceptionNet(), {"camera_stride": 4.0, "camera_period_steps": 3})
+    out = evaluate(str(tmp_path / "m.pt"), envs=2, steps=3, seed=1)
+    for k in ("iou", "iou_visible", "iou_occluded", "critic_body_ece", "switch_rate_at_0.8"):
+        assert 0.0 <= out[k] <= 1.0, k

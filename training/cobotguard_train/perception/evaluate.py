@@ -1,0 +1,173 @@
+"""Quality of a perception model on held-out episodes of the training simulator (the model card's figures).
+
+    python -m cobotguard_train.perception.evaluate --model models/perception.pt --envs 64 --steps 500 --seed 123
+
+Rolls out the nominal controller (the controller the critic estimates, Eq. 1) in ``envs`` aligned episodes with a
+seed the training never used, runs the model recurrently as deployed (its own prediction fed back, a new frame
+every ``camera_period`` ticks at the model's training stride), and reports:
+- occupancy IoU over all cells, the visible ones and the occluded ones (the ``occluded`` label);
+- recall on obstacle cells within 0.1 m of the robot's collision spheres;
+- self-filtering: the fraction of cells inside the robot's spheres or the tool box (not obstacle) predicted occupied;
+- critic: AUROC of V_body for "a body collision within the next 1 s" (V_tool likewise in Protective mode),
+  calibration against the Monte-Carlo values of Eq. 1 (c + (1 - c) gamma G', per episode), and the share of
+  ticks at which the switch (V = max(V_body, V_tool in Protective) >= 0.8) would hand over to the policy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+
+import numpy as np
+import torch
+from cobotguard.learn.perception import JOINT_HISTORY, load_model, proprio_vector
+
+from ..sim.config import TASKS
+from ..sim.env import BatchedSim
+from ..sim.nominal import BatchedNominal, nominal_action
+
+
+def auroc(score: np.ndarray, label: np.ndarray) -> float:
+    """Area under the ROC curve by the rank-sum (Mann-Whitney) statistic; NaN without both classes."""
+    pos, neg = label.sum(), (~label).sum()
+    if pos == 0 or neg == 0:
+        return float("nan")
+    order = np.argsort(score, kind="mergesort")
+    ranks = np.empty(len(score))
+    ranks[order] = np.arange(1, len(score) + 1)
+    # ties share their mean rank
+    s_sorted = score[order]
+    i = 0
+    while i < len(s_sorted):
+        j = i
+        while j + 1 < len(s_sorted) and s_sorted[j + 1] == s_sorted[i]:
+            j += 1
+        if j > i:
+            ranks[order[i:j + 1]] = (i + j + 2) / 2.0
+        i = j + 1
+    return float((ranks[label].sum() - pos * (pos + 1) / 2) / (pos * neg))
+
+
+def mc_values(c: np.ndarray, gamma: float) -> np.ndarray:
+    """Eq. 1 per episode: G_t = c_t + (1 - c_t) gamma G_{t+1}, G beyond the end = 0. c (T, E) -> (T, E)."""
+    G = np.zeros_like(c)
+    nxt = np.zeros(c.shape[1])
+    for t in range(c.shape[0] - 1, -1, -1):
+        nxt = c[t] + (1 - c[t]) * gamma * nxt
+        G[t] = nxt
+    return G
+
+
+def future_within(c: np.ndarray, horizon: int) -> np.ndarray:
+    """(T, E) costs -> (T, E) bool: a cost at some step in [t, t + horizon]."""
+    T = c.shape[0]
+    out = np.zeros_like(c, dtype=bool)
+    for t in range(T):
+        out[t] = c[t:t + horizon + 1].max(0) > 0
+    return out
+
+
+def _robot_cells(sim: BatchedSim, state) -> torch.Tensor:
+    """(E, X, Y, Z) bool: cell centres inside a collision sphere of the robot or inside the tool box."""
+    T = sim.kin.link_transforms(state.q)
+    c, r = sim.kin.spheres(T)
+    pts = sim.centres.reshape(1, -1, 3)  # (1, N, 3)
+    inside = ((pts[:, :, None] - c[:, None]).norm(dim=-1) < r).any(-1)  # (E, N)
+    T_tcp = T[:, -1]
+    local = (pts - T_tcp[:, None, :3, 3] - (T_tcp[:, :3, :3] @ state.tool_offset.unsqueeze(-1)).squeeze(-1)[:, None])
+    local = local @ T_tcp[:, :3, :3]  # into the tool frame
+    in_tool = (local.abs() <= state.tool_size[:, None] / 2).all(-1)
+    return (inside | in_tool).reshape(-1, *sim.dims)
+
+
+def _near_robot(sim: BatchedSim, state, dist_m: float) -> torch.Tensor:
+    """(E, X, Y, Z) bool: cell centres within ``dist_m`` of a robot collision sphere's surface."""
+    T = sim.kin.link_transforms(state.q)
+    c, r = sim.kin.spheres(T)
+    pts = sim.centres.reshape(1, -1, 3)
+    d = ((pts[:, :, None] - c[:, None]).norm(dim=-1) - r).min(-1).values
+    return (d < dist_m).reshape(-1, *sim.dims)
+
+
+@torch.no_grad()
+def evaluate(model_path: str, envs: int = 64, steps: int = 500, seed: int = 123, task: str = "default",
+             mode: str = "mixed", gamma: float = 0.99, device: str = "cpu") -> dict:
+    model, info = load_model(model_path, device)
+    base = TASKS[task]
+    cam = dataclasses.replace(base.camera, stride=float(info.get("camera_stride", base.camera.stride)),
+                              period_steps=int(info.get("camera_period_steps", 3)))
+    prot = {"mixed": base.protective_prob, "protective": 1.0, "engage": 0.0}[mode]
+    cfg = dataclasses.replace(base, camera=cam, protective_prob=prot)
+    sim = BatchedSim(cfg, envs, device)
+    nominal = BatchedNominal(sim.kin, dt_s=cfg.control_dt_s)
+    gen = torch.Generator(device=device).manual_seed(seed)
+    state = sim.reset_aligned(gen)
+    prev = torch.zeros(envs, *sim.dims, device=device)
+    acc = {"inter": 0, "union": 0, "inter_v": 0, "union_v": 0, "inter_o": 0, "union_o": 0, "near": 0, "near_hit": 0,
+           "self": 0, "self_fp": 0}
+    V, C = [], []
+    prot_mask = state.protective.cpu().numpy()
+    for _ in range(min(steps, cfg.episode_steps)):
+        state = sim.step(state, nominal_action(sim, state, nominal), gen, auto_reset=False)
+        prop = proprio_vector(state.q_hist[:, :JOINT_HISTORY], state.target_pos, state.target_R, state.protective,
+                              state.tool_size, state.tool_offset)
+        _, logits, critic = model(state.voxels.float(), prev, prop)
+        prev = torch.sigmoid(logits)
+        pred, lab, occl = logits > 0, state.occupancy, state.occluded
+        for key, m in (("", None), ("_v", ~occl), ("_o", occl)):
+            p, lb = (pred, lab) if m is None else (pred & m, lab & m)
+            acc["inter" + key] += int((p & lb).sum())
+            acc["union" + key] += int((p | lb).sum())
+        near = _near_robot(sim, state, 0.1) & lab
+        acc["near"] += int(near.sum())
+        acc["near_hit"] += int((near & pred).sum())
+        selfc = _robot_cells(sim, state) & ~lab
+        acc["self"] += int(selfc.sum())
+        acc["self_fp"] += int((selfc & pred).sum())
+        V.append(critic.cpu().numpy())
+        C.append(torch.stack([state.costs["collision"], state.costs["tool_violation"]], -1).cpu().numpy())
+    V, C = np.stack(V), np.stack(C)  # (T, E, 2)
+    G = np.stack([mc_values(C[..., k], gamma) for k in range(2)], -1)
+    horizon = int(round(1.0 / cfg.control_dt_s))
+    soon_body = future_within(C[..., 0], horizon)
+    out = {
+        "model": str(model_path), "train": info, "envs": envs, "steps": V.shape[0], "seed": seed, "mode": mode,
+        "iou": acc["inter"] / max(acc["union"], 1), "iou_visible": acc["inter_v"] / max(acc["union_v"], 1),
+        "iou_occluded": acc["inter_o"] / max(acc["union_o"], 1),
+        "recall_near_robot_0.1m": acc["near_hit"] / acc["near"] if acc["near"] else float("nan"),
+        "near_robot_obstacle_cells": acc["near"],
+        "self_cells_predicted_occupied": acc["self_fp"] / acc["self"] if acc["self"] else float("nan"),
+        "critic_body_auroc_1s": auroc(V[..., 0].ravel(), soon_body.ravel()),
+        "body_collision_within_1s_rate": float(soon_body.mean()),
+    }
+    if prot_mask.any():
+        soon_tool = future_within(C[..., 1], horizon)[:, prot_mask]
+        out["critic_tool_auroc_1s_protective"] = auroc(V[:, prot_mask, 1].ravel(), soon_tool.ravel())
+    bins = np.clip((V[..., 0].ravel() * 10).astype(int), 0, 9)
+    g = G[..., 0].ravel()
+    cal = [[round(float(V[..., 0].ravel()[bins == b].mean()), 3), round(float(g[bins == b].mean()), 3),
+            int((bins == b).sum())] for b in range(10) if (bins == b).any()]
+    out["critic_body_calibration"] = cal  # [mean V, mean Monte-Carlo value, ticks] per V decile
+    out["critic_body_ece"] = float(sum(abs(v - m) * n for v, m, n in cal) / max(sum(n for *_, n in cal), 1))
+    Vs = np.where(prot_mask[None], V.max(-1), V[..., 0])
+    out["switch_rate_at_0.8"] = float((Vs >= 0.8).mean())
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m cobotguard_train.perception.evaluate",
+                                 description=__doc__.splitlines()[0])
+    ap.add_argument("--model", required=True)
+    ap.add_argument("--envs", type=int, default=64)
+    ap.add_argument("--steps", type=int, default=500)
+    ap.add_argument("--seed", type=int, default=123)
+    ap.add_argument("--mode", default="mixed", choices=("mixed", "engage", "protective"))
+    ap.add_argument("--device", default="cpu")
+    a = ap.parse_args(argv)
+    print(json.dumps(evaluate(a.model, a.envs, a.steps, a.seed, mode=a.mode, device=a.device), indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
