@@ -175,15 +175,17 @@ def use_compiled(enabled: bool = True) -> None:
 
 
 def cast(o: torch.Tensor, R_cam: torch.Tensor, rays: Rays, prims: RenderPrims,
-         gen: torch.Generator | None) -> torch.Tensor:
+         gen: torch.Generator | None, eager: bool = False) -> torch.Tensor:
     """Camera origins (E, 3) and rotations R_base_cam (E, 3, 3) -> noise-free depth (E, H', W') [m], +inf on a miss.
 
     The tool box is volumetric: a crossing ray stops inside it with probability ``tool_fill``, at a depth
     uniform between entry and exit, so the camera sees a cloud of points inside the tool region (Fig. 3B).
+    ``eager`` bypasses the compiled ray tests: for batches of varying size (the few envs that reset in a step),
+    which would make ``torch.compile`` (static shapes) recompile per size and fall back to eager anyway.
     """
     E = o.shape[0]
     d = torch.einsum("eij,rj->eri", R_cam, rays.dirs_cam[rays.cast_index])  # (E, Rc, 3) in base
-    t, t_in, t_out = _intersect(o, d, prims)
+    t, t_in, t_out = (intersect if eager else _intersect)(o, d, prims)
     u = torch.rand(t_in.shape, generator=gen, device=o.device)
     stops = (torch.rand(t_in.shape, generator=gen, device=o.device) < prims.tool_fill[:, None]) & (t_in < INF)
     t = torch.minimum(t, torch.where(stops, t_in + u * (t_out - t_in), INF))

@@ -355,7 +355,8 @@ class BatchedSim:
             return state.replace(esdf=esdf, occupancy=lab.occupancy(esdf, cfg.voxel_m))
         prims = self.render_prims(state, T)
         clean = torch.cat([
-            cam.cast(state.cam_pos[sl], state.cam_R[sl], self.rays, prims.chunk(sl), gen)
+            cam.cast(state.cam_pos[sl], state.cam_R[sl], self.rays, prims.chunk(sl), gen,
+                     eager=state.q.shape[0] != self.num_envs)  # a subset (resetting envs): sizes vary
             for sl in (slice(i, i + cc.env_chunk) for i in range(0, state.q.shape[0], cc.env_chunk))
         ])
         depth = cam.sensor_effects(clean, self.camera, state.cam_noise, cc.depth_quantum_m, gen)
