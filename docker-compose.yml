@@ -94,7 +94,20 @@ services:
     depends_on: *needs-router
     healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "ik", "--quiet"] }
 
-  # perception (planned; profile gpu, image learn): its block appears here when services/perception/main.py exists.
+  # perception (torch, image learn) runs in the gpu profile only, on the GPU; the default profile stays
+  # torch-free. Its model comes from the checkout's models/ (read-only); on the CPU it runs with `cobotguard
+  # launch` or `cobotguard perception`.
+  perception:
+    <<: *service
+    image: cobotguard:learn
+    build: { <<: *build, target: learn }
+    profiles: ["gpu"]
+    deploy: *gpu
+    command: perception --device cuda ${COBOTGUARD_PERCEPTION_ARGS:-}
+    volumes:
+      - ./models:/var/lib/cobotguard/models:ro
+    depends_on: *needs-router
+    healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "perception", "--quiet"] }
 
   # policy (planned; profile gpu, image learn): its block appears here when services/policy/main.py exists.
 

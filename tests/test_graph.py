@@ -106,6 +106,24 @@ def test_docker_compose_accepts_the_generated_files(tmp_path):
         assert r.returncode == 0, f"{name}: {r.stderr}"
 
 
+def test_launch_skips_a_node_whose_model_file_is_missing(tmp_path, monkeypatch):
+    """make demo runs before models/perception.pt exists: launch leaves perception out and says which file."""
+    from cobotguard.launch import nodes_to_start
+
+    perception = graph.by_name("perception")
+    assert perception.requires == ("models/perception.pt",) and perception.available()
+    monkeypatch.chdir(tmp_path)
+    nodes, skipped = nodes_to_start()
+    assert "perception" not in [n.name for n in nodes] and {"router", "sim", "ik"} <= {n.name for n in nodes}
+    assert skipped == [line for line in skipped if "perception skipped: models/perception.pt does not exist" in line]
+    assert len(skipped) == 1
+    (tmp_path / "models").mkdir()
+    (tmp_path / "models" / "perception.pt").write_bytes(b"")
+    nodes, skipped = nodes_to_start(["ik"])
+    assert not skipped and [n.name for n in nodes] == ["router", "ik"]
+    assert [n.name for n in nodes_to_start(["perception"])[0]] == ["router", "perception"]
+
+
 def test_environment_per_role():
     router, sim = graph.by_name("router"), graph.by_name("sim")
     assert graph.environment(router, "tcp/127.0.0.1:7000", "tcp/127.0.0.1:0") == {

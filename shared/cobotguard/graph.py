@@ -53,7 +53,12 @@ class NodeSpec:
     ports: tuple[str, ...] = ()
     """Compose port mappings, published on the host's loopback only."""
     volumes: tuple[str, ...] = ()
-    """Compose volumes (``name:/path``; the names are declared once at the end of the file)."""
+    """Compose volumes (``name:/path``; the names are declared once at the end of the file) or bind mounts of the
+    checkout (``./dir:/path[:ro]``)."""
+    requires: tuple[str, ...] = ()
+    """Files it cannot start without (a model file), relative to the working directory (the checkout, for ``make
+    demo``): ``cobotguard launch`` skips the node, saying which is missing, rather than restart a process that
+    exits at once."""
     compose_note: str = ""
     """Comment above its compose block (why it is configured the way it is)."""
     entry: str = "main"
@@ -82,6 +87,12 @@ class NodeSpec:
         """Compose: the variable with extra ``cobotguard <name>`` arguments (none for the router)."""
         return "" if self.router else f"COBOTGUARD_{self.name.upper()}_ARGS"
 
+    def missing(self) -> list[str]:
+        """Its :attr:`requires` that do not exist (relative to the working directory)."""
+        from pathlib import Path
+
+        return [f for f in self.requires if not Path(f).is_file()]
+
     def available(self) -> bool:
         """Its service module is installed (it has landed)."""
         try:
@@ -103,7 +114,11 @@ NODES: tuple[NodeSpec, ...] = (
                           "state appears."),
     NodeSpec("perception", "3D-CNN encoder-decoder and safety critic",
              reads=("depth", "joint_state", "command_state"), writes=("voxels", "occupancy", "latent", "critic"),
-             image="learn", profile="gpu"),
+             image="learn", profile="gpu", compose_args=("--device", "cuda"),
+             volumes=("./models:/var/lib/cobotguard/models:ro",), requires=("models/perception.pt",),
+             compose_note="perception (torch, image learn) runs in the gpu profile only, on the GPU; the default "
+                          "profile stays torch-free. Its model comes from the checkout's models/ (read-only); on "
+                          "the CPU it runs with `cobotguard launch` or `cobotguard perception`."),
     NodeSpec("policy", "P3O policy", reads=("joint_state", "latent", "command_state"),
              writes=("policy_target",), image="learn", profile="gpu"),
     NodeSpec("dashboard", "viser web UI: controls and live views",
@@ -323,7 +338,8 @@ def _wrap(text: str, width: int = 110) -> list[str]:
 def compose_yaml(exists=lambda n: n.available()) -> str:
     """docker-compose.yml for the graph: one block per node that exists, a commented slot per planned one."""
     blocks = [_compose_block(n, exists(n)) for n in NODES]
-    volumes = sorted({v.split(":", 1)[0] for n in NODES if exists(n) for v in n.volumes})
+    volumes = sorted({v.split(":", 1)[0] for n in NODES if exists(n) for v in n.volumes
+                      if not v.startswith((".", "/"))})  # bind mounts are not named volumes
     text = _COMPOSE_HEAD + "\n\n".join("\n".join(b) for b in blocks) + "\n\n" + _COMPOSE_TAIL
     if volumes:
         text += "\nvolumes:\n" + "".join(f"  {v}:\n" for v in volumes)

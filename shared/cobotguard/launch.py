@@ -3,7 +3,9 @@
 The graph is data (:data:`cobotguard.graph.NODES`): every node of it that exists is started, in its order,
 as ``cobotguard <node>`` with its bus environment (:func:`cobotguard.graph.environment`), supervised
 (restarted with back-off when it exits: a crash, or exit 70 from a node whose supervised loop crashed), and
-stopped with SIGTERM on Ctrl-C. Logs go to ``--log-dir`` (default ``runs/launch``).
+stopped with SIGTERM on Ctrl-C. A node whose required files are missing (perception before
+``models/perception.pt`` exists: ``NodeSpec.requires``) is skipped with a line that names the file, so ``make
+demo`` runs without a trained model. Logs go to ``--log-dir`` (default ``runs/launch``).
 """
 
 from __future__ import annotations
@@ -100,6 +102,15 @@ class Launcher:
                 p.kill()
 
 
+def nodes_to_start(only: list[str] | None = None) -> tuple[list[NodeSpec], list[str]]:
+    """The nodes to start, in order (those that exist; with ``only``, those and the router), and a line for each
+    node left out because a file it requires is missing."""
+    nodes = [n for n in NODES if n.available() and (not only or n.name in only or n.router)]
+    skipped = [f"[launch] {n.name} skipped: {', '.join(n.missing())} does not exist (train one with `cobotguard "
+               f"train {n.name}`; `cobotguard {n.name} --help` for its options)" for n in nodes if n.missing()]
+    return [n for n in nodes if not n.missing()], skipped
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="cobotguard launch", description=__doc__.splitlines()[0])
     ap.add_argument("--only", nargs="*", help="start only these services (router is always started)")
@@ -107,7 +118,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--port", type=int, default=int(os.environ.get("COBOTGUARD_ROUTER_PORT", "7447")))
     ap.add_argument("--scenario", default=None, help="scenario the sim starts with (name or file)")
     a = ap.parse_args(argv)
-    nodes = [n for n in NODES if n.available() and (not a.only or n.name in a.only or n.router)]
+    nodes, skipped = nodes_to_start(a.only)
+    for line in skipped:
+        print(line, flush=True)
     endpoint = f"tcp/127.0.0.1:{a.port}"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     node_env = {n.name: dict(env, **environment(n, endpoint, listen="tcp/127.0.0.1:0")) for n in nodes}
