@@ -90,7 +90,9 @@ def page(dashboard_url):
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
         try:
-            pg = browser.new_page(viewport={"width": 1600, "height": 1000})
+            # The docs' picture at 1600 x 1000; the tests at 1280 x 800, 0.6 of the pixels to draw in software
+            w, h = (1600, 1000) if os.environ.get("COBOTGUARD_DASHBOARD_SCREENSHOT") else (1280, 800)
+            pg = browser.new_page(viewport={"width": w, "height": h})
             pg.set_default_timeout(120_000)  # software WebGL on a shared 2-core machine can take its time
             pg.goto(dashboard_url)
             pg.get_by_text("Send goal").wait_for(timeout=60_000)
@@ -328,11 +330,14 @@ def test_perception_views_scenario_and_screenshot(page, commands, session, bus, 
             out = os.environ.get("COBOTGUARD_DASHBOARD_SCREENSHOT")
             if out:
                 time.sleep(4.0)  # the picture in the docs: let the critic plot scroll
-            # Hide the software-WebGL and rejection toasts for the picture, then keep it.
-            page.evaluate("document.querySelectorAll('.mantine-Notification-root').forEach(e => e.remove())")
+            # Hide the software-WebGL and rejection toasts for the picture, then keep it. By a style sheet of
+            # our own: toasts taken out of the DOM behind React's back made it unmount the whole page when they
+            # timed out (no canvas, no panel for the next tests).
+            toasts = page.add_style_tag(content=".mantine-Notification-root { display: none !important; }")
             page.evaluate("document.querySelectorAll('*').forEach(e => { if (e.scrollTop) e.scrollTop = 0; })")
             out = out or str(tmp_path / "dashboard.png")
             page.screenshot(path=out)
+            toasts.evaluate("e => e.remove()")
         assert _non_background_fraction(_pixels(Path(out).read_bytes())) > 0.10
     finally:
         stop.set()

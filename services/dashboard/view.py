@@ -62,7 +62,6 @@ class DashboardView:
         self.command_state: dict | None = None
         self.sim_time_s: float | None = None
         self.q = np.array(INDY7.q_home_rad)
-        self._sys_mode: str | None = None
         self._sys_tool: dict | None = None
         self._texts: dict[str, str] = {}
         self._drawn_obstacles: tuple = ()  # the drawn obstacles less their positions
@@ -308,10 +307,12 @@ class DashboardView:
             self.goal_accepted.position = goal.get("position", HOME_GOAL_M)
             self.goal_accepted.wxyz = goal_wxyz(goal.get("rpy", DEFAULT_RPY))
         self.goal_accepted.visible = isinstance(goal, dict)
-        # Follow what the system runs (at start, and whenever any client changes it), but only on a change
-        # of the system's value, so a user's unsent slider edits are not overwritten twice a second.
-        if cs.get("mode") in ("engage", "protective") and cs["mode"] != self._sys_mode:
-            self._sys_mode = cs["mode"]
+        # Follow what the system runs (at start, and whenever any client changes it). The mode dropdown sends on
+        # every pick, so it has no unsent edit to keep: it is compared with itself. (Compared with the last mode
+        # seen, it stayed wrong when the render loop missed a sample: this dashboard's pick and another client's,
+        # both taken within one frame.) The tool sliders hold unsent edits: only a change of the system's tool
+        # moves them, so they are not overwritten twice a second.
+        if cs.get("mode") in ("engage", "protective") and self.mode.value != cs["mode"].capitalize():
             self.mode.value = cs["mode"].capitalize()
         tool = cs.get("tool") or {}
         if tool != self._sys_tool:
