@@ -282,3 +282,16 @@ def test_velocity_feed_forward_tracks_a_moving_target_closely():
         w.step(0.02)
     np.testing.assert_allclose(w.q, q, atol=1e-3)
     np.testing.assert_allclose(w.q_cmd, q)
+
+
+def test_moving_obstacles_may_leave_the_scenario_bounds_without_crashing():
+    """crossing_0.2's obstacle leaves the +-3 m bound a scenario file must start within after ~17 s; the world
+    keeps reporting it (status, ground truth) instead of raising."""
+    from cobotguard.scenario import load_scenario
+    from cobotguard.sim.world import SimWorld
+
+    w = SimWorld(load_scenario("crossing_0.2"))
+    w.data.time = 30.0  # obstacles move kinematically with time since spawn
+    w.step(0.02)
+    far = [ob for ob in w.current_obstacles() if max(abs(v) for v in ob.position[:2]) > 3.0]
+    assert far and w.status()["obstacles"]

@@ -317,11 +317,17 @@ class SimWorld:
         return self._ob_p0 + self._ob_v * (self.data.time - self._spawn_t)
 
     def current_obstacles(self) -> tuple[Obstacle, ...]:
-        """The obstacles as they are now (``position`` = current centre)."""
-        from dataclasses import replace
+        """The obstacles as they are now (``position`` = current centre). Not re-validated: a moving obstacle may
+        leave the bounds a scenario file must start within (it crashed the sim's physics loop at 17.5 s of
+        ``crossing_0.2``); it is still the state of the world, to report and to score."""
+        import copy
 
-        return tuple(replace(ob, position=tuple(p.tolist())) for ob, p in zip(self.obstacles,
-                                                                               self.obstacle_positions()))
+        out = []
+        for ob, p in zip(self.obstacles, self.obstacle_positions()):
+            now = copy.copy(ob)
+            object.__setattr__(now, "position", tuple(float(v) for v in p))
+            out.append(now)
+        return tuple(out)
 
     def tool_corners(self) -> np.ndarray:
         """(8, 3) corners of the tool region in base [m]."""
