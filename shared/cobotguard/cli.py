@@ -101,7 +101,10 @@ class _PipeGuard:
         if threading.current_thread() is threading.main_thread():
             raise BrokenPipeError("stdout: the reading end of the pipe is closed")
         if first:
-            signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
+            try:
+                signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
+            except ProcessLookupError:  # the main thread has ended already: nothing left to stop
+                pass
 
 
 def main(argv: list[str] | None = None) -> int:
