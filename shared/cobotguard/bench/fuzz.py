@@ -168,7 +168,7 @@ def _stream_structured(attr: str) -> st.SearchStrategy[bytes]:
     u32 = st.one_of(st.integers(0, 4), st.sampled_from([12, 20, 240, 424, 720, 1280, 1281, 2**31, 2**32 - 1]))
     by_type = {"double": _floats(), "float": st.floats(width=32, allow_nan=True), "uint32": u32,
                "uint64": st.integers(0, 2**64 - 1), "int64": st.integers(-(2**63), 2**63 - 1),
-               "string": st.text(max_size=16), "bytes": st.binary(max_size=512)}
+               "string": st.text(max_size=16), "bytes": st.binary(max_size=512), "bool": st.booleans()}
     parts = {}
     for fname, ftype, repeated in M.SCHEMAS[name]:
         if ftype == "Header":
