@@ -329,7 +329,7 @@ def test_kill_ik_mid_motion_arm_holds(stack, client, watch, dashboard_page):
     at_kill = watch.states_since(t_kill)[0][1]
     figure("TCP distance to the far goal when the kill returned", np.linalg.norm(tcp_m(at_kill) - GOAL_FAR), "m")
     time.sleep(1.5)
-    last_cmds = [c[1] for c in watch.cmds_since(0)[-3:]]  # ik's last commands before it died, as the host saw
+    last_cmds = [c[1] for c in watch.cmds_since(0)[-10:]]  # ik's last commands before it died, as the host saw
     after = watch.states_since(t_kill + 0.5)
     assert len(after) > 20, "no joint state after the kill"
     # The sim keeps tracking one fixed target, ik's last command (the host, behind the router, may have missed

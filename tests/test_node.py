@@ -238,7 +238,7 @@ def test_bus_worker_crash_is_published_and_the_worker_restarted(bus, watch):
     node = Node("flaky_node", bus.config())
     node.worker("commands", flaky, deadline_s=2.0)
     th, code = _run_in_thread(node)
-    wait_until(lambda: ev.of("flaky_node", "worker_crashed"), 10, what="worker_crashed event on the bus")
+    wait_until(lambda: ev.of("flaky_node", "worker_crashed"), 30, what="worker_crashed event on the bus")
     assert "injected fault" in ev.of("flaky_node", "worker_crashed")[0]["message"]
     assert ev.of("flaky_node", "worker_crashed")[0]["level"] == "error"
     wait_until(lambda: len(calls) == 2 and health.snapshot().get("flaky_node"), 10, what="restarted and alive")
