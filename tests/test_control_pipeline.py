@@ -287,13 +287,84 @@ def test_observation_holds_only_declared_inputs():
 
 
 def test_registry_names_real_controllers_only():
-    assert registry.names() == ["nominal"]
-    assert registry.spec("nominal").needs == frozenset()
-    with pytest.raises(ValueError, match="known: \\['nominal'\\]"):
-        registry.spec("ours")
-    pipe = make_pipeline("nominal")
-    assert isinstance(pipe, ControlPipeline) and pipe.controller.name == "nominal"
-    assert set(registry.ACTIVE_LABELS) >= {"ik", "policy", "hold", pipe.controller.active}
+    assert registry.names() == ["nominal", "ours"]
+    assert registry.spec("nominal").needs == frozenset() and not registry.spec("nominal").requires_policy
+    ours = registry.spec("ours")
+    assert ours.needs == {"latent", "critic"} and ours.requires_policy
+    with pytest.raises(ValueError, match="known: \\['nominal', 'ours'\\]"):
+        registry.spec("end_to_end")
+    for name in registry.names():
+        pipe = make_pipeline(name)
+        assert isinstance(pipe, ControlPipeline) and pipe.controller.name == name
+        assert pipe.arbiter.requires_policy == registry.spec(name).requires_policy
+        assert set(registry.ACTIVE_LABELS) >= {"ik", "policy", "hold", pipe.controller.active}
+
+
+def test_ours_holds_unless_policy_target_and_critic_are_fresh(kin):
+    """``ours`` (requires_policy): the arbiter's switch with both fresh; without either the arm holds (never the
+    nominal law blindly, never a policy step without a critic), one event on the way in and one on the way out."""
+    core = Core(controller="ours")
+    core.set_goal(Goal((0.5, 0.2, 0.3), (np.pi, 0.0, 0.0)))
+    q = HOME.copy()
+    out = core.step(0.0, q, 0.0)  # the first tick: a command to hold at, nothing else
+    assert out.controller == "hold" and np.array_equal(out.q_cmd_rad, HOME)
+    assert ("warn", "policy_stale_hold") in [e[:2] for e in out.events]
+    assert "no policy target" in next(m for _, k, m in out.events if k == "policy_stale_hold")
+
+    def tick(t, policy=True, critic=(0.1, 0.1), p_stamp=None, c_stamp=None):
+        nonlocal q
+        o = core.step(t, q, t, q + 0.002 if policy else None, t if p_stamp is None else p_stamp,
+                      critic, t if c_stamp is None else c_stamp)
+        q = o.q_cmd_rad
+        return o
+
+    out = tick(0.02)
+    assert out.controller == "ik" and not np.array_equal(q, HOME)  # V < 0.8: refined toward the goal
+    assert [e[:2] for e in out.events] == [("info", "policy_stale_resume")]
+    assert tick(0.04, critic=(0.95, 0.1)).controller == "policy"
+    assert tick(0.06, critic=(1.0, 1.0, True)).controller == "policy"  # unknown = 1.0: the policy passes
+    for t, kw, why in ((0.08, dict(policy=False), "no policy target"),
+                       (0.10, dict(p_stamp=0.10 - 4 * DT), "policy target 80 ms old"),
+                       (0.12, dict(critic=None), "no critic"),
+                       (0.14, dict(c_stamp=0.14 - 4 * DT), "critic 80 ms old"),
+                       (0.16, dict(policy=False, critic=(1.0, 1.0, True)), "no policy target")):
+        held = q.copy()
+        out = tick(t, **kw)
+        assert out.controller == "hold" and np.array_equal(out.q_cmd_rad, held), (t, kw)
+        assert [e[:2] for e in out.events] == [("warn", "policy_stale_hold")], out.events
+        assert why in out.events[0][2]
+        assert [e[:2] for e in tick(t + 0.01).events] == [("info", "policy_stale_resume")]
+    assert not tick(0.2).events  # fresh and moving: no event
+    # "nominal" keeps driving without a policy, as before
+    nominal = Core()
+    nominal.set_goal(Goal((0.5, 0.2, 0.3), (np.pi, 0.0, 0.0)))
+    _, outs = run_ideal(nominal, HOME, 3)
+    assert [o.controller for o in outs] == ["ik"] * 3
+
+
+def test_switching_every_tick_between_refine_and_policy_keeps_the_limits(kin):
+    """The critic crossing 0.8 every tick, the policy pulling elsewhere (0.1 rad residuals, of random sign): the
+    commands alternate between the IK refinement and the raw policy target, and the safety filter (the last
+    stage) still bounds joint speed by 0.8 x the limit and TCP speed by 0.5 m/s at every tick."""
+    core = Core(controller="ours")
+    core.set_goal(Goal((0.35, -0.4, 0.15), (np.pi, 0.0, 0.0)))
+    rng = np.random.default_rng(3)
+    q, qs, active = HOME.copy(), [HOME.copy()], []
+    for k in range(150):
+        t = k * DT
+        policy = q + rng.choice([-0.1, 0.1], 6)
+        out = core.step(t, q, t, policy, t, (0.9, 0.0) if k % 2 else (0.1, 0.0), t)
+        q = out.q_cmd_rad
+        qs.append(q.copy())
+        active.append(out.controller)
+    assert active == ["ik", "policy"] * 75
+    qs = np.array(qs)
+    dq = np.abs(np.diff(qs, axis=0)) / DT
+    assert np.all(dq <= 0.8 * INDY7.vmax_rad_s + 1e-9), dq.max(axis=0)
+    p = np.array([kin.tcp_position(x) for x in qs])
+    v = np.linalg.norm(np.diff(p, axis=0), axis=1) / DT
+    assert np.all(v <= INDY7.tcp_speed_max_m_s + 1e-6), v.max()
+    assert v.max() > 0.1  # it did move (a test that cannot pass by holding)
 
 
 def test_controller_returning_none_holds():

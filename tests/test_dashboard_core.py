@@ -335,6 +335,9 @@ def test_state_panel_names_the_registry_controller():
     md = state_markdown("ik", {"mode": "engage"}, None, None, "nominal")
     assert "IK (nominal" in md and "**Pipeline:** nominal — differential IK" in md
     assert "Pipeline" not in state_markdown("ik", None, None, None, "not-registered")
+    md = state_markdown("policy", {"mode": "protective"}, (0.9, 0.2), None, "ours")
+    assert "RL policy" in md and "**Pipeline:** ours — P3O policy + safety critic switch (Eq. 3)" in md
+    assert "policy or critic stale" in state_markdown("hold", None, None, None, "ours")
 
 
 def test_tool_sliders_span_the_trained_range():

@@ -38,6 +38,12 @@ def test_report_names_the_perception_used():
     assert report["success_rate"] == 1.0 and report["mean_final_error_mm"] < 0.01
 
 
+def test_a_controller_that_needs_the_policy_service_is_refused():
+    """``ours`` moves only on policy targets; eval runs no policy yet, so every trial would hold."""
+    with pytest.raises(ValueError, match="moves only on the policy"):
+        ev.EvalArgs(controller="ours")
+
+
 @pytest.mark.slow
 def test_realtime_eval_on_live_services():
     """--realtime launches router + sim + ik, plays the scenario over Zenoh and scores it with the same rule."""

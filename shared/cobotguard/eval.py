@@ -131,7 +131,9 @@ class EvalArgs:
     """--realtime only: rate at which the goal path is streamed on cmd/goal (as `cobotguard play` does)"""
 
     def __post_init__(self) -> None:
-        registry.spec(self.controller)  # unknown -> ValueError naming the known ones
+        if registry.spec(self.controller).requires_policy:  # unknown -> ValueError naming the known ones
+            raise ValueError(f"controller {self.controller!r} moves only on the policy service's targets and eval "
+                             "runs neither perception nor the policy yet: every trial would hold")
         if self.trials < 1:
             raise ValueError("trials must be >= 1")
         if self.goal_rate_hz <= 0:

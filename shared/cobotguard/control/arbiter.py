@@ -10,6 +10,10 @@ An *unknown* critic (perception has no fresh depth: ``Critic.unknown``, a readin
 as V = 1.0, the most dangerous value: a fresh policy target passes through; without one the arm holds
 (``unknown_critic = "hold"``, the default) or, if so configured, the pipeline's controller drives as without
 perception (``"controller"``). A critic stream that stops altogether is the staleness rule above.
+
+A controller that *requires the policy* (``ControllerSpec.requires_policy``: ``ours``) never gets the arm without
+it: with the policy target or the critic stale or missing the decision is ``NO_POLICY`` and the arm holds, rather
+than the nominal law driving blindly or the policy stepping without a critic.
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ class Decision(Enum):
     REFINE = "refine"  # V < threshold: the policy target seeds the iterative IK
     POLICY = "policy"  # V >= threshold: the policy target passes through
     HOLD = "hold"  # the critic is unknown and no policy runs: hold the arm
+    NO_POLICY = "no_policy"  # the controller requires the policy; its target or the critic is stale: hold
 
 
 def critic_unknown(critic: tuple) -> bool:
@@ -60,14 +65,33 @@ def critic_value(critic: tuple, mode: str) -> float:
 
 
 class Arbiter:
-    def __init__(self, cfg: ArbiterConfig, dt_s: float):
-        self.cfg, self.dt_s = cfg, dt_s
+    """``requires_policy``: the pipeline's controller moves only on policy targets (module docstring)."""
+
+    def __init__(self, cfg: ArbiterConfig, dt_s: float, requires_policy: bool = False):
+        self.cfg, self.dt_s, self.requires_policy = cfg, dt_s, requires_policy
+
+    @property
+    def max_age_s(self) -> float:
+        return self.cfg.policy_stale_ticks * self.dt_s + 1e-9
+
+    def stale_inputs(self, obs: Observation) -> list[str]:
+        """What of the policy target and the critic is missing or stale, in words (empty: both fresh)."""
+        out = []
+        for name, s in (("policy target", obs.policy_target), ("critic", obs.critic)):
+            if s is None:
+                out.append(f"no {name}")
+            elif s.age_s(obs.now_s) > self.max_age_s:
+                out.append(f"{name} {1e3 * s.age_s(obs.now_s):.0f} ms old (policy_stale_ticks "
+                           f"{self.cfg.policy_stale_ticks})")
+        return out
 
     def decide(self, obs: Observation) -> tuple[Decision, np.ndarray | None, float | None]:
         """(decision, (6,) policy target or None, V or None)."""
-        max_age = self.cfg.policy_stale_ticks * self.dt_s + 1e-9
+        max_age = self.max_age_s
         pt, cr = obs.policy_target, obs.critic
         policy_fresh = pt is not None and pt.age_s(obs.now_s) <= max_age
+        if self.requires_policy and (not policy_fresh or cr is None or cr.age_s(obs.now_s) > max_age):
+            return Decision.NO_POLICY, None, None
         if cr is not None and cr.age_s(obs.now_s) <= max_age and critic_unknown(cr.value) and not policy_fresh:
             return (Decision.HOLD if self.cfg.unknown_critic == "hold" else Decision.CONTROLLER), None, 1.0
         if not policy_fresh or cr is None or cr.age_s(obs.now_s) > max_age:

@@ -113,6 +113,7 @@ class NominalController:
     name = "nominal"
     active = "ik"  # the name reported as the active controller while this one drives the arm
     needs: frozenset[str] = frozenset()
+    requires_policy = False  # without a policy it drives the nominal law itself
 
     def __init__(self, nominal: NominalIk):
         self.nominal = nominal

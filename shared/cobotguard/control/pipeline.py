@@ -10,6 +10,7 @@ Per tick:
 2. arbiter (Eq. 3): a fresh policy target + critic -> pass the policy through (V >= 0.8) or seed the
    nominal IK with it (V < 0.8); otherwise the pipeline's controller (registry) proposes the target;
    an unknown critic (no depth) counts as V = 1.0: the policy passes through, or without one the arm holds;
+   a controller that requires the policy (``ours``) holds while the policy target or the critic is stale;
 3. safety filter (the last stage before the robot): joint limits, joint and TCP speed, non-finite -> hold.
 """
 
@@ -24,6 +25,7 @@ from cobotguard.control.hold import Event, Hold, HoldConfig
 from cobotguard.control.kinematics import ArmKinematics
 from cobotguard.control.nominal import NominalConfig, NominalIk
 from cobotguard.control.observation import Observation
+from cobotguard.control.registry import requires_policy
 from cobotguard.control.safety import FilterReport, SafetyFilter, SafetyLimits
 from cobotguard.geometry import matrix_to_rpy
 from cobotguard.robot.table import INDY7, RobotTable
@@ -66,17 +68,18 @@ class ControlPipeline:
         self.cfg, self.robot = cfg, robot
         self.controller = controller
         self.nominal = nominal
-        self.arbiter = Arbiter(cfg.arbiter, cfg.dt_s)
+        self.arbiter = Arbiter(cfg.arbiter, cfg.dt_s, requires_policy(controller))
         self.hold = Hold(cfg.hold, cfg.dt_s)
         self.filter = SafetyFilter(SafetyLimits.from_robot(robot, cfg.dt_s), nominal.kin.tcp_position)
         self.q_cmd: np.ndarray | None = None
         self.active = HOLD
         self.blind = False  # holding for an unknown critic (events on the way in and out)
+        self.waiting = False  # holding for the policy a controller requires (events on the way in and out)
 
     def reset(self) -> None:
         self.controller.reset()
         self.hold = Hold(self.cfg.hold, self.cfg.dt_s)
-        self.q_cmd, self.active, self.blind = None, HOLD, False
+        self.q_cmd, self.active, self.blind, self.waiting = None, HOLD, False, False
 
     def step(self, obs: Observation) -> TickOutput:
         events: list[Event] = []
@@ -95,7 +98,12 @@ class ControlPipeline:
                            "no policy runs: holding the arm until it sees again") if self.blind else
                           ("info", "critic_unknown_resume", "the critic is known again (or a policy runs): "
                            "resuming"))
-        if decision is Decision.HOLD:
+        if (decision is Decision.NO_POLICY) != self.waiting:
+            self.waiting = decision is Decision.NO_POLICY
+            events.append(("warn", "policy_stale_hold", f"controller {self.controller.name!r} moves only on the "
+                           f"policy: {', '.join(self.arbiter.stale_inputs(obs))}; holding the arm") if self.waiting
+                          else ("info", "policy_stale_resume", "policy target and critic fresh again: resuming"))
+        if decision in (Decision.HOLD, Decision.NO_POLICY):
             return self._hold(events)
         if decision is Decision.POLICY:
             active, q_req = POLICY, q_policy

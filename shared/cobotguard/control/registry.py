@@ -29,6 +29,7 @@ class Controller(Protocol):
     name: str
     active: str  # reported as the active controller while it drives the arm
     needs: frozenset[str]
+    requires_policy: bool  # moves only on policy targets: ControllerSpec.requires_policy
 
     def reset(self) -> None: ...
 
@@ -41,6 +42,9 @@ class ControllerSpec:
     description: str
     needs: frozenset[str]
     factory: Callable[[NominalIk], Controller]  # gets the pipeline's nominal IK (the refiner)
+    requires_policy: bool = False
+    """The arm moves only on the policy's targets (through the arbiter's switch): while the policy target or the
+    critic is stale or missing the pipeline holds, and this controller's ``act`` is never asked."""
 
 
 def _nominal(nominal: NominalIk) -> Controller:
@@ -49,10 +53,18 @@ def _nominal(nominal: NominalIk) -> Controller:
     return NominalController(nominal)
 
 
+def _ours(nominal: NominalIk) -> Controller:
+    from cobotguard.control.ours import PolicySwitchController
+
+    return PolicySwitchController()
+
+
 CONTROLLERS: dict[str, ControllerSpec] = {
     spec.name: spec
     for spec in (
         ControllerSpec("nominal", "differential IK with iterative refinement (no perception)", frozenset(), _nominal),
+        ControllerSpec("ours", "P3O policy + safety critic switch (Eq. 3) + IK refinement",
+                       frozenset({"latent", "critic"}), _ours, requires_policy=True),
     )
 }
 
@@ -60,7 +72,7 @@ CONTROLLERS: dict[str, ControllerSpec] = {
 ACTIVE_LABELS: dict[str, str] = {
     "ik": "IK (nominal, or refining the policy target)",
     "policy": "RL policy (critic ≥ threshold)",
-    "hold": "hold (stopped / no state / no goal)",
+    "hold": "hold (stopped / no state / no goal / policy or critic stale)",
 }
 
 
@@ -80,4 +92,11 @@ def build(name: str, nominal: NominalIk) -> Controller:
     controller = s.factory(nominal)
     if check_needs(controller.needs) != s.needs:
         raise RuntimeError(f"controller {name!r} declares {sorted(controller.needs)}, registry says {sorted(s.needs)}")
+    if requires_policy(controller) != s.requires_policy:
+        raise RuntimeError(f"controller {name!r} and the registry disagree on requires_policy")
     return controller
+
+
+def requires_policy(controller) -> bool:
+    """Whether ``controller`` moves the arm only on policy targets (``ControllerSpec.requires_policy``)."""
+    return bool(getattr(controller, "requires_policy", False))
