@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
-from cobotguard.control.observation import CommandState, Stamped  # noqa: E402
+from cobotguard.control.observation import CommandState, Stamped, command_from_state  # noqa: E402
 from cobotguard.geometry import rpy_to_matrix  # noqa: E402
 from cobotguard.interface import messages as M  # noqa: E402
 from cobotguard.interface.commands import Goal, Tool  # noqa: E402
@@ -21,7 +21,6 @@ from cobotguard.perception.core import (  # noqa: E402
     PerceptionCore,
     PerceptionCoreConfig,
     PerceptionInputs,
-    command_from_state,
     deploy_stride,
 )
 from cobotguard.perception.frame import CameraFrame  # noqa: E402

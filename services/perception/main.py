@@ -21,7 +21,7 @@ import numpy as np
 import torch
 import tyro
 from cobotguard.bus import BusConfig, stream_publisher
-from cobotguard.control.observation import Stamped
+from cobotguard.control.observation import Stamped, command_from_state
 from cobotguard.interface import messages as M
 from cobotguard.interface.commands import command_state_json
 from cobotguard.interface.keys import RATE_CONTROL_HZ
@@ -35,7 +35,6 @@ from cobotguard.perception.core import (
     PerceptionCoreConfig,
     PerceptionInputs,
     PerceptionOutput,
-    command_from_state,
 )
 from cobotguard.perception.frame import CameraFrame
 from cobotguard.robot.table import INDY7

@@ -84,6 +84,21 @@ class Observation:
         return self._inputs.get(name)
 
 
+def command_from_state(cs: dict | None) -> CommandState:
+    """``commands.command_state_json(...)`` of ``state/command`` (None before the first) -> CommandState; an
+    absent mode is Engage and an absent tool the default one, as the ik starts (the tool's offset, when a command
+    omitted it, was defaulted by ``commands.parse_tool``). Read by perception and the policy alike."""
+    if cs is None:
+        return CommandState()
+    goal = cs.get("goal")
+    tool = cs.get("tool")
+    return CommandState(
+        goal=None if goal is None else Goal(tuple(goal["position"]), tuple(goal["rpy"])),  # type: ignore[arg-type]
+        mode=cs.get("mode") or "engage",
+        tool=Tool() if tool is None else Tool(tuple(tool["size"]), tuple(tool["offset"])),  # type: ignore[arg-type]
+        stopped=bool(cs.get("stopped", False)))
+
+
 def check_needs(needs: frozenset[str] | set[str] | tuple[str, ...]) -> frozenset[str]:
     unknown = set(needs) - set(PERCEPTION_INPUTS)
     if unknown:

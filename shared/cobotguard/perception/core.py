@@ -43,7 +43,6 @@ import torch
 
 from cobotguard.control.observation import CommandState, Stamped
 from cobotguard.geometry import rpy_to_matrix
-from cobotguard.interface.commands import Goal, Tool
 from cobotguard.interface.keys import RATE_DEPTH_HZ
 from cobotguard.learn.perception import JOINT_HISTORY, PerceptionNet, proprio_vector
 from cobotguard.perception import grid
@@ -136,20 +135,6 @@ def deploy_stride(camera_stride) -> int:
     if not (math.isfinite(s) and s >= 1):
         raise ValueError(f"model file's camera_stride must be >= 1, got {camera_stride!r}")
     return int(s) if s.is_integer() else 1
-
-
-def command_from_state(cs: dict | None) -> CommandState:
-    """``commands.command_state_json(...)`` of ``state/command`` (None before the first) -> CommandState; an
-    absent mode is Engage and an absent tool the default one, as the ik starts."""
-    if cs is None:
-        return CommandState()
-    goal = cs.get("goal")
-    tool = cs.get("tool")
-    return CommandState(
-        goal=None if goal is None else Goal(tuple(goal["position"]), tuple(goal["rpy"])),  # type: ignore[arg-type]
-        mode=cs.get("mode") or "engage",
-        tool=Tool() if tool is None else Tool(tuple(tool["size"]), tuple(tool["offset"])),  # type: ignore[arg-type]
-        stopped=bool(cs.get("stopped", False)))
 
 
 class PerceptionCore:

@@ -1,0 +1,199 @@
+"""The policy service's core: the perception latent, the measured joints and the accepted command -> the P3O
+actor's joint target, once per new latent. Pure and synchronous like ``PerceptionCore``: time comes in the inputs,
+events go out as data, no bus; ``services/policy/main.py`` is its shell.
+
+Per step (:meth:`PolicyCore.step`, driven by each new latent: perception publishes one per control tick, 50 Hz):
+
+1. **Inputs, or nothing.** The latest latent and the newest joint state must each be at most ``stale_periods``
+   control periods old (by their arrival), and the command must hold a goal and not be stopped; otherwise the core
+   publishes nothing (the ik's ``ours`` controller then holds: never a blind policy step) and says why once per
+   transition: a ``policy_paused`` event (``warn`` for stale or missing streams, ``info`` for no goal / stopped),
+   ``policy_resumed`` when it steps again. No new latent since the last step: nothing either (the latent drives).
+2. **Joint history** (``JOINT_HISTORY`` = 3, newest first): every joint state the shell received, in order. A gap of
+   more than ``stale_periods`` or a jump of more than ``joint_jump_rad`` between two of them (the sim or the robot
+   restarted) starts it again from the newest, repeated (as an episode starts in training).
+3. **Observation** (:func:`cobotguard.learn.policy.policy_observation`, its layout is training's): the history; the
+   previous output u (zeros at start, after a history restart, when the goal changes and after any pause: the
+   previous action is the previous step's, and a pause has none); the latent; the goal position and rotation
+   (``geometry.rpy_to_matrix`` of the accepted rpy); the TCP pose of the newest joints by the ik's own Pinocchio FK
+   (:meth:`cobotguard.control.kinematics.ArmKinematics.fk`, pinned to the training sim's torch FK by a test);
+   Protective -> 1.0; the accepted tool box (size, offset: ``command_from_state``, the ik's defaults).
+4. **Action**: u = the actor's mean (no sampling); the target ``q_rad = q_newest + actor.residual(u)`` (scaled and
+   clipped: within ``action_scale_rad * action_clip`` of the measured joints). A non-finite u publishes nothing
+   (``bad_model_output`` error) and resets u.
+
+Imports torch (through the actor): import this module lazily (the policy service does).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from cobotguard.control.observation import CommandState, Stamped
+from cobotguard.geometry import rpy_to_matrix
+from cobotguard.interface.commands import Goal
+from cobotguard.learn.policy import DOF, JOINT_HISTORY, Actor, policy_observation
+
+Event = tuple[str, str, str]  # (level, kind, message), as the control pipeline's
+
+
+@dataclass(frozen=True)
+class PolicyCoreConfig:
+    """When the inputs count as stale, and what restarts the joint history."""
+
+    stale_periods: float = 3.0
+    """A latent or a joint state older than this many control periods is stale: nothing is published (the ik's
+    arbiter ignores a policy target older than 3 ticks too)."""
+    joint_jump_rad: float = 0.2
+    """Two consecutive joint states further apart than this (any joint) restart the history: the arm cannot move
+    that far in one tick (0.8 x its speed limit is at most 0.07 rad per 20 ms), so the source restarted."""
+
+    def __post_init__(self) -> None:
+        if not (self.stale_periods > 0 and self.joint_jump_rad > 0):
+            raise ValueError("stale_periods and joint_jump_rad must be > 0")
+
+
+@dataclass(frozen=True)
+class PolicyInputs:
+    """One step's inputs. ``now_s``: monotonic [s] (the arrival stamps' clock). ``latent``: the latest valid latent
+    (value: (latent_dim,) float32, stamp_s: its arrival); ``latent_origin_ns``: its header's origin (the depth frame
+    it derives from). ``joints``: the last joint states received (value: (6,) q_rad), newest first, up to
+    ``JOINT_HISTORY``. ``command``: the accepted command (``state/command``), None before the first."""
+
+    now_s: float
+    latent: Stamped | None = None
+    latent_origin_ns: int = 0
+    joints: Sequence[Stamped] = ()
+    command: CommandState | None = None
+
+
+@dataclass(frozen=True)
+class PolicyOutput:
+    """``q_rad`` (6,) absolute joint target [rad] and ``residual_rad`` (6,) = q_rad - q_newest, or both None:
+    publish nothing (``reason`` says why when paused). ``u``: the actor's raw output (6,). ``origin_stamp_ns``: the
+    latent's origin."""
+
+    q_rad: np.ndarray | None = None
+    residual_rad: np.ndarray | None = None
+    u: np.ndarray | None = None
+    origin_stamp_ns: int = 0
+    reason: str = ""
+    events: tuple[Event, ...] = field(default=())
+
+
+class PolicyCore:
+    """One robot's deployed policy. ``actor``: from ``load_policy`` (eval mode, on ``device``); ``fk``: (6,) q_rad ->
+    (4, 4) T_base_tcp (``ArmKinematics().fk``); ``dt_s``: the control period. Not thread-safe: one thread steps it."""
+
+    def __init__(self, actor: Actor, fk: Callable[[np.ndarray], np.ndarray], dt_s: float,
+                 cfg: PolicyCoreConfig = PolicyCoreConfig(), device: torch.device | str = "cpu"):
+        if dt_s <= 0:
+            raise ValueError(f"dt_s must be > 0, got {dt_s}")
+        self.actor, self.fk, self.dt_s, self.cfg = actor, fk, dt_s, cfg
+        self.device = torch.device(device)
+        self.latent_dim = actor.cfg.latent_dim
+        self._hist: list[np.ndarray] = []  # newest first, JOINT_HISTORY entries once started
+        self._joint_s: float | None = None  # arrival of the newest joint state taken into the history
+        self._latent_s: float | None = None  # arrival of the last latent stepped on
+        self._goal: Goal | None = None
+        self._u: np.ndarray | None = None  # the previous output; None = zeros (module docstring)
+        self._paused: tuple[str, str] | None = ("start", "")  # (what, reason) while publishing nothing
+        self.steps = self.restarts = 0
+
+    @property
+    def stale_s(self) -> float:
+        return self.cfg.stale_periods * self.dt_s + 1e-9
+
+    # ------------------------------------------------------------------------------------------ inputs
+    def _take_joints(self, joints: Sequence[Stamped]) -> None:
+        """Append the joint states not seen yet (oldest first) to the history, restarting it on a gap or a jump."""
+        new = [j for j in reversed(joints) if self._joint_s is None or j.stamp_s > self._joint_s]
+        for j in new:
+            q = np.asarray(j.value, dtype=np.float64).reshape(DOF)
+            gap = self._joint_s is not None and j.stamp_s - self._joint_s > self.stale_s
+            if not self._hist or gap or float(np.abs(q - self._hist[0]).max()) > self.cfg.joint_jump_rad:
+                if self._hist:
+                    self.restarts += 1
+                self._hist, self._u = [q] * JOINT_HISTORY, None
+            else:
+                self._hist = [q] + self._hist[:JOINT_HISTORY - 1]
+            self._joint_s = j.stamp_s
+
+    def _why_paused(self, inp: PolicyInputs) -> tuple[str, str] | None:
+        """(what, reason) when nothing may be published, else None."""
+        ms = 1e3 * self.dt_s
+        if inp.latent is None:
+            return "latent", "no latent yet"
+        if inp.now_s - inp.latent.stamp_s > self.stale_s:
+            return "latent", (f"no latent for {1e3 * (inp.now_s - inp.latent.stamp_s):.0f} ms (stale_periods "
+                              f"{self.cfg.stale_periods:g} x {ms:.0f} ms)")
+        n = np.asarray(inp.latent.value).size
+        if n != self.latent_dim:  # the shell's decoder refuses these; a core fed otherwise refuses them too
+            return "latent", f"a latent of {n} values; the model takes {self.latent_dim}"
+        if self._joint_s is None:
+            return "joint_state", "no joint state yet"
+        if inp.now_s - self._joint_s > self.stale_s:
+            return "joint_state", (f"no joint state for {1e3 * (inp.now_s - self._joint_s):.0f} ms (stale_periods "
+                                   f"{self.cfg.stale_periods:g} x {ms:.0f} ms)")
+        if inp.command is None or inp.command.goal is None:
+            return "goal", "no goal"
+        if inp.command.stopped:
+            return "goal", "stopped (until the next goal)"
+        return None
+
+    def _transition(self, paused: tuple[str, str] | None, events: list[Event]) -> None:
+        was = self._paused
+        if paused is not None and (was is None or was[0] != paused[0]):
+            level = "info" if paused[0] == "goal" else "warn"
+            events.append((level, "policy_paused", f"policy publishes nothing: {paused[1]}"))
+        elif paused is None and was is not None and was[0] != "start":
+            events.append(("info", "policy_resumed", f"policy stepping again (was paused: {was[1]})"))
+        self._paused = paused
+
+    # ------------------------------------------------------------------------------------------ the step
+    def observation(self, latent: np.ndarray, command: CommandState) -> torch.Tensor:
+        """(1, obs_dim) for the history held, the previous output, ``latent`` and ``command`` (module docstring)."""
+        goal = command.goal
+        assert goal is not None and self._hist
+        T = self.fk(self._hist[0])
+
+        def t(a) -> torch.Tensor:
+            return torch.as_tensor(np.asarray(a, dtype=np.float32), device=self.device)[None]
+
+        u = np.zeros(DOF) if self._u is None else self._u
+        protective = torch.tensor([command.mode == "protective"], device=self.device)
+        return policy_observation(t(np.stack(self._hist)), t(u), t(latent), t(goal.position),
+                                  t(rpy_to_matrix(goal.rpy)), t(T[:3, 3]), t(T[:3, :3]), protective,
+                                  t(command.tool.size), t(command.tool.offset))
+
+    @torch.inference_mode()
+    def step(self, inp: PolicyInputs) -> PolicyOutput:
+        events: list[Event] = []
+        self._take_joints(inp.joints)
+        paused = self._why_paused(inp)
+        self._transition(paused, events)
+        if paused is not None:
+            self._u = None
+            return PolicyOutput(reason=paused[1], events=tuple(events))
+        latent = inp.latent
+        assert latent is not None and inp.command is not None
+        if latent.stamp_s == self._latent_s:  # no new latent: the latent drives the steps
+            return PolicyOutput(events=tuple(events))
+        self._latent_s = latent.stamp_s
+        if inp.command.goal != self._goal:
+            self._goal, self._u = inp.command.goal, None
+        u_t = self.actor(self.observation(latent.value, inp.command))
+        u = u_t[0].double().cpu().numpy()
+        if not all(math.isfinite(x) for x in u):  # a broken model: nothing, never a target from NaN
+            self._u = None
+            events.append(("error", "bad_model_output", "the actor gave a non-finite action: nothing published"))
+            return PolicyOutput(events=tuple(events))
+        residual = self.actor.residual(u_t)[0].double().cpu().numpy()
+        self._u = u
+        self.steps += 1
+        return PolicyOutput(self._hist[0] + residual, residual, u, inp.latent_origin_ns, events=tuple(events))
