@@ -87,7 +87,9 @@ services:
     depends_on: *needs-router
     healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "sim", "--quiet"] }
 
-  # ik needs no sim to start: without joint state it holds, and picks the arm up when the state appears.
+  # ik needs no sim to start: without joint state it holds, and picks the arm up when the state appears. It runs
+  # the nominal controller; with the gpu profile (perception and policy) set COBOTGUARD_IK_ARGS='--controller
+  # ours' (`cobotguard launch` does so itself when both model files exist).
   ik:
     <<: *service
     command: ik ${COBOTGUARD_IK_ARGS:-}
@@ -109,7 +111,19 @@ services:
     depends_on: *needs-router
     healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "perception", "--quiet"] }
 
-  # policy (planned; profile gpu, image learn): its block appears here when services/policy/main.py exists.
+  # policy (torch, image learn) runs in the gpu profile only, beside perception; its model comes from the
+  # checkout's models/ (read-only). On the CPU it runs with `cobotguard launch` or `cobotguard policy`.
+  policy:
+    <<: *service
+    image: cobotguard:learn
+    build: { <<: *build, target: learn }
+    profiles: ["gpu"]
+    deploy: *gpu
+    command: policy --device cuda ${COBOTGUARD_POLICY_ARGS:-}
+    volumes:
+      - ./models:/var/lib/cobotguard/models:ro
+    depends_on: *needs-router
+    healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "policy", "--quiet"] }
 
   # The dashboard (viser) listens on all interfaces inside its container; the host sees it on 127.0.0.1 only.
   dashboard:

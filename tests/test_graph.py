@@ -107,21 +107,32 @@ def test_docker_compose_accepts_the_generated_files(tmp_path):
 
 
 def test_launch_skips_a_node_whose_model_file_is_missing(tmp_path, monkeypatch):
-    """make demo runs before models/perception.pt exists: launch leaves perception out and says which file."""
-    from cobotguard.launch import nodes_to_start
+    """make demo runs before models/perception.pt and models/policy.pt exist: launch leaves perception and the
+    policy out and says which file; the ik runs --controller ours only when both start."""
+    from cobotguard.launch import launch_args, nodes_to_start
 
-    perception = graph.by_name("perception")
-    assert perception.requires == ("models/perception.pt",) and perception.available()
+    for name in ("perception", "policy"):
+        node = graph.by_name(name)
+        assert node.requires == (f"models/{name}.pt",) and node.available()
     monkeypatch.chdir(tmp_path)
     nodes, skipped = nodes_to_start()
-    assert "perception" not in [n.name for n in nodes] and {"router", "sim", "ik"} <= {n.name for n in nodes}
-    assert skipped == [line for line in skipped if "perception skipped: models/perception.pt does not exist" in line]
-    assert len(skipped) == 1
+    names = [n.name for n in nodes]
+    assert "perception" not in names and "policy" not in names and {"router", "sim", "ik"} <= set(names)
+    assert [line.split(" skipped: ")[1].split(" does not")[0] for line in skipped] == \
+        ["models/perception.pt", "models/policy.pt"]
+    assert launch_args(nodes) == {}  # the nominal controller
     (tmp_path / "models").mkdir()
     (tmp_path / "models" / "perception.pt").write_bytes(b"")
     nodes, skipped = nodes_to_start(["ik"])
     assert not skipped and [n.name for n in nodes] == ["router", "ik"]
     assert [n.name for n in nodes_to_start(["perception"])[0]] == ["router", "perception"]
+    nodes, skipped = nodes_to_start()
+    assert "perception" in [n.name for n in nodes] and len(skipped) == 1 and launch_args(nodes) == {}
+    (tmp_path / "models" / "policy.pt").write_bytes(b"")
+    nodes, skipped = nodes_to_start()
+    assert not skipped and {"perception", "policy", "ik"} <= {n.name for n in nodes}
+    assert launch_args(nodes) == {"ik": ["--controller", "ours"]}
+    assert launch_args(nodes_to_start(["ik", "policy"])[0]) == {}  # ours would hold forever without perception
 
 
 def test_environment_per_role():

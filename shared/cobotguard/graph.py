@@ -13,9 +13,9 @@ One table, :data:`NODES`, in start order. Everything else that lists the nodes i
 Keys are named by their ``keys.TABLE`` attribute. *reads*: subscribed or queried; *writes*: published or
 answered (a queryable). Every node also writes ``events`` and its liveliness token ``alive/<name>``
 (:data:`COMMON_WRITES`, from :class:`cobotguard.node.Node`). A node whose ``module`` is not importable has not
-landed yet (perception, policy): it is listed, with the keys it is planned to use, and it starts existing
-everywhere above when ``services/<name>/main.py`` does. So adding it is one place: its module (plus the
-``learn`` image's build, see docs/deploy.md).
+landed yet: it is listed, with the keys it is planned to use, and it starts existing everywhere above when
+``services/<name>/main.py`` does. So adding it is one place: its module (plus the ``learn`` image's build, see
+docs/deploy.md).
 
 Health check of every node: its liveliness token (``cobotguard health <name>``), which a node holds only
 while its supervised loops meet their deadlines (:mod:`cobotguard.node`).
@@ -59,6 +59,9 @@ class NodeSpec:
     """Files it cannot start without (a model file), relative to the working directory (the checkout, for ``make
     demo``): ``cobotguard launch`` skips the node, saying which is missing, rather than restart a process that
     exits at once."""
+    launch_args_with: tuple[tuple[tuple[str, ...], tuple[str, ...]], ...] = ()
+    """``((nodes, args), ...)``: ``cobotguard launch`` adds ``args`` when all of ``nodes`` start too (the ik runs
+    ``--controller ours`` only beside perception and policy: without them it would hold forever)."""
     compose_note: str = ""
     """Comment above its compose block (why it is configured the way it is)."""
     entry: str = "main"
@@ -110,8 +113,11 @@ NODES: tuple[NodeSpec, ...] = (
     NodeSpec("ik", "controller pipeline, safety filter, hold: the last stage before the robot",
              reads=("joint_state", "policy_target", "critic", "goal", "mode", "tool", "stop", "events", "alive"),
              writes=("joint_command", "command_state", "status"),
+             launch_args_with=((("perception", "policy"), ("--controller", "ours")),),
              compose_note="ik needs no sim to start: without joint state it holds, and picks the arm up when the "
-                          "state appears."),
+                          "state appears. It runs the nominal controller; with the gpu profile (perception and "
+                          "policy) set COBOTGUARD_IK_ARGS='--controller ours' (`cobotguard launch` does so itself "
+                          "when both model files exist)."),
     NodeSpec("perception", "3D-CNN encoder-decoder and safety critic",
              reads=("depth", "joint_state", "command_state"), writes=("voxels", "occupancy", "latent", "critic"),
              image="learn", profile="gpu", compose_args=("--device", "cuda"),
@@ -119,8 +125,13 @@ NODES: tuple[NodeSpec, ...] = (
              compose_note="perception (torch, image learn) runs in the gpu profile only, on the GPU; the default "
                           "profile stays torch-free. Its model comes from the checkout's models/ (read-only); on "
                           "the CPU it runs with `cobotguard launch` or `cobotguard perception`."),
-    NodeSpec("policy", "P3O policy", reads=("joint_state", "latent", "command_state"),
-             writes=("policy_target",), image="learn", profile="gpu"),
+    NodeSpec("policy", "P3O policy: latent, joint history and command -> joint target",
+             reads=("joint_state", "latent", "command_state"), writes=("policy_target",),
+             image="learn", profile="gpu", compose_args=("--device", "cuda"),
+             volumes=("./models:/var/lib/cobotguard/models:ro",), requires=("models/policy.pt",),
+             compose_note="policy (torch, image learn) runs in the gpu profile only, beside perception; its model "
+                          "comes from the checkout's models/ (read-only). On the CPU it runs with `cobotguard "
+                          "launch` or `cobotguard policy`."),
     NodeSpec("dashboard", "viser web UI: controls and live views",
              reads=("joint_state", "joint_command", "command_state", "depth", "voxels", "occupancy", "critic",
                     "policy_target", "events", "alive", *_STATUS_QUERIES),

@@ -4,8 +4,10 @@ The graph is data (:data:`cobotguard.graph.NODES`): every node of it that exists
 as ``cobotguard <node>`` with its bus environment (:func:`cobotguard.graph.environment`), supervised
 (restarted with back-off when it exits: a crash, or exit 70 from a node whose supervised loop crashed), and
 stopped with SIGTERM on Ctrl-C. A node whose required files are missing (perception before
-``models/perception.pt`` exists: ``NodeSpec.requires``) is skipped with a line that names the file, so ``make
-demo`` runs without a trained model. Logs go to ``--log-dir`` (default ``runs/launch``).
+``models/perception.pt`` exists, the policy before ``models/policy.pt``: ``NodeSpec.requires``) is skipped with a
+line that names the file, so ``make demo`` runs without a trained model; the ik runs ``--controller ours`` only when
+perception and policy both start (``NodeSpec.launch_args_with``), the nominal controller otherwise. Logs go to
+``--log-dir`` (default ``runs/launch``).
 """
 
 from __future__ import annotations
@@ -111,6 +113,18 @@ def nodes_to_start(only: list[str] | None = None) -> tuple[list[NodeSpec], list[
     return [n for n in nodes if not n.missing()], skipped
 
 
+def launch_args(nodes: list[NodeSpec]) -> dict[str, list[str]]:
+    """Arguments of the nodes that start beside others (``NodeSpec.launch_args_with``): ``--controller ours`` for
+    the ik once perception and policy both start."""
+    names = {n.name for n in nodes}
+    out: dict[str, list[str]] = {}
+    for n in nodes:
+        for needs, args in n.launch_args_with:
+            if set(needs) <= names:
+                out.setdefault(n.name, []).extend(args)
+    return out
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="cobotguard launch", description=__doc__.splitlines()[0])
     ap.add_argument("--only", nargs="*", help="start only these services (router is always started)")
@@ -124,7 +138,11 @@ def main(argv: list[str]) -> int:
     endpoint = f"tcp/127.0.0.1:{a.port}"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     node_env = {n.name: dict(env, **environment(n, endpoint, listen="tcp/127.0.0.1:0")) for n in nodes}
-    extra = {"sim": ["--scenario", a.scenario]} if a.scenario else {}
+    extra = launch_args(nodes)
+    for name, args in extra.items():
+        print(f"[launch] {name} runs with {' '.join(args)}", flush=True)
+    if a.scenario:
+        extra.setdefault("sim", []).extend(["--scenario", a.scenario])
     launcher = Launcher(nodes, node_env, Path(a.log_dir), extra)
     stop_flag = [False]
 
