@@ -55,7 +55,7 @@ def test_train_cli_lists_and_dispatches():
 
     r = subprocess.run([sys.executable, "-m", "cobotguard.cli", "train", "--help"], capture_output=True, text=True,
                        timeout=120)
-    assert r.returncode == 0 and "perception" in r.stdout
+    assert r.returncode == 0 and "perception" in r.stdout and "policy" in r.stdout
     r = subprocess.run([sys.executable, "-m", "cobotguard.cli", "train", "perception", "--help"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "--num-envs" in r.stdout and "--budget-min" in r.stdout

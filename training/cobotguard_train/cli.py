@@ -1,6 +1,7 @@
 """``cobotguard train <what> [args]``: the training pipelines under the one CLI (each with ``--help``).
 
     cobotguard train perception --out-dir runs/perception --num-envs 2048 --device cuda --budget-min 9
+    cobotguard train policy --out-dir runs/policy --perception models/perception.pt --device cuda --budget-min 9
 """
 
 from __future__ import annotations
@@ -9,6 +10,7 @@ import sys
 
 PIPELINES = {
     "perception": ("cobotguard_train.perception.train", "encoder-decoder + safety critic (Section III-D-3)"),
+    "policy": ("cobotguard_train.policy.train", "P3O collision-avoidance policy, perception frozen (Section III-D-3)"),
 }
 
 

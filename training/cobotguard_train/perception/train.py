@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -27,9 +25,16 @@ import torch
 import torch.nn.functional as F
 from cobotguard.learn.checkpoint import load_checkpoint, save_checkpoint
 from cobotguard.learn.device import select_device
-from cobotguard.learn.perception import JOINT_HISTORY, PerceptionConfig, PerceptionNet, proprio_vector, save_model
-from tqdm import tqdm
+from cobotguard.learn.perception import (
+    JOINT_HISTORY,
+    PerceptionConfig,
+    PerceptionNet,
+    load_model,
+    proprio_vector,
+    save_model,
+)
 
+from ..chunks import run_chunk
 from ..sim.config import TASKS
 from ..sim.env import BatchedSim
 from ..sim.nominal import BatchedNominal, nominal_action
@@ -59,6 +64,16 @@ class PerceptionTrainConfig:
     """lambda of the critic's lambda-returns over the window"""
     target_tau: float = 0.01
     occ_pos_weight: float = 4.0
+    near_weight: float = 8.0
+    """extra loss weight of obstacle cells within ``near_m`` of the robot's collision spheres: the cells the
+    avoidance depends on, rare, and next to robot points the model must filter out (without it the model learns
+    to clear everything near the robot, obstacles included)"""
+    near_m: float = 0.1
+    epochs: int = 2
+    """passes over each rollout (the simulator is the costly part: learning more from each frame is cheap)"""
+    minibatches: int = 2
+    """env groups per pass; each is one optimizer step over the whole window (epochs x minibatches steps per
+    iteration)"""
     critic_weight: float = 2.0
     grad_clip: float = 1.0
     seed: int = 0
@@ -67,6 +82,8 @@ class PerceptionTrainConfig:
     checkpoint_every: int = 100
     budget_min: float = 0.0
     """stop (after a checkpoint) once this many wall-clock minutes have passed; 0 = no limit"""
+    init_from: Path | None = None
+    """start a new run from this model file's weights (not its optimizer): e.g. a candidate model"""
     model: PerceptionConfig = field(default_factory=PerceptionConfig)
 
     def __post_init__(self) -> None:
@@ -76,6 +93,10 @@ class PerceptionTrainConfig:
             raise ValueError("num_envs >= 1, unroll >= 2, iterations >= 1 and camera_period >= 1")
         if not (0 < self.gamma < 1 and 0 <= self.lam <= 1 and 0 < self.target_tau <= 1):
             raise ValueError("gamma in (0, 1), lam in [0, 1], target_tau in (0, 1]")
+        if self.epochs < 1 or self.minibatches < 1 or self.minibatches > self.num_envs:
+            raise ValueError("epochs >= 1 and 1 <= minibatches <= num_envs")
+        if self.near_weight < 0 or self.near_m < 0:
+            raise ValueError("near_weight and near_m must be >= 0")
 
 
 def observation(state) -> tuple[torch.Tensor, torch.Tensor]:
@@ -103,6 +124,19 @@ def lambda_targets(c: torch.Tensor, v_next: torch.Tensor, end: torch.Tensor, v_s
     return y
 
 
+def near_robot(kin, q: torch.Tensor, centres: torch.Tensor, dims: tuple[int, int, int], within_m: float,
+               chunk: int = 256) -> torch.Tensor:
+    """Cells (E, X, Y, Z) bool whose centre lies within ``within_m`` of a collision sphere's surface at joints
+    q (E, dof); ``centres`` (X * Y * Z, 3) voxel centres. Computed in env chunks to bound memory."""
+    c_spheres, radii = kin.spheres(kin.link_transforms(q))
+    flat = centres
+    out = []
+    for i in range(0, q.shape[0], chunk):
+        d = torch.cdist(flat.expand(c_spheres[i:i + chunk].shape[0], -1, -1), c_spheres[i:i + chunk]) - radii
+        out.append((d.min(-1).values < within_m).reshape(-1, *dims))
+    return torch.cat(out)
+
+
 def iou(pred: torch.Tensor, label: torch.Tensor, mask: torch.Tensor | None = None) -> float:
     """Intersection over union of two bool grids, over the cells in ``mask`` (all if None)."""
     if mask is not None:
@@ -125,6 +159,9 @@ class PerceptionTrainer:
         self.sim = BatchedSim(task, cfg.num_envs, self.device)
         self.nominal = BatchedNominal(self.sim.kin, dt_s=self.sim.cfg.control_dt_s)
         self.model = PerceptionNet(cfg.model).to(self.device)
+        if cfg.init_from is not None:
+            init, _ = load_model(cfg.init_from, self.device)
+            self.model.load_state_dict(init.state_dict())
         self.target = PerceptionNet(cfg.model).to(self.device)
         self.target.load_state_dict(self.model.state_dict())
         self.target.requires_grad_(False)
@@ -171,7 +208,7 @@ class PerceptionTrainer:
     def rollout(self) -> dict[str, torch.Tensor]:
         """``unroll + 1`` steps of the nominal controller: observations, labels, costs and episode starts."""
         cfg = self.cfg
-        keys = ("voxels", "proprio", "occupancy", "occluded", "cost", "start", "end")
+        keys = ("voxels", "proprio", "occupancy", "occluded", "near", "cost", "start", "end")
         buf: dict[str, list] = {k: [] for k in keys}
         for _ in range(cfg.unroll + 1):
             prev_done = self.state.done
@@ -181,8 +218,9 @@ class PerceptionTrainer:
             vox, prop = observation(st)
             c_body = st.costs["collision"]
             c_tool = st.costs["tool_violation"] * st.protective.float()
+            near = near_robot(self.sim.kin, st.q, self.sim.centres, self.sim.dims, cfg.near_m) & st.occupancy
             for k, v in (("voxels", vox), ("proprio", prop), ("occupancy", st.occupancy),
-                         ("occluded", st.occluded), ("cost", torch.stack([c_body, c_tool], -1)),
+                         ("occluded", st.occluded), ("near", near), ("cost", torch.stack([c_body, c_tool], -1)),
                          ("start", prev_done), ("end", st.done)):
                 buf[k].append(v)
             self.state = self.sim.reset_done(st, self.gen)  # the next step starts the new episodes
@@ -191,31 +229,51 @@ class PerceptionTrainer:
 
     # --------------------------------------------------------------------------------------- learning
     def train_iteration(self) -> dict[str, float]:
+        """One rollout, then ``epochs`` x ``minibatches`` optimizer steps over it (each over a group of envs,
+        the whole window unrolled); the recurrent memory carried to the next window is the last pass's."""
         cfg = self.cfg
         d = self.rollout()
+        E = cfg.num_envs
+        prev0 = self.prev_occ
+        carried = torch.empty_like(prev0)
+        metrics: dict[str, float] = {}
+        for epoch in range(cfg.epochs):
+            perm = torch.randperm(E, device=self.device, generator=self.gen)
+            for idx in perm.chunk(cfg.minibatches):
+                last, m = self._learn({k: v[:, idx] for k, v in d.items()}, prev0[idx])
+                if epoch == cfg.epochs - 1:
+                    carried[idx] = last
+                for k, v in m.items():
+                    metrics[k] = metrics.get(k, 0.0) + v / (cfg.epochs * cfg.minibatches)
+        self.prev_occ = carried
+        self.iteration += 1
+        return {"iteration": self.iteration, "frames": self.frames, **metrics,
+                "collision_rate": d["cost"][:cfg.unroll, :, 0].mean().item(),
+                "tool_rate": d["cost"][:cfg.unroll, :, 1].mean().item()}
+
+    def _learn(self, d: dict[str, torch.Tensor], prev: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        """One optimizer step over the window ``d`` of a group of envs from memory ``prev``; returns the
+        memory after the window (detached) and the step's metrics."""
+        cfg = self.cfg
         T = cfg.unroll
-        prev = self.prev_occ
-        logits_all, critic_all, v_tgt, occ_all = [], [], [], []
+        logits_all, critic_all, v_tgt = [], [], []
         for t in range(T + 1):
             prev = torch.where(d["start"][t][:, None, None, None], torch.zeros_like(prev), prev)
             if t < T:
                 _, logits, critic = self.step_fn(d["voxels"][t], prev, d["proprio"][t])
                 logits_all.append(logits)
                 critic_all.append(critic)
-                occ = torch.sigmoid(logits)
-                occ_all.append(occ)
             with torch.no_grad():
                 _, _, v = self.target(d["voxels"][t], prev.detach(), d["proprio"][t])
                 v_tgt.append(v)
             if t < T:
-                prev = occ
-        self.prev_occ = prev.detach()
+                prev = torch.sigmoid(logits)
         logits = torch.stack(logits_all)
         critic = torch.stack(critic_all)
         v_tgt = torch.stack(v_tgt)
         label = d["occupancy"][:T].float()
-        pos_weight = torch.tensor(cfg.occ_pos_weight, device=self.device)
-        loss_occ = F.binary_cross_entropy_with_logits(logits, label, pos_weight=pos_weight)
+        weight = 1.0 + (cfg.occ_pos_weight - 1.0) * label + cfg.near_weight * d["near"][:T].float()
+        loss_occ = F.binary_cross_entropy_with_logits(logits, label, weight=weight) / weight.mean()
         with torch.no_grad():
             y = lambda_targets(d["cost"][:T], v_tgt[1:], d["end"][:T], v_tgt[:T], cfg.gamma, cfg.lam)
         loss_critic = F.binary_cross_entropy(critic.clamp(1e-6, 1 - 1e-6), y)
@@ -227,19 +285,20 @@ class PerceptionTrainer:
         with torch.no_grad():
             for p_t, p in zip(self.target.parameters(), self.model.parameters()):
                 p_t.lerp_(p, cfg.target_tau)
-        self.iteration += 1
-        with torch.no_grad():
             pred = logits > 0
             lab = label > 0.5
             occl = d["occluded"][:T]
-            return {
-                "iteration": self.iteration, "frames": self.frames, "loss": loss.item(),
-                "loss_occupancy": loss_occ.item(), "loss_critic": loss_critic.item(), "grad_norm": float(gnorm),
-                "iou": iou(pred, lab), "iou_visible": iou(pred, lab, ~occl), "iou_occluded": iou(pred, lab, occl),
+            near = d["near"][:T]
+            n_near = near.sum().item()
+            metrics = {
+                "loss": loss.item(), "loss_occupancy": loss_occ.item(), "loss_critic": loss_critic.item(),
+                "grad_norm": float(gnorm), "iou": iou(pred, lab), "iou_visible": iou(pred, lab, ~occl),
+                "iou_occluded": iou(pred, lab, occl),
+                "near_recall": (pred & near).sum().item() / n_near if n_near else float("nan"),
                 "v_body_mean": critic[..., 0].mean().item(), "v_tool_mean": critic[..., 1].mean().item(),
-                "target_body_mean": y[..., 0].mean().item(), "collision_rate": d["cost"][:T, :, 0].mean().item(),
-                "tool_rate": d["cost"][:T, :, 1].mean().item(),
+                "target_body_mean": y[..., 0].mean().item(),
             }
+        return prev.detach(), metrics
 
 
 def train(cfg: PerceptionTrainConfig, progress: bool = True) -> dict:
@@ -249,29 +308,16 @@ def train(cfg: PerceptionTrainConfig, progress: bool = True) -> dict:
     ckpt = cfg.out_dir / "checkpoint"
     if (ckpt / "meta.pt").exists():
         trainer.load(ckpt)
-    t0 = time.monotonic()
-    row: dict = {}
-    bar = tqdm(total=cfg.iterations, initial=trainer.iteration, desc="perception", unit="it", disable=not progress)
-    with open(cfg.out_dir / "curves.jsonl", "a") as log:
-        while trainer.iteration < cfg.iterations:
-            row = trainer.train_iteration()
-            row["wall_s"] = round(time.monotonic() - t0, 2)
-            log.write(json.dumps({k: (None if isinstance(v, float) and math.isnan(v) else v)
-                                  for k, v in row.items()}) + "\n")
-            log.flush()
-            bar.update(1)
-            bar.set_postfix(occ=f"{row['loss_occupancy']:.3f}", iou=f"{row['iou']:.2f}",
-                            critic=f"{row['loss_critic']:.3f}")
-            out_of_time = cfg.budget_min > 0 and time.monotonic() - t0 > 60 * cfg.budget_min
-            if trainer.iteration % cfg.checkpoint_every == 0 or out_of_time:
-                trainer.save(ckpt)
-            if out_of_time:
-                break
-    bar.close()
-    trainer.save(ckpt)
+    row = run_chunk(trainer.train_iteration, lambda: trainer.iteration, lambda: trainer.save(ckpt),
+                    total=cfg.iterations, out_dir=cfg.out_dir, budget_min=cfg.budget_min,
+                    checkpoint_every=cfg.checkpoint_every, desc="perception", progress=progress,
+                    postfix=lambda r: {"occ": f"{r['loss_occupancy']:.3f}", "iou": f"{r['iou']:.2f}",
+                                       "critic": f"{r['loss_critic']:.3f}"})
     info = {"iterations": trainer.iteration, "frames": trainer.frames, "task": cfg.task, "seed": cfg.seed,
             "camera_stride": trainer.sim.cfg.camera.stride, "camera_period_steps": cfg.camera_period,
             "gamma": cfg.gamma, "lam": cfg.lam, "num_envs": cfg.num_envs, "unroll": cfg.unroll, "lr": cfg.lr,
+            "epochs": cfg.epochs, "minibatches": cfg.minibatches, "near_weight": cfg.near_weight,
+            "init_from": str(cfg.init_from) if cfg.init_from else None,
             "device": str(trainer.device)}
     save_model(cfg.out_dir / "perception.pt", trainer.model, info)
     return row

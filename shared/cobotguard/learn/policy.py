@@ -1,0 +1,159 @@
+"""The collision-avoidance policy of the paper (Sections III-C-2 and III-D-3): a Gaussian MLP actor over the
+frozen perception encoder's latent and proprioception, giving joint-position residuals at 50 Hz.
+
+Action (Section III-C-2): ``q_des = q + a`` with ``a = action_scale_rad * clip(u, -action_clip, action_clip)``,
+u the actor's output (Gaussian in training; its mean when deployed).
+
+Observation, one vector per robot (:func:`policy_observation`, ``OBS_DIM`` values), in this order:
+- the measured joint positions of the last ``JOINT_HISTORY`` ticks, newest first [rad];
+- the previous action u (the actor's own last output, before clipping and scaling);
+- the perception latent (``latent_dim`` values);
+- the target TCP pose in the base frame: position [m] and orientation as the first two columns of its
+  rotation matrix (continuous, unlike the paper's Euler angles, which wrap at roll = pi where half of the
+  targets lie);
+- the TCP pose from forward kinematics of the newest joint positions, in the same form (a function of the
+  joint history, computed once here instead of learnt);
+- the mode (1 = Protective, 0 = Engage) and the tool box, size and offset [m, TCP frame].
+The actor normalizes the vector with running statistics frozen at the end of training (stored in the model
+file), so the deployed policy sees its inputs exactly as trained.
+
+Imports torch: import this module lazily (the policy service and training do; router, sim and ik never).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+from cobotguard.learn.perception import rotation_6d
+
+JOINT_HISTORY = 3
+DOF = 6
+TOOL_DIM = 6  # size (3) + offset (3)
+
+
+def obs_dim(latent_dim: int) -> int:
+    return DOF * JOINT_HISTORY + DOF + latent_dim + 9 + 9 + 1 + TOOL_DIM
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    latent_dim: int = 128
+    hidden: tuple[int, ...] = (256, 128, 64)
+    action_scale_rad: float = 0.05
+    action_clip: float = 2.0
+    init_std: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.latent_dim < 0 or not self.hidden or min(self.hidden) < 1:
+            raise ValueError("latent_dim >= 0 and hidden layers of >= 1 unit")
+        if self.action_scale_rad <= 0 or self.action_clip <= 0 or self.init_std <= 0:
+            raise ValueError("action_scale_rad, action_clip and init_std must be positive")
+
+    @property
+    def obs_dim(self) -> int:
+        return obs_dim(self.latent_dim)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def policy_observation(q_hist: torch.Tensor, prev_action: torch.Tensor, latent: torch.Tensor,
+                       goal_pos: torch.Tensor, goal_R: torch.Tensor, tcp_pos: torch.Tensor, tcp_R: torch.Tensor,
+                       protective: torch.Tensor, tool_size: torch.Tensor, tool_offset: torch.Tensor) -> torch.Tensor:
+    """q_hist (B, JOINT_HISTORY, 6) newest first [rad]; prev_action (B, 6); latent (B, L); goal and TCP pose
+    (B, 3) [m] and (B, 3, 3), base frame; protective (B,) bool; tool size and offset (B, 3) -> (B, obs_dim(L))."""
+    B = q_hist.shape[0]
+    dt = q_hist.dtype
+    return torch.cat([q_hist[:, :JOINT_HISTORY].reshape(B, -1), prev_action.to(dt), latent.to(dt), goal_pos.to(dt),
+                      rotation_6d(goal_R).to(dt), tcp_pos.to(dt), rotation_6d(tcp_R).to(dt),
+                      protective.to(dt)[:, None], tool_size.to(dt), tool_offset.to(dt)], -1)
+
+
+class RunningNorm(nn.Module):
+    """Running mean and variance of the observation (parallel-batch update); frozen when not training."""
+
+    def __init__(self, dim: int, eps: float = 1e-2, clip: float = 5.0):
+        super().__init__()
+        self.eps, self.clip = eps, clip
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("var", torch.ones(dim))
+        self.register_buffer("count", torch.zeros(()))
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        n = x.shape[0]
+        m, v = x.mean(0), x.var(0, unbiased=False)
+        tot = self.count + n
+        delta = m - self.mean
+        self.mean += delta * n / tot
+        self.var = (self.var * self.count + v * n + delta**2 * self.count * n / tot) / tot
+        self.count = tot
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return ((x - self.mean) / torch.sqrt(self.var + self.eps)).clamp(-self.clip, self.clip)
+
+
+def mlp(sizes: list[int], out: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for a, b in zip(sizes[:-1], sizes[1:]):
+        layers += [nn.Linear(a, b), nn.ELU()]
+    layers.append(nn.Linear(sizes[-1], out))
+    return nn.Sequential(*layers)
+
+
+class Actor(nn.Module):
+    """Normalizer + MLP -> the Gaussian's mean (B, 6); a state-independent learnable log std."""
+
+    def __init__(self, cfg: PolicyConfig | None = None):
+        super().__init__()
+        self.cfg = cfg = cfg or PolicyConfig()
+        self.norm = RunningNorm(cfg.obs_dim)
+        self.net = mlp([cfg.obs_dim, *cfg.hidden], DOF)
+        self.log_std = nn.Parameter(torch.full((DOF,), float(torch.log(torch.tensor(cfg.init_std)))))
+        with torch.no_grad():  # start near a = 0 (hold still), as rsl_rl-style actors do with a small last layer
+            self.net[-1].weight.mul_(0.01)
+            self.net[-1].bias.zero_()
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(self.norm(obs))
+
+    def residual(self, u: torch.Tensor) -> torch.Tensor:
+        return residual(self.cfg, u)
+
+
+def residual(cfg: PolicyConfig, u: torch.Tensor) -> torch.Tensor:
+    """Actor output u -> joint residual a [rad] (clipped, then scaled): q_des = q + a."""
+    return cfg.action_scale_rad * u.clamp(-cfg.action_clip, cfg.action_clip)
+
+
+# ----------------------------------------------------------------------------------------- model files
+# A policy file (``models/policy.pt``) holds {"format", "actor": state_dict, "policy_config", "train": how it was
+# trained, including "perception_sha256": the perception model file whose latent it was trained on}.
+MODEL_FORMAT = "cobotguard-policy-model-v1"
+
+
+def save_policy(path, actor: Actor, train_info: dict | None = None) -> None:
+    from cobotguard.learn.checkpoint import save_checkpoint
+
+    save_checkpoint(path, {"format": MODEL_FORMAT, "actor": actor.state_dict(), "policy_config": actor.cfg.to_dict(),
+                           "train": train_info or {}})
+
+
+def load_policy(path, device="cpu") -> tuple[Actor, dict]:
+    """A policy file -> (actor in eval mode on ``device``, its train info). A missing, corrupt or mismatched
+    file raises :class:`cobotguard.learn.checkpoint.CheckpointError` naming the file."""
+    from cobotguard.learn.checkpoint import CheckpointError, load_checkpoint
+
+    obj = load_checkpoint(path, map_location="cpu", weights_only=True)
+    if not isinstance(obj, dict) or obj.get("format") != MODEL_FORMAT:
+        raise CheckpointError(f"{path}: not a cobotguard policy model file (format {MODEL_FORMAT})")
+    try:
+        cfg = obj["policy_config"]
+        actor = Actor(PolicyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()}))
+        actor.load_state_dict(obj["actor"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"{path}: policy model does not load: {exc}") from None
+    return actor.to(device).eval(), dict(obj.get("train") or {})

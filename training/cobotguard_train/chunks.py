@@ -1,0 +1,40 @@
+"""The resumable training loop shared by the pipelines: iterate to a total, log every row to ``curves.jsonl``,
+checkpoint every ``checkpoint_every`` iterations and when a chunk's wall-clock budget runs out (device calls
+are limited to minutes: a run is a series of chunks, each resuming from the last checkpoint)."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from tqdm import tqdm
+
+
+def run_chunk(step: Callable[[], dict], iteration: Callable[[], int], save: Callable[[], None], *, total: int,
+              out_dir: Path, budget_min: float, checkpoint_every: int, desc: str,
+              postfix: Callable[[dict], dict], progress: bool = True) -> dict:
+    """Call ``step()`` (one iteration, returns its row) until ``iteration()`` reaches ``total`` or the budget
+    (minutes, 0 = none) is spent; ``save()`` writes the checkpoint. Returns the last row."""
+    t0 = time.monotonic()
+    row: dict = {}
+    bar = tqdm(total=total, initial=iteration(), desc=desc, unit="it", disable=not progress)
+    with open(Path(out_dir) / "curves.jsonl", "a") as log:
+        while iteration() < total:
+            row = step()
+            row["wall_s"] = round(time.monotonic() - t0, 2)
+            log.write(json.dumps({k: (None if isinstance(v, float) and math.isnan(v) else v)
+                                  for k, v in row.items()}) + "\n")
+            log.flush()
+            bar.update(1)
+            bar.set_postfix(**postfix(row))
+            out_of_time = budget_min > 0 and time.monotonic() - t0 > 60 * budget_min
+            if iteration() % checkpoint_every == 0 or out_of_time:
+                save()
+            if out_of_time:
+                break
+    bar.close()
+    save()
+    return row

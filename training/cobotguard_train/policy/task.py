@@ -1,0 +1,138 @@
+"""The policy's constrained MDP on the batched simulator (Section III-C-2, Table I): observations, the reward,
+the four cost indicators, episode bookkeeping, and the frozen perception model in the loop.
+
+Per control step (50 Hz), for E envs:
+1. the frozen perception model (``cobotguard.learn.perception``) runs on the current voxels, its own previous
+   occupancy and the proprioception, exactly as the perception service does (recurrent state advanced every
+   tick, zeroed when an episode starts); its latent goes into the policy observation;
+2. the actor's output u becomes the residual ``a = scale * clip(u)`` and ``q_des = q + a`` passes the
+   deployed chain of the simulator (safety filter, action delay, joint physics);
+3. reward = the scaled Table I terms; costs (K = 4): body collision, tool-region violation (Protective only),
+   EE speed > 0.5 m/s, joint speed > 0.8 limit.
+Episodes end by time-out only; the caller bootstraps them. The critics see a few privileged values beside the
+actor's observation (asymmetric actor-critic: they exist only in training): the body's and the tool's true
+clearance and the perception critic's V_body, V_tool.
+Without a perception model (``perception=None``) the latent is absent (latent_dim 0): the blind ablation
+and the CPU smoke tests.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from cobotguard.learn.perception import JOINT_HISTORY as PERCEPTION_HISTORY
+from cobotguard.learn.perception import PerceptionNet, proprio_vector
+from cobotguard.learn.policy import DOF, PolicyConfig, policy_observation, residual
+
+from ..sim import costs as cost_fns
+from ..sim.config import TaskConfig
+from ..sim.env import BatchedSim, State
+from ..sim.kinematics import tool_corners
+from ..sim.nominal import BatchedNominal
+from ..sim.scene import scene_sdf
+
+COSTS = ("collision", "tool_violation", "ee_speed", "joint_speed")
+PRIVILEGED_DIM = 4
+
+
+class PolicyTask:
+    def __init__(self, task: TaskConfig, num_envs: int, device: torch.device, policy_cfg: PolicyConfig,
+                 perception: PerceptionNet | None, gen: torch.Generator):
+        if perception is not None and perception.cfg.latent_dim != policy_cfg.latent_dim:
+            raise ValueError(f"policy latent_dim {policy_cfg.latent_dim} != perception's {perception.cfg.latent_dim}")
+        if perception is None and policy_cfg.latent_dim != 0:
+            raise ValueError("without a perception model the policy's latent_dim must be 0")
+        self.sim = BatchedSim(task, num_envs, device, render=perception is not None)
+        self.cfg, self.policy_cfg, self.perception, self.gen = task, policy_cfg, perception, gen
+        self.device, self.E = device, num_envs
+        self.nominal = BatchedNominal(self.sim.kin, dt_s=task.control_dt_s)
+        self.state: State = self.sim.reset(gen)
+        self.prev_occ = torch.zeros(num_envs, *self.sim.dims, device=device) if perception is not None else None
+        self.prev_u = torch.zeros(num_envs, DOF, device=device)
+        self.v_perception = torch.zeros(num_envs, 2, device=device)
+        self._ep = {k: torch.zeros(num_envs, dtype=torch.bool, device=device) for k in ("collision", "tool")}
+        self._ep_return = torch.zeros(num_envs, device=device)
+        self.obs, self.critic_obs = self._observe()
+
+    @property
+    def obs_dim(self) -> int:
+        return self.policy_cfg.obs_dim
+
+    @property
+    def critic_obs_dim(self) -> int:
+        return self.policy_cfg.obs_dim + PRIVILEGED_DIM
+
+    # ------------------------------------------------------------------------------------ observation
+    @torch.no_grad()
+    def _observe(self) -> tuple[torch.Tensor, torch.Tensor]:
+        st = self.state
+        if self.perception is not None:
+            prop = proprio_vector(st.q_hist[:, :PERCEPTION_HISTORY], st.target_pos, st.target_R, st.protective,
+                                  st.tool_size, st.tool_offset)
+            latent, logits, v = self.perception(st.voxels, self.prev_occ, prop)
+            self.prev_occ = torch.sigmoid(logits)
+            self.v_perception = v
+        else:
+            latent = st.q.new_zeros(self.E, 0)
+        obs = policy_observation(st.q_hist, self.prev_u, latent, st.target_pos, st.target_R, st.tcp_pos, st.tcp_R,
+                                 st.protective, st.tool_size, st.tool_offset)
+        return obs, torch.cat([obs, self._privileged(st)], -1)
+
+    def _privileged(self, st: State) -> torch.Tensor:
+        kin = self.sim.kin
+        T = kin.link_transforms(st.q)
+        centres, radii = kin.spheres(T)
+        body = (scene_sdf(st.scene, centres) - radii).min(-1).values
+        corners = tool_corners(T[:, -1], st.tool_size, st.tool_offset)
+        tool = scene_sdf(st.scene, corners).min(-1).values
+        return torch.stack([body.clamp(-0.1, 0.5), tool.clamp(-0.1, 0.5), self.v_perception[:, 0],
+                            self.v_perception[:, 1]], -1)
+
+    # ------------------------------------------------------------------------------------ stepping
+    @torch.no_grad()
+    def nominal_u(self) -> torch.Tensor:
+        """The nominal controller's action at the current state, in actor units (the BC warm start's label)."""
+        st = self.state
+        a = self.nominal(st.q_des_1, st.target_pos, st.target_R) - st.q
+        c = self.policy_cfg
+        return (a / c.action_scale_rad).clamp(-c.action_clip, c.action_clip)
+
+    @torch.no_grad()
+    def step(self, u: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Apply actor outputs u (E, 6); returns the transition: reward (E,), costs (E, K), done (E,), and the
+        finished episodes' outcomes (masks over envs: ``ended``, ``ep_success``, ``ep_collision``, ``ep_tool``,
+        ``ep_return``). ``self.obs`` / ``self.critic_obs`` then hold the next observation."""
+        st = self.sim.step(self.state, residual(self.policy_cfg, u), self.gen, auto_reset=False)
+        reward = cost_fns.total_reward(st.rewards, self.cfg.rewards)
+        costs = torch.stack([st.costs[k] for k in COSTS], -1)
+        self._ep["collision"] |= st.costs["collision"] > 0
+        self._ep["tool"] |= st.costs["tool_violation"] > 0
+        self._ep_return += reward
+        done = st.done
+        err = (st.tcp_pos - st.target_pos).norm(dim=-1)
+        out = {"reward": reward, "costs": costs, "done": done, "ended": done.clone(),
+               "ep_success": done & (err <= 0.01) & ~self._ep["collision"] & ~self._ep["tool"],
+               "ep_collision": done & self._ep["collision"], "ep_tool": done & self._ep["tool"],
+               "ep_return": torch.where(done, self._ep_return, torch.zeros_like(reward)),
+               "ep_final_error": torch.where(done, err, torch.zeros_like(err))}
+        self.prev_u = torch.where(done[:, None], torch.zeros_like(u), u.clamp(-self.policy_cfg.action_clip,
+                                                                              self.policy_cfg.action_clip))
+        for v in self._ep.values():
+            v &= ~done
+        self._ep_return = torch.where(done, torch.zeros_like(reward), self._ep_return)
+        if self.prev_occ is not None:
+            self.prev_occ = torch.where(done[:, None, None, None], torch.zeros_like(self.prev_occ), self.prev_occ)
+        self.state = self.sim.reset_done(st, self.gen)
+        self.obs, self.critic_obs = self._observe()
+        return out
+
+
+def task_for(task: TaskConfig, camera_stride: float | None, camera_period: int | None) -> TaskConfig:
+    """The task with the camera the perception model was trained with (its model file's train info)."""
+    cam = task.camera
+    if camera_stride:
+        cam = dataclasses.replace(cam, stride=float(camera_stride))
+    if camera_period:
+        cam = dataclasses.replace(cam, period_steps=int(camera_period))
+    return dataclasses.replace(task, camera=cam)

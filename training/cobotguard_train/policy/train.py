@@ -1,0 +1,340 @@
+"""``cobotguard train policy``: the collision-avoidance policy by P3O (Section III-D-3) on the batched
+simulator, with the perception model frozen in the loop (rsl_rl-style: algorithm in ``algorithm.py``, the MDP
+in ``task.py``, the actor in ``cobotguard.learn.policy``, rollout storage and runner here).
+
+Each iteration: ``steps_per_env`` control steps of ``num_envs`` envs with the Gaussian actor, then
+``epochs`` x ``minibatches`` updates of the P3O loss (``algorithm.p3o_loss``) with a value critic and a
+multi-head cost critic (one head per Table I cost). The penalty starts after ``constraint_delay`` iterations,
+kappa grows from ``kappa_init`` by ``kappa_growth`` per iteration up to ``kappa_max``; the actor's learning rate
+adapts to the KL. The first ``bc_iterations`` add a behaviour-cloning term toward the nominal controller's
+action at the visited states (weight decaying linearly to 0): a warm start that teaches reaching before the
+constraints, so that the device minutes go to avoidance (docs/policy.md).
+Resumable: ``checkpoint.pt`` (everything, < 16 MiB) after every ``checkpoint_every`` iterations and when the
+``budget_min`` wall-clock budget of a chunk runs out; curves go to ``curves.jsonl``; the actor is exported to
+``policy.pt`` (``cobotguard.learn.policy`` format) at the end of every chunk.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+from cobotguard.learn.checkpoint import load_checkpoint, save_checkpoint
+from cobotguard.learn.device import select_device
+from cobotguard.learn.perception import load_model
+from cobotguard.learn.policy import Actor, PolicyConfig, RunningNorm, mlp, save_policy
+
+from ..chunks import run_chunk
+from ..sim.config import TASKS
+from .algorithm import adapt_lr, gae, gaussian_kl, p3o_loss
+from .task import COSTS, PolicyTask, task_for
+
+
+@dataclass(frozen=True)
+class PolicyTrainConfig:
+    """Policy training run (``cobotguard train policy --help``). Defaults: Neuromeka's public Indy7 P3O config
+    (docs/policy.md), except where noted."""
+
+    out_dir: Path = Path("runs/policy")
+    task: str = "default"
+    perception: Path | None = Path("models/perception.pt")
+    """frozen perception model whose latent the policy reads; none: a blind policy (no latent)"""
+    num_envs: int = 4096
+    steps_per_env: int = 24
+    iterations: int = 1500
+    """total iterations of the run (a resumed run continues to this number)"""
+    gamma: float = 0.97
+    lam: float = 0.95
+    clip: float = 0.2
+    entropy: float = 0.008
+    epochs: int = 3
+    minibatches: int = 4
+    """Neuromeka use 1; 4 updates per epoch learn more per simulated step, which is what costs here"""
+    lr: float = 5e-4
+    critic_lr: float = 2.5e-4
+    desired_kl: float = 0.01
+    grad_clip: float = 1.0
+    value_coef: float = 1.0
+    kappa_init: float = 1.0
+    kappa_max: float = 2.0
+    kappa_growth: float = 1.001
+    constraint_delay: int = 50
+    cost_limits: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    """eps_i of each cost (collision, tool, EE speed, joint speed), on the discounted cost-to-go J_C"""
+    min_std: float = 0.05
+    max_std: float = 1.0
+    bc_iterations: int = 100
+    bc_coef: float = 1.0
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    seed: int = 0
+    device: str = "auto"
+    checkpoint_every: int = 50
+    budget_min: float = 0.0
+    """stop (after a checkpoint) once this many wall-clock minutes have passed; 0 = no limit"""
+
+    def __post_init__(self) -> None:
+        if self.task not in TASKS:
+            raise ValueError(f"unknown task {self.task!r}; known: {sorted(TASKS)}")
+        if min(self.num_envs, self.steps_per_env, self.iterations, self.epochs, self.minibatches) < 1:
+            raise ValueError("num_envs, steps_per_env, iterations, epochs, minibatches must be >= 1")
+        if not (0 < self.gamma < 1 and 0 <= self.lam <= 1 and 0 < self.clip < 1):
+            raise ValueError("gamma in (0, 1), lam in [0, 1], clip in (0, 1)")
+        if len(self.cost_limits) != len(COSTS) or min(self.cost_limits) < 0:
+            raise ValueError(f"cost_limits: {len(COSTS)} values >= 0 ({', '.join(COSTS)})")
+        if not 0 < self.min_std <= self.max_std:
+            raise ValueError("0 < min_std <= max_std")
+
+
+class ActorCritic(torch.nn.Module):
+    """The deployable actor plus the training-only critics: a value head and a multi-head cost critic (one
+    head per cost), both on the actor's observation plus the privileged values (``task.PRIVILEGED_DIM``)."""
+
+    def __init__(self, policy_cfg: PolicyConfig, critic_obs_dim: int):
+        super().__init__()
+        self.actor = Actor(policy_cfg)
+        self.critic_norm = RunningNorm(critic_obs_dim)
+        hidden = list(policy_cfg.hidden)
+        self.value = mlp([critic_obs_dim, *hidden], 1)
+        self.cost_value = mlp([critic_obs_dim, *hidden], len(COSTS))
+
+    def values(self, critic_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = self.critic_norm(critic_obs)
+        return self.value(x).squeeze(-1), self.cost_value(x)
+
+    def std(self, lo: float, hi: float) -> torch.Tensor:
+        return self.actor.log_std.exp().clamp(lo, hi)
+
+
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+class PolicyTrainer:
+    def __init__(self, cfg: PolicyTrainConfig):
+        self.cfg = cfg
+        self.device = select_device(cfg.device)
+        self.gen = torch.Generator(device=self.device).manual_seed(cfg.seed)
+        torch.manual_seed(cfg.seed)
+        perception, info = None, {}
+        policy_cfg = cfg.policy
+        if cfg.perception is not None:
+            perception, info = load_model(cfg.perception, self.device)
+            perception.requires_grad_(False)
+            if policy_cfg.latent_dim != perception.cfg.latent_dim:
+                policy_cfg = PolicyConfig(**{**policy_cfg.to_dict(), "latent_dim": perception.cfg.latent_dim})
+        else:
+            policy_cfg = PolicyConfig(**{**policy_cfg.to_dict(), "latent_dim": 0})
+        self.perception_info = info
+        self.perception_sha = file_sha256(cfg.perception) if cfg.perception is not None else None
+        task = task_for(TASKS[cfg.task], info.get("camera_stride"), info.get("camera_period_steps"))
+        self.env = PolicyTask(task, cfg.num_envs, self.device, policy_cfg, perception, self.gen)
+        self.ac = ActorCritic(policy_cfg, self.env.critic_obs_dim).to(self.device)
+        self.opt_actor = torch.optim.Adam(self.ac.actor.parameters(), lr=cfg.lr)
+        critic_params = list(self.ac.value.parameters()) + list(self.ac.cost_value.parameters())
+        self.opt_critic = torch.optim.Adam(critic_params, lr=cfg.critic_lr)
+        self.lr = cfg.lr
+        self.kappa = cfg.kappa_init
+        self.iteration = 0
+        self.env_steps = 0
+        self.cost_limits = torch.tensor(cfg.cost_limits, device=self.device)
+
+    # --------------------------------------------------------------------------------------- checkpoints
+    def save(self, path: Path) -> None:
+        save_checkpoint(path, {"ac": self.ac.state_dict(), "opt_actor": self.opt_actor.state_dict(),
+                               "opt_critic": self.opt_critic.state_dict(), "lr": self.lr, "kappa": self.kappa,
+                               "iteration": self.iteration, "env_steps": self.env_steps,
+                               "gen": self.gen.get_state().cpu(), "config": json.loads(json.dumps(asdict(self.cfg),
+                                                                                                  default=str))})
+
+    def load(self, path: Path) -> None:
+        ck = load_checkpoint(path, map_location=self.device, weights_only=False)
+        self.ac.load_state_dict(ck["ac"])
+        self.opt_actor.load_state_dict(ck["opt_actor"])
+        self.opt_critic.load_state_dict(ck["opt_critic"])
+        self.lr, self.kappa = ck["lr"], ck["kappa"]
+        self.iteration, self.env_steps = ck["iteration"], ck["env_steps"]
+        self.gen.set_state(ck["gen"].to(self.gen.get_state().device) if self.gen.get_state().is_cuda
+                           else ck["gen"])
+
+    # --------------------------------------------------------------------------------------- rollout
+    @torch.no_grad()
+    def rollout(self) -> tuple[dict[str, torch.Tensor], dict[str, float]]:
+        cfg, env, ac = self.cfg, self.env, self.ac
+        T = cfg.steps_per_env
+        bc = self.bc_weight() > 0
+        keys = ("obs", "critic_obs", "u", "log_prob", "mu", "value", "cost_value", "reward", "costs", "done")
+        buf: dict[str, list] = {k: [] for k in keys + (("u_nominal",) if bc else ())}
+        stats = {"episodes": 0, "success": 0, "collision": 0, "tool": 0, "return": 0.0, "final_error": 0.0}
+        t_sim = 0.0
+        cost_sum = torch.zeros(len(COSTS), device=self.device)
+        std = ac.std(cfg.min_std, cfg.max_std)
+        for _ in range(T):
+            obs, cobs = env.obs, env.critic_obs
+            ac.actor.norm.update(obs)
+            ac.critic_norm.update(cobs)
+            mu = ac.actor(obs)
+            dist = torch.distributions.Normal(mu, std)
+            u = dist.sample()
+            value, cost_value = ac.values(cobs)
+            if bc:
+                buf["u_nominal"].append(env.nominal_u())
+            t0 = time.perf_counter()
+            tr = env.step(u)
+            if self.device.type == "cuda":
+                torch.cuda.synchronize()
+            t_sim += time.perf_counter() - t0
+            # Episodes end by time-out only: bootstrap them with the value of the last state (rsl_rl's rule).
+            cost_sum += tr["costs"].mean(0)
+            to = tr["done"].float()
+            reward = tr["reward"] + cfg.gamma * value * to
+            costs = tr["costs"] + cfg.gamma * cost_value * to[:, None]
+            for k, v in (("obs", obs), ("critic_obs", cobs), ("u", u), ("log_prob", dist.log_prob(u).sum(-1)),
+                         ("mu", mu), ("value", value), ("cost_value", cost_value), ("reward", reward),
+                         ("costs", costs), ("done", tr["done"])):
+                buf[k].append(v)
+            n = int(tr["ended"].sum())
+            if n:
+                stats["episodes"] += n
+                stats["success"] += int(tr["ep_success"].sum())
+                stats["collision"] += int(tr["ep_collision"].sum())
+                stats["tool"] += int(tr["ep_tool"].sum())
+                stats["return"] += float(tr["ep_return"].sum())
+                stats["final_error"] += float(tr["ep_final_error"].sum())
+        last_v, last_c = ac.values(env.critic_obs)
+        d = {k: torch.stack(v) for k, v in buf.items()}
+        d["adv"], d["returns"] = gae(d["reward"], d["value"], d["done"], last_v, cfg.gamma, cfg.lam)
+        d["cost_adv"], d["cost_returns"] = gae(d["costs"], d["cost_value"], d["done"], last_c, cfg.gamma, cfg.lam)
+        self.env_steps += T * cfg.num_envs
+        self._rollout_std = std
+        stats["sim_s"] = t_sim
+        for i, name in enumerate(COSTS):
+            stats[f"rate_{name}"] = cost_sum[i].item() / T
+        return d, stats
+
+    def bc_weight(self) -> float:
+        c = self.cfg
+        if c.bc_iterations <= 0 or self.iteration >= c.bc_iterations:
+            return 0.0
+        return c.bc_coef * (1.0 - self.iteration / c.bc_iterations)
+
+    # --------------------------------------------------------------------------------------- update
+    def update(self, d: dict[str, torch.Tensor]) -> dict[str, float]:
+        cfg, ac = self.cfg, self.ac
+        N = cfg.steps_per_env * cfg.num_envs
+        flat = {k: v.reshape(N, *v.shape[2:]) for k, v in d.items()}
+        adv = flat["adv"]
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        cadv = flat["cost_adv"]
+        cadv = (cadv - cadv.mean(0)) / (cadv.std(0) + 1e-8)
+        J_c = flat["cost_returns"].mean(0)
+        penalize = self.iteration >= cfg.constraint_delay
+        bc_w = self.bc_weight()
+        sums: dict[str, float] = {}
+        n_up = 0
+        for _ in range(cfg.epochs):
+            perm = torch.randperm(N, device=self.device, generator=self.gen)
+            for idx in perm.chunk(cfg.minibatches):
+                mu = ac.actor(flat["obs"][idx])
+                std = ac.std(cfg.min_std, cfg.max_std)
+                dist = torch.distributions.Normal(mu, std)
+                logp = dist.log_prob(flat["u"][idx]).sum(-1)
+                terms = p3o_loss(logp, flat["log_prob"][idx], adv[idx], cadv[idx], J_c, self.cost_limits,
+                                 self.kappa, cfg.gamma, cfg.clip, penalize)
+                entropy = dist.entropy().sum(-1).mean()
+                loss_actor = terms.loss - cfg.entropy * entropy
+                if bc_w > 0:
+                    loss_bc = ((mu - flat["u_nominal"][idx]) ** 2).sum(-1).mean()
+                    loss_actor = loss_actor + bc_w * loss_bc
+                    sums["loss_bc"] = sums.get("loss_bc", 0.0) + loss_bc.item()
+                v, cv = ac.values(flat["critic_obs"][idx])
+                loss_v = ((v - flat["returns"][idx]) ** 2).mean()
+                loss_cv = ((cv - flat["cost_returns"][idx]) ** 2).mean()
+                with torch.no_grad():
+                    kl = gaussian_kl(flat["mu"][idx], self._rollout_std.expand_as(mu), mu, std.expand_as(mu))
+                self.opt_actor.zero_grad(set_to_none=True)
+                self.opt_critic.zero_grad(set_to_none=True)
+                (loss_actor + cfg.value_coef * (loss_v + loss_cv)).backward()
+                torch.nn.utils.clip_grad_norm_(ac.actor.parameters(), cfg.grad_clip)
+                torch.nn.utils.clip_grad_norm_(list(ac.value.parameters()) + list(ac.cost_value.parameters()),
+                                               cfg.grad_clip)
+                # While cloning, the KL is the point: the step size stays fixed until the warm start ends.
+                self.lr = cfg.lr if bc_w > 0 else adapt_lr(self.lr, kl.item(), cfg.desired_kl)
+                for g in self.opt_actor.param_groups:
+                    g["lr"] = self.lr
+                self.opt_actor.step()
+                self.opt_critic.step()
+                n_up += 1
+                for k, val in (("surrogate", terms.surrogate.item()), ("penalty", terms.penalty.item()),
+                               ("loss_value", loss_v.item()), ("loss_cost_value", loss_cv.item()),
+                               ("entropy", entropy.item()), ("kl", kl.item())):
+                    sums[k] = sums.get(k, 0.0) + val
+        out = {k: v / n_up for k, v in sums.items()}
+        for i, name in enumerate(COSTS):
+            out[f"J_{name}"] = J_c[i].item()
+        return out
+
+    def train_iteration(self) -> dict[str, float]:
+        t0 = time.perf_counter()
+        d, stats = self.rollout()
+        t1 = time.perf_counter()
+        row = self.update(d)
+        t2 = time.perf_counter()
+        self.iteration += 1
+        self.kappa = min(self.cfg.kappa_max, self.kappa * self.cfg.kappa_growth)
+        cfg = self.cfg
+        steps = cfg.steps_per_env * cfg.num_envs
+        eps = max(stats["episodes"], 1)
+        row.update({
+            "iteration": self.iteration, "env_steps": self.env_steps, "kappa": self.kappa, "lr": self.lr,
+            "bc_weight": self.bc_weight(), "std": self.ac.std(cfg.min_std, cfg.max_std).mean().item(),
+            "reward_per_step": d["reward"].mean().item(),
+            "episodes": stats["episodes"],
+            "success_rate": stats["success"] / eps if stats["episodes"] else float("nan"),
+            "collision_episode_rate": stats["collision"] / eps if stats["episodes"] else float("nan"),
+            "tool_episode_rate": stats["tool"] / eps if stats["episodes"] else float("nan"),
+            "episode_return": stats["return"] / eps if stats["episodes"] else float("nan"),
+            "final_error_m": stats["final_error"] / eps if stats["episodes"] else float("nan"),
+            **{k: v for k, v in stats.items() if k.startswith("rate_")},
+            "steps_per_s": steps / (t2 - t0), "rollout_s": t1 - t0, "sim_s": stats["sim_s"], "update_s": t2 - t1,
+        })
+        return row
+
+    def export(self, path: Path, extra: dict | None = None) -> None:
+        cfg = self.cfg
+        info = {"iterations": self.iteration, "env_steps": self.env_steps, "task": cfg.task, "seed": cfg.seed,
+                "num_envs": cfg.num_envs, "steps_per_env": cfg.steps_per_env, "gamma": cfg.gamma,
+                "perception": str(cfg.perception) if cfg.perception else None,
+                "perception_sha256": self.perception_sha, "bc_iterations": cfg.bc_iterations,
+                "device": str(self.device), **(extra or {})}
+        save_policy(path, self.ac.actor.cpu(), info)
+        self.ac.actor.to(self.device)
+
+
+def train(cfg: PolicyTrainConfig, progress: bool = True) -> dict:
+    """Run (or resume) to ``cfg.iterations``; returns the last logged row."""
+    cfg.out_dir.mkdir(parents=True, exist_ok=True)
+    trainer = PolicyTrainer(cfg)
+    ckpt = cfg.out_dir / "checkpoint.pt"
+    if ckpt.exists():
+        trainer.load(ckpt)
+    row = run_chunk(trainer.train_iteration, lambda: trainer.iteration, lambda: trainer.save(ckpt),
+                    total=cfg.iterations, out_dir=cfg.out_dir, budget_min=cfg.budget_min,
+                    checkpoint_every=cfg.checkpoint_every, desc="policy", progress=progress,
+                    postfix=lambda r: {"ret": f"{r['episode_return']:.0f}", "succ": f"{r['success_rate']:.2f}",
+                                       "coll": f"{r['collision_episode_rate']:.2f}",
+                                       "sps": f"{r['steps_per_s']:.0f}"})
+    trainer.export(cfg.out_dir / "policy.pt")
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    import tyro
+
+    cfg = tyro.cli(PolicyTrainConfig, args=argv, prog="cobotguard train policy")
+    row = train(cfg)
+    print(json.dumps(row))
+    return 0
