@@ -138,3 +138,35 @@ def test_bc_warm_start_fits_the_nominal_action(tmp_path):
     assert d["u_nominal"].shape == (16, 32, 6) and stats["sim_s"] > 0
     losses = [tr.update(d)["loss_bc"] for _ in range(15)]
     assert losses[-1] < 0.6 * losses[0]
+
+
+def test_batched_ours_switch_and_rl_only(tmp_path):
+    """The batched deployed stack: at threshold 0 every tick passes the policy through (its action is exactly
+    the actor's residual), above 1 none does (the IK refines every target); the report names the models."""
+    from cobotguard.learn.perception import PerceptionNet, save_model
+    from cobotguard_train.eval_batched import BatchedEvalArgs, BatchedOurs, evaluate
+    from cobotguard_train.sim.config import TASKS
+    from cobotguard_train.sim.env import BatchedSim
+    from cobotguard_train.sim.nominal import BatchedNominal
+
+    torch.manual_seed(0)
+    save_model(tmp_path / "perc.pt", PerceptionNet(), {"camera_stride": 8.0, "camera_period_steps": 3})
+    actor = Actor(PolicyConfig()).eval()
+    with torch.no_grad():
+        actor.net[-1].bias.fill_(0.5)  # a policy that pulls every joint: the two paths differ
+    save_policy(tmp_path / "pol.pt", actor, {})
+    reports = {}
+    for thr in (0.0, 1.01):
+        reports[thr] = evaluate(BatchedEvalArgs(controller="ours", mode="protective", episodes=2, batch=2,
+                                                device="cpu", episode_s=0.1, perception=str(tmp_path / "perc.pt"),
+                                                policy=str(tmp_path / "pol.pt"), critic_threshold=thr),
+                                progress=False)
+    assert reports[0.0]["policy_tick_share"] == 1.0 and reports[1.01]["policy_tick_share"] == 0.0
+    assert reports[0.0]["perception"] == ["critic", "latent"]
+    sim = BatchedSim(TASKS["default"], 2, "cpu")
+    perception = PerceptionNet().eval()
+    st = sim.reset_aligned(torch.Generator().manual_seed(1))
+    a_rl = BatchedOurs(sim, perception, actor, BatchedNominal(sim.kin), 0.0)(sim, st)
+    assert torch.allclose(a_rl, actor.residual(torch.full((2, 6), 0.5)), atol=1e-4)
+    a_ik = BatchedOurs(sim, perception, actor, BatchedNominal(sim.kin), 1.01)(sim, st)
+    assert not torch.allclose(a_ik, a_rl, atol=1e-3)

@@ -33,7 +33,52 @@ from .sim.config import TASKS
 from .sim.env import BatchedSim
 from .sim.nominal import BatchedNominal, nominal_action
 
-BATCHED = {"nominal"}  # registry names with a batched implementation
+BATCHED = {"nominal", "ours"}  # registry names with a batched implementation
+
+
+class BatchedOurs:
+    """The deployed stack of ``ours`` on E envs (Fig. 2): the perception model (recurrent, every tick, memory
+    zeroed at the episode start) gives the latent and the critic; the policy's mean action gives q_pol = q + a;
+    the arbiter (Eq. 3, V = max(V_body, V_tool in Protective)) passes q_pol through when V >= threshold, else
+    seeds the nominal IK with it toward this tick's intermediate pose (from the previous safe command), as the ik
+    service does (``cobotguard.control.pipeline``). ``threshold = 0``: the policy alone (the "RL only" row).
+    Counts the ticks on which the policy passed through (``policy_ticks``)."""
+
+    def __init__(self, sim: BatchedSim, perception, actor, nominal: BatchedNominal, threshold: float):
+        from cobotguard.learn.policy import DOF
+
+        E = sim.num_envs
+        self.perception, self.actor, self.nominal, self.threshold = perception, actor, nominal, threshold
+        self.prev_occ = torch.zeros(E, *sim.dims, device=sim.device)
+        self.prev_u = torch.zeros(E, DOF, device=sim.device)
+        self.policy_ticks = torch.zeros((), device=sim.device)
+        self.ticks = 0
+
+    @torch.no_grad()
+    def __call__(self, sim: BatchedSim, st) -> torch.Tensor:
+        from cobotguard.learn.perception import JOINT_HISTORY, proprio_vector
+        from cobotguard.learn.policy import policy_observation
+
+        prop = proprio_vector(st.q_hist[:, :JOINT_HISTORY], st.target_pos, st.target_R, st.protective,
+                              st.tool_size, st.tool_offset)
+        latent, logits, v = self.perception(st.voxels, self.prev_occ, prop)
+        self.prev_occ = torch.sigmoid(logits)
+        obs = policy_observation(st.q_hist, self.prev_u, latent, st.target_pos, st.target_R, st.tcp_pos, st.tcp_R,
+                                 st.protective, st.tool_size, st.tool_offset)
+        u = self.actor(obs)
+        cfg = self.actor.cfg
+        self.prev_u = u.clamp(-cfg.action_clip, cfg.action_clip)
+        q_pol = st.q + self.actor.residual(u)
+        V = torch.maximum(v[:, 0], torch.where(st.protective, v[:, 1], torch.zeros_like(v[:, 1])))
+        through = V >= self.threshold
+        if bool(through.all()):
+            q = q_pol
+        else:
+            p_step, R_step = self.nominal.intermediate_target(st.q_des_1, st.target_pos, st.target_R)
+            q = torch.where(through[:, None], q_pol, self.nominal.solve(q_pol, p_step, R_step))
+        self.policy_ticks += through.float().mean()
+        self.ticks += 1
+        return q - st.q
 
 
 @dataclass(frozen=True)
@@ -47,6 +92,9 @@ class BatchedEvalArgs:
     task: str = "default"
     position_tol_m: float = 0.01
     episode_s: float = 10.0  # the paper's protocol; shorter only for smoke tests
+    perception: str = "models/perception.pt"  # ours: the perception model (its camera stride and period apply)
+    policy: str = "models/policy.pt"  # ours: the policy model
+    critic_threshold: float = 0.8  # ours: Eq. 3's switch; 0 = the policy alone (RL only)
 
     def __post_init__(self) -> None:
         registry.spec(self.controller)
@@ -94,6 +142,16 @@ def run_batch(sim: BatchedSim, controller, gen: torch.Generator, position_tol_m:
 def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
     device = select_device(args.device)
     base = TASKS[args.task]
+    models: dict = {}
+    if args.controller == "ours":
+        from cobotguard.learn.perception import load_model
+        from cobotguard.learn.policy import load_policy
+
+        from .policy.task import task_for
+
+        models["perception"], p_info = load_model(args.perception, device)
+        models["policy"], models["policy_info"] = load_policy(args.policy, device)
+        base = task_for(base, p_info.get("camera_stride"), p_info.get("camera_period_steps"))
     task = dataclasses.replace(base, protective_prob=1.0 if args.mode == "protective" else 0.0,
                                moving_target_prob=0.0, episode_s=args.episode_s,
                                target_hold_s=min(base.target_hold_s, args.episode_s / 2))
@@ -108,10 +166,17 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
         sim = BatchedSim(task, n, device, render=bool(registry.spec(args.controller).needs))
         nominal = BatchedNominal(sim.kin, dt_s=task.control_dt_s)
 
-        def controller(s, st, nominal=nominal):
-            return nominal_action(s, st, nominal)
+        if args.controller == "ours":
+            controller = BatchedOurs(sim, models["perception"], models["policy"], nominal, args.critic_threshold)
+        else:
+            def controller(s, st, nominal=nominal):
+                return nominal_action(s, st, nominal)
 
         r = run_batch(sim, controller, gen, args.position_tol_m)
+        if isinstance(controller, BatchedOurs):  # the share of ticks the policy passed through, this batch
+            r["policy_share"] = torch.full((n,), float(controller.policy_ticks) / controller.ticks)
+        for k in r:
+            out.setdefault(k, [])
         for k in out:
             out[k].append(r[k].cpu())
         done += n
@@ -119,6 +184,10 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
     bar.close()
     res = {k: torch.cat(v) for k, v in out.items()}
     n = args.episodes
+    extra = {}
+    if args.controller == "ours":
+        extra = {"critic_threshold": args.critic_threshold, "perception_model": args.perception,
+                 "policy_model": args.policy, "policy_tick_share": round(float(res["policy_share"].mean()), 4)}
     return {
         "backend": "batched", "controller": args.controller, "perception": sorted(registry.spec(args.controller).needs),
         "mode": args.mode, "task": args.task, "episodes": n, "seed": args.seed, "device": str(device),
@@ -126,7 +195,7 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
         "collision_rate": _rate(int(res["collision"].sum()), n),
         "tool_collision_rate": _rate(int(res["tool_collision"].sum()), n),
         "median_final_error_mm": round(1000 * float(res["final_error_m"].median()), 3),
-        "wall_s": round(time.perf_counter() - t0, 2),
+        "wall_s": round(time.perf_counter() - t0, 2), **extra,
     }
 
 

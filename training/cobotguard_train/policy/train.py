@@ -157,8 +157,7 @@ class PolicyTrainer:
         self.opt_critic.load_state_dict(ck["opt_critic"])
         self.lr, self.kappa = ck["lr"], ck["kappa"]
         self.iteration, self.env_steps = ck["iteration"], ck["env_steps"]
-        self.gen.set_state(ck["gen"].to(self.gen.get_state().device) if self.gen.get_state().is_cuda
-                           else ck["gen"])
+        self.gen.set_state(ck["gen"].cpu())
 
     # --------------------------------------------------------------------------------------- rollout
     @torch.no_grad()
