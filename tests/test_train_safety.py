@@ -36,3 +36,22 @@ def test_batched_filter_equals_the_deployed_filter():
         kinds["tcp"] += rep.tcp_speed_scaled
         kinds["rejected"] += rep.rejected
     assert all(v > 0 for v in kinds.values()), kinds  # every branch was exercised
+
+
+def test_batched_levels_equal_plain_bisection_bit_for_bit():
+    """The level-batched bisection replays the deployed one exactly: same lo to the bit, for any split of the
+    20 halvings into passes, on large random steps where the TCP test need not be monotone in the scale."""
+    import torch
+    from cobotguard_train.sim.kinematics import TorchKinematics
+    from cobotguard_train.sim.safety import BatchedSafetyFilter
+
+    kin = TorchKinematics()
+    g = torch.Generator().manual_seed(3)
+    q_prev = kin.q_home + 0.8 * (torch.rand(512, 6, generator=g) - 0.5)
+    q_req = q_prev + 3.0 * (torch.rand(512, 6, generator=g) - 0.5)
+    ref = BatchedSafetyFilter(kin, 0.02, levels_per_pass=1)  # one halving per pass: the plain loop
+    out_ref, flags = ref(q_prev, q_req)
+    assert int(flags["tcp_speed_scaled"].sum()) > 100
+    for levels in (2, 5, 7):
+        out, _ = BatchedSafetyFilter(kin, 0.02, levels_per_pass=levels)(q_prev, q_req)
+        assert torch.equal(out, out_ref), levels

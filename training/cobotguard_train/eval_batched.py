@@ -95,6 +95,7 @@ class BatchedEvalArgs:
     perception: str = "models/perception.pt"  # ours: the perception model (its camera stride and period apply)
     policy: str = "models/policy.pt"  # ours: the policy model
     critic_threshold: float = 0.8  # ours: Eq. 3's switch; 0 = the policy alone (RL only)
+    compile_sim: bool = True  # on CUDA, the camera's ray tests through torch.compile (ignored on the CPU)
 
     def __post_init__(self) -> None:
         registry.spec(self.controller)
@@ -141,6 +142,10 @@ def run_batch(sim: BatchedSim, controller, gen: torch.Generator, position_tol_m:
 
 def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
     device = select_device(args.device)
+    if args.compile_sim and device.type == "cuda":
+        from .sim import camera as cam
+
+        cam.use_compiled(True)
     base = TASKS[args.task]
     models: dict = {}
     if args.controller == "ours":

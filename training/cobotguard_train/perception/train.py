@@ -35,6 +35,7 @@ from cobotguard.learn.perception import (
 )
 
 from ..chunks import run_chunk
+from ..sim import camera as cam
 from ..sim.config import TASKS
 from ..sim.env import BatchedSim
 from ..sim.nominal import BatchedNominal, nominal_action
@@ -79,6 +80,9 @@ class PerceptionTrainConfig:
     seed: int = 0
     device: str = "auto"
     compile: bool = False
+    compile_sim: bool = True
+    """on CUDA, route the camera's ray tests through torch.compile (2.7x the simulator's speed at 4096 envs,
+    docs/training_sim.md); ignored on the CPU"""
     checkpoint_every: int = 100
     budget_min: float = 0.0
     """stop (after a checkpoint) once this many wall-clock minutes have passed; 0 = no limit"""
@@ -156,6 +160,8 @@ class PerceptionTrainer:
         if cfg.camera_stride > 0:
             cam_cfg = dataclasses.replace(cam_cfg, stride=cfg.camera_stride)
         task = dataclasses.replace(task, camera=cam_cfg)
+        if cfg.compile_sim and self.device.type == "cuda":
+            cam.use_compiled(True)
         self.sim = BatchedSim(task, cfg.num_envs, self.device)
         self.nominal = BatchedNominal(self.sim.kin, dt_s=self.sim.cfg.control_dt_s)
         self.model = PerceptionNet(cfg.model).to(self.device)

@@ -29,6 +29,7 @@ from cobotguard.learn.perception import load_model
 from cobotguard.learn.policy import Actor, PolicyConfig, RunningNorm, mlp, save_policy
 
 from ..chunks import run_chunk
+from ..sim import camera as cam
 from ..sim.config import TASKS
 from .algorithm import adapt_lr, gae, gaussian_kl, p3o_loss
 from .task import COSTS, PolicyTask, task_for
@@ -72,6 +73,8 @@ class PolicyTrainConfig:
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     seed: int = 0
     device: str = "auto"
+    compile_sim: bool = True
+    """on CUDA, route the camera's ray tests through torch.compile (docs/training_sim.md); ignored on the CPU"""
     checkpoint_every: int = 50
     budget_min: float = 0.0
     """stop (after a checkpoint) once this many wall-clock minutes have passed; 0 = no limit"""
@@ -131,6 +134,8 @@ class PolicyTrainer:
         self.perception_info = info
         self.perception_sha = file_sha256(cfg.perception) if cfg.perception is not None else None
         task = task_for(TASKS[cfg.task], info.get("camera_stride"), info.get("camera_period_steps"))
+        if cfg.compile_sim and self.device.type == "cuda":
+            cam.use_compiled(True)
         self.env = PolicyTask(task, cfg.num_envs, self.device, policy_cfg, perception, self.gen)
         self.ac = ActorCritic(policy_cfg, self.env.critic_obs_dim).to(self.device)
         self.opt_actor = torch.optim.Adam(self.ac.actor.parameters(), lr=cfg.lr)
