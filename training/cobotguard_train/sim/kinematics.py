@@ -7,40 +7,11 @@ z up. Batch dimension first: ``E`` environments.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 from cobotguard.geometry import make_T, rpy_to_matrix
-from cobotguard.robot.table import INDY7, Primitive, RobotTable
-
-# Collision spheres are spaced at most this fraction of their radius apart along a primitive's axis: the
-# envelope then sags by r * (1 - sqrt(1 - 0.25^2 / 4)) < 1 % of r between neighbours.
-SPHERE_SPACING = 0.5
-
-
-def _primitive_spheres(p: Primitive) -> tuple[np.ndarray, np.ndarray]:
-    """One primitive (in its link frame) -> sphere centres (S, 3) and radii (S,).
-
-    Capsules are exact unions of spheres along their segment. A cylinder (r, L) gets spheres of radius r
-    whose centres span its axis to r/2 inside each end face: the spheres then overshoot the flat faces by
-    up to r/2 at the axis and miss the rim corners by about 0.12 r (conservative on average, good enough for
-    a cost indicator; the camera renders the exact cylinder).
-    """
-    R = rpy_to_matrix(p.rpy)
-    r = p.radius_m
-    if p.kind == "sphere":
-        return np.asarray(p.xyz)[None], np.array([r])
-    if p.kind == "capsule":
-        half = p.length_m / 2.0
-    elif p.kind == "cylinder":
-        half = max(p.length_m / 2.0 - r / 2.0, 0.0)
-    else:
-        raise ValueError(f"no sphere model for primitive kind {p.kind!r}")
-    n = max(1, int(math.ceil(2.0 * half / (SPHERE_SPACING * r))) + 1) if half > 0 else 1
-    zs = np.linspace(-half, half, n) if n > 1 else np.zeros(1)
-    centres = np.asarray(p.xyz)[None] + zs[:, None] * R[:, 2][None]
-    return centres, np.full(n, r)
+from cobotguard.robot.spheres import link_spheres
+from cobotguard.robot.table import INDY7, RobotTable
 
 
 class TorchKinematics:
@@ -66,18 +37,11 @@ class TorchKinematics:
         self.vmax = torch.tensor(robot.vmax_rad_s, **kw)
         self.q_home = torch.tensor(robot.q_home_rad, **kw)
         links = collision_links or self.link_names[1:]
-        idx, cen, rad = [], [], []
-        for link in robot.links:
-            if link.name not in links:
-                continue
-            for p in link.primitives:
-                c, r = _primitive_spheres(p)
-                idx += [self.link_names.index(link.name)] * len(r)
-                cen.append(c)
-                rad.append(r)
+        names, cen, rad = link_spheres(robot, tuple(links))
+        idx = [self.link_names.index(n) for n in names]
         self.sphere_link = torch.tensor(idx, device=self.device, dtype=torch.long)  # (S,)
-        self.sphere_centre_local = torch.tensor(np.concatenate(cen), **kw)  # (S, 3) in its link frame
-        self.sphere_radius = torch.tensor(np.concatenate(rad), **kw)  # (S,)
+        self.sphere_centre_local = torch.tensor(cen, **kw)  # (S, 3) in its link frame
+        self.sphere_radius = torch.tensor(rad, **kw)  # (S,)
 
     def link_transforms(self, q: torch.Tensor) -> torch.Tensor:
         """Joint angles ``q`` (E, dof) [rad] -> ``T_base_link`` (E, dof + 2, 4, 4): link0..link6, then tcp."""
