@@ -41,6 +41,9 @@ class ArmKinematics:
         self.lower = robot.lower_rad + robot.joint_limit_margin_rad
         self.upper = robot.upper_rad - robot.joint_limit_margin_rad
         self._wrappable = (self.upper - self.lower) > 2 * np.pi  # joint5 spans +-215 deg
+        # joint i turns link i+1 (the URDF's child link frame is the joint frame)
+        self.link_names = tuple(j.child for j in robot.joints)
+        self._joint_ids = [self.model.getJointId(j.name) for j in robot.joints]
 
     def limit(self, q: np.ndarray, wrap: bool = False) -> np.ndarray:
         """Clip to the joint limits; with ``wrap``, first bring joints whose range exceeds a turn back
@@ -73,6 +76,21 @@ class ArmKinematics:
         e[3:] = pin.log3(T_goal[:3, :3] @ M.rotation.T)
         J = pin.computeFrameJacobian(self.model, self.data, q, self.tcp, pin.LOCAL_WORLD_ALIGNED)
         return e, J
+
+    def link_jacobians(self, q_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(6,) -> ``T_base_link`` (6, 4, 4) of link1..link6 (:attr:`link_names`), their Jacobians at the link
+        origin (6, 6, 6): rows (v, w), LOCAL_WORLD_ALIGNED, ``T_base_tcp`` (4, 4) and the tcp's Jacobian (6, 6).
+
+        A point ``p`` fixed to link k moves with ``J_v + J_w x (p - o_k)`` (column-wise): see
+        :func:`cobotguard.control.apf.point_jacobians`."""
+        q = np.asarray(q_rad, dtype=float)
+        pin.computeJointJacobians(self.model, self.data, q)  # also the forward kinematics (oMi)
+        pin.updateFramePlacements(self.model, self.data)
+        T = np.stack([self.data.oMi[j].homogeneous for j in self._joint_ids])
+        J = np.stack([pin.getJointJacobian(self.model, self.data, j, pin.LOCAL_WORLD_ALIGNED)
+                      for j in self._joint_ids])
+        J_tcp = pin.getFrameJacobian(self.model, self.data, self.tcp, pin.LOCAL_WORLD_ALIGNED)
+        return T, J, self.data.oMf[self.tcp].homogeneous.copy(), J_tcp
 
     def solve(
         self,

@@ -53,6 +53,12 @@ def _nominal(nominal: NominalIk) -> Controller:
     return NominalController(nominal)
 
 
+def _apf(nominal: NominalIk) -> Controller:
+    from cobotguard.control.apf import ApfController
+
+    return ApfController(nominal)
+
+
 def _ours(nominal: NominalIk) -> Controller:
     from cobotguard.control.ours import PolicySwitchController
 
@@ -63,6 +69,8 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     spec.name: spec
     for spec in (
         ControllerSpec("nominal", "differential IK with iterative refinement (no perception)", frozenset(), _nominal),
+        ControllerSpec("apf", "artificial potential field (Khatib 1986) on ground-truth obstacles (privileged)",
+                       frozenset({"ground_truth"}), _apf),
         ControllerSpec("ours", "P3O policy + safety critic switch (Eq. 3) + IK refinement",
                        frozenset({"latent", "critic"}), _ours, requires_policy=True),
     )
@@ -71,6 +79,7 @@ CONTROLLERS: dict[str, ControllerSpec] = {
 # Labels of the active-controller names the pipeline reports (JointCommand.controller, status).
 ACTIVE_LABELS: dict[str, str] = {
     "ik": "IK (nominal, or refining the policy target)",
+    "apf": "APF (potential field on ground truth)",
     "policy": "RL policy (critic ≥ threshold)",
     "hold": "hold (stopped / no state / no goal / policy or critic stale)",
 }

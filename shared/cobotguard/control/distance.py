@@ -1,0 +1,92 @@
+"""Analytic distance and outward normal from points to the sim's obstacle shapes (numpy, vectorized): for the
+APF baseline's repulsive terms (:mod:`cobotguard.control.apf`), which need the gradient of the distance as well
+as its value.
+
+Signed like :mod:`cobotguard.sim.esdf` (the reference the tests pin these to): negative inside, the exact
+Euclidean distance outside, the depth to the nearest face inside. The normal ``n`` (unit, (N, 3), base frame)
+points from the shape toward the point (the direction the point must move to get away: grad of the distance).
+Obstacles are taken as they are now (``SimWorld.current_obstacles``: ``position`` is the current centre).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from cobotguard.robot.table import INDY7, TableTop
+from cobotguard.scenario import Obstacle
+
+_EPS = 1e-12
+
+
+def _unit(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """Rows of ``v`` (N, k) normalised; rows of (near) zero length get ``fallback`` (k,)."""
+    n = np.linalg.norm(v, axis=1, keepdims=True)
+    return np.where(n > _EPS, v / np.maximum(n, _EPS), fallback)
+
+
+def box_distance(points: np.ndarray, center, half_extents, yaw: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) points [m] -> signed distance (N,) and outward normal (N, 3) of a box (centre (3,), half sizes
+    (3,), rotated ``yaw`` rad about z)."""
+    d = np.asarray(points, dtype=float).reshape(-1, 3) - np.asarray(center, dtype=float)
+    h = np.asarray(half_extents, dtype=float)
+    c, s = np.cos(yaw), np.sin(yaw)
+    local = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], axis=1)  # R_z(-yaw) d
+    q = np.abs(local) - h
+    outside = (q > 0).any(axis=1)
+    diff = local - np.clip(local, -h, h)  # point minus its closest point on the box (zero inside)
+    dist = np.where(outside, np.linalg.norm(diff, axis=1), q.max(axis=1))
+    # inside: out through the nearest face (the axis of least depth)
+    k = q.argmax(axis=1)
+    face = np.zeros_like(local)
+    face[np.arange(len(local)), k] = np.where(local[np.arange(len(local)), k] >= 0, 1.0, -1.0)
+    n_local = np.where(outside[:, None], _unit(diff, np.array([0.0, 0.0, 1.0])), face)
+    n = np.stack([c * n_local[:, 0] - s * n_local[:, 1], s * n_local[:, 0] + c * n_local[:, 1], n_local[:, 2]],
+                 axis=1)  # R_z(yaw) n_local
+    return dist, n
+
+
+def cylinder_distance(points: np.ndarray, center, radius: float, height: float) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) points [m] -> signed distance (N,) and outward normal (N, 3) of an upright cylinder (centre (3,),
+    radius, full height): the box case in the (radial, z) half-plane."""
+    d = np.asarray(points, dtype=float).reshape(-1, 3) - np.asarray(center, dtype=float)
+    rho = np.hypot(d[:, 0], d[:, 1])
+    u = _unit(d[:, :2], np.array([1.0, 0.0]))  # radial direction (any on the axis)
+    q = np.stack([rho - radius, np.abs(d[:, 2]) - height / 2.0], axis=1)
+    outside = (q > 0).any(axis=1)
+    diff = np.stack([np.maximum(q[:, 0], 0.0), d[:, 2] - np.clip(d[:, 2], -height / 2.0, height / 2.0)], axis=1)
+    dist = np.where(outside, np.linalg.norm(diff, axis=1), q.max(axis=1))
+    side = q[:, 0] >= q[:, 1]
+    n2 = np.where(outside[:, None], _unit(diff, np.array([0.0, 1.0])),
+                  np.where(side[:, None], np.array([1.0, 0.0]), np.stack([np.zeros_like(rho),
+                                                                            np.sign(d[:, 2]) + (d[:, 2] == 0)], 1)))
+    n = np.concatenate([n2[:, :1] * u, n2[:, 1:]], axis=1)
+    return dist, n
+
+
+def obstacle_distance(points: np.ndarray, obstacle: Obstacle) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) -> distance (N,) and normal (N, 3) of one obstacle at its ``position`` (its centre now)."""
+    c = np.asarray(obstacle.position, dtype=float)
+    if obstacle.shape == "box":
+        return box_distance(points, c, np.asarray(obstacle.size) / 2.0, obstacle.yaw)
+    r, h = obstacle.size
+    return cylinder_distance(points, c, r, h)
+
+
+def table_distance(points: np.ndarray, table: TableTop = INDY7.table) -> tuple[np.ndarray, np.ndarray]:
+    lo, hi = np.asarray(table.lower_m), np.asarray(table.upper_m)
+    return box_distance(points, (lo + hi) / 2.0, (hi - lo) / 2.0)
+
+
+def scene_distances(points: np.ndarray, obstacles: Sequence[Obstacle], table: TableTop | None = INDY7.table
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) points -> distances (M, N) and normals (M, N, 3) to each of the M shapes: the obstacles in order,
+    then the table top (``table=None`` leaves it out)."""
+    parts = [obstacle_distance(points, ob) for ob in obstacles]
+    if table is not None:
+        parts.append(table_distance(points, table))
+    n = len(np.asarray(points).reshape(-1, 3))
+    if not parts:
+        return np.zeros((0, n)), np.zeros((0, n, 3))
+    return np.stack([p[0] for p in parts]), np.stack([p[1] for p in parts])
