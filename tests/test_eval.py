@@ -38,10 +38,10 @@ def test_report_names_the_perception_used():
     assert report["success_rate"] == 1.0 and report["mean_final_error_mm"] < 0.01
 
 
-def test_a_controller_that_needs_the_policy_service_is_refused():
-    """``ours`` moves only on policy targets; eval runs no policy yet, so every trial would hold."""
-    with pytest.raises(ValueError, match="moves only on the policy"):
-        ev.EvalArgs(controller="ours")
+def test_an_unknown_controller_is_refused():
+    """Names come from the registry (``ours`` runs with the deployed stack: tests/test_eval_ours.py)."""
+    with pytest.raises(ValueError, match="unknown controller"):
+        ev.EvalArgs(controller="nope")
 
 
 @pytest.mark.slow

@@ -1,6 +1,7 @@
 """``cobotguard eval``: run scenarios in the MuJoCo sim, headless and faster than real time, and score them.
 
     cobotguard eval --scenario crossing_0.2 static_center --controller nominal --trials 10 --seed 0 [--detail]
+    cobotguard eval --scenario crossing_0.2 --controller ours --perception-model P.pt --policy-model Q.pt
     cobotguard eval --scenario crossing_0.2 --realtime      # on the live services over Zenoh (eval_live.py)
     cobotguard eval --backend batched --mode protective --episodes 2000   # Table III on the training sim
 
@@ -13,7 +14,13 @@ seed drives sensor noise. Success = TCP within the scenario's ``position_tol`` o
 end, with no body collision during the episode and, in protective mode, no tool-region violation.
 Controllers come from the one registry (:mod:`cobotguard.control.registry`) and run through the very
 pipeline and observation builder of the ik service (:class:`EvalRunner`); each report names the
-perception inputs the controller declared (``perception``).
+perception inputs the controller declared (``perception``) and counts the ticks of each active controller
+(``active_share``: ``ik``, ``policy``, ``hold``).
+
+A controller that requires the policy (``ours``) runs with the deployed stack in-process
+(:mod:`cobotguard.eval_stack`: the sim's camera at its rate, the perception and policy services' cores on the
+``--perception-model`` and ``--policy-model`` files), whose latent, critic and policy target enter the builder
+as the ik's inputs; the report then names both model files.
 """
 
 from __future__ import annotations
@@ -21,14 +28,16 @@ from __future__ import annotations
 import json
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import tyro
 
 from cobotguard.control import registry
 from cobotguard.control.observation import CommandState, ObservationBuilder, Stamped
-from cobotguard.control.pipeline import ControlPipeline, PipelineConfig, make_pipeline
+from cobotguard.control.pipeline import ControlPipeline, PipelineConfig, TickOutput, make_pipeline
 from cobotguard.interface.commands import Goal
 from cobotguard.scenario import Scenario, ScenarioError, load_scenario
 from cobotguard.sim.world import SimWorld
@@ -41,26 +50,43 @@ class EvalRunner:
 
     The sim plays the bus's part: its joints are the joint state (received "now"), the scenario gives the
     command, and perception inputs come from sources the builder calls only for declared inputs (ground
-    truth from the sim's own obstacles, for a controller that declares ``ground_truth``)."""
+    truth from the sim's own obstacles, for a controller that declares ``ground_truth``). ``stack``: the
+    deployed perception + policy (:class:`cobotguard.eval_stack.DeployedStack`), required by a controller
+    that requires the policy; its latent, critic and policy target are the ik's inputs of those names."""
 
-    def __init__(self, controller: str, cfg: PipelineConfig | None = None):
+    def __init__(self, controller: str, cfg: PipelineConfig | None = None, stack=None):
         self.controller_name = controller
         self.pipeline: ControlPipeline = make_pipeline(controller, cfg or PipelineConfig(rate_hz=CONTROL_HZ))
         self.observe = ObservationBuilder(self.pipeline.controller.needs)
+        if registry.spec(controller).requires_policy and stack is None:
+            raise ValueError(f"controller {controller!r} moves only on the policy's targets: it needs the deployed "
+                             "stack (perception and policy models)")
+        self.stack = stack
 
     @property
     def perception(self) -> list[str]:
         return sorted(self.observe.needs)
 
-    def reset(self) -> None:
+    def reset(self, seed: int = 0) -> None:
         self.pipeline.reset()
+        if self.stack is not None:
+            self.stack.reset(seed)
+
+    def tick(self, world: SimWorld, t_s: float, command: CommandState) -> TickOutput:
+        """One tick at sim time ``t_s``: the pipeline's output (command, active controller, events)."""
+        joints = Stamped((world.q, world.qd), t_s)
+        sources = {"ground_truth": lambda: Stamped(world.current_obstacles(), t_s)}
+        policy_target = critic = None
+        if self.stack is not None:  # perception and the policy for this tick, then the ik's tick on their outputs
+            s = self.stack.step(world, t_s, command)
+            policy_target, critic = s.policy_target, s.critic
+            sources.update(latent=lambda: s.latent, critic=lambda: s.critic)
+        obs = self.observe.build(t_s, command, joints, policy_target, critic, sources=sources)
+        return self.pipeline.step(obs)
 
     def act(self, world: SimWorld, t_s: float, command: CommandState) -> np.ndarray | None:
         """One tick at sim time ``t_s``: the (6,) safe joint command, or None (no command yet)."""
-        joints = Stamped((world.q, world.qd), t_s)
-        sources = {"ground_truth": lambda: Stamped(world.current_obstacles(), t_s)}
-        obs = self.observe.build(t_s, command, joints, sources=sources)
-        return self.pipeline.step(obs).q_cmd_rad
+        return self.tick(world, t_s, command).q_cmd_rad
 
 
 @dataclass(frozen=True)
@@ -75,29 +101,35 @@ class TrialResult:
     tool_collision_steps: int
     min_tool_sdf_m: float
     wall_s: float
+    active_ticks: dict = field(default_factory=dict)
+    """Ticks per active controller the pipeline reported (``ik``, ``policy``, ``hold``); empty on the bus."""
+    critic_unknown_ticks: int = 0
 
 
 def run_trial(scenario: Scenario, runner: EvalRunner, seed: int) -> TrialResult:
     sc = scenario.randomized(seed)
     world = SimWorld(sc, seed=seed)  # loading the scenario sets its mode and tool
-    runner.reset()
+    runner.reset(seed)
     dt = 1.0 / CONTROL_HZ
     n = int(round(sc.duration_s * CONTROL_HZ))
     t0 = time.perf_counter()
     min_sdf = np.inf
+    active: Counter[str] = Counter()
     for k in range(n):
         t = k * dt
         p, rpy = sc.goal_path.target_at(t)
         goal = Goal(tuple(map(float, p)), tuple(map(float, rpy)))  # type: ignore[arg-type]
-        q_cmd = runner.act(world, t, CommandState(goal, world.mode, world.tool))
-        if q_cmd is not None:
-            world.apply_command(q_cmd)
+        out = runner.tick(world, t, CommandState(goal, world.mode, world.tool))
+        active[out.controller] += 1
+        if out.q_cmd_rad is not None:
+            world.apply_command(out.q_cmd_rad)
         world.step(dt)
         min_sdf = min(min_sdf, world.contacts().tool_sdf_m)
     r = world.episode_result()  # the sim's success rule (tool violations count only in protective mode)
     c = world.counts
+    unknown = 0 if runner.stack is None else runner.stack.unknown_ticks
     return TrialResult(sc.name, seed, r["success"], r["final_error_m"], c.body, c.tool, c.body_steps, c.tool_steps,
-                       float(min_sdf), time.perf_counter() - t0)
+                       float(min_sdf), time.perf_counter() - t0, dict(sorted(active.items())), unknown)
 
 
 def summarize(results: list[TrialResult]) -> dict:
@@ -110,7 +142,19 @@ def summarize(results: list[TrialResult]) -> dict:
         "collision_rate": sum(r.body_collision for r in results) / n,
         "tool_collision_rate": sum(r.tool_collision for r in results) / n,
         "mean_final_error_mm": round(1000 * float(np.mean([r.final_error_m for r in results])), 4),
+        **active_share(results),
     }
+
+
+def active_share(results: list[TrialResult]) -> dict:
+    """``active_share``: the share of all ticks of ``results`` on which each active controller drove (``policy``:
+    the policy target passed through, ``ik``: refined by the IK, or the nominal law; ``hold``); ``{}`` without
+    tick counts (the live backend)."""
+    total: Counter[str] = Counter()
+    for r in results:
+        total.update(r.active_ticks)
+    n = sum(total.values())
+    return {"active_share": {k: round(v / n, 4) for k, v in sorted(total.items())}} if n else {}
 
 
 @dataclass(frozen=True)
@@ -129,11 +173,15 @@ class EvalArgs:
     answers count as late. Default: headless, faster than real time, the sim waiting for each tick."""
     goal_rate_hz: float = 10.0
     """--realtime only: rate at which the goal path is streamed on cmd/goal (as `cobotguard play` does)"""
+    perception_model: Path = Path("models/perception.pt")
+    """ours: the perception model file (its camera_stride strides the frame for the voxelizer)"""
+    policy_model: Path = Path("models/policy.pt")
+    """ours: the policy model file"""
+    device: str = "cpu"
+    """ours: cpu, cuda, cuda:N or auto, for the networks and the voxelizer (the services' default: cpu)"""
 
     def __post_init__(self) -> None:
-        if registry.spec(self.controller).requires_policy:  # unknown -> ValueError naming the known ones
-            raise ValueError(f"controller {self.controller!r} moves only on the policy service's targets and eval "
-                             "runs neither perception nor the policy yet: every trial would hold")
+        registry.spec(self.controller)  # unknown -> ValueError naming the known ones
         if self.trials < 1:
             raise ValueError("trials must be >= 1")
         if self.goal_rate_hz <= 0:
@@ -160,28 +208,59 @@ def run_live_trial(scenario: Scenario, live, seed: int, goal_rate_hz: float) -> 
                        r["counts_body_steps"], r["counts_tool_steps"], float("nan"), r["wall_s"])
 
 
-def evaluate(args: EvalArgs) -> dict:
-    scenarios = [load_scenario(s) for s in args.scenario]
-    t0 = time.perf_counter()
+def _stack(args: EvalArgs):
+    """The deployed stack for a controller that requires the policy, else None (torch is imported only then)."""
+    if not registry.spec(args.controller).requires_policy:
+        return None
+    from cobotguard.eval_stack import DeployedStack, StackConfig
+
+    return DeployedStack(StackConfig(args.perception_model, args.policy_model, args.device), 1.0 / CONTROL_HZ)
+
+
+def _trials(args: EvalArgs, scenarios: list[Scenario], run) -> tuple[list[TrialResult], dict]:
+    """``run(scenario, seed)`` for each scenario and trial: (all results, per-scenario summaries)."""
     results: list[TrialResult] = []
     per_scenario = {}
+    for sc in scenarios:
+        rs = [run(sc, args.seed + i) for i in range(args.trials)]
+        per_scenario[sc.name] = summarize(rs)
+        results += rs
+    return results, per_scenario
+
+
+def evaluate(args: EvalArgs) -> dict:
+    uses_policy = registry.spec(args.controller).requires_policy
+    if uses_policy:  # before anything loads or launches: a missing model file is named, exit 2
+        from cobotguard.eval_stack import require_model_files, sha256
+
+        require_model_files(args.perception_model, args.policy_model)
+    scenarios = [load_scenario(s) for s in args.scenario]
+    models: dict = {}
     if args.realtime:
         from cobotguard.eval_live import LiveSystem
 
-        with LiveSystem(args.controller) as live:
-            for sc in scenarios:
-                rs = [run_live_trial(sc, live, args.seed + i, args.goal_rate_hz) for i in range(args.trials)]
-                per_scenario[sc.name] = summarize(rs)
-                results += rs
+        t0 = time.perf_counter()
+        if uses_policy:
+            models = {name: {"path": str(path), "sha256": sha256(path)} for name, path in
+                      (("perception_model", args.perception_model), ("policy_model", args.policy_model))}
+        with LiveSystem(args.controller, models=(args.perception_model, args.policy_model) if uses_policy else None,
+                        device=args.device) as live:
+            results, per_scenario = _trials(args, scenarios,
+                                            lambda sc, seed: run_live_trial(sc, live, seed, args.goal_rate_hz))
     else:
-        runner = EvalRunner(args.controller)
-        for sc in scenarios:
-            rs = [run_trial(sc, runner, args.seed + i) for i in range(args.trials)]
-            per_scenario[sc.name] = summarize(rs)
-            results += rs
+        stack = _stack(args)
+        runner = EvalRunner(args.controller, stack=stack)
+        if stack is not None:
+            models = stack.describe()
+            if models["policy_model"]["trained_on_this_perception"] is False:
+                print(f"cobotguard eval: warning: policy {args.policy_model} was trained on another perception "
+                      f"model's latent than {args.perception_model}", file=sys.stderr)
+        t0 = time.perf_counter()  # the trials only: loading the models and Warp's kernels is not sim time
+        results, per_scenario = _trials(args, scenarios, lambda sc, seed: run_trial(sc, runner, seed))
     wall = time.perf_counter() - t0
     sim_s = sum(sc.duration_s for sc in scenarios) * args.trials
     out = {"controller": args.controller, "perception": sorted(registry.spec(args.controller).needs),
+           **({"models": models} if models else {}),
            "backend": "live" if args.realtime else "headless", "seed": args.seed, **summarize(results),
            "scenarios": per_scenario, "wall_s": round(wall, 2), "real_time_factor": round(sim_s / wall, 2)}
     if args.detail:
@@ -206,7 +285,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         report = evaluate(args)
-    except (ScenarioError, RuntimeError) as exc:
+    except (ScenarioError, RuntimeError, FileNotFoundError) as exc:  # RuntimeError: a model file's CheckpointError too
         print(f"cobotguard eval: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(report, indent=2))

@@ -1,7 +1,8 @@
 """``cobotguard eval --realtime``: the scenarios on the live services over Zenoh (sim in the loop).
 
 A router, the sim and the ik service (with ``--controller``) are launched for the run on a free loopback
-port, as ``cobotguard launch`` would start them. Each trial is then played as a client would:
+port, as ``cobotguard launch`` would start them; for a controller that requires the policy (``ours``) also
+perception and the policy, on the given model files (``models``). Each trial is then played as a client would:
 1. the trial's scenario (jittered by its seed, so not jittered again) is sent on ``sim/scenario``: the sim
    resets the episode (robot at the scenario's start, time 0, counters cleared); mode and tool go to the ik
    on ``cmd/mode`` and ``cmd/tool``;
@@ -26,13 +27,20 @@ from cobotguard.scenario import Scenario
 from cobotguard.tools.play import stream_goal_path
 
 LIVE_SERVICES = ("router", "sim", "ik")
+STACK_SERVICES = ("perception", "policy")  # beside them for a controller that requires the policy
 
 
 class LiveSystem:
-    """Router + sim + ik as processes on a free loopback port; a client session to drive them."""
+    """Router + sim + ik as processes on a free loopback port; a client session to drive them. ``models``:
+    (perception model, policy model) files, required by a controller that requires the policy; ``device``: theirs."""
 
-    def __init__(self, controller: str, log_dir: Path | None = None, camera: bool | None = None):
+    def __init__(self, controller: str, log_dir: Path | None = None, camera: bool | None = None,
+                 models: tuple[Path, Path] | None = None, device: str = "cpu"):
         self.controller = controller
+        if registry.spec(controller).requires_policy and models is None:
+            raise ValueError(f"controller {controller!r} moves only on the policy's targets: give the perception and "
+                             "policy model files")
+        self.models, self.device = models, device
         needs = registry.spec(controller).needs
         self.camera = bool(needs - {"ground_truth"}) if camera is None else camera
         self.log_dir = Path(log_dir or tempfile.mkdtemp(prefix="cobotguard-eval-"))
@@ -52,18 +60,27 @@ class LiveSystem:
                                              self.log_dir, "wb")
         sim_args = [] if self.camera else ["--no-camera"]
         self.procs["sim"] = start_service("sim", sim_args, self.env, self.log_dir, "wb")
+        if self.models is not None:  # as `cobotguard launch` runs them beside ik --controller ours
+            perception, policy = (str(p) for p in self.models)
+            dev = ["--device", self.device]
+            self.procs["perception"] = start_service("perception", ["--model", perception, *dev], self.env,
+                                                     self.log_dir, "wb")
+            self.procs["policy"] = start_service("policy", ["--model", policy, "--perception-model", perception, *dev],
+                                                 self.env, self.log_dir, "wb")
         self.procs["ik"] = start_service("ik", ["--controller", self.controller], self.env, self.log_dir, "wb")
         self.session = open_session(self.bus)
         k = self.bus.keys
-        deadline = time.monotonic() + 60.0
+        waits = ("sim", "ik", *(STACK_SERVICES if self.models is not None else ()))
+        up_s = 60.0 if self.models is None else 120.0  # torch, the model files and Warp's kernels load first
+        deadline = time.monotonic() + up_s
         while time.monotonic() < deadline:
             st = query_json(self.session, k.status, timeout_s=1.0) or {}
             alive = st.get("services") or {}
-            if all(alive.get(n) for n in ("sim", "ik")) and st.get("q") is not None:
+            if all(alive.get(n) for n in waits) and st.get("q") is not None:
                 break
             self._check_procs()
         else:
-            raise RuntimeError(f"live system did not come up in 60 s (logs: {self.log_dir})")
+            raise RuntimeError(f"live system did not come up in {up_s:.0f} s (logs: {self.log_dir})")
         self.pub = {name: command_publisher(self.session, getattr(k, name))
                     for name in ("goal", "mode", "tool", "scenario")}
         for name, pub in self.pub.items():

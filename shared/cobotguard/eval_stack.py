@@ -1,0 +1,202 @@
+"""The deployed stack of ``ours`` in-process, for headless ``cobotguard eval``: camera -> perception -> policy, tick by
+tick on the :class:`~cobotguard.sim.world.SimWorld`, with the very cores the services run.
+
+Per control tick at sim time ``t`` (:meth:`DeployedStack.step`), in the order the data flows on the bus:
+
+1. **Camera** (``services/sim``): a depth frame is rendered when one is due. The sim service's depth loop is a
+   :class:`cobotguard.node.Pacer` at ``depth_hz`` (15 Hz, ``RATE_DEPTH_HZ``); here the same pacer runs on sim time,
+   so frames come at 0, 1/15, 2/15 ... s, the first tick at or after each (every 3 or 4 ticks at 50 Hz),
+   deterministically. The sim service's camera and sensor model (``DepthCamera``, ``DepthNoise``; its generator
+   seeded ``[seed, 1]``), encoded to a ``DepthFrame`` message and decoded by ``CameraFrame.from_message`` as
+   perception's shell decodes it (uint16 millimetres). Its stamp is the sim time (plus ``EPOCH_NS``, so that the
+   first frame's is not 0, the cores' "none yet").
+2. **Perception** (``services/perception``): :class:`cobotguard.perception.core.PerceptionCore` with the Warp
+   voxelizer, every tick on the measured joints and the command; the frame is strided for the model's training
+   camera (its ``camera_stride``, ``deploy_stride``); recurrent, advancing each tick; critic unknown without depth.
+3. **Policy** (``services/policy``): :class:`cobotguard.policy.core.PolicyCore` on the new latent, the joint history
+   (one joint state per tick) and the command; its target ``q_rad`` or nothing.
+
+The three outputs come back stamped at ``t`` (a stream that published nothing this tick keeps its last value and
+stamp, as the ik's latest-value slots do), for the ik's observation builder: the pipeline's arbiter then switches
+exactly as in the ik. Unlike the bus, nothing is late: the sim waits for the stack each tick (the paper's
+protocol); on the bus the ik ticks on joint state and reads the critic and target of the previous tick or so.
+
+Imports torch and Warp (through the cores): import this module lazily (``cobotguard.eval`` does).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cobotguard.control.observation import CommandState, Stamped
+from cobotguard.interface import messages as M
+from cobotguard.interface.keys import RATE_DEPTH_HZ
+from cobotguard.learn.policy import JOINT_HISTORY
+from cobotguard.node import Pacer
+from cobotguard.perception.core import PerceptionCore, PerceptionCoreConfig, PerceptionInputs
+from cobotguard.perception.frame import CameraFrame
+from cobotguard.policy.core import PolicyCore, PolicyCoreConfig, PolicyInputs
+from cobotguard.sim.camera import DepthCamera, DepthNoise
+from cobotguard.sim.world import SimWorld
+
+EPOCH_NS = 1_000_000_000  # sim time 0 as a frame stamp [ns]: the cores take stamp 0 for "no frame yet"
+
+
+class StackError(RuntimeError):
+    """The stack cannot be built: the two model files do not fit together (the policy reads another latent length
+    than perception gives), or the device is not there."""
+
+
+class ModelFileMissing(FileNotFoundError):
+    """A model file the stack needs does not exist; the message names it and the option that sets it."""
+
+
+def require_model_files(perception_model: Path, policy_model: Path) -> None:
+    """Raise :class:`ModelFileMissing` for the first of the two model files that is not a file."""
+    for option, path in (("--perception-model", perception_model), ("--policy-model", policy_model)):
+        if not Path(path).is_file():
+            raise ModelFileMissing(f"{option.strip('-').replace('-', ' ')} file {path} not found (set it with "
+                                   f"{option})")
+
+
+def sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+@dataclass(frozen=True)
+class StackConfig:
+    """The deployed stack: its two model files, the camera as the sim service runs it, the cores' settings."""
+
+    perception_model: Path = Path("models/perception.pt")
+    policy_model: Path = Path("models/policy.pt")
+    device: str = "cpu"
+    """``cpu``, ``cuda``, ``cuda:N`` or ``auto``: the networks' and the voxelizer's device (the services' default)."""
+    torch_threads: int = 1
+    """torch intra-op threads, the services' default. More is slower here: on 2 cores, 2 threads beside MuJoCo and
+    Warp made one network pass 20-190 ms instead of 3-5 ms."""
+    depth_hz: float = RATE_DEPTH_HZ
+    """Depth frame rate [Hz] (``cobotguard sim --depth-hz``)."""
+    depth_noise: DepthNoise = field(default_factory=DepthNoise)
+    """The sim service's default sensor model."""
+    perception: PerceptionCoreConfig = field(default_factory=PerceptionCoreConfig)
+    policy: PolicyCoreConfig = field(default_factory=PolicyCoreConfig)
+
+    def __post_init__(self) -> None:
+        if not (self.depth_hz > 0 and self.torch_threads >= 1):
+            raise ValueError(f"depth_hz must be > 0 and torch_threads >= 1, got {self.depth_hz}, {self.torch_threads}")
+
+
+@dataclass(frozen=True)
+class StackOutput:
+    """One tick's inputs for the ik's observation builder: ``latent`` (latent_dim,), ``critic`` (V_body, V_tool,
+    unknown), ``policy_target`` (6,) q_rad, each Stamped with the sim time it was produced (None before the first);
+    ``new_frame``: a frame was rendered and accepted this tick."""
+
+    latent: Stamped | None
+    critic: Stamped | None
+    policy_target: Stamped | None
+    new_frame: bool = False
+
+
+class DeployedStack:
+    """Camera + perception + policy on one SimWorld (module docstring). Models are loaded once; :meth:`reset` gives
+    each trial fresh cores (the recurrent memory and the joint history start empty, as a service started for it)."""
+
+    def __init__(self, cfg: StackConfig, control_dt_s: float):
+        from cobotguard.control.kinematics import ArmKinematics
+        from cobotguard.learn.device import select_device
+        from cobotguard.learn.perception import load_model
+        from cobotguard.learn.policy import load_policy
+        from cobotguard.perception.voxelize import Voxelizer, VoxelizerConfig
+
+        require_model_files(cfg.perception_model, cfg.policy_model)
+        self.cfg, self.dt_s = cfg, control_dt_s
+        torch.set_num_threads(cfg.torch_threads)  # for the process, as each service sets it for its own
+        try:
+            self.device = select_device(cfg.device)
+        except ValueError as exc:  # no such device here: said as the services say it
+            raise StackError(str(exc)) from None
+        self.model, self.perception_info = load_model(cfg.perception_model, self.device)
+        self.actor, self.policy_info = load_policy(cfg.policy_model, self.device)
+        if self.actor.cfg.latent_dim != self.model.cfg.latent_dim:
+            raise StackError(f"policy {cfg.policy_model} takes a latent of {self.actor.cfg.latent_dim}, perception "
+                             f"{cfg.perception_model} gives {self.model.cfg.latent_dim}")
+        self.voxelizer = Voxelizer(VoxelizerConfig(device=str(self.device) if self.device.type == "cuda" else "cpu"))
+        self.fk = ArmKinematics().fk
+        self.camera = DepthCamera(noise=cfg.depth_noise)
+        self.reset(0)
+        self.voxelizer.warmup(self.camera.shape)  # Warp's kernels compiled / loaded before the first trial
+
+    def reset(self, seed: int) -> None:
+        self.perception = PerceptionCore(self.model, self.voxelizer.voxelize, self.cfg.perception,
+                                         self.perception_info, self.device)
+        self.policy = PolicyCore(self.actor, self.fk, self.dt_s, self.cfg.policy, self.device)
+        self.rng = np.random.default_rng([seed, 1])  # the sim service's camera generator
+        self.pacer = Pacer(1.0 / self.cfg.depth_hz, 0.0)
+        self.depth: Stamped | None = None
+        self.latent: Stamped | None = None
+        self.latent_origin_ns = 0
+        self.target: Stamped | None = None
+        self.joints: deque[Stamped] = deque(maxlen=JOINT_HISTORY)  # newest first, as the policy shell keeps them
+        self.seq = self.frames = self.unknown_ticks = 0
+
+    @property
+    def stride(self) -> int:
+        return self.perception.stride
+
+    def _frame(self, world: SimWorld, t_s: float) -> Stamped | None:
+        """A new frame if one is due at ``t_s`` (the sim's Pacer, on sim time), else None."""
+        if t_s + 1e-9 < self.pacer.due_s:
+            return None
+        self.pacer.advance(t_s)
+        stamp_ns = EPOCH_NS + int(round(t_s * 1e9))
+        model, data = world.snapshot()  # the geometry with its kinematics, as the sim's depth loop reads it
+        msg = self.camera.to_message(self.camera.render_data(model, data, self.rng), self.seq, stamp_ns)
+        self.seq += 1
+        self.frames += 1
+        return Stamped(CameraFrame.from_message(M.decode_stream("depth", msg.SerializeToString())), t_s)
+
+    @torch.inference_mode()
+    def step(self, world: SimWorld, t_s: float, command: CommandState) -> StackOutput:
+        """One tick at sim time ``t_s`` with ``world`` as it is now (before this tick's command)."""
+        frame = self._frame(world, t_s)
+        if frame is not None:
+            self.depth = frame
+        q = Stamped(world.q, t_s)
+        wall_ns = EPOCH_NS + int(round(t_s * 1e9))
+        p = self.perception.step(PerceptionInputs(t_s, wall_ns, self.depth, q, command))
+        critic = Stamped((p.critic[0], p.critic[1], p.unknown), t_s)
+        self.unknown_ticks += p.unknown
+        if not p.unknown:  # perception publishes no latent with an unknown critic
+            self.latent, self.latent_origin_ns = Stamped(p.latent, t_s), p.origin_stamp_ns
+        self.joints.appendleft(q)
+        out = self.policy.step(PolicyInputs(t_s, self.latent, self.latent_origin_ns, tuple(self.joints), command))
+        if out.q_rad is not None:
+            self.target = Stamped(out.q_rad, t_s)
+        return StackOutput(self.latent, critic, self.target, p.new_frame)
+
+    def describe(self) -> dict:
+        """For the report: both model files (path, sha256, training), the camera, the perception settings."""
+        p_sha = sha256(self.cfg.perception_model)
+        trained_on = self.policy_info.get("perception_sha256")
+        return {
+            "perception_model": {"path": str(self.cfg.perception_model), "sha256": p_sha,
+                                 **{k: self.perception_info[k] for k in ("iterations", "camera_stride",
+                                                                         "camera_period_steps")
+                                    if k in self.perception_info}},
+            "policy_model": {"path": str(self.cfg.policy_model), "sha256": sha256(self.cfg.policy_model),
+                             **{k: self.policy_info[k] for k in ("iterations", "env_steps") if k in self.policy_info},
+                             "trained_on_perception_sha256": trained_on,
+                             "trained_on_this_perception": None if trained_on is None else trained_on == p_sha},
+            "camera": {"depth_hz": self.cfg.depth_hz, "width_px": self.camera.camera.width_px,
+                       "height_px": self.camera.camera.height_px, "deploy_stride": self.stride,
+                       "noise": {"base_m": self.cfg.depth_noise.base_m, "quad_per_m": self.cfg.depth_noise.quad_per_m,
+                                 "dropout": self.cfg.depth_noise.dropout}},
+            "recurrence": self.perception.recurrence, "device": str(self.device),
+        }
