@@ -36,6 +36,7 @@ class BenchConfig:
     stride: float = 0.0  # camera ray stride (a float); 0 keeps the task's
     camera_period: int = 0  # render every n-th step (3 = the deployed 15 Hz camera); 0 keeps the task's
     compile: bool = False  # torch.compile the ray tests
+    no_labels: bool = False  # skip the grid labels (what policy rollouts and the evaluator do)
     safety_levels: int = 0  # TCP-speed bisection halvings per kinematics pass (sim/safety.py); 0 = the device's default
     baseline_envs: int = 4  # envs stepped one by one for the baseline (0 skips it)
     baseline_steps: int = 5
@@ -81,7 +82,7 @@ def main(cfg: BenchConfig) -> dict:
         cam.use_compiled(True)
     if cfg.device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
-    sim = BatchedSim(task, cfg.num_envs, cfg.device)
+    sim = BatchedSim(task, cfg.num_envs, cfg.device, labels=not cfg.no_labels)
     if cfg.safety_levels:
         sim.safety = BatchedSafetyFilter(sim.kin, task.control_dt_s, levels_per_pass=cfg.safety_levels)
     sec, s = time_steps(sim, cfg.steps, cfg.warmup, cfg.device)
@@ -89,6 +90,7 @@ def main(cfg: BenchConfig) -> dict:
         "num_envs": cfg.num_envs, "device": cfg.device, "task": cfg.task, "stride": cc.stride,
         "rays_per_env": sim.rays.height * sim.rays.width, "rays_cast_per_env": int(sim.rays.cast_index.numel()),
         "env_chunk": cc.env_chunk, "compile": cfg.compile, "safety_levels": sim.safety.levels,
+        "labels": sim.labels,
         "threads": cfg.threads, "step_ms": 1e3 * sec, "env_steps_per_s": cfg.num_envs / sec,
         "state_bytes_per_env": state_bytes(s) / cfg.num_envs,
     }

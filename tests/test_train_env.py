@@ -180,3 +180,23 @@ def test_camera_period_keeps_the_last_frame_between_renders():
     assert not torch.equal(s1.esdf, s0.esdf)  # labels move with the obstacles
     with pytest.raises(ValueError, match="period_steps"):
         dataclasses.replace(base.camera, period_steps=0)
+
+
+def test_without_labels_the_rollout_is_the_same():
+    """labels=False skips the grid labels only: the same seed gives the same joints, voxels, costs and rewards."""
+    task = dataclasses.replace(TASKS["default"], camera=dataclasses.replace(TASKS["default"].camera, stride=8.0))
+    runs = []
+    for labels in (True, False):
+        sim = BatchedSim(task, 3, "cpu", labels=labels)
+        g = torch.Generator().manual_seed(5)
+        st = sim.reset(g)
+        for _ in range(4):
+            st = sim.step(st, 0.01 * torch.ones(3, 6), g)
+        runs.append(st)
+    a, b = runs
+    assert b.esdf.numel() == 0 and b.occupancy.numel() == 0 and b.occluded.numel() == 0 and a.esdf.numel() > 0
+    assert torch.equal(a.q, b.q) and torch.equal(a.voxels, b.voxels)
+    for k in a.costs:
+        assert torch.equal(a.costs[k], b.costs[k])
+    for k in a.rewards:
+        assert torch.equal(a.rewards[k], b.rewards[k])

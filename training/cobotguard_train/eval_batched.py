@@ -168,7 +168,7 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
     while done < args.episodes:
         n = min(args.batch, args.episodes - done)
         # A controller without perception inputs needs no camera: the sim then skips rendering.
-        sim = BatchedSim(task, n, device, render=bool(registry.spec(args.controller).needs))
+        sim = BatchedSim(task, n, device, render=bool(registry.spec(args.controller).needs), labels=False)
         nominal = BatchedNominal(sim.kin, dt_s=task.control_dt_s)
 
         if args.controller == "ours":

@@ -43,7 +43,7 @@ class PolicyTask:
             raise ValueError(f"policy latent_dim {policy_cfg.latent_dim} != perception's {perception.cfg.latent_dim}")
         if perception is None and policy_cfg.latent_dim != 0:
             raise ValueError("without a perception model the policy's latent_dim must be 0")
-        self.sim = BatchedSim(task, num_envs, device, render=perception is not None)
+        self.sim = BatchedSim(task, num_envs, device, render=perception is not None, labels=False)
         self.cfg, self.policy_cfg, self.perception, self.gen = task, policy_cfg, perception, gen
         self.device, self.E = device, num_envs
         self.nominal = BatchedNominal(self.sim.kin, dt_s=task.control_dt_s)

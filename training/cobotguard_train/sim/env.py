@@ -119,10 +119,14 @@ class BatchedSim:
     """Constants of E parallel envs of one :class:`TaskConfig` on one device."""
 
     def __init__(self, cfg: TaskConfig, num_envs: int, device: str | torch.device = "cpu",
-                 robot: RobotTable = INDY7, render: bool = True):
+                 robot: RobotTable = INDY7, render: bool = True, labels: bool = True):
+        """``render=False``: no camera (depth, voxels stay empty); ``labels=False``: no grid labels (esdf,
+        occupancy, occluded stay empty; the costs never read them): a policy's rollouts and the evaluator need
+        neither, only the perception trainer and the data collector do."""
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.cfg, self.num_envs, self.robot, self.render = cfg, num_envs, robot, render
+        self.labels = labels
         self.device = torch.device(device)
         self.kin = TorchKinematics(robot, self.device)
         self.safety = BatchedSafetyFilter(self.kin, cfg.control_dt_s)
@@ -350,9 +354,13 @@ class BatchedSim:
         if T is None:
             T = self.kin.link_transforms(state.q)
         cfg, cc = self.cfg, self.cfg.camera
-        esdf = lab.esdf_grid(state.scene, self.centres, self.dims)
+        if self.labels:
+            esdf = lab.esdf_grid(state.scene, self.centres, self.dims)
+            grid = dict(esdf=esdf, occupancy=lab.occupancy(esdf, cfg.voxel_m))
+        else:
+            grid = {}
         if not self.render or not camera:
-            return state.replace(esdf=esdf, occupancy=lab.occupancy(esdf, cfg.voxel_m))
+            return state.replace(**grid)
         prims = self.render_prims(state, T)
         clean = torch.cat([
             cam.cast(state.cam_pos[sl], state.cam_R[sl], self.rays, prims.chunk(sl), gen,
@@ -364,7 +372,7 @@ class BatchedSim:
         # The point cloud is built with the calibrated (nominal) pose, as on the real system.
         voxels = cam.voxelize(depth, self.cam_pos0.expand(E, 3), self.cam_R0.expand(E, 3, 3), self.rays,
                               cfg.workspace_lower_m, cfg.voxel_m, self.dims)
-        occl = lab.occluded(clean, state.cam_pos, state.cam_R, self.centres, self.camera, cc.stride, cfg.voxel_m,
-                            self.dims)
-        return state.replace(depth=depth, voxels=voxels, esdf=esdf, occupancy=lab.occupancy(esdf, cfg.voxel_m),
-                             occluded=occl)
+        if self.labels:
+            grid["occluded"] = lab.occluded(clean, state.cam_pos, state.cam_R, self.centres, self.camera, cc.stride,
+                                            cfg.voxel_m, self.dims)
+        return state.replace(depth=depth, voxels=voxels, **grid)
