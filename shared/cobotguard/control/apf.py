@@ -7,18 +7,19 @@ Per tick of ``dt`` with the previous safe command ``q`` (what the arm tracks):
   ``w = sat(k_r log3(R_goal R^T), w_max)``, mapped by the tcp Jacobian's damped pseudo-inverse
   ``qd_att = J^T (J J^T + lambda^2 I)^-1 [v; w]``;
 - **repulsive** (FIRAS), at control points on the robot's collision geometry (the body's collision spheres,
-  :mod:`cobotguard.robot.spheres`, links 1-6; in Protective mode also the tool box's corners and face centres,
-  as spheres of the tool margin), for each shape (obstacle or table top) with clearance ``rho`` (distance minus
-  the sphere's radius, clamped at ``rho_min``) inside the influence distance ``rho0``:
+  :mod:`cobotguard.robot.spheres`, links 1-6; in Protective mode also the tool box's corners, edge midpoints
+  and face centres, as spheres of the tool margin), for each shape (obstacle or table top) with clearance
+  ``rho`` (distance minus the sphere's radius, clamped at ``rho_min``) inside the influence distance ``rho0``:
   ``U = 1/2 eta (1/rho - 1/rho0)^2``, ``F = -grad U = eta (1/rho - 1/rho0) / rho^2 n`` (``n``: outward normal
   of the shape at the point), saturated at ``max_repulsive_m_s``, mapped by the point's Jacobian transpose:
   ``qd_rep = sum_i J_i^T F_i``;
 - **local minima** (the goal behind an obstacle, where ``F`` cancels the attraction): a *tangential*
-  perturbation. Each active ``F_i`` gets a component ``kappa |F_i| t_i`` along the obstacle's surface, in the
-  direction the attraction moves the point, ``t_i ~ v_i - (v_i . n) n`` with ``v_i = J_i qd_att`` (up, ``z``
-  projected on the surface, when the attraction pushes straight in), so the point slides around the
-  obstacle instead of stopping in front of it. It is deterministic (no random walk), needs no state (unlike an
-  integral term) and vanishes where no obstacle is within ``rho0``;
+  perturbation. Each active ``F_i`` gets a component ``min(kappa |F_i|, t_max) t_i`` along the obstacle's
+  surface, in the direction the attraction moves the point, ``t_i ~ v_i - (v_i . n) n`` with
+  ``v_i = J_i qd_att`` (up, ``z`` projected on the surface, when the attraction pushes straight in), so the
+  point slides around the obstacle instead of stopping in front of it. It is deterministic (no random walk),
+  needs no state (unlike an integral term) and vanishes where no obstacle is within ``rho0``; its cap keeps
+  the normal term the larger near contact (uncapped, the tool slid along a box top into it in ``clutter``);
 - ``qd = qd_att + qd_rep``, scaled uniformly so that every joint stays within ``joint_speed_fraction`` of its
   limit (the direction is kept), and the target is ``q + qd dt``. The pipeline's safety filter follows, as for
   every controller.
@@ -52,15 +53,16 @@ if TYPE_CHECKING:
 class ApfConfig:
     """Gains and limits of the APF baseline (tuned on the MuJoCo scenarios: docs/baselines.md)."""
 
-    k_position_1_s: float = 3.0  # attractive gain on the position error [1/s]
+    k_position_1_s: float = 20.0  # attractive gain on the position error [1/s]
     k_rotation_1_s: float = 3.0  # on the rotation error [1/s]
     max_speed_m_s: float = 0.25  # attractive TCP speed saturation (the nominal law's approach speed)
     max_angular_speed_rad_s: float = 1.0
     eta: float = 2e-4  # FIRAS gain [m^3/s]: F = eta (1/rho - 1/rho0) / rho^2 (a point velocity, m/s)
     rho0_m: float = 0.10  # influence distance
     rho_min_m: float = 0.005  # clearances below this count as this (F stays finite in contact)
-    max_repulsive_m_s: float = 1.0  # saturation of one point's FIRAS term |F| (per shape)
-    tangential_gain: float = 0.5  # kappa: the local-minimum perturbation, a fraction of |F|
+    max_repulsive_m_s: float = 2.0  # saturation of one point's FIRAS term |F| (per shape)
+    tangential_gain: float = 1.0  # kappa: the local-minimum perturbation, a fraction of |F|
+    max_tangential_m_s: float = 0.25  # ... capped here, so that near contact the normal term dominates
     pinv_damping: float = 1e-2  # lambda^2 of the attractive pseudo-inverse
     joint_speed_fraction: float = 0.8  # uniform scaling of qd to this fraction of each joint's limit
     ground_truth_max_age_s: float = 0.1  # an older ground-truth sample is stale: hold
@@ -68,7 +70,8 @@ class ApfConfig:
 
     def __post_init__(self) -> None:
         for name in ("k_position_1_s", "k_rotation_1_s", "max_speed_m_s", "max_angular_speed_rad_s", "eta",
-                     "rho0_m", "rho_min_m", "max_repulsive_m_s", "pinv_damping", "ground_truth_max_age_s"):
+                     "rho0_m", "rho_min_m", "max_repulsive_m_s", "max_tangential_m_s", "pinv_damping",
+                     "ground_truth_max_age_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ApfConfig.{name} must be > 0, got {getattr(self, name)}")
         if not self.rho_min_m < self.rho0_m:
@@ -96,10 +99,11 @@ def point_jacobians(J_links: np.ndarray, T_links: np.ndarray, link_idx: np.ndarr
 
 
 def tool_points(tool: Tool, margin_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """The tool box's 8 corners and 6 face centres (14, 3) in the tcp frame, each a sphere of ``margin_m``
-    (the sim's tool rule: a corner within the margin of the scene is a violation)."""
-    s = np.array([[x, y, z] for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1)
-                  if (abs(x) + abs(y) + abs(z)) in (1, 3)], dtype=float)
+    """The tool box's 8 corners, 12 edge midpoints and 6 face centres (26, 3) in the tcp frame, each a sphere
+    of ``margin_m`` (the sim's tool rule: a corner within the margin of the scene is a violation; the edges'
+    midpoints keep a thin cylinder from slipping between two corners)."""
+    s = np.array([[x, y, z] for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1) if (x, y, z) != (0, 0, 0)],
+                 dtype=float)
     return np.asarray(tool.offset) + s * np.asarray(tool.size) / 2.0, np.full(len(s), margin_m)
 
 
@@ -164,7 +168,8 @@ class Apf:
             n = normal[m_idx, s_idx]  # (A, 3)
             f = mag[m_idx, s_idx][:, None] * n
             if cfg.tangential_gain > 0:
-                f += cfg.tangential_gain * mag[m_idx, s_idx][:, None] * _tangents(Jp @ qd_att, n)
+                t_mag = np.minimum(cfg.tangential_gain * mag[m_idx, s_idx], cfg.max_tangential_m_s)
+                f += t_mag[:, None] * _tangents(Jp @ qd_att, n)
             qd_rep = np.einsum("aij,ai->j", Jp, f)  # sum_i J_i^T F_i
         qd = qd_att + qd_rep
         qd *= min(1.0, float(np.min(self.qd_max / np.maximum(np.abs(qd), 1e-12))))
