@@ -2,9 +2,11 @@
 
     .venv/bin/python bench/fuzz_bus.py [--per-key 1000] [--batch 250] [--seed 0] [--flood-seconds 10]
                                        [--camera] [--dashboard] [--json out.json]
+                                       [--connect tcp/127.0.0.1:7447 --robot indy7]
 
 Starts router + sim + ik + recorder (recording everything; ``--dashboard`` adds the dashboard on a free port)
-on a free loopback port, brings the arm to rest at a goal, then:
+on a free loopback port, or with ``--connect`` fuzzes a system that runs already (``make docker-up``: its router
+is published on the host), with the keys of ``--robot``; brings the arm to rest at a goal, then:
 
 1. fuzz: for every key, ``--per-key`` payloads drawn by the ``hypothesis`` strategies of
    :mod:`cobotguard.bench.fuzz` in batches of ``--batch``, each batch followed by the checks of
@@ -17,6 +19,8 @@ on a free loopback port, brings the arm to rest at a goal, then:
 Prints the inputs tried per key (sent = rejected by the key's parser; valid = accepted locally, so not sent:
 they would move the arm by design), the failures, ik's tick rate and missed ticks quiet vs under flood (ratio
 against the baseline of the same run), the joint command gaps, and RSS per round; ``--json`` writes the same.
+With ``--connect`` the services are watched through their liveliness tokens only (no pids: no process check, no
+RSS, no logs to scan; ``tests/test_docker_e2e.py`` adds the containers' restart counts).
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ from cobotguard.bench.fuzz import (
     rss_kb,
 )
 from cobotguard.bus import BusConfig, open_session
+from cobotguard.interface.keys import DEFAULT_ROBOT
 from cobotguard.launch import _wait_port, free_port, start_service
 
 HOME_GOAL = (0.45, 0.0, 0.35)
@@ -47,7 +52,7 @@ HOME_GOAL = (0.45, 0.0, 0.35)
 def _start(cfg_port: int, args: argparse.Namespace, logs: Path) -> dict:
     endpoint = f"tcp/127.0.0.1:{cfg_port}"
     env = dict(os.environ, COBOTGUARD_ZENOH_CONNECT=endpoint, COBOTGUARD_ZENOH_LISTEN="tcp/127.0.0.1:0",
-               PYTHONUNBUFFERED="1")
+               COBOTGUARD_ROBOT=args.robot, PYTHONUNBUFFERED="1")
     procs = {"router": start_service("router", [], dict(env, COBOTGUARD_ZENOH_LISTEN=endpoint), logs, "wb")}
     if not _wait_port("127.0.0.1", cfg_port, 20.0):
         raise SystemExit("router did not come up")
@@ -85,8 +90,12 @@ def fuzz_all(watch: Watch, per_key: int, batch: int, seed: int) -> dict:
             "failures": failures, "final_goal_error_mm": round(err_mm, 3), "seconds": round(time.monotonic() - t0)}
 
 
+def _rss(watch: Watch) -> dict[str, int]:
+    return {n: rss_kb(p) for n, p in watch.procs.items() if isinstance(p, int)}  # local processes only
+
+
 def floods(watch: Watch, seconds: float, seed: int, rounds: int = 3) -> dict:
-    out: dict = {"rss_kb": [{n: rss_kb(p) for n, p in watch.procs.items()}]}
+    out: dict = {"rss_kb": [_rss(watch)]}
     t0 = time.monotonic()
     with TickMonitor(watch) as mon:
         time.sleep(seconds)
@@ -104,12 +113,12 @@ def floods(watch: Watch, seconds: float, seed: int, rounds: int = 3) -> dict:
         with TickMonitor(watch) as mon:
             flood = flood_streams(watch, hz=500, seconds=seconds, seed=seed, per_key=200)
         out["streams_500hz"].append(dict(mon.summary(), flood=flood, commands=watch.loop_stats(t0, time.monotonic())))
-        out["rss_kb"].append({n: rss_kb(p) for n, p in watch.procs.items()})
+        out["rss_kb"].append(_rss(watch))
         print(f"  flood round {r}: {out['streams_500hz'][-1]}", flush=True)
     out["final_goal_error_mm"] = round(1e3 * watch.reach(HOME_GOAL), 3)
     q, f = out["quiet"], out["streams_500hz"]
     out["ratio_flood_vs_quiet_tick_rate"] = [round(x["tick_rate_hz"] / q["tick_rate_hz"], 3) for x in f]
-    out["rss_growth_kb_after_first_round"] = {n: out["rss_kb"][-1][n] - out["rss_kb"][1][n] for n in watch.procs}
+    out["rss_growth_kb_after_first_round"] = {n: out["rss_kb"][-1][n] - out["rss_kb"][1][n] for n in out["rss_kb"][0]}
     return out
 
 
@@ -123,14 +132,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dashboard", action="store_true")
     ap.add_argument("--no-fuzz", action="store_true", help="floods only")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--connect", help="router endpoint of a running system to fuzz instead of starting one")
+    ap.add_argument("--robot", default=os.environ.get("COBOTGUARD_ROBOT", DEFAULT_ROBOT), help="key prefix chunk")
+    ap.add_argument("--services", nargs="+", default=["router", "sim", "ik", "dashboard", "recorder"],
+                    help="with --connect: the services that must stay alive")
     args = ap.parse_args(argv)
     logs = Path(tempfile.mkdtemp(prefix="cobotguard-fuzz-"))
-    port = free_port()
-    procs = _start(port, args, logs)
-    cfg = BusConfig(connect=(f"tcp/127.0.0.1:{port}",))
-    session = open_session(cfg)
+    if args.connect:
+        procs: dict = {}
+        cfg = BusConfig(robot=args.robot, connect=(args.connect,), listen=())
+        session = open_session(cfg, mode="client")
+    else:
+        port = free_port()
+        procs = _start(port, args, logs)
+        cfg = BusConfig(robot=args.robot, connect=(f"tcp/127.0.0.1:{port}",))
+        session = open_session(cfg)
+    watched = {n: p.pid for n, p in procs.items()} or {n: (lambda: None) for n in args.services}
     try:
-        watch = Watch(session, cfg.keys, {n: p.pid for n, p in procs.items()})
+        watch = Watch(session, cfg.keys, watched)
         _wait_alive(watch, procs)
         time.sleep(1.0)
         watch.reach(HOME_GOAL)
@@ -142,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
         print("floods:", flush=True)
         report["floods"] = floods(watch, args.flood_seconds, args.seed)
         report["tracebacks_in_logs"] = {n: (logs / f"{n}.log").read_text(errors="replace").count("Traceback")
-                                        for n in procs}
+                                        for n in procs}  # none with --connect: read the system's own logs
         report["exit_codes"] = {n: p.poll() for n, p in procs.items()}
         watch.close()
     finally:

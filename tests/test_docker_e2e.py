@@ -2,9 +2,9 @@
 
 ``docker-compose.yml`` is brought up as its own project with the router on a free host port; the test is a
 Zenoh *client* on the host that talks to the containers only through that published port, like any user tool.
-Then the faults: kill ik mid-motion, restart it, kill and restart the router, stop the sim, crash ik (restart
-policy). Figures (bring-up time, fault timings, hold errors) are printed and written to
-``out/docker_e2e_figures.json``.
+Then a short seeded fuzz batch on every key (issue 15), and the faults: kill ik mid-motion, restart it, kill and
+restart the router, stop the sim, crash ik (restart policy). Figures (bring-up time, fuzz inputs per key, fault
+timings, hold errors) are printed and written to ``out/docker_e2e_figures.json``.
 
 Skipped, with the reason, when there is no Docker engine or no compose tool. The image is brought up to date
 first with ``make docker-build`` (a no-op when no file that goes into it changed).
@@ -134,12 +134,18 @@ class Watch:
         ]
 
     def _on_state(self, s) -> None:
-        js = self.M.decode(self.M.JointState, s.payload.to_bytes())
+        try:  # the fuzz test publishes garbage on these keys too: only what the services accept is kept
+            js = self.M.decode_stream("joint_state", s.payload.to_bytes())
+        except self.M.DecodeError:
+            return
         with self.lock:
             self.states.append((time.monotonic(), np.array(js.q_rad), np.array(js.q_cmd_rad)))
 
     def _on_cmd(self, s) -> None:
-        c = self.M.decode(self.M.JointCommand, s.payload.to_bytes())
+        try:
+            c = self.M.decode_stream("joint_command", s.payload.to_bytes())
+        except self.M.DecodeError:
+            return
         with self.lock:
             self.cmds.append((time.monotonic(), np.array(c.q_rad), c.controller))
 
@@ -308,6 +314,75 @@ def test_recorder_records_into_its_volume(stack, client, watch):
     assert out["last"]["messages"] > 50 and files and files[0].startswith("/var/lib/cobotguard/recordings/"), out
     ls = _run(["docker", "exec", stack.container("recorder"), "ls", "-l", *files], check=False)
     assert ls.returncode == 0, ls.stderr
+
+
+FUZZ_PER_KEY = 30  # payloads drawn per key (tests/test_fuzz_bus.py draws as many; bench/fuzz_bus.py thousands)
+FUZZ_SEED = 15
+
+
+def _container_watch(stack: Stack, service: str):
+    """For the fuzz harness's ``Watch``: why ``service``'s container is not the one watched from now on (not
+    running, or restarted: ``restart: unless-stopped`` brings a crashed node back, so its liveliness token would
+    come back too and a crash caused by the fuzz could pass unseen), or None."""
+    fmt = "{{.State.Running}} {{.RestartCount}} {{.State.StartedAt}}"
+    running, restarts, started = stack.inspect(service, fmt).split()
+    assert running == "true", f"{service} is not running before the fuzz"
+
+    def why() -> str | None:
+        r, n, t = stack.inspect(service, fmt).split()
+        if r != "true":
+            return f"container not running ({stack.health(service)})"
+        if (n, t) != (restarts, started):
+            return f"container restarted (RestartCount {restarts} -> {n}, started {started} -> {t})"
+        return None
+
+    return why
+
+
+def test_fuzz_batch_from_the_host_leaves_the_stack_intact(stack, client, watch):
+    """Issue 15 in compose: a short seeded batch of hostile payloads on every key (the JSON commands, the
+    protobuf streams, the queries' payloads), sent from the host through the router's published port
+    (``cobotguard.bench.fuzz``, the harness of ``tests/test_fuzz_bus.py``), each batch followed by its checks:
+    every service's liveliness token and its container (not restarted: a restart would be the documented
+    recovery from a crash, and the fuzz must cause none), ik's and the sim's loops ticking, both still answering a
+    probe, no limit exceeded, the arm where it was at rest; plus every joint state the host saw during the fuzz
+    within 1e-4 rad of it, ik's status naming every service up, and a normal goal reached afterwards."""
+    from cobotguard.bench.fuzz import JSON_KEYS, QUERY_KEYS, STREAM_KEYS, Counts
+    from cobotguard.bench.fuzz import Watch as FuzzWatch
+
+    session, keys = client
+    t0 = time.monotonic()
+    fw = FuzzWatch(session, keys, {s: _container_watch(stack, s) for s in SERVICES})
+    try:
+        time.sleep(0.5)  # routes of the new publishers through the router
+        fw.reach(GOAL_A)
+        q_ref = fw.settle()
+        t_fuzz = time.monotonic()
+        counts, failures = Counts(), []
+        for name, batch in (("json", JSON_KEYS), ("streams", STREAM_KEYS), ("queries", QUERY_KEYS)):
+            fw.fuzz(batch, n=FUZZ_PER_KEY, seed=FUZZ_SEED, counts=counts)
+            bad, figures = fw.check()
+            print(f"[docker e2e] fuzz batch {name}: {figures} {bad or 'ok'}")
+            failures += [f"{name}: {f}" for f in bad]
+        t_end = time.monotonic()
+        figure("fuzz: inputs sent per key", json.dumps(counts.sent))
+        figure("fuzz: valid inputs drawn, not sent, per key", json.dumps(counts.valid_skipped))
+        figure("fuzz: inputs sent", sum(counts.sent.values()))
+        figure("fuzz: failures", len(failures))
+        assert not failures, failures
+        assert all(counts.sent[a] >= FUZZ_PER_KEY // 2 for a in counts.sent), counts.sent  # the keys were reached
+        held = watch.states_since(t_fuzz)
+        assert len(held) > 20 * (t_end - t_fuzz), "joint state did not keep flowing to the host during the fuzz"
+        dq = max(float(np.abs(s[1] - q_ref).max()) for s in held)
+        figure("fuzz: max |q - q at rest| over every joint state during the fuzz", dq * 1e3, "mrad")
+        assert dq < 1e-4, f"the arm moved {dq:.2e} rad during the fuzz"
+        st = status(session, keys)
+        assert st is not None and all(st["services"].get(s) for s in SERVICES), st and st["services"]
+        figure("fuzz: goal B reached afterwards", reach(session, keys, GOAL_B), "s")
+        assert not fw.alive(), fw.alive()  # no container restarted, every token still there
+    finally:
+        fw.close()
+    figure("fuzz test: total time", time.monotonic() - t0, "s")
 
 
 def test_kill_ik_mid_motion_arm_holds(stack, client, watch, dashboard_page):

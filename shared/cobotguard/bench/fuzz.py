@@ -238,9 +238,12 @@ class Counts:
 class Watch:
     """A client of the system under fuzz: sends payloads, and checks after each batch that nothing broke.
 
-    ``procs``: service name -> pid (their liveliness token must stay, the process must live)."""
+    ``session`` may be connected to any router and ``keys`` carry any robot prefix (the compose stack's, from
+    the host: ``tests/test_docker_e2e.py``). ``procs``: service name -> its process, whose liveliness token must
+    stay and which must live: a pid on this host, or a callable that returns why the process is not the one
+    that was watched (gone, restarted), or None while it is (a container, through ``docker inspect``)."""
 
-    def __init__(self, session, keys: Keys, procs: dict[str, int]):
+    def __init__(self, session, keys: Keys, procs: dict[str, int | Callable[[], str | None]]):
         self.session, self.keys, self.procs = session, keys, procs
         self.events: list[dict] = []
         self._lock = threading.Lock()
@@ -270,8 +273,11 @@ class Watch:
             self._cmds.append((time.monotonic(), seq))
 
     def close(self) -> None:
+        """Undeclare what this watch declared (the session may go on: the docker e2e's client does)."""
         for s in self.subs:
             s.undeclare()
+        for p in self.pubs.values():
+            p.undeclare()
 
     # ------------------------------------------------------------ queries
     def query(self, attr: str, payload: bytes | None = None, timeout_s: float = 2.0) -> tuple[dict | None, int]:
@@ -379,9 +385,12 @@ class Watch:
             got |= {str(r.ok.key_expr).rsplit("/", 1)[-1]
                     for r in self.session.liveliness().get(self.keys.alive_all, timeout=1.0) if r.ok is not None}
         out = [f"{name}: no liveliness token" for name in self.procs if name not in got]
-        for name, pid in self.procs.items():
-            if not Path(f"/proc/{pid}").exists():
-                out.append(f"{name}: process {pid} is gone")
+        for name, proc in self.procs.items():
+            if callable(proc):
+                if (why := proc()) is not None:
+                    out.append(f"{name}: {why}")
+            elif not Path(f"/proc/{proc}").exists():
+                out.append(f"{name}: process {proc} is gone")
         return out
 
     def ticking(self, window_s: float = 1.0) -> tuple[list[str], dict]:
