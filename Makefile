@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 EXTRAS ?= all
 
-.PHONY: setup demo test test-fast bench lint gen-robot clean system-deps
+.PHONY: setup demo test test-fast bench lint gen-robot clean system-deps device-snapshot
 
 $(STAMP): pyproject.toml setup.py
 	@echo "== setting up $(VENV) with $(PYTHON)"
@@ -130,3 +130,11 @@ docker-down:
 # Compose up on its own project and port, goal from the host, fault tests (kill ik / router, stop sim).
 docker-e2e: $(STAMP) docker-build
 	COMPOSE="$(COMPOSE)" $(BIN)/python -m pytest -q -s -m docker tests/test_docker_e2e.py
+
+# The tree a torch-only GPU machine needs for training (docs/gpu_training.md): the working tree's shared/,
+# training/, bench/ and models/ (uncommitted edits included), without caches, in the git-ignored .snap/.
+device-snapshot:
+	rm -rf .snap && mkdir .snap && cp -r shared training bench models .snap/
+	find .snap -name __pycache__ -prune -exec rm -rf {} +
+	@du -sh .snap
+

@@ -202,10 +202,12 @@ class PerceptionTrainer:
         meta = load_checkpoint(folder / "meta.pt", weights_only=False)
         self.model.load_state_dict(load_checkpoint(folder / "model.pt", map_location=dev))
         self.target.load_state_dict(load_checkpoint(folder / "target.pt", map_location=dev))
-        m = {n: load_checkpoint(folder / f"adam_{n}.pt", map_location=dev) for n in ("exp_avg", "exp_avg_sq")}
-        state = {k: {"step": meta["adam_steps"][k], "exp_avg": m["exp_avg"][k], "exp_avg_sq": m["exp_avg_sq"][k]}
-                 for k in meta["adam_steps"]}
-        self.opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+        parts = [folder / f"adam_{n}.pt" for n in ("exp_avg", "exp_avg_sq")]
+        if all(p.exists() for p in parts):  # else (a chunk that brought back only the weights) Adam restarts
+            m = {n: load_checkpoint(p, map_location=dev) for n, p in zip(("exp_avg", "exp_avg_sq"), parts)}
+            state = {k: {"step": meta["adam_steps"][k], "exp_avg": m["exp_avg"][k],
+                         "exp_avg_sq": m["exp_avg_sq"][k]} for k in meta["adam_steps"]}
+            self.opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
         self.iteration, self.frames = meta["iteration"], meta["frames"]
         self.gen.set_state(meta["gen"])
 

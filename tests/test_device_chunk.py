@@ -1,0 +1,34 @@
+"""The GPU machine's chunk driver, at toy scale on the CPU: a chunk, then a resumed one from its folder."""
+
+import json
+
+import pytest
+from cobotguard_train import device_chunk
+
+
+@pytest.mark.slow
+def test_perception_then_policy_chunks_resume(tmp_path):
+    tiny = json.dumps({"num_envs": 2, "unroll": 2, "camera_stride": 8.0, "epochs": 1, "minibatches": 1,
+                       "iterations": 1})
+    a, b = tmp_path / "p1", tmp_path / "p2"
+    # minutes ~0: each chunk stops after its first iteration (the budget is checked after every iteration)
+    assert device_chunk.main(["perception", "--minutes", "1e-6", "--out", str(a), "--device", "cpu",
+                              "--set", tiny]) == 0
+    assert sorted(x.name for x in (a / "checkpoint").iterdir()) == ["meta.pt", "model.pt", "target.pt"]
+    assert device_chunk.main(["perception", "--minutes", "1e-6", "--resume", str(a), "--out", str(b),
+                              "--device", "cpu"]) == 0
+    rows = [json.loads(x) for x in (b / "curves.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [1, 2]  # resumed, with the first chunk's settings
+    assert json.loads((b / "chunk.json").read_text())["num_envs"] == 2
+    pol = json.dumps({"num_envs": 2, "steps_per_env": 2, "bc_iterations": 1, "constraint_delay": 1})
+    c, d = tmp_path / "q1", tmp_path / "q2"
+    assert device_chunk.main(["policy", "--minutes", "1e-6", "--out", str(c), "--device", "cpu", "--perception",
+                              str(b / "perception.pt"), "--set", pol]) == 0
+    assert device_chunk.main(["policy", "--minutes", "1e-6", "--resume", str(c), "--out", str(d), "--device", "cpu",
+                              "--perception", str(b / "perception.pt"), "--eval-episodes", "2",
+                              "--eval-episode-s", "0.1", "--set", json.dumps({"steps_per_env": 2})]) == 0
+    rows = [json.loads(x) for x in (d / "curves.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [1, 2]
+    table = [json.loads(x) for x in (d / "table3.jsonl").read_text().splitlines()]
+    assert [(r["mode"], r["critic_threshold"]) for r in table] == [("protective", 0.8), ("protective", 0.0),
+                                                                  ("engage", 0.8), ("engage", 0.0)]
