@@ -141,3 +141,12 @@ def test_eval_apf_avoids_the_crossing_obstacle_nominal_hits():
     assert apf.body_collision_steps < nominal.body_collision_steps
     assert apf.success
 
+
+
+def test_cli_eval_runs_apf(capsys):
+    import json
+
+    assert ev.main(["--scenario", "free_space", "--controller", "apf", "--trials", "1"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["controller"] == "apf" and report["perception"] == ["ground_truth"]
+    assert report["success_rate"] == 1.0 and report["collision_rate"] == 0.0

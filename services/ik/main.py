@@ -87,6 +87,9 @@ class IkService:
         self.session, self.keys, self.cfg, self.supervisor = session, keys, cfg, node.supervisor
         self.core = make_pipeline(cfg.controller, cfg.pipeline)
         self.observe = ObservationBuilder(self.core.controller.needs)
+        if "ground_truth" in self.observe.needs:  # no key carries the sim's obstacles as a stream (docs/control.md)
+            log.warning("controller %r reads ground truth, which no bus key carries yet: it holds the arm (use "
+                        "cobotguard eval --controller %s)", cfg.controller, cfg.controller)
         # the command worker's own nominal IK, with its own Pinocchio data (thread safety)
         self.checker = NominalIk(cfg.pipeline.nominal, cfg.pipeline.dt_s)
         self.command = CommandState()
