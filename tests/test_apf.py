@@ -133,6 +133,16 @@ def test_eval_free_space_reaches_the_goal():
     assert set(r.active_ticks) <= {"apf", "hold"}
 
 
+def test_eval_apf_goes_round_the_static_box_nominal_hits():
+    """static_center (Protective): the goal path runs through a box; nominal drives into it, APF goes round it
+    (the tangential term) and reaches the goal."""
+    sc = load_scenario("static_center")
+    nominal = ev.run_trial(sc, ev.EvalRunner("nominal"), seed=0)
+    apf = ev.run_trial(sc, ev.EvalRunner("apf"), seed=0)
+    assert nominal.body_collision and nominal.tool_collision
+    assert not apf.body_collision and not apf.tool_collision and apf.success
+
+
 def test_eval_apf_avoids_the_crossing_obstacle_nominal_hits():
     sc = load_scenario("crossing_0.2")
     nominal = ev.run_trial(sc, ev.EvalRunner("nominal"), seed=0)
