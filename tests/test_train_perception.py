@@ -100,3 +100,5 @@ def test_quality_metrics_hand_checked_and_evaluate_smoke(tmp_path):
     out = evaluate(str(tmp_path / "m.pt"), envs=2, steps=3, seed=1)
     for k in ("iou", "iou_visible", "iou_occluded", "critic_body_ece", "switch_rate_at_0.8"):
         assert 0.0 <= out[k] <= 1.0, k
+    assert [b["ticks"][0] for b in out["occlusion_memory"]] == [0, 1, 9, 26, 51, 101]
+    assert [t["tercile"] for t in out["tool_cells_predicted_occupied_by_size"]] == ["small", "medium", "large"]

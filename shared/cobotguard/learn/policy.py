@@ -44,7 +44,7 @@ class PolicyConfig:
     hidden: tuple[int, ...] = (256, 128, 64)
     action_scale_rad: float = 0.05
     action_clip: float = 2.0
-    init_std: float = 0.5
+    init_std: float = 0.2  # exploration noise 0.01 rad: at 0.5 the noise alone trips the EE-speed cost (docs/policy.md)
 
     def __post_init__(self) -> None:
         if self.latent_dim < 0 or not self.hidden or min(self.hidden) < 1:

@@ -7,7 +7,10 @@ seed the training never used, runs the model recurrently as deployed (its own pr
 every ``camera_period`` ticks at the model's training stride), and reports:
 - occupancy IoU over all cells, the visible ones and the occluded ones (the ``occluded`` label);
 - recall on obstacle cells within 0.1 m of the robot's collision spheres;
-- self-filtering: the fraction of cells inside the robot's spheres or the tool box (not obstacle) predicted occupied;
+- self-filtering: the fraction of cells inside the robot's spheres or the tool box (not obstacle) predicted occupied,
+  and for the tool box alone by tool size (the episodes' tool volumes split in thirds);
+- occlusion memory: recall on obstacle cells by the time since the camera last saw them (a cell seen occupied,
+  then occluded while still occupied), and the first time bucket where it falls below half the visible recall;
 - critic: AUROC of V_body for "a body collision within the next 1 s" (V_tool likewise in Protective mode),
   calibration against the Monte-Carlo values of Eq. 1 (c + (1 - c) gamma G', per episode), and the share of
   ticks at which the switch (V = max(V_body, V_tool in Protective) >= 0.8) would hand over to the policy.
@@ -68,8 +71,8 @@ def future_within(c: np.ndarray, horizon: int) -> np.ndarray:
     return out
 
 
-def _robot_cells(sim: BatchedSim, state) -> torch.Tensor:
-    """(E, X, Y, Z) bool: cell centres inside a collision sphere of the robot or inside the tool box."""
+def _robot_cells(sim: BatchedSim, state) -> tuple[torch.Tensor, torch.Tensor]:
+    """(E, X, Y, Z) bool each: cell centres inside a collision sphere of the robot, and inside the tool box."""
     T = sim.kin.link_transforms(state.q)
     c, r = sim.kin.spheres(T)
     pts = sim.centres.reshape(1, -1, 3)  # (1, N, 3)
@@ -78,7 +81,12 @@ def _robot_cells(sim: BatchedSim, state) -> torch.Tensor:
     local = (pts - T_tcp[:, None, :3, 3] - (T_tcp[:, :3, :3] @ state.tool_offset.unsqueeze(-1)).squeeze(-1)[:, None])
     local = local @ T_tcp[:, :3, :3]  # into the tool frame
     in_tool = (local.abs() <= state.tool_size[:, None] / 2).all(-1)
-    return (inside | in_tool).reshape(-1, *sim.dims)
+    return inside.reshape(-1, *sim.dims), in_tool.reshape(-1, *sim.dims)
+
+
+# Occlusion-memory buckets: ticks since an obstacle cell was last seen (50 Hz): seen, <= 0.16 s, <= 0.5 s, <= 1 s,
+# <= 2 s, longer.
+MEMORY_BUCKETS = ((0, 0), (1, 8), (9, 25), (26, 50), (51, 100), (101, 10**9))
 
 
 def _near_robot(sim: BatchedSim, state, dist_m: float) -> torch.Tensor:
@@ -108,6 +116,10 @@ def evaluate(model_path: str, envs: int = 64, steps: int = 500, seed: int = 123,
            "self": 0, "self_fp": 0}
     V, C = [], []
     prot_mask = state.protective.cpu().numpy()
+    since = torch.full((envs, *sim.dims), -1, dtype=torch.long, device=device)  # -1: not an obstacle seen before
+    mem = np.zeros((len(MEMORY_BUCKETS), 2), dtype=np.int64)  # per bucket: cells, cells predicted occupied
+    tool_cells = torch.zeros(envs, dtype=torch.long, device=device)
+    tool_fp = torch.zeros(envs, dtype=torch.long, device=device)
     for _ in range(min(steps, cfg.episode_steps)):
         state = sim.step(state, nominal_action(sim, state, nominal), gen, auto_reset=False)
         prop = proprio_vector(state.q_hist[:, :JOINT_HISTORY], state.target_pos, state.target_R, state.protective,
@@ -122,9 +134,18 @@ def evaluate(model_path: str, envs: int = 64, steps: int = 500, seed: int = 123,
         near = _near_robot(sim, state, 0.1) & lab
         acc["near"] += int(near.sum())
         acc["near_hit"] += int((near & pred).sum())
-        selfc = _robot_cells(sim, state) & ~lab
+        in_robot, in_tool = _robot_cells(sim, state)
+        selfc = (in_robot | in_tool) & ~lab
         acc["self"] += int(selfc.sum())
         acc["self_fp"] += int((selfc & pred).sum())
+        toolc = in_tool & ~in_robot & ~lab
+        tool_cells += toolc.flatten(1).sum(1)
+        tool_fp += (toolc & pred).flatten(1).sum(1)
+        seen = lab & ~occl
+        since = torch.where(~lab, -1, torch.where(seen, 0, torch.where(since >= 0, since + 1, since)))
+        for i, (lo, hi) in enumerate(MEMORY_BUCKETS):
+            m = (since >= lo) & (since <= hi)
+            mem[i] += (int(m.sum()), int((m & pred).sum()))
         V.append(critic.cpu().numpy())
         C.append(torch.stack([state.costs["collision"], state.costs["tool_violation"]], -1).cpu().numpy())
     V, C = np.stack(V), np.stack(C)  # (T, E, 2)
@@ -150,6 +171,21 @@ def evaluate(model_path: str, envs: int = 64, steps: int = 500, seed: int = 123,
             int((bins == b).sum())] for b in range(10) if (bins == b).any()]
     out["critic_body_calibration"] = cal  # [mean V, mean Monte-Carlo value, ticks] per V decile
     out["critic_body_ece"] = float(sum(abs(v - m) * n for v, m, n in cal) / max(sum(n for *_, n in cal), 1))
+    recall = [float(h / n) if n else float("nan") for n, h in mem]
+    out["occlusion_memory"] = [{"ticks": list(b), "cells": int(n), "recall": round(r, 4)}
+                               for b, (n, _), r in zip(MEMORY_BUCKETS, mem, recall)]
+    half = next((b for b, r in zip(MEMORY_BUCKETS[1:], recall[1:]) if r < 0.5 * recall[0]), None)
+    out["occlusion_memory_below_half_from_ticks"] = None if half is None else half[0]
+    vol = state.tool_size.prod(-1).cpu().numpy()
+    edges = np.quantile(vol, [1 / 3, 2 / 3])
+    tc, tf = tool_cells.cpu().numpy(), tool_fp.cpu().numpy()
+    out["tool_cells_predicted_occupied_by_size"] = []
+    for name, m in (("small", vol <= edges[0]), ("medium", (vol > edges[0]) & (vol <= edges[1])),
+                    ("large", vol > edges[1])):
+        n = int(tc[m].sum())
+        out["tool_cells_predicted_occupied_by_size"].append(
+            {"tercile": name, "volume_l": [round(float(vol[m].min() * 1e3), 2), round(float(vol[m].max() * 1e3), 2)]
+             if m.any() else None, "cells": n, "fraction": round(float(tf[m].sum() / n), 4) if n else None})
     Vs = np.where(prot_mask[None], V.max(-1), V[..., 0])
     out["switch_rate_at_0.8"] = float((Vs >= 0.8).mean())
     return out
