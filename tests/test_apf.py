@@ -160,3 +160,8 @@ def test_cli_eval_runs_apf(capsys):
     report = json.loads(capsys.readouterr().out)
     assert report["controller"] == "apf" and report["perception"] == ["ground_truth"]
     assert report["success_rate"] == 1.0 and report["collision_rate"] == 0.0
+
+
+def test_realtime_eval_refuses_apf_without_ground_truth_on_the_bus(capsys):
+    assert ev.main(["--scenario", "free_space", "--controller", "apf", "--realtime"]) == 2
+    assert "ground truth" in capsys.readouterr().err

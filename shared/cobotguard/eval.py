@@ -230,6 +230,10 @@ def _trials(args: EvalArgs, scenarios: list[Scenario], run) -> tuple[list[TrialR
 
 def evaluate(args: EvalArgs) -> dict:
     uses_policy = registry.spec(args.controller).requires_policy
+    if args.realtime and "ground_truth" in registry.spec(args.controller).needs:
+        # no bus key carries the sim's obstacles (docs/baselines.md): the ik would hold every trial
+        raise RuntimeError(f"controller {args.controller!r} reads ground truth, which the live services do not carry "
+                           "yet; run it headless (without --realtime)")
     if uses_policy:  # before anything loads or launches: a missing model file is named, exit 2
         from cobotguard.eval_stack import require_model_files, sha256
 
