@@ -290,7 +290,13 @@ def test_up_healthy_and_goal_from_host_reached(stack, client, watch):
     st = status(session, keys)
     figure("goal A TCP error", tcp_error_m(st, GOAL_A) * 1e3, "mm")
     assert tcp_error_m(st, GOAL_A) < TOL_M
-    assert st["controller"] == "ik"
+    # The active controller is "ik" while the goal holds; a tick whose joint state arrived late under load is
+    # reported "hold" (the stale-state guard), so one snapshot may catch it: it must be "ik" again within 3 s.
+    deadline = time.monotonic() + 3.0
+    while st["controller"] != "ik" and time.monotonic() < deadline:
+        time.sleep(0.1)
+        st = status(session, keys)
+    assert st["controller"] == "ik", st
     assert all(st["services"].get(s) for s in SERVICES), st["services"]
     sim = status(session, keys, "sim_status")
     assert sim is not None, "sim/status queryable did not answer through the router"
