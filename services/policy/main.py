@@ -26,7 +26,7 @@ from cobotguard.control.observation import Stamped, command_from_state
 from cobotguard.interface import messages as M
 from cobotguard.interface.commands import command_state_json
 from cobotguard.interface.keys import RATE_CONTROL_HZ
-from cobotguard.learn.checkpoint import CheckpointError
+from cobotguard.learn.checkpoint import CheckpointError, file_sha256
 from cobotguard.learn.device import select_device
 from cobotguard.learn.policy import JOINT_HISTORY, load_policy
 from cobotguard.node import Latest, Node, triggered_ticks
@@ -67,9 +67,7 @@ def _check_perception(cfg: PolicyServiceConfig, info: dict) -> None:
     want = info.get("perception_sha256")
     if not want or not cfg.perception_model.is_file():
         return
-    import hashlib
-
-    have = hashlib.sha256(cfg.perception_model.read_bytes()).hexdigest()
+    have = file_sha256(cfg.perception_model)
     if have != want:
         log.warning("policy %s was trained on the latent of perception model sha256 %s..., but %s is %s...: its "
                     "latent may mean something else", cfg.model, want[:12], cfg.perception_model, have[:12])

@@ -235,7 +235,8 @@ def evaluate(args: EvalArgs) -> dict:
         raise RuntimeError(f"controller {args.controller!r} reads ground truth, which the live services do not carry "
                            "yet; run it headless (without --realtime)")
     if uses_policy:  # before anything loads or launches: a missing model file is named, exit 2
-        from cobotguard.eval_stack import require_model_files, sha256
+        from cobotguard.eval_stack import require_model_files
+        from cobotguard.learn.checkpoint import file_sha256
 
         require_model_files(args.perception_model, args.policy_model)
     scenarios = [load_scenario(s) for s in args.scenario]
@@ -245,7 +246,7 @@ def evaluate(args: EvalArgs) -> dict:
 
         t0 = time.perf_counter()
         if uses_policy:
-            models = {name: {"path": str(path), "sha256": sha256(path)} for name, path in
+            models = {name: {"path": str(path), "sha256": file_sha256(path)} for name, path in
                       (("perception_model", args.perception_model), ("policy_model", args.policy_model))}
         with LiveSystem(args.controller, models=(args.perception_model, args.policy_model) if uses_policy else None,
                         device=args.device) as live:

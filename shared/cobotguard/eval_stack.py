@@ -26,7 +26,6 @@ Imports torch and Warp (through the cores): import this module lazily (``cobotgu
 
 from __future__ import annotations
 
-import hashlib
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +36,7 @@ import torch
 from cobotguard.control.observation import CommandState, Stamped
 from cobotguard.interface import messages as M
 from cobotguard.interface.keys import RATE_DEPTH_HZ
+from cobotguard.learn.checkpoint import file_sha256
 from cobotguard.learn.policy import JOINT_HISTORY
 from cobotguard.node import Pacer
 from cobotguard.perception.core import PerceptionCore, PerceptionCoreConfig, PerceptionInputs
@@ -63,10 +63,6 @@ def require_model_files(perception_model: Path, policy_model: Path) -> None:
         if not Path(path).is_file():
             raise ModelFileMissing(f"{option.strip('-').replace('-', ' ')} file {path} not found (set it with "
                                    f"{option})")
-
-
-def sha256(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -183,14 +179,14 @@ class DeployedStack:
 
     def describe(self) -> dict:
         """For the report: both model files (path, sha256, training), the camera, the perception settings."""
-        p_sha = sha256(self.cfg.perception_model)
+        p_sha = file_sha256(self.cfg.perception_model)
         trained_on = self.policy_info.get("perception_sha256")
         return {
             "perception_model": {"path": str(self.cfg.perception_model), "sha256": p_sha,
                                  **{k: self.perception_info[k] for k in ("iterations", "camera_stride",
                                                                          "camera_period_steps")
                                     if k in self.perception_info}},
-            "policy_model": {"path": str(self.cfg.policy_model), "sha256": sha256(self.cfg.policy_model),
+            "policy_model": {"path": str(self.cfg.policy_model), "sha256": file_sha256(self.cfg.policy_model),
                              **{k: self.policy_info[k] for k in ("iterations", "env_steps") if k in self.policy_info},
                              "trained_on_perception_sha256": trained_on,
                              "trained_on_this_perception": None if trained_on is None else trained_on == p_sha},

@@ -56,16 +56,10 @@ class BatchedOurs:
 
     @torch.no_grad()
     def __call__(self, sim: BatchedSim, st) -> torch.Tensor:
-        from cobotguard.learn.perception import JOINT_HISTORY, proprio_vector
-        from cobotguard.learn.policy import policy_observation
+        from .policy.task import actor_observation, perceive
 
-        prop = proprio_vector(st.q_hist[:, :JOINT_HISTORY], st.target_pos, st.target_R, st.protective,
-                              st.tool_size, st.tool_offset)
-        latent, logits, v = self.perception(st.voxels, self.prev_occ, prop)
-        self.prev_occ = torch.sigmoid(logits)
-        obs = policy_observation(st.q_hist, self.prev_u, latent, st.target_pos, st.target_R, st.tcp_pos, st.tcp_R,
-                                 st.protective, st.tool_size, st.tool_offset)
-        u = self.actor(obs)
+        latent, self.prev_occ, v = perceive(self.perception, st, self.prev_occ)
+        u = self.actor(actor_observation(st, self.prev_u, latent))
         cfg = self.actor.cfg
         self.prev_u = u.clamp(-cfg.action_clip, cfg.action_clip)
         q_pol = st.q + self.actor.residual(u)

@@ -126,15 +126,12 @@ def save_model(path, model: PerceptionNet, train_info: dict | None = None, half:
 def load_model(path, device="cpu") -> tuple[PerceptionNet, dict]:
     """A model file -> (model in eval mode, float32, on ``device``; its train info). A missing, corrupt or
     mismatched file raises :class:`cobotguard.learn.checkpoint.CheckpointError` naming the file."""
-    from cobotguard.learn.checkpoint import CheckpointError, load_checkpoint
+    from cobotguard.learn.checkpoint import config_from_dict, load_model_file
 
-    obj = load_checkpoint(path, map_location="cpu", weights_only=True)
-    if not isinstance(obj, dict) or obj.get("format") != MODEL_FORMAT:
-        raise CheckpointError(f"{path}: not a cobotguard perception model file (format {MODEL_FORMAT})")
-    try:
-        cfg = obj["model_config"]
-        model = PerceptionNet(PerceptionConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()}))
+    def build(obj: dict) -> PerceptionNet:
+        model = PerceptionNet(config_from_dict(PerceptionConfig, obj["model_config"]))
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in obj["model"].items()})
-    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-        raise CheckpointError(f"{path}: perception model does not load: {exc}") from None
-    return model.to(device).eval(), dict(obj.get("train") or {})
+        return model
+
+    model, info = load_model_file(path, MODEL_FORMAT, "perception", build)
+    return model.to(device).eval(), info

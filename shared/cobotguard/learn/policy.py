@@ -145,15 +145,12 @@ def save_policy(path, actor: Actor, train_info: dict | None = None) -> None:
 def load_policy(path, device="cpu") -> tuple[Actor, dict]:
     """A policy file -> (actor in eval mode on ``device``, its train info). A missing, corrupt or mismatched
     file raises :class:`cobotguard.learn.checkpoint.CheckpointError` naming the file."""
-    from cobotguard.learn.checkpoint import CheckpointError, load_checkpoint
+    from cobotguard.learn.checkpoint import config_from_dict, load_model_file
 
-    obj = load_checkpoint(path, map_location="cpu", weights_only=True)
-    if not isinstance(obj, dict) or obj.get("format") != MODEL_FORMAT:
-        raise CheckpointError(f"{path}: not a cobotguard policy model file (format {MODEL_FORMAT})")
-    try:
-        cfg = obj["policy_config"]
-        actor = Actor(PolicyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()}))
+    def build(obj: dict) -> Actor:
+        actor = Actor(config_from_dict(PolicyConfig, obj["policy_config"]))
         actor.load_state_dict(obj["actor"])
-    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-        raise CheckpointError(f"{path}: policy model does not load: {exc}") from None
-    return actor.to(device).eval(), dict(obj.get("train") or {})
+        return actor
+
+    actor, info = load_model_file(path, MODEL_FORMAT, "policy", build)
+    return actor.to(device).eval(), info

@@ -29,6 +29,7 @@ from cobotguard.learn.perception import JOINT_HISTORY, load_model, proprio_vecto
 from ..sim.config import TASKS
 from ..sim.env import BatchedSim
 from ..sim.nominal import BatchedNominal, nominal_action
+from .train import near_robot
 
 
 def auroc(score: np.ndarray, label: np.ndarray) -> float:
@@ -89,15 +90,6 @@ def _robot_cells(sim: BatchedSim, state) -> tuple[torch.Tensor, torch.Tensor]:
 MEMORY_BUCKETS = ((0, 0), (1, 8), (9, 25), (26, 50), (51, 100), (101, 10**9))
 
 
-def _near_robot(sim: BatchedSim, state, dist_m: float) -> torch.Tensor:
-    """(E, X, Y, Z) bool: cell centres within ``dist_m`` of a robot collision sphere's surface."""
-    T = sim.kin.link_transforms(state.q)
-    c, r = sim.kin.spheres(T)
-    pts = sim.centres.reshape(1, -1, 3)
-    d = ((pts[:, :, None] - c[:, None]).norm(dim=-1) - r).min(-1).values
-    return (d < dist_m).reshape(-1, *sim.dims)
-
-
 @torch.no_grad()
 def evaluate(model_path: str, envs: int = 64, steps: int = 500, seed: int = 123, task: str = "default",
              mode: str = "mixed", gamma: float = 0.99, device: str = "cpu") -> dict:
@@ -131,7 +123,7 @@ def evaluate(model_path: str, envs: int = 64, steps: int = 500, seed: int = 123,
             p, lb = (pred, lab) if m is None else (pred & m, lab & m)
             acc["inter" + key] += int((p & lb).sum())
             acc["union" + key] += int((p | lb).sum())
-        near = _near_robot(sim, state, 0.1) & lab
+        near = near_robot(sim.kin, state.q, sim.centres, sim.dims, 0.1) & lab
         acc["near"] += int(near.sum())
         acc["near_hit"] += int((near & pred).sum())
         in_robot, in_tool = _robot_cells(sim, state)

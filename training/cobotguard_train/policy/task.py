@@ -28,12 +28,26 @@ from cobotguard.learn.policy import DOF, PolicyConfig, policy_observation, resid
 from ..sim import costs as cost_fns
 from ..sim.config import TaskConfig
 from ..sim.env import BatchedSim, State
-from ..sim.kinematics import tool_corners
 from ..sim.nominal import BatchedNominal
 from ..sim.scene import scene_sdf
 
 COSTS = ("collision", "tool_violation", "ee_speed", "joint_speed")
 PRIVILEGED_DIM = 4
+
+
+def perceive(perception: PerceptionNet, st: State, prev_occ: torch.Tensor):
+    """One tick of the frozen perception model as the service runs it: (latent (E, L), the new recurrent
+    occupancy (E, X, Y, Z) in [0, 1], critic (E, 2))."""
+    prop = proprio_vector(st.q_hist[:, :PERCEPTION_HISTORY], st.target_pos, st.target_R, st.protective,
+                          st.tool_size, st.tool_offset)
+    latent, logits, v = perception(st.voxels, prev_occ, prop)
+    return latent, torch.sigmoid(logits), v
+
+
+def actor_observation(st: State, prev_u: torch.Tensor, latent: torch.Tensor) -> torch.Tensor:
+    """The actor's observation (``cobotguard.learn.policy.policy_observation``) of a simulator state."""
+    return policy_observation(st.q_hist, prev_u, latent, st.target_pos, st.target_R, st.tcp_pos, st.tcp_R,
+                              st.protective, st.tool_size, st.tool_offset)
 
 
 class PolicyTask:
@@ -56,10 +70,6 @@ class PolicyTask:
         self.obs, self.critic_obs = self._observe()
 
     @property
-    def obs_dim(self) -> int:
-        return self.policy_cfg.obs_dim
-
-    @property
     def critic_obs_dim(self) -> int:
         return self.policy_cfg.obs_dim + PRIVILEGED_DIM
 
@@ -68,24 +78,17 @@ class PolicyTask:
     def _observe(self) -> tuple[torch.Tensor, torch.Tensor]:
         st = self.state
         if self.perception is not None:
-            prop = proprio_vector(st.q_hist[:, :PERCEPTION_HISTORY], st.target_pos, st.target_R, st.protective,
-                                  st.tool_size, st.tool_offset)
-            latent, logits, v = self.perception(st.voxels, self.prev_occ, prop)
-            self.prev_occ = torch.sigmoid(logits)
-            self.v_perception = v
+            latent, self.prev_occ, self.v_perception = perceive(self.perception, st, self.prev_occ)
         else:
             latent = st.q.new_zeros(self.E, 0)
-        obs = policy_observation(st.q_hist, self.prev_u, latent, st.target_pos, st.target_R, st.tcp_pos, st.tcp_R,
-                                 st.protective, st.tool_size, st.tool_offset)
+        obs = actor_observation(st, self.prev_u, latent)
         return obs, torch.cat([obs, self._privileged(st)], -1)
 
     def _privileged(self, st: State) -> torch.Tensor:
         kin = self.sim.kin
-        T = kin.link_transforms(st.q)
-        centres, radii = kin.spheres(T)
+        centres, radii = kin.spheres(kin.link_transforms(st.q))
         body = (scene_sdf(st.scene, centres) - radii).min(-1).values
-        corners = tool_corners(T[:, -1], st.tool_size, st.tool_offset)
-        tool = scene_sdf(st.scene, corners).min(-1).values
+        tool = scene_sdf(st.scene, st.tool_corners).min(-1).values
         return torch.stack([body.clamp(-0.1, 0.5), tool.clamp(-0.1, 0.5), self.v_perception[:, 0],
                             self.v_perception[:, 1]], -1)
 

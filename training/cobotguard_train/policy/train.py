@@ -16,14 +16,13 @@ Resumable: ``checkpoint.pt`` (everything, < 16 MiB) after every ``checkpoint_eve
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
-from cobotguard.learn.checkpoint import load_checkpoint, save_checkpoint
+from cobotguard.learn.checkpoint import file_sha256, load_checkpoint, save_checkpoint
 from cobotguard.learn.device import select_device
 from cobotguard.learn.perception import load_model
 from cobotguard.learn.policy import Actor, PolicyConfig, RunningNorm, mlp, save_policy
@@ -110,10 +109,6 @@ class ActorCritic(torch.nn.Module):
 
     def std(self, lo: float, hi: float) -> torch.Tensor:
         return self.actor.log_std.exp().clamp(lo, hi)
-
-
-def file_sha256(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 class PolicyTrainer:
