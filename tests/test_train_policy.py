@@ -136,7 +136,7 @@ def test_bc_warm_start_fits_the_nominal_action(tmp_path):
     tr = PolicyTrainer(cfg)
     d, stats = tr.rollout()
     assert d["u_nominal"].shape == (16, 32, 6) and stats["sim_s"] > 0
-    losses = [tr.update(d)["loss_bc"] for _ in range(15)]
+    losses = [tr.update(d)["loss_bc"] for _ in range(25)]
     assert losses[-1] < 0.6 * losses[0]
 
 

@@ -2,6 +2,8 @@
 
     cobotguard train perception --out-dir runs/perception --num-envs 2048 --device cuda --budget-min 9
     cobotguard train policy --out-dir runs/policy --perception models/perception.pt --device cuda --budget-min 9
+    cobotguard train policy --privileged --out-dir runs/teacher --device cuda --budget-min 9
+    cobotguard train distill --teacher runs/teacher/policy.pt --perception models/perception.pt --out-dir runs/distill
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import sys
 PIPELINES = {
     "perception": ("cobotguard_train.perception.train", "encoder-decoder + safety critic (Section III-D-3)"),
     "policy": ("cobotguard_train.policy.train", "P3O collision-avoidance policy, perception frozen (Section III-D-3)"),
+    "distill": ("cobotguard_train.policy.distill", "the deployable policy from a privileged P3O teacher (DAgger)"),
 }
 
 

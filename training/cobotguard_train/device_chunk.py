@@ -43,7 +43,8 @@ def _restore(resume: Path | None, out: Path) -> dict:
 def _merge(cls, saved: dict, overrides: dict):
     """Config from the saved chunk's fields, then the command line's explicit overrides."""
     names = {f.name for f in dataclasses.fields(cls)}
-    kw = {k: v for k, v in {**saved, **overrides}.items() if k in names and v is not None}
+    given = {k: v for k, v in overrides.items() if v is not None}  # an option left out keeps the saved value
+    kw = {k: v for k, v in {**saved, **given}.items() if k in names and v is not None}
     for k in ("out_dir", "perception", "init_from"):
         if kw.get(k) is not None:
             kw[k] = Path(kw[k])
@@ -82,40 +83,63 @@ def run_policy(args) -> dict:
             "checkpoint_every": 25, "perception": args.perception, **json.loads(args.set or "{}")}
     saved.pop("policy", None)
     cfg = _merge(PolicyTrainConfig, saved, over)
+    if cfg.privileged:  # a teacher reads no perception model: do not record one
+        cfg = dataclasses.replace(cfg, perception=None)
     row = train(cfg, progress=False)
     (out / "chunk.json").write_text(json.dumps({k: v for k, v in _jsonable(cfg).items() if k != "policy"}))
-    if args.eval_episodes:
-        from .eval_batched import BatchedEvalArgs, evaluate
-
-        with open(out / "table3.jsonl", "a") as f:
-            for mode in ("protective", "engage"):
-                for thr in (0.8, 0.0):
-                    r = evaluate(BatchedEvalArgs(controller="ours", mode=mode, episodes=args.eval_episodes,
-                                                 batch=min(args.eval_episodes, 4096), seed=7, device=args.device,
-                                                 perception=str(cfg.perception), policy=str(out / "policy.pt"),
-                                                 critic_threshold=thr, episode_s=args.eval_episode_s),
-                                 progress=False)
-                    r["policy_iterations"] = row.get("iteration")
-                    f.write(json.dumps(r) + "\n")
-                    print(mode, thr, r["success_rate"]["value"], r["collision_rate"]["value"],
-                          r["tool_collision_rate"]["value"], flush=True)
+    if args.eval_episodes and not cfg.privileged:
+        _table3(out, cfg.perception, row, args)
     return row
+
+
+def run_distill(args) -> dict:
+    from .policy.distill import DistillConfig, distill
+
+    out = Path(args.out)
+    saved = _restore(args.resume, out)
+    over = {"out_dir": out, "budget_min": args.minutes, "device": args.device, "iterations": 10**9,
+            "checkpoint_every": 25, "perception": args.perception, "teacher": args.teacher,
+            **json.loads(args.set or "{}")}
+    cfg = _merge(DistillConfig, saved, over)
+    row = distill(cfg, progress=False)
+    (out / "chunk.json").write_text(json.dumps(_jsonable(cfg)))
+    if args.eval_episodes:
+        _table3(out, cfg.perception, row, args)
+    return row
+
+
+def _table3(out: Path, perception, row: dict, args) -> None:
+    from .eval_batched import BatchedEvalArgs, evaluate
+
+    with open(out / "table3.jsonl", "a") as f:
+        for mode in ("protective", "engage"):
+            for thr in (0.8, 0.0):
+                r = evaluate(BatchedEvalArgs(controller="ours", mode=mode, episodes=args.eval_episodes,
+                                             batch=min(args.eval_episodes, 4096), seed=7, device=args.device,
+                                             perception=str(perception), policy=str(out / "policy.pt"),
+                                             critic_threshold=thr, episode_s=args.eval_episode_s),
+                             progress=False)
+                r["policy_iterations"] = row.get("iteration")
+                f.write(json.dumps(r) + "\n")
+                print(mode, thr, r["success_rate"]["value"], r["collision_rate"]["value"],
+                      r["tool_collision_rate"]["value"], flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("what", choices=("perception", "policy"))
+    ap.add_argument("what", choices=("perception", "policy", "distill"))
     ap.add_argument("--minutes", type=float, required=True, help="training budget of this chunk (wall clock)")
     ap.add_argument("--out", required=True, help="the chunk's folder (under $OUT to bring it back)")
     ap.add_argument("--resume", type=Path, default=None, help="the previous chunk's folder")
     ap.add_argument("--device", default="cuda")
     ap.add_argument("--perception", default=None, help="policy: the frozen perception model file")
-    ap.add_argument("--eval-episodes", type=int, default=0, help="policy: Table III rows after training")
+    ap.add_argument("--teacher", default=None, help="distill: the privileged teacher's policy file")
+    ap.add_argument("--eval-episodes", type=int, default=0, help="policy, distill: Table III rows after training")
     ap.add_argument("--eval-episode-s", type=float, default=10.0, help="policy: episode length of those rows")
     ap.add_argument("--set", default=None, help='config overrides as JSON, e.g. \'{"num_envs": 2048}\'')
     args = ap.parse_args(argv)
     t0 = time.monotonic()
-    row = (run_perception if args.what == "perception" else run_policy)(args)
+    row = {"perception": run_perception, "policy": run_policy, "distill": run_distill}[args.what](args)
     print(json.dumps({"chunk_wall_s": round(time.monotonic() - t0, 1), **row}))
     if torch.cuda.is_available():
         print("peak_gpu_GB", round(torch.cuda.max_memory_allocated() / 1e9, 2))

@@ -42,23 +42,35 @@ class BatchedOurs:
     the arbiter (Eq. 3, V = max(V_body, V_tool in Protective)) passes q_pol through when V >= threshold, else
     seeds the nominal IK with it toward this tick's intermediate pose (from the previous safe command), as the ik
     service does (``cobotguard.control.pipeline``). ``threshold = 0``: the policy alone (the "RL only" row).
-    Counts the ticks on which the policy passed through (``policy_ticks``)."""
+    Counts the ticks on which the policy passed through (``policy_ticks``).
 
-    def __init__(self, sim: BatchedSim, perception, actor, nominal: BatchedNominal, threshold: float):
+    A privileged training teacher (``privileged=True``, ``cobotguard train policy --privileged``) reads the
+    ground-truth clearance features in the latent's place: the upper bound that its distilled student can
+    approach. With ``threshold = 0`` no perception runs (``perception`` may be None) and no camera is needed."""
+
+    def __init__(self, sim: BatchedSim, perception, actor, nominal: BatchedNominal, threshold: float,
+                 privileged: bool = False):
         from cobotguard.learn.policy import DOF
 
         E = sim.num_envs
         self.perception, self.actor, self.nominal, self.threshold = perception, actor, nominal, threshold
-        self.prev_occ = torch.zeros(E, *sim.dims, device=sim.device)
+        self.privileged = privileged
+        self.prev_occ = torch.zeros(E, *sim.dims, device=sim.device) if perception is not None else None
+        self.prev_clearance = None
         self.prev_u = torch.zeros(E, DOF, device=sim.device)
         self.policy_ticks = torch.zeros((), device=sim.device)
         self.ticks = 0
 
     @torch.no_grad()
     def __call__(self, sim: BatchedSim, st) -> torch.Tensor:
-        from .policy.task import actor_observation, perceive
+        from .policy.task import actor_observation, perceive, privileged_features
 
-        latent, self.prev_occ, v = perceive(self.perception, st, self.prev_occ)
+        if self.perception is not None:
+            latent, self.prev_occ, v = perceive(self.perception, st, self.prev_occ)
+        else:
+            v = torch.ones(sim.num_envs, 2, device=sim.device)  # RL only: the policy always passes through
+        if self.privileged:
+            latent, self.prev_clearance = privileged_features(sim, st, self.prev_clearance)
         u = self.actor(actor_observation(st, self.prev_u, latent))
         cfg = self.actor.cfg
         self.prev_u = u.clamp(-cfg.action_clip, cfg.action_clip)
@@ -148,9 +160,12 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
 
         from .policy.task import task_for
 
-        models["perception"], p_info = load_model(args.perception, device)
-        models["policy"], models["policy_info"] = load_policy(args.policy, device)
-        base = task_for(base, p_info.get("camera_stride"), p_info.get("camera_period_steps"))
+        models["policy"], models["policy_info"] = load_policy(args.policy, device, allow_privileged=True)
+        models["privileged"] = bool(models["policy_info"].get("privileged"))
+        models["perception"] = None
+        if not (models["privileged"] and args.critic_threshold == 0):  # the latent or the critic is needed
+            models["perception"], p_info = load_model(args.perception, device)
+            base = task_for(base, p_info.get("camera_stride"), p_info.get("camera_period_steps"))
     task = dataclasses.replace(base, protective_prob=1.0 if args.mode == "protective" else 0.0,
                                moving_target_prob=0.0, episode_s=args.episode_s,
                                target_hold_s=min(base.target_hold_s, args.episode_s / 2))
@@ -162,11 +177,13 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
     while done < args.episodes:
         n = min(args.batch, args.episodes - done)
         # A controller without perception inputs needs no camera: the sim then skips rendering.
-        sim = BatchedSim(task, n, device, render=bool(registry.spec(args.controller).needs), labels=False)
+        render = bool(registry.spec(args.controller).needs) and models.get("perception", True) is not None
+        sim = BatchedSim(task, n, device, render=render, labels=False)
         nominal = BatchedNominal(sim.kin, dt_s=task.control_dt_s)
 
         if args.controller == "ours":
-            controller = BatchedOurs(sim, models["perception"], models["policy"], nominal, args.critic_threshold)
+            controller = BatchedOurs(sim, models["perception"], models["policy"], nominal, args.critic_threshold,
+                                     privileged=models["privileged"])
         else:
             def controller(s, st, nominal=nominal):
                 return nominal_action(s, st, nominal)
@@ -185,7 +202,8 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
     n = args.episodes
     extra = {}
     if args.controller == "ours":
-        extra = {"critic_threshold": args.critic_threshold, "perception_model": args.perception,
+        extra = {"critic_threshold": args.critic_threshold, "privileged_teacher": models["privileged"],
+                 "perception_model": args.perception if models["perception"] is not None else None,
                  "policy_model": args.policy, "policy_tick_share": round(float(res["policy_share"].mean()), 4)}
     return {
         "backend": "batched", "controller": args.controller, "perception": sorted(registry.spec(args.controller).needs),

@@ -142,10 +142,12 @@ def save_policy(path, actor: Actor, train_info: dict | None = None) -> None:
                            "train": train_info or {}})
 
 
-def load_policy(path, device="cpu") -> tuple[Actor, dict]:
+def load_policy(path, device="cpu", allow_privileged: bool = False) -> tuple[Actor, dict]:
     """A policy file -> (actor in eval mode on ``device``, its train info). A missing, corrupt or mismatched
-    file raises :class:`cobotguard.learn.checkpoint.CheckpointError` naming the file."""
-    from cobotguard.learn.checkpoint import config_from_dict, load_model_file
+    file raises :class:`cobotguard.learn.checkpoint.CheckpointError` naming the file, and so does a privileged
+    training teacher (``train["privileged"]``: it reads ground-truth clearances that no robot has) unless
+    ``allow_privileged`` (its distillation)."""
+    from cobotguard.learn.checkpoint import CheckpointError, config_from_dict, load_model_file
 
     def build(obj: dict) -> Actor:
         actor = Actor(config_from_dict(PolicyConfig, obj["policy_config"]))
@@ -153,4 +155,7 @@ def load_policy(path, device="cpu") -> tuple[Actor, dict]:
         return actor
 
     actor, info = load_model_file(path, MODEL_FORMAT, "policy", build)
+    if info.get("privileged") and not allow_privileged:
+        raise CheckpointError(f"{path}: a privileged training teacher (its input is ground-truth clearance, "
+                              "not the perception latent); deploy the student distilled from it")
     return actor.to(device).eval(), info

@@ -14,6 +14,11 @@ actor's observation (asymmetric actor-critic: they exist only in training): the 
 clearance and the perception critic's V_body, V_tool.
 Without a perception model (``perception=None``) the latent is absent (latent_dim 0): the blind ablation
 and the CPU smoke tests.
+
+A *privileged teacher* (``actor_input="privileged"``) reads, in the latent's slot, the ground-truth clearance
+features of :func:`privileged_features` instead of the perception latent: no camera is rendered and no network
+runs, so it trains several times faster, on the GPU or the CPU. ``teacher_obs=True`` computes that teacher's
+observation beside the student's, for distillation (``distill.py``, docs/policy.md).
 """
 
 from __future__ import annotations
@@ -26,13 +31,63 @@ from cobotguard.learn.perception import PerceptionNet, proprio_vector
 from cobotguard.learn.policy import DOF, PolicyConfig, policy_observation, residual
 
 from ..sim import costs as cost_fns
-from ..sim.config import TaskConfig
+from ..sim.config import TASKS, TaskConfig
 from ..sim.env import BatchedSim, State
+from ..sim.kinematics import TorchKinematics
 from ..sim.nominal import BatchedNominal
 from ..sim.scene import scene_sdf
 
 COSTS = ("collision", "tool_violation", "ee_speed", "joint_speed")
 PRIVILEGED_DIM = 4
+CLEARANCE_CLIP_M = (-0.1, 0.5)
+GRAD_STEP_M = 0.01
+N_CORNERS = 8
+
+
+def privileged_feature_dim(kin: TorchKinematics | None = None) -> int:
+    """Size of :func:`privileged_features`: per collision link and per tool corner, clearance, its gradient
+    (3) and its change over the last tick."""
+    links = int((kin or TorchKinematics()).sphere_link.unique().numel())
+    return 5 * (links + N_CORNERS)
+
+
+def _clearance_and_grad(scene, points: torch.Tensor, radius: torch.Tensor | float):
+    """Scene SDF minus ``radius`` at points (E, P, 3), clipped, and its central-difference gradient (E, P, 3)."""
+    E, P, _ = points.shape
+    h = GRAD_STEP_M
+    offs = torch.eye(3, device=points.device, dtype=points.dtype) * h
+    probe = torch.cat([points, points.unsqueeze(2).add(offs).reshape(E, 3 * P, 3),
+                       points.unsqueeze(2).sub(offs).reshape(E, 3 * P, 3)], 1)
+    d = scene_sdf(scene, probe)
+    d0, dp, dm = d[:, :P], d[:, P:4 * P].reshape(E, P, 3), d[:, 4 * P:].reshape(E, P, 3)
+    grad = (dp - dm) / (2 * h)
+    return (d0 - radius).clamp(*CLEARANCE_CLIP_M), grad
+
+
+def privileged_features(sim: BatchedSim, st: State, prev_clearance: torch.Tensor | None,
+                        fresh: torch.Tensor | None = None):
+    """The privileged teacher's view of the scene, from ground truth: for each collision link the smallest
+    sphere clearance (scene SDF minus radius) with the SDF gradient at that sphere, and for each tool-box
+    corner its clearance and gradient; each clearance's change since ``prev_clearance`` (zero when None, and
+    for the envs where ``fresh`` (E,) bool: an episode just started).
+    Clearances clipped to ``CLEARANCE_CLIP_M``. Returns (features (E, privileged_feature_dim), clearance
+    (E, links + 8) for the next tick)."""
+    kin = sim.kin
+    centres, radii = kin.spheres(kin.link_transforms(st.q))
+    d, g = _clearance_and_grad(st.scene, centres, radii)  # (E, S), (E, S, 3)
+    links = kin.sphere_link.unique()
+    member = kin.sphere_link[None, :] == links[:, None]  # (L, S)
+    masked = torch.where(member[None], d[:, None, :], torch.full_like(d[:, None, :], float("inf")))
+    d_link, arg = masked.min(-1)  # (E, L)
+    g_link = torch.gather(g, 1, arg[..., None].expand(-1, -1, 3))  # (E, L, 3)
+    d_c, g_c = _clearance_and_grad(st.scene, st.tool_corners, 0.0)
+    clearance = torch.cat([d_link, d_c], 1)
+    change = clearance - prev_clearance if prev_clearance is not None else torch.zeros_like(clearance)
+    if fresh is not None:
+        change = torch.where(fresh[:, None], torch.zeros_like(change), change)
+    E = clearance.shape[0]
+    grads = torch.cat([g_link, g_c], 1).reshape(E, -1)
+    return torch.cat([clearance, grads, change], 1), clearance
 
 
 def perceive(perception: PerceptionNet, st: State, prev_occ: torch.Tensor):
@@ -52,12 +107,25 @@ def actor_observation(st: State, prev_u: torch.Tensor, latent: torch.Tensor) -> 
 
 class PolicyTask:
     def __init__(self, task: TaskConfig, num_envs: int, device: torch.device, policy_cfg: PolicyConfig,
-                 perception: PerceptionNet | None, gen: torch.Generator):
-        if perception is not None and perception.cfg.latent_dim != policy_cfg.latent_dim:
-            raise ValueError(f"policy latent_dim {policy_cfg.latent_dim} != perception's {perception.cfg.latent_dim}")
-        if perception is None and policy_cfg.latent_dim != 0:
-            raise ValueError("without a perception model the policy's latent_dim must be 0")
+                 perception: PerceptionNet | None, gen: torch.Generator, actor_input: str = "latent",
+                 teacher_obs: bool = False):
+        if actor_input not in ("latent", "privileged"):
+            raise ValueError(f"actor_input must be 'latent' or 'privileged', got {actor_input!r}")
         self.sim = BatchedSim(task, num_envs, device, render=perception is not None, labels=False)
+        self.priv_dim = privileged_feature_dim(self.sim.kin)
+        self.actor_input, self.with_teacher_obs = actor_input, teacher_obs
+        if actor_input == "privileged":
+            if perception is not None:
+                raise ValueError("a privileged teacher reads ground truth, not a perception model")
+            if policy_cfg.latent_dim != self.priv_dim:
+                raise ValueError(f"a privileged teacher's latent_dim must be {self.priv_dim}")
+        elif perception is not None and perception.cfg.latent_dim != policy_cfg.latent_dim:
+            raise ValueError(f"policy latent_dim {policy_cfg.latent_dim} != perception's {perception.cfg.latent_dim}")
+        elif perception is None and policy_cfg.latent_dim != 0:
+            raise ValueError("without a perception model the policy's latent_dim must be 0")
+        self.prev_clearance: torch.Tensor | None = None
+        self._fresh: torch.Tensor | None = None
+        self.teacher_obs: torch.Tensor | None = None
         self.cfg, self.policy_cfg, self.perception, self.gen = task, policy_cfg, perception, gen
         self.device, self.E = device, num_envs
         self.nominal = BatchedNominal(self.sim.kin, dt_s=task.control_dt_s)
@@ -77,11 +145,18 @@ class PolicyTask:
     @torch.no_grad()
     def _observe(self) -> tuple[torch.Tensor, torch.Tensor]:
         st = self.state
-        if self.perception is not None:
+        priv = None
+        if self.actor_input == "privileged" or self.with_teacher_obs:
+            priv, self.prev_clearance = privileged_features(self.sim, st, self.prev_clearance, self._fresh)
+        if self.actor_input == "privileged":
+            latent = priv
+        elif self.perception is not None:
             latent, self.prev_occ, self.v_perception = perceive(self.perception, st, self.prev_occ)
         else:
             latent = st.q.new_zeros(self.E, 0)
         obs = actor_observation(st, self.prev_u, latent)
+        if self.with_teacher_obs:
+            self.teacher_obs = actor_observation(st, self.prev_u, priv)
         return obs, torch.cat([obs, self._privileged(st)], -1)
 
     def _privileged(self, st: State) -> torch.Tensor:
@@ -126,9 +201,47 @@ class PolicyTask:
         self._ep_return = torch.where(done, torch.zeros_like(reward), self._ep_return)
         if self.prev_occ is not None:
             self.prev_occ = torch.where(done[:, None, None, None], torch.zeros_like(self.prev_occ), self.prev_occ)
+        self._fresh = done
         self.state = self.sim.reset_done(st, self.gen)
         self.obs, self.critic_obs = self._observe()
         return out
+
+
+class EpisodeTally:
+    """The finished episodes of a rollout, from :meth:`PolicyTask.step`'s outcome masks: counts, then the curve
+    rows' rates (NaN when no episode ended)."""
+
+    def __init__(self) -> None:
+        self.episodes = self.success = self.collision = self.tool = 0
+        self.ret = self.final_error = 0.0
+
+    def add(self, tr: dict[str, torch.Tensor]) -> None:
+        n = int(tr["ended"].sum())
+        if n:
+            self.episodes += n
+            self.success += int(tr["ep_success"].sum())
+            self.collision += int(tr["ep_collision"].sum())
+            self.tool += int(tr["ep_tool"].sum())
+            self.ret += float(tr["ep_return"].sum())
+            self.final_error += float(tr["ep_final_error"].sum())
+
+    def rates(self) -> dict[str, float]:
+        n = self.episodes
+
+        def rate(x: float) -> float:
+            return x / n if n else float("nan")
+
+        return {"episodes": n, "success_rate": rate(self.success), "collision_episode_rate": rate(self.collision),
+                "tool_episode_rate": rate(self.tool), "episode_return": rate(self.ret),
+                "final_error_m": rate(self.final_error)}
+
+
+def check_run_sizes(cfg) -> None:
+    """The checks every policy-side run config shares: a known task and positive batch sizes."""
+    if cfg.task not in TASKS:
+        raise ValueError(f"unknown task {cfg.task!r}; known: {sorted(TASKS)}")
+    if min(cfg.num_envs, cfg.steps_per_env, cfg.iterations, cfg.epochs, cfg.minibatches) < 1:
+        raise ValueError("num_envs, steps_per_env, iterations, epochs, minibatches must be >= 1")
 
 
 def task_for(task: TaskConfig, camera_stride: float | None, camera_period: int | None) -> TaskConfig:

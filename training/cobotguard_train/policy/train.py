@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -31,7 +31,7 @@ from ..chunks import run_chunk
 from ..sim import camera as cam
 from ..sim.config import TASKS
 from .algorithm import adapt_lr, gae, gaussian_kl, p3o_loss
-from .task import COSTS, PolicyTask, task_for
+from .task import COSTS, EpisodeTally, PolicyTask, check_run_sizes, privileged_feature_dim, task_for
 
 
 @dataclass(frozen=True)
@@ -43,6 +43,15 @@ class PolicyTrainConfig:
     task: str = "default"
     perception: Path | None = Path("models/perception.pt")
     """frozen perception model whose latent the policy reads; none: a blind policy (no latent)"""
+    privileged: bool = False
+    """train a privileged teacher: the actor reads ground-truth clearances (``task.privileged_features``) in
+    the latent's place, no camera, no perception model (``perception`` is ignored); distil it with
+    ``cobotguard train distill`` (docs/policy.md)"""
+    position_reward: float = 10.0
+    """weight of Table I's position term ``1 - clip(|dp|^2)`` (the other weights as in Table I). At 1 the
+    term differs by only 0.16 per tick between 0.4 m away and on target, a tenth of what the orientation term
+    spans, and the first teacher (1, 400 iterations) learnt to track orientation and give up position once the
+    penalty started: final TCP error 0.17 -> 0.38 m while the return rose (docs/policy.md)"""
     num_envs: int = 4096
     steps_per_env: int = 24
     iterations: int = 1500
@@ -65,6 +74,9 @@ class PolicyTrainConfig:
     constraint_delay: int = 50
     cost_limits: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     """eps_i of each cost (collision, tool, EE speed, joint speed), on the discounted cost-to-go J_C"""
+    cost_adv_scale: bool = False
+    """divide each cost head's advantages by their std (the first runs did); default: centre them only, as
+    OmniSafe's P3O does, so that a rare cost pulls in proportion to how often it occurs (docs/policy.md)"""
     min_std: float = 0.05
     max_std: float = 1.0
     bc_iterations: int = 100
@@ -79,10 +91,7 @@ class PolicyTrainConfig:
     """stop (after a checkpoint) once this many wall-clock minutes have passed; 0 = no limit"""
 
     def __post_init__(self) -> None:
-        if self.task not in TASKS:
-            raise ValueError(f"unknown task {self.task!r}; known: {sorted(TASKS)}")
-        if min(self.num_envs, self.steps_per_env, self.iterations, self.epochs, self.minibatches) < 1:
-            raise ValueError("num_envs, steps_per_env, iterations, epochs, minibatches must be >= 1")
+        check_run_sizes(self)
         if not (0 < self.gamma < 1 and 0 <= self.lam <= 1 and 0 < self.clip < 1):
             raise ValueError("gamma in (0, 1), lam in [0, 1], clip in (0, 1)")
         if len(self.cost_limits) != len(COSTS) or min(self.cost_limits) < 0:
@@ -119,7 +128,10 @@ class PolicyTrainer:
         torch.manual_seed(cfg.seed)
         perception, info = None, {}
         policy_cfg = cfg.policy
-        if cfg.perception is not None:
+        if cfg.privileged:
+            policy_cfg = PolicyConfig(**{**policy_cfg.to_dict(), "latent_dim": privileged_feature_dim()})
+            cfg = self.cfg = replace(cfg, perception=None)
+        elif cfg.perception is not None:
             perception, info = load_model(cfg.perception, self.device)
             perception.requires_grad_(False)
             if policy_cfg.latent_dim != perception.cfg.latent_dim:
@@ -129,9 +141,11 @@ class PolicyTrainer:
         self.perception_info = info
         self.perception_sha = file_sha256(cfg.perception) if cfg.perception is not None else None
         task = task_for(TASKS[cfg.task], info.get("camera_stride"), info.get("camera_period_steps"))
+        task = replace(task, rewards=replace(task.rewards, position_tracking=cfg.position_reward))
         if cfg.compile_sim and self.device.type == "cuda":
             cam.use_compiled(True)
-        self.env = PolicyTask(task, cfg.num_envs, self.device, policy_cfg, perception, self.gen)
+        self.env = PolicyTask(task, cfg.num_envs, self.device, policy_cfg, perception, self.gen,
+                              actor_input="privileged" if cfg.privileged else "latent")
         self.ac = ActorCritic(policy_cfg, self.env.critic_obs_dim).to(self.device)
         self.opt_actor = torch.optim.Adam(self.ac.actor.parameters(), lr=cfg.lr)
         critic_params = list(self.ac.value.parameters()) + list(self.ac.cost_value.parameters())
@@ -157,7 +171,10 @@ class PolicyTrainer:
         self.opt_critic.load_state_dict(ck["opt_critic"])
         self.lr, self.kappa = ck["lr"], ck["kappa"]
         self.iteration, self.env_steps = ck["iteration"], ck["env_steps"]
-        self.gen.set_state(ck["gen"].cpu())
+        try:
+            self.gen.set_state(ck["gen"].cpu())
+        except RuntimeError:  # a checkpoint from another device type: its random stream cannot go on here
+            self.gen.manual_seed(self.cfg.seed + self.iteration)
 
     # --------------------------------------------------------------------------------------- rollout
     @torch.no_grad()
@@ -167,7 +184,7 @@ class PolicyTrainer:
         bc = self.bc_weight() > 0
         keys = ("obs", "critic_obs", "u", "log_prob", "mu", "value", "cost_value", "reward", "costs", "done")
         buf: dict[str, list] = {k: [] for k in keys + (("u_nominal",) if bc else ())}
-        stats = {"episodes": 0, "success": 0, "collision": 0, "tool": 0, "return": 0.0, "final_error": 0.0}
+        tally = EpisodeTally()
         t_sim = 0.0
         cost_sum = torch.zeros(len(COSTS), device=self.device)
         std = ac.std(cfg.min_std, cfg.max_std)
@@ -195,21 +212,14 @@ class PolicyTrainer:
                          ("mu", mu), ("value", value), ("cost_value", cost_value), ("reward", reward),
                          ("costs", costs), ("done", tr["done"])):
                 buf[k].append(v)
-            n = int(tr["ended"].sum())
-            if n:
-                stats["episodes"] += n
-                stats["success"] += int(tr["ep_success"].sum())
-                stats["collision"] += int(tr["ep_collision"].sum())
-                stats["tool"] += int(tr["ep_tool"].sum())
-                stats["return"] += float(tr["ep_return"].sum())
-                stats["final_error"] += float(tr["ep_final_error"].sum())
+            tally.add(tr)
         last_v, last_c = ac.values(env.critic_obs)
         d = {k: torch.stack(v) for k, v in buf.items()}
         d["adv"], d["returns"] = gae(d["reward"], d["value"], d["done"], last_v, cfg.gamma, cfg.lam)
         d["cost_adv"], d["cost_returns"] = gae(d["costs"], d["cost_value"], d["done"], last_c, cfg.gamma, cfg.lam)
         self.env_steps += T * cfg.num_envs
         self._rollout_std = std
-        stats["sim_s"] = t_sim
+        stats = {**tally.rates(), "sim_s": t_sim}
         for i, name in enumerate(COSTS):
             stats[f"rate_{name}"] = cost_sum[i].item() / T
         return d, stats
@@ -228,7 +238,9 @@ class PolicyTrainer:
         adv = flat["adv"]
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
         cadv = flat["cost_adv"]
-        cadv = (cadv - cadv.mean(0)) / (cadv.std(0) + 1e-8)
+        cadv = cadv - cadv.mean(0)
+        if cfg.cost_adv_scale:
+            cadv = cadv / (cadv.std(0) + 1e-8)
         J_c = flat["cost_returns"].mean(0)
         penalize = self.iteration >= cfg.constraint_delay
         bc_w = self.bc_weight()
@@ -286,19 +298,11 @@ class PolicyTrainer:
         self.kappa = min(self.cfg.kappa_max, self.kappa * self.cfg.kappa_growth)
         cfg = self.cfg
         steps = cfg.steps_per_env * cfg.num_envs
-        eps = max(stats["episodes"], 1)
         row.update({
             "iteration": self.iteration, "env_steps": self.env_steps, "kappa": self.kappa, "lr": self.lr,
             "bc_weight": self.bc_weight(), "std": self.ac.std(cfg.min_std, cfg.max_std).mean().item(),
             "reward_per_step": d["reward"].mean().item(),
-            "episodes": stats["episodes"],
-            "success_rate": stats["success"] / eps if stats["episodes"] else float("nan"),
-            "collision_episode_rate": stats["collision"] / eps if stats["episodes"] else float("nan"),
-            "tool_episode_rate": stats["tool"] / eps if stats["episodes"] else float("nan"),
-            "episode_return": stats["return"] / eps if stats["episodes"] else float("nan"),
-            "final_error_m": stats["final_error"] / eps if stats["episodes"] else float("nan"),
-            **{k: v for k, v in stats.items() if k.startswith("rate_")},
-            "steps_per_s": steps / (t2 - t0), "rollout_s": t1 - t0, "sim_s": stats["sim_s"], "update_s": t2 - t1,
+            **stats, "steps_per_s": steps / (t2 - t0), "rollout_s": t1 - t0, "update_s": t2 - t1,
         })
         return row
 
@@ -308,6 +312,8 @@ class PolicyTrainer:
                 "num_envs": cfg.num_envs, "steps_per_env": cfg.steps_per_env, "gamma": cfg.gamma,
                 "perception": str(cfg.perception) if cfg.perception else None,
                 "perception_sha256": self.perception_sha, "bc_iterations": cfg.bc_iterations,
+                "privileged": cfg.privileged, "cost_adv_scale": cfg.cost_adv_scale,
+                "position_reward": cfg.position_reward,
                 "device": str(self.device), **(extra or {})}
         save_policy(path, self.ac.actor.cpu(), info)
         self.ac.actor.to(self.device)

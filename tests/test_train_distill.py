@@ -1,0 +1,110 @@
+"""The privileged teacher and its distillation (docs/policy.md): the teacher's ground-truth clearance features
+against the scene SDF, a toy teacher run, its refusal by the deployed loader, a toy DAgger run that exports a
+deployable student, the batched evaluator's teacher row, and the chunk driver resuming a distillation."""
+
+import json
+
+import pytest
+import torch
+from cobotguard.learn.checkpoint import CheckpointError
+from cobotguard.learn.perception import PerceptionNet, save_model
+from cobotguard.learn.policy import load_policy
+from cobotguard_train.policy.task import (
+    CLEARANCE_CLIP_M,
+    N_CORNERS,
+    privileged_feature_dim,
+    privileged_features,
+)
+from cobotguard_train.sim.config import TASKS
+from cobotguard_train.sim.env import BatchedSim
+from cobotguard_train.sim.scene import scene_sdf
+
+
+def test_privileged_features_match_the_scene_sdf():
+    sim = BatchedSim(TASKS["default"], 6, "cpu", render=False, labels=False)
+    gen = torch.Generator().manual_seed(3)
+    st = sim.reset(gen)
+    feats, clear = privileged_features(sim, st, None)
+    kin = sim.kin
+    links = kin.sphere_link.unique()
+    L = links.numel()
+    assert feats.shape == (6, privileged_feature_dim(kin)) == (6, 5 * (L + N_CORNERS))
+    # Each link's clearance is its closest sphere's SDF minus the radius; each corner's is the SDF there.
+    centres, radii = kin.spheres(kin.link_transforms(st.q))
+    d = scene_sdf(st.scene, centres) - radii
+    for i, link in enumerate(links):
+        want = d[:, kin.sphere_link == link].min(-1).values.clamp(*CLEARANCE_CLIP_M)
+        assert torch.allclose(clear[:, i], want, atol=1e-6)
+    want_c = scene_sdf(st.scene, st.tool_corners).clamp(*CLEARANCE_CLIP_M)
+    assert torch.allclose(clear[:, L:], want_c, atol=1e-6)
+    # The gradients are the SDF's (autograd at the corners; central differences of 1 cm agree off edges).
+    corners = st.tool_corners.clone().requires_grad_(True)
+    (g_auto,) = torch.autograd.grad(scene_sdf(st.scene, corners).sum(), corners)
+    g_feat = feats[:, (L + N_CORNERS) + 3 * L: 4 * (L + N_CORNERS)].reshape(6, N_CORNERS, 3)
+    agree = (g_feat - g_auto).norm(dim=-1) < 0.05
+    assert agree.float().mean() > 0.8
+    assert ((g_feat.norm(dim=-1) - 1).abs() < 0.05).float().mean() > 0.8  # unit length off the SDF's kinks
+    # The change since the last tick: zero without one, zero where an episode starts, else the difference.
+    assert torch.all(feats[:, -(L + N_CORNERS):] == 0)
+    st2 = sim.step(st, torch.full((6, 6), 0.02), gen, auto_reset=False)
+    fresh = torch.tensor([True, False, False, False, False, True])
+    feats2, clear2 = privileged_features(sim, st2, clear, fresh)
+    change = feats2[:, -(L + N_CORNERS):]
+    assert torch.all(change[fresh] == 0)
+    assert torch.allclose(change[~fresh], (clear2 - clear)[~fresh])
+    assert change[~fresh].abs().max() > 0
+
+
+@pytest.mark.slow
+def test_teacher_then_student_then_teacher_row(tmp_path):
+    from cobotguard_train.eval_batched import BatchedEvalArgs, evaluate
+    from cobotguard_train.policy.distill import DistillConfig, distill
+    from cobotguard_train.policy.train import PolicyTrainConfig, train
+
+    torch.manual_seed(0)
+    train(PolicyTrainConfig(out_dir=tmp_path / "teacher", privileged=True, perception=tmp_path / "unused.pt",
+                            num_envs=4, steps_per_env=4, iterations=2, device="cpu", bc_iterations=1,
+                            constraint_delay=1), progress=False)
+    teacher_file = tmp_path / "teacher" / "policy.pt"
+    with pytest.raises(CheckpointError, match="privileged"):
+        load_policy(teacher_file)  # the deployed loader never takes a teacher
+    teacher, info = load_policy(teacher_file, allow_privileged=True)
+    assert info["privileged"] and info["perception"] is None and teacher.cfg.latent_dim == privileged_feature_dim()
+
+    save_model(tmp_path / "perc.pt", PerceptionNet(), {"camera_stride": 8.0, "camera_period_steps": 3})
+    cfg = DistillConfig(teacher=teacher_file, perception=tmp_path / "perc.pt", out_dir=tmp_path / "student",
+                        num_envs=4, steps_per_env=4, iterations=2, beta_iterations=1, device="cpu")
+    distill(cfg, progress=False)
+    rows = [json.loads(x) for x in (tmp_path / "student" / "curves.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [1, 2] and rows[0]["beta"] == 1.0 and rows[1]["beta"] == 0.0
+    assert all(r["action_mse"] >= 0 for r in rows)
+    student, sinfo = load_policy(tmp_path / "student" / "policy.pt")  # deployable
+    assert student.cfg.latent_dim == 128 and sinfo["method"] == "dagger" and sinfo["teacher_sha256"]
+    assert not sinfo.get("privileged")
+
+    r = evaluate(BatchedEvalArgs(controller="ours", mode="protective", episodes=2, batch=2, device="cpu",
+                                 episode_s=0.1, perception=str(tmp_path / "missing.pt"), policy=str(teacher_file),
+                                 critic_threshold=0.0), progress=False)
+    assert r["privileged_teacher"] and r["perception_model"] is None and r["policy_tick_share"] == 1.0
+
+
+@pytest.mark.slow
+def test_distill_chunks_resume_with_the_saved_teacher(tmp_path):
+    """A resumed chunk given neither --teacher nor --perception trains on with the ones its chunk.json saved."""
+    from cobotguard_train import device_chunk
+    from cobotguard_train.policy.train import PolicyTrainConfig, train
+
+    train(PolicyTrainConfig(out_dir=tmp_path / "teacher", privileged=True, num_envs=2, steps_per_env=2,
+                            iterations=1, device="cpu", bc_iterations=1), progress=False)
+    save_model(tmp_path / "perc.pt", PerceptionNet(), {"camera_stride": 8.0, "camera_period_steps": 3})
+    a, b = tmp_path / "d1", tmp_path / "d2"
+    tiny = json.dumps({"num_envs": 2, "steps_per_env": 2})
+    assert device_chunk.main(["distill", "--minutes", "1e-6", "--out", str(a), "--device", "cpu", "--teacher",
+                              str(tmp_path / "teacher" / "policy.pt"), "--perception", str(tmp_path / "perc.pt"),
+                              "--set", tiny]) == 0
+    assert device_chunk.main(["distill", "--minutes", "1e-6", "--resume", str(a), "--out", str(b),
+                              "--device", "cpu"]) == 0
+    saved = json.loads((b / "chunk.json").read_text())
+    assert saved["teacher"] == str(tmp_path / "teacher" / "policy.pt") and saved["num_envs"] == 2
+    rows = [json.loads(x) for x in (b / "curves.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [1, 2]

@@ -1,0 +1,213 @@
+"""``cobotguard train distill``: the deployable policy, distilled from a privileged teacher (DAgger).
+
+The teacher (``cobotguard train policy --privileged``) is trained by P3O on ground-truth clearances
+(``task.privileged_features``): no camera and no perception network, so it trains several times faster than
+a policy over the latent, on the GPU or the CPU. The student is the deployable actor of
+``cobotguard.learn.policy``: the same observation as the P3O policy, the frozen perception model's latent in
+the latent's slot, and it learns the teacher's action at the states that it visits itself (DAgger, Ross et
+al. 2011): each control step the executed action is the teacher's mean with probability ``beta`` (1 at the
+start, decaying linearly to 0 over ``beta_iterations``) and the student's mean otherwise, plus Gaussian
+exploration noise of std ``action_noise`` (actor units) so that the recovery states are visited; the loss is
+the squared error between the student's mean and the teacher's mean, both clipped to the action range.
+The perception model runs in the loop exactly as in policy training (``task.PolicyTask``).
+
+Resumable in chunks like the other pipelines (``checkpoint.pt``, ``curves.jsonl``), the student exported to
+``policy.pt`` (with the teacher's and the perception model's sha256) at the end of every chunk.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import torch
+from cobotguard.learn.checkpoint import file_sha256, load_checkpoint, save_checkpoint
+from cobotguard.learn.device import select_device
+from cobotguard.learn.perception import load_model
+from cobotguard.learn.policy import Actor, PolicyConfig, load_policy, save_policy
+
+from ..chunks import run_chunk
+from ..sim import camera as cam
+from ..sim.config import TASKS
+from .task import EpisodeTally, PolicyTask, check_run_sizes, task_for
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    """Distillation run (``cobotguard train distill --help``)."""
+
+    teacher: Path = Path("runs/teacher/policy.pt")
+    """the privileged teacher's policy file (``cobotguard train policy --privileged``)"""
+    perception: Path = Path("models/perception.pt")
+    """the frozen perception model whose latent the student reads"""
+    out_dir: Path = Path("runs/distill")
+    task: str = "default"
+    num_envs: int = 4096
+    steps_per_env: int = 24
+    iterations: int = 200
+    epochs: int = 2
+    minibatches: int = 4
+    lr: float = 1e-3
+    grad_clip: float = 1.0
+    beta_iterations: int = 20
+    """the teacher drives with probability 1 -> 0 over these iterations (then the student alone)"""
+    action_noise: float = 0.2
+    """std of the exploration noise on the executed action [actor units] (the P3O policy's init std)"""
+    init_from: Path | None = None
+    """start the student from this policy file (same latent size) instead of from scratch"""
+    hidden: tuple[int, ...] = (256, 128, 64)
+    seed: int = 0
+    device: str = "auto"
+    compile_sim: bool = True
+    checkpoint_every: int = 25
+    budget_min: float = 0.0
+
+    def __post_init__(self) -> None:
+        check_run_sizes(self)
+        if self.beta_iterations < 0 or self.action_noise < 0 or self.lr <= 0:
+            raise ValueError("beta_iterations >= 0, action_noise >= 0, lr > 0")
+
+
+class Distiller:
+    def __init__(self, cfg: DistillConfig):
+        self.cfg = cfg
+        self.device = select_device(cfg.device)
+        self.gen = torch.Generator(device=self.device).manual_seed(cfg.seed)
+        torch.manual_seed(cfg.seed)
+        self.teacher, self.teacher_info = load_policy(cfg.teacher, self.device, allow_privileged=True)
+        if not self.teacher_info.get("privileged"):
+            raise ValueError(f"{cfg.teacher}: not a privileged teacher (train it with --privileged)")
+        self.teacher.requires_grad_(False)
+        perception, info = load_model(cfg.perception, self.device)
+        perception.requires_grad_(False)
+        tcfg = self.teacher.cfg
+        self.policy_cfg = PolicyConfig(latent_dim=perception.cfg.latent_dim, hidden=tuple(cfg.hidden),
+                                       action_scale_rad=tcfg.action_scale_rad, action_clip=tcfg.action_clip,
+                                       init_std=float(self.teacher.log_std.exp().mean()))
+        self.student = Actor(self.policy_cfg).to(self.device)
+        if cfg.init_from is not None:
+            init, _ = load_policy(cfg.init_from, self.device)
+            if init.cfg != self.policy_cfg:
+                raise ValueError(f"{cfg.init_from}: policy config {init.cfg} != the student's {self.policy_cfg}")
+            self.student.load_state_dict(init.state_dict())
+        self.opt = torch.optim.Adam(self.student.parameters(), lr=cfg.lr)
+        task = task_for(TASKS[cfg.task], info.get("camera_stride"), info.get("camera_period_steps"))
+        if cfg.compile_sim and self.device.type == "cuda":
+            cam.use_compiled(True)
+        self.env = PolicyTask(task, cfg.num_envs, self.device, self.policy_cfg, perception, self.gen,
+                              teacher_obs=True)
+        self.perception_sha = file_sha256(cfg.perception)
+        self.teacher_sha = file_sha256(cfg.teacher)
+        self.iteration = 0
+        self.env_steps = 0
+
+    # --------------------------------------------------------------------------------------- checkpoints
+    def save(self, path: Path) -> None:
+        save_checkpoint(path, {"student": self.student.state_dict(), "opt": self.opt.state_dict(),
+                               "iteration": self.iteration, "env_steps": self.env_steps,
+                               "config": json.loads(json.dumps(asdict(self.cfg), default=str))})
+
+    def load(self, path: Path) -> None:
+        ck = load_checkpoint(path, map_location=self.device, weights_only=False)
+        self.student.load_state_dict(ck["student"])
+        self.opt.load_state_dict(ck["opt"])
+        self.iteration, self.env_steps = ck["iteration"], ck["env_steps"]
+        self.gen.manual_seed(self.cfg.seed + self.iteration)
+
+    def beta(self) -> float:
+        n = self.cfg.beta_iterations
+        return 0.0 if n <= 0 or self.iteration >= n else 1.0 - self.iteration / n
+
+    # --------------------------------------------------------------------------------------- one iteration
+    @torch.no_grad()
+    def rollout(self) -> tuple[torch.Tensor, torch.Tensor, dict]:
+        cfg, env = self.cfg, self.env
+        clip = self.policy_cfg.action_clip
+        beta = self.beta()
+        obs_buf, label_buf = [], []
+        tally = EpisodeTally()
+        t_sim = 0.0
+        for _ in range(cfg.steps_per_env):
+            obs = env.obs
+            self.student.norm.update(obs)
+            u_teacher = self.teacher(env.teacher_obs).clamp(-clip, clip)
+            u_student = self.student(obs)
+            drive = torch.rand(env.E, 1, device=self.device, generator=self.gen) < beta
+            u = torch.where(drive, u_teacher, u_student)
+            if cfg.action_noise > 0:
+                u = u + cfg.action_noise * torch.randn(u.shape, device=self.device, generator=self.gen)
+            obs_buf.append(obs)
+            label_buf.append(u_teacher)
+            t0 = time.perf_counter()
+            tr = env.step(u)
+            if self.device.type == "cuda":
+                torch.cuda.synchronize()
+            t_sim += time.perf_counter() - t0
+            tally.add(tr)
+        self.env_steps += cfg.steps_per_env * cfg.num_envs
+        return torch.cat(obs_buf), torch.cat(label_buf), {**tally.rates(), "sim_s": t_sim, "beta": beta}
+
+    def update(self, obs: torch.Tensor, labels: torch.Tensor) -> float:
+        cfg = self.cfg
+        clip = self.policy_cfg.action_clip
+        total, n = 0.0, 0
+        for _ in range(cfg.epochs):
+            perm = torch.randperm(obs.shape[0], device=self.device, generator=self.gen)
+            for idx in perm.chunk(cfg.minibatches):
+                loss = ((self.student(obs[idx]).clamp(-clip, clip) - labels[idx]) ** 2).sum(-1).mean()
+                self.opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(self.student.parameters(), cfg.grad_clip)
+                self.opt.step()
+                total, n = total + loss.item(), n + 1
+        return total / n
+
+    def train_iteration(self) -> dict:
+        t0 = time.perf_counter()
+        obs, labels, stats = self.rollout()
+        t1 = time.perf_counter()
+        loss = self.update(obs, labels)
+        t2 = time.perf_counter()
+        self.iteration += 1
+        return {"iteration": self.iteration, "env_steps": self.env_steps, "action_mse": loss, **stats,
+                "steps_per_s": obs.shape[0] / (t2 - t0), "rollout_s": t1 - t0, "update_s": t2 - t1}
+
+    def export(self, path: Path, extra: dict | None = None) -> None:
+        cfg = self.cfg
+        info = {"iterations": self.iteration, "env_steps": self.env_steps, "task": cfg.task, "seed": cfg.seed,
+                "num_envs": cfg.num_envs, "steps_per_env": cfg.steps_per_env, "method": "dagger",
+                "perception": str(cfg.perception), "perception_sha256": self.perception_sha,
+                "teacher": str(cfg.teacher), "teacher_sha256": self.teacher_sha,
+                "teacher_train": {k: v for k, v in self.teacher_info.items() if k != "device"},
+                "beta_iterations": cfg.beta_iterations, "action_noise": cfg.action_noise,
+                "device": str(self.device), **(extra or {})}
+        save_policy(path, self.student.cpu(), info)
+        self.student.to(self.device)
+
+
+def distill(cfg: DistillConfig, progress: bool = True) -> dict:
+    """Run (or resume) to ``cfg.iterations``; returns the last logged row."""
+    cfg.out_dir.mkdir(parents=True, exist_ok=True)
+    d = Distiller(cfg)
+    ckpt = cfg.out_dir / "checkpoint.pt"
+    if ckpt.exists():
+        d.load(ckpt)
+    row = run_chunk(d.train_iteration, lambda: d.iteration, lambda: d.save(ckpt), total=cfg.iterations,
+                    out_dir=cfg.out_dir, budget_min=cfg.budget_min, checkpoint_every=cfg.checkpoint_every,
+                    desc="distill", progress=progress,
+                    postfix=lambda r: {"mse": f"{r['action_mse']:.3f}", "beta": f"{r['beta']:.2f}",
+                                       "coll": f"{r['collision_episode_rate']:.2f}",
+                                       "sps": f"{r['steps_per_s']:.0f}"})
+    d.export(cfg.out_dir / "policy.pt")
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    import tyro
+
+    cfg = tyro.cli(DistillConfig, args=argv, prog="cobotguard train distill")
+    row = distill(replace(cfg))
+    print(json.dumps(row))
+    return 0
