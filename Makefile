@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 EXTRAS ?= all
 
-.PHONY: setup demo test test-fast bench lint gen-robot clean system-deps device-snapshot
+.PHONY: setup demo test test-fast bench bench-accuracy lint gen-robot clean system-deps device-snapshot
 
 $(STAMP): pyproject.toml setup.py
 	@echo "== setting up $(VENV) with $(PYTHON)"
@@ -63,6 +63,11 @@ test-fast: setup
 
 bench: setup
 	$(BIN)/cobotguard bench-latency --launch
+
+# Fig. 6 (free-space accuracy on MuJoCo, docs/fig6/) and the Table III protocol's static-arm collision floor.
+bench-accuracy: setup
+	$(BIN)/python bench/fig6_accuracy.py --rows nominal --out docs/fig6
+	$(BIN)/python bench/static_arm.py --mode protective --episodes 512
 
 lint: setup
 	$(BIN)/ruff check shared services tests training bench

@@ -86,6 +86,13 @@ def test_teacher_then_student_then_teacher_row(tmp_path):
                                  episode_s=0.1, perception=str(tmp_path / "missing.pt"), policy=str(teacher_file),
                                  critic_threshold=0.0), progress=False)
     assert r["privileged_teacher"] and r["perception_model"] is None and r["policy_tick_share"] == 1.0
+    # The ground-truth switch (a diagnostic): the policy drives only near obstacles, the IK elsewhere.
+    r = evaluate(BatchedEvalArgs(controller="ours", mode="protective", episodes=4, batch=4, device="cpu",
+                                 episode_s=0.3, perception=str(tmp_path / "missing.pt"), policy=str(teacher_file),
+                                 oracle_switch_m=0.1), progress=False)
+    assert r["oracle_switch_m"] == 0.1 and r["perception_model"] is None and r["policy_tick_share"] < 1.0
+    with pytest.raises(ValueError, match="oracle_switch_m"):
+        BatchedEvalArgs(controller="ours", oracle_switch_m=-1.0)
 
 
 @pytest.mark.slow

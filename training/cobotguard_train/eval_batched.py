@@ -46,15 +46,20 @@ class BatchedOurs:
 
     A privileged training teacher (``privileged=True``, ``cobotguard train policy --privileged``) reads the
     ground-truth clearance features in the latent's place: the upper bound that its distilled student can
-    approach. With ``threshold = 0`` no perception runs (``perception`` may be None) and no camera is needed."""
+    approach. With ``threshold = 0`` no perception runs (``perception`` may be None) and no camera is needed.
+
+    ``oracle_switch_m > 0`` replaces the perception critic by ground truth (a diagnostic, never deployed): the
+    policy passes through on the ticks where the body's, or in Protective mode the tool box's, true clearance
+    is below that margin (link 1 left out: it turns in place 0.04 m over the table), else the IK refines. It
+    separates what the critic costs from what the policy does."""
 
     def __init__(self, sim: BatchedSim, perception, actor, nominal: BatchedNominal, threshold: float,
-                 privileged: bool = False):
+                 privileged: bool = False, oracle_switch_m: float = 0.0):
         from cobotguard.learn.policy import DOF
 
         E = sim.num_envs
         self.perception, self.actor, self.nominal, self.threshold = perception, actor, nominal, threshold
-        self.privileged = privileged
+        self.privileged, self.oracle_switch_m = privileged, oracle_switch_m
         self.prev_occ = torch.zeros(E, *sim.dims, device=sim.device) if perception is not None else None
         self.prev_clearance = None
         self.prev_u = torch.zeros(E, DOF, device=sim.device)
@@ -63,14 +68,21 @@ class BatchedOurs:
 
     @torch.no_grad()
     def __call__(self, sim: BatchedSim, st) -> torch.Tensor:
-        from .policy.task import actor_observation, perceive, privileged_features
+        from .policy.task import N_CORNERS, actor_observation, perceive, privileged_features
 
         if self.perception is not None:
             latent, self.prev_occ, v = perceive(self.perception, st, self.prev_occ)
         else:
             v = torch.ones(sim.num_envs, 2, device=sim.device)  # RL only: the policy always passes through
-        if self.privileged:
-            latent, self.prev_clearance = privileged_features(sim, st, self.prev_clearance)
+        if self.privileged or self.oracle_switch_m > 0:
+            feats, self.prev_clearance = privileged_features(sim, st, self.prev_clearance)
+            if self.privileged:
+                latent = feats
+            if self.oracle_switch_m > 0:
+                # Link 1 turns in place on the mount, 0.04 m over the table whatever q: it is left out.
+                n_links = self.prev_clearance.shape[1] - N_CORNERS
+                near = self.prev_clearance < self.oracle_switch_m
+                v = torch.stack([near[:, 1:n_links].any(-1), near[:, n_links:].any(-1)], -1).float()
         u = self.actor(actor_observation(st, self.prev_u, latent))
         cfg = self.actor.cfg
         self.prev_u = u.clamp(-cfg.action_clip, cfg.action_clip)
@@ -101,6 +113,7 @@ class BatchedEvalArgs:
     perception: str = "models/perception.pt"  # ours: the perception model (its camera stride and period apply)
     policy: str = "models/policy.pt"  # ours: the policy model
     critic_threshold: float = 0.8  # ours: Eq. 3's switch; 0 = the policy alone (RL only)
+    oracle_switch_m: float = 0.0  # ours, diagnostic: switch on the true clearance < this [m] instead of the critic
     compile_sim: bool = True  # on CUDA, the camera's ray tests through torch.compile (ignored on the CPU)
 
     def __post_init__(self) -> None:
@@ -112,6 +125,8 @@ class BatchedEvalArgs:
             raise ValueError(f"mode must be engage or protective, got {self.mode!r}")
         if self.task not in TASKS:
             raise ValueError(f"unknown task {self.task!r}; known: {sorted(TASKS)}")
+        if self.oracle_switch_m < 0:
+            raise ValueError("oracle_switch_m must be >= 0 (0: the perception critic switches)")
         if self.episodes < 1 or self.batch < 1 or not 0 < self.position_tol_m <= 0.2:
             raise ValueError("episodes >= 1, batch >= 1, position_tol_m in (0, 0.2]")
 
@@ -163,7 +178,8 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
         models["policy"], models["policy_info"] = load_policy(args.policy, device, allow_privileged=True)
         models["privileged"] = bool(models["policy_info"].get("privileged"))
         models["perception"] = None
-        if not (models["privileged"] and args.critic_threshold == 0):  # the latent or the critic is needed
+        critic_needed = args.critic_threshold > 0 and args.oracle_switch_m <= 0
+        if not models["privileged"] or critic_needed:  # the latent or the critic is needed
             models["perception"], p_info = load_model(args.perception, device)
             base = task_for(base, p_info.get("camera_stride"), p_info.get("camera_period_steps"))
     task = dataclasses.replace(base, protective_prob=1.0 if args.mode == "protective" else 0.0,
@@ -183,7 +199,7 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
 
         if args.controller == "ours":
             controller = BatchedOurs(sim, models["perception"], models["policy"], nominal, args.critic_threshold,
-                                     privileged=models["privileged"])
+                                     privileged=models["privileged"], oracle_switch_m=args.oracle_switch_m)
         else:
             def controller(s, st, nominal=nominal):
                 return nominal_action(s, st, nominal)
@@ -203,6 +219,7 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
     extra = {}
     if args.controller == "ours":
         extra = {"critic_threshold": args.critic_threshold, "privileged_teacher": models["privileged"],
+                 "oracle_switch_m": args.oracle_switch_m,
                  "perception_model": args.perception if models["perception"] is not None else None,
                  "policy_model": args.policy, "policy_tick_share": round(float(res["policy_share"].mean()), 4)}
     return {

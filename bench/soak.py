@@ -1,0 +1,232 @@
+"""Soak test of the whole system in sim (issue 16): `cobotguard launch` for a long run at 50 Hz with a scenario
+player cycling goals and moving obstacles, watched over the bus and through /proc. Not part of `make test`.
+
+    .venv/bin/python bench/soak.py --minutes 60 --json docs/soak.json
+
+What it reports (one JSON object):
+- ``memory_mb``: each service's resident memory (VmRSS from /proc, Linux) at the first sample after start-up
+  and at the end, and the growth between them; ``restarts``: services whose process changed (the launcher
+  restarts a service that exits);
+- ``joint_command`` / ``joint_state``: stream rates and missed ticks (sequence gaps and arrival gaps over 1.5
+  periods, as ``cobotguard bench-latency`` counts them); ``missed_tick_share`` over the run;
+- ``limit_violations``: joint commands outside the joint limits, joint steps over the safety filter's cap
+  (0.8 x the joint speed limit over the commands' own stamp interval, 1 % tolerance) and command-to-command TCP
+  speed over 0.5 m/s (1 % tolerance), checked on every command the robot side receives;
+- ``collisions``: the sim's body and tool collision counts (``sim/status``);
+- ``controllers``: commands per active controller (which shows whether the learned stack ran).
+The player sends a goal every ``--goal-period`` seconds (a fixed reachable cycle) and every
+``--obstacle-period`` seconds a new obstacle set: alternately a static box beside the goal cycle and a
+cylinder crossing the workspace at 0.1 m/s. The system runs what `make demo` runs: with `models/perception.pt`
+and `models/policy.pt` present the learned stack, else the nominal controller; ``--perception-model`` and
+``--policy-model`` run the learned stack on other files (launch then runs in a scratch folder whose
+``models/`` links to them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+from cobotguard.bench.latency import StreamStats
+from cobotguard.bus import BusConfig, open_session, query_json
+from cobotguard.control.kinematics import ArmKinematics
+from cobotguard.interface import messages as M
+from cobotguard.launch import free_port
+from cobotguard.robot.table import INDY7
+
+GOALS = [[0.5, 0.25, 0.3], [0.45, -0.3, 0.25], [0.6, 0.0, 0.45], [0.4, 0.1, 0.2]]
+OBSTACLE_SETS = [
+    [{"shape": "box", "size": [0.1, 0.1, 0.3], "position": [0.75, 0.45, 0.15]}],
+    [{"shape": "cylinder", "size": [0.05, 0.4], "position": [0.65, 0.8, 0.2], "velocity": [0.0, -0.1, 0.0]}],
+]
+FILTER_SPEED_FRACTION = 0.8  # the safety filter's joint-speed cap (docs/control.md)
+EE_SPEED_MAX_M_S = 0.5
+TOLERANCE = 1.01
+
+
+def service_processes(root_pid: int) -> dict[str, tuple[int, float]]:
+    """{service: (pid, VmRSS MiB)} for the ``cobotguard <service>`` descendants of ``root_pid`` (from /proc)."""
+    children: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        children.setdefault(ppid, []).append(int(d.name))
+    out: dict[str, tuple[int, float]] = {}
+    todo = list(children.get(root_pid, []))
+    while todo:
+        pid = todo.pop()
+        todo += children.get(pid, [])
+        try:
+            argv = (Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0"))
+            status = Path(f"/proc/{pid}/status").read_text()
+        except OSError:
+            continue
+        args = [a.decode(errors="replace") for a in argv if a]
+        if "cobotguard.cli" not in args:
+            continue
+        name = args[args.index("cobotguard.cli") + 1] if args.index("cobotguard.cli") + 1 < len(args) else "?"
+        rss = next((int(line.split()[1]) / 1024 for line in status.splitlines() if line.startswith("VmRSS:")), 0.0)
+        out[name] = (pid, round(rss, 1))
+    return out
+
+
+class CommandChecker:
+    """Every joint command the robot side receives, against the last-stage limits."""
+
+    def __init__(self):
+        self.kin = ArmKinematics()
+        self.lo, self.hi = np.asarray(INDY7.lower_rad), np.asarray(INDY7.upper_rad)
+        self.vmax = np.asarray(INDY7.vmax_rad_s)
+        self.prev: tuple[int, int, np.ndarray, np.ndarray] | None = None  # seq, stamp_ns, q, tcp
+        self.counts = {"position": 0, "joint_speed": 0, "ee_speed": 0, "commands": 0}
+        self.worst = {"joint_speed_ratio": 0.0, "ee_speed_m_s": 0.0}
+
+    def add(self, cmd) -> None:
+        q = np.asarray(cmd.q_rad, dtype=float)
+        if q.shape != (6,):
+            return
+        self.counts["commands"] += 1
+        if np.any(q < self.lo - 1e-9) or np.any(q > self.hi + 1e-9):
+            self.counts["position"] += 1
+        tcp = self.kin.tcp_position(q)
+        seq, stamp = cmd.header.seq, cmd.header.stamp_ns
+        if self.prev is not None and seq == self.prev[0] + 1 and stamp > self.prev[1]:
+            dt = (stamp - self.prev[1]) / 1e9
+            ratio = float(np.max(np.abs(q - self.prev[2]) / (FILTER_SPEED_FRACTION * self.vmax * max(dt, 0.02))))
+            ee = float(np.linalg.norm(tcp - self.prev[3])) / max(dt, 0.02)
+            self.worst["joint_speed_ratio"] = max(self.worst["joint_speed_ratio"], ratio)
+            self.worst["ee_speed_m_s"] = max(self.worst["ee_speed_m_s"], ee)
+            self.counts["joint_speed"] += ratio > TOLERANCE
+            self.counts["ee_speed"] += ee > EE_SPEED_MAX_M_S * TOLERANCE
+        self.prev = (seq, stamp, q, tcp)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--minutes", type=float, default=60.0)
+    ap.add_argument("--goal-period", type=float, default=4.0)
+    ap.add_argument("--obstacle-period", type=float, default=30.0)
+    ap.add_argument("--memory-period", type=float, default=60.0)
+    ap.add_argument("--warmup", type=float, default=20.0, help="seconds after start before the first memory sample")
+    ap.add_argument("--log-dir", type=Path, default=Path("runs/soak"))
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--perception-model", type=Path, default=None)
+    ap.add_argument("--policy-model", type=Path, default=None)
+    a = ap.parse_args()
+    port = free_port()
+    env = dict(os.environ, COBOTGUARD_ZENOH_CONNECT=f"tcp/127.0.0.1:{port}", PYTHONUNBUFFERED="1")
+    a.log_dir = a.log_dir.resolve()
+    a.log_dir.mkdir(parents=True, exist_ok=True)
+    cwd = None
+    if a.perception_model or a.policy_model:
+        if not (a.perception_model and a.policy_model):
+            ap.error("--perception-model and --policy-model go together")
+        cwd = Path(tempfile.mkdtemp(prefix="cobotguard-soak-"))
+        (cwd / "models").mkdir()
+        (cwd / "models" / "perception.pt").symlink_to(a.perception_model.resolve())
+        (cwd / "models" / "policy.pt").symlink_to(a.policy_model.resolve())
+    launch = subprocess.Popen([sys.executable, "-m", "cobotguard.cli", "launch", "--port", str(port), "--log-dir",
+                               str(a.log_dir)], env=env, stdout=open(a.log_dir / "launch.log", "wb"),
+                              stderr=subprocess.STDOUT, start_new_session=True, cwd=cwd)
+    os.environ["COBOTGUARD_ZENOH_CONNECT"] = env["COBOTGUARD_ZENOH_CONNECT"]
+    cfg = BusConfig.from_env()
+    keys = cfg.keys
+    js_stats, cmd_stats = StreamStats(0.02), StreamStats(0.02)
+    checker = CommandChecker()
+    controllers: dict[str, int] = {}
+    lock = threading.Lock()
+    report: dict = {}
+    try:
+        time.sleep(a.warmup)
+        session = open_session(cfg)
+
+        def on_cmd(s):
+            c = M.decode(M.JointCommand, s.payload.to_bytes())
+            with lock:
+                cmd_stats.add(c.header.seq, time.monotonic())
+                controllers[c.controller] = controllers.get(c.controller, 0) + 1
+                checker.add(c)
+
+        def on_js(s):
+            js = M.decode(M.JointState, s.payload.to_bytes())
+            with lock:
+                js_stats.add(js.header.seq, time.monotonic())
+
+        subs = [session.declare_subscriber(keys.joint_command, on_cmd),
+                session.declare_subscriber(keys.joint_state, on_js)]
+        start = service_processes(launch.pid)
+        pids = {k: v[0] for k, v in start.items()}
+        restarts: set[str] = set()
+        last = dict(start)
+        t0 = time.monotonic()
+        t_end = t0 + 60 * a.minutes
+        next_goal = next_obs = next_mem = t0
+        i_goal = i_obs = 0
+        while time.monotonic() < t_end and launch.poll() is None:
+            now = time.monotonic()
+            if now >= next_goal:
+                session.put(keys.goal, json.dumps({"position": GOALS[i_goal % len(GOALS)]}))
+                i_goal += 1
+                next_goal += a.goal_period
+            if now >= next_obs:
+                session.put(keys.scenario, json.dumps({"obstacles": OBSTACLE_SETS[i_obs % len(OBSTACLE_SETS)]}))
+                i_obs += 1
+                next_obs += a.obstacle_period
+            if now >= next_mem:
+                cur = service_processes(launch.pid)
+                for name, (pid, _) in cur.items():
+                    if pids.get(name) not in (None, pid):
+                        restarts.add(name)
+                    pids[name] = pid
+                last.update(cur)
+                next_mem += a.memory_period
+            time.sleep(0.05)
+        sim = query_json(session, keys.sim_status) or {}
+        status = query_json(session, keys.status) or {}
+        for s in subs:
+            s.undeclare()
+        session.close()
+        js, cmd = js_stats.summary(), cmd_stats.summary()
+        missed = cmd.get("seq_missed", 0) + cmd.get("late_ticks", 0)
+        report = {
+            "minutes": round((time.monotonic() - t0) / 60, 2), "goals_sent": i_goal, "obstacle_sets_sent": i_obs,
+            "memory_mb": {k: {"start": start[k][1], "end": last.get(k, (0, float("nan")))[1],
+                              "growth": round(last.get(k, (0, float("nan")))[1] - start[k][1], 1)} for k in start},
+            "restarts": sorted(restarts), "joint_state": js, "joint_command": cmd,
+            "missed_tick_share": round(missed / max(cmd.get("n", 0), 1), 6),
+            "limit_violations": checker.counts, "worst": checker.worst,
+            "collisions": sim.get("collisions"), "controllers": controllers,
+            "ik_status": {k: status.get(k) for k in ("controller", "missed_ticks", "active") if k in status},
+            "launch_exit": launch.poll(), "machine": {"cpus": os.cpu_count()},
+            "models": None if cwd is None else {"perception": str(a.perception_model),
+                                                 "policy": str(a.policy_model)},
+        }
+    finally:
+        if launch.poll() is None:
+            os.killpg(launch.pid, signal.SIGINT)
+            try:
+                launch.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                os.killpg(launch.pid, signal.SIGKILL)
+    text = json.dumps(report, indent=1)
+    print(text)
+    if a.json:
+        a.json.write_text(text + "\n")
+    return 0 if report else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,62 @@
+"""The accuracy and collision-floor benchmark scripts at smoke scale: Fig. 6 (nominal rows on MuJoCo, the IK
+refinement's free-space accuracy) and the static-arm floor of the Table III protocol."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+@pytest.mark.slow
+def test_fig6_nominal_converges_below_the_goal(tmp_path):
+    r = subprocess.run([sys.executable, "bench/fig6_accuracy.py", "--rows", "nominal", "--limit", "2", "--out",
+                        str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((tmp_path / "nominal.json").read_text())
+    assert rep["targets"] == 2 and rep["converged"] == 2 and rep["collisions"] == 0
+    for t in rep["results"]:
+        assert t["final_error_mm"] < 0.01  # the issue's free-space goal, met by the IK refinement
+        assert t["target"][0] == 0.5
+    assert (tmp_path / "nominal.png").stat().st_size > 10_000
+
+
+def test_static_arm_floor_reports_rates():
+    r = subprocess.run([sys.executable, "bench/static_arm.py", "--episodes", "8", "--mode", "protective"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout.strip().splitlines()[-1])
+    assert rep["episodes"] == 8 and rep["controller"] == "static arm"
+    for k in ("collision_rate", "tool_collision_rate"):
+        assert 0.0 <= rep[k]["value"] <= 1.0 and rep[k]["ci95"][0] <= rep[k]["value"] <= rep[k]["ci95"][1]
+
+
+def test_soak_command_checker_flags_what_passes_the_limits():
+    """The soak's last-stage check, on hand-made commands: a step within the safety filter's joint-speed cap
+    and the TCP speed limit passes; a joint jump, a position outside the limits and a sequence gap do what they
+    should (the gap is not a speed)."""
+    sys.path.insert(0, "bench")
+    import numpy as np
+    from cobotguard.interface import messages as M
+    from cobotguard.robot.table import INDY7
+    from soak import CommandChecker
+
+    def cmd(seq, q, t_ms):
+        c = M.JointCommand(controller="ik")
+        c.header.seq, c.header.stamp_ns = seq, int(t_ms * 1e6)
+        c.q_rad.extend(list(q))
+        return c
+
+    chk = CommandChecker()
+    q0 = np.asarray(INDY7.q_home_rad)
+    chk.add(cmd(1, q0, 0))
+    chk.add(cmd(2, q0 + 0.001, 20))  # 0.05 rad/s per joint: fine
+    assert chk.counts == {"position": 0, "joint_speed": 0, "ee_speed": 0, "commands": 2}
+    chk.add(cmd(3, q0 + np.array([0.2, 0, 0, 0, 0, 0]), 40))  # 10 rad/s on joint 1
+    assert chk.counts["joint_speed"] == 1 and chk.counts["ee_speed"] == 1
+    chk.add(cmd(10, q0, 200))  # a gap in the sequence: not compared with the previous one
+    assert chk.counts["joint_speed"] == 1
+    bad = q0.copy()
+    bad[0] = INDY7.upper_rad[0] + 0.01
+    chk.add(cmd(11, bad, 220))
+    assert chk.counts["position"] == 1
