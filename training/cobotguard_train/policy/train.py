@@ -79,7 +79,7 @@ class PolicyTrainConfig:
     OmniSafe's P3O does, so that a rare cost pulls in proportion to how often it occurs (docs/policy.md)"""
     min_std: float = 0.05
     max_std: float = 1.0
-    bc_iterations: int = 100
+    bc_iterations: int = 50
     bc_coef: float = 1.0
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     seed: int = 0
