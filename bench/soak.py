@@ -36,6 +36,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from cobotguard.bench.fuzz import rss_kb
 from cobotguard.bench.latency import StreamStats
 from cobotguard.bus import BusConfig, open_session, query_json
 from cobotguard.control.kinematics import ArmKinematics
@@ -71,14 +72,13 @@ def service_processes(root_pid: int) -> dict[str, tuple[int, float]]:
         todo += children.get(pid, [])
         try:
             argv = (Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0"))
-            status = Path(f"/proc/{pid}/status").read_text()
+            rss = rss_kb(pid) / 1024
         except OSError:
             continue
         args = [a.decode(errors="replace") for a in argv if a]
         if "cobotguard.cli" not in args:
             continue
         name = args[args.index("cobotguard.cli") + 1] if args.index("cobotguard.cli") + 1 < len(args) else "?"
-        rss = next((int(line.split()[1]) / 1024 for line in status.splitlines() if line.startswith("VmRSS:")), 0.0)
         out[name] = (pid, round(rss, 1))
     return out
 

@@ -115,3 +115,19 @@ def test_distill_chunks_resume_with_the_saved_teacher(tmp_path):
     assert saved["teacher"] == str(tmp_path / "teacher" / "policy.pt") and saved["num_envs"] == 2
     rows = [json.loads(x) for x in (b / "curves.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in rows] == [1, 2]
+
+
+def test_critic_values_from_the_teacher_features_equal_the_direct_ones():
+    """With the teacher's features computed, the critics' body and tool clearances come from them: the same
+    numbers as evaluating the scene again."""
+    from cobotguard.learn.policy import PolicyConfig
+    from cobotguard_train.policy.task import PolicyTask
+
+    gen = torch.Generator().manual_seed(5)
+    task = PolicyTask(TASKS["default"], 6, torch.device("cpu"), PolicyConfig(latent_dim=privileged_feature_dim()),
+                      None, gen, actor_input="privileged")
+    for _ in range(3):
+        task.step(torch.randn(6, 6, generator=gen))
+        from_features = task.critic_obs[:, -4:-2]
+        direct = task._privileged(task.state)[:, :2]
+        assert torch.equal(from_features, direct)

@@ -68,7 +68,7 @@ class BatchedOurs:
 
     @torch.no_grad()
     def __call__(self, sim: BatchedSim, st) -> torch.Tensor:
-        from .policy.task import N_CORNERS, actor_observation, perceive, privileged_features
+        from .policy.task import actor_observation, perceive, privileged_features, split_clearance
 
         if self.perception is not None:
             latent, self.prev_occ, v = perceive(self.perception, st, self.prev_occ)
@@ -80,9 +80,8 @@ class BatchedOurs:
                 latent = feats
             if self.oracle_switch_m > 0:
                 # Link 1 turns in place on the mount, 0.04 m over the table whatever q: it is left out.
-                n_links = self.prev_clearance.shape[1] - N_CORNERS
-                near = self.prev_clearance < self.oracle_switch_m
-                v = torch.stack([near[:, 1:n_links].any(-1), near[:, n_links:].any(-1)], -1).float()
+                links, corners = split_clearance(self.prev_clearance < self.oracle_switch_m)
+                v = torch.stack([links[:, 1:].any(-1), corners.any(-1)], -1).float()
         u = self.actor(actor_observation(st, self.prev_u, latent))
         cfg = self.actor.cfg
         self.prev_u = u.clamp(-cfg.action_clip, cfg.action_clip)

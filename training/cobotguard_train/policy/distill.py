@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
@@ -208,6 +208,6 @@ def main(argv: list[str] | None = None) -> int:
     import tyro
 
     cfg = tyro.cli(DistillConfig, args=argv, prog="cobotguard train distill")
-    row = distill(replace(cfg))
+    row = distill(cfg)
     print(json.dumps(row))
     return 0

@@ -64,6 +64,12 @@ def _clearance_and_grad(scene, points: torch.Tensor, radius: torch.Tensor | floa
     return (d0 - radius).clamp(*CLEARANCE_CLIP_M), grad
 
 
+def split_clearance(clearance: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`privileged_features`' clearance (E, links + 8) -> (per collision link (E, links), per tool-box
+    corner (E, 8))."""
+    return clearance[:, :-N_CORNERS], clearance[:, -N_CORNERS:]
+
+
 def privileged_features(sim: BatchedSim, st: State, prev_clearance: torch.Tensor | None,
                         fresh: torch.Tensor | None = None):
     """The privileged teacher's view of the scene, from ground truth: for each collision link the smallest
@@ -157,13 +163,19 @@ class PolicyTask:
         obs = actor_observation(st, self.prev_u, latent)
         if self.with_teacher_obs:
             self.teacher_obs = actor_observation(st, self.prev_u, priv)
-        return obs, torch.cat([obs, self._privileged(st)], -1)
+        return obs, torch.cat([obs, self._privileged(st, self.prev_clearance if priv is not None else None)], -1)
 
-    def _privileged(self, st: State) -> torch.Tensor:
-        kin = self.sim.kin
-        centres, radii = kin.spheres(kin.link_transforms(st.q))
-        body = (scene_sdf(st.scene, centres) - radii).min(-1).values
-        tool = scene_sdf(st.scene, st.tool_corners).min(-1).values
+    def _privileged(self, st: State, clearance: torch.Tensor | None = None) -> torch.Tensor:
+        """The critics' extra values; ``clearance``: this tick's from :func:`privileged_features`, if computed
+        (the same body and tool minima, without evaluating the scene again)."""
+        if clearance is not None:
+            links, corners = split_clearance(clearance)
+            body, tool = links.min(-1).values, corners.min(-1).values
+        else:
+            kin = self.sim.kin
+            centres, radii = kin.spheres(kin.link_transforms(st.q))
+            body = (scene_sdf(st.scene, centres) - radii).min(-1).values
+            tool = scene_sdf(st.scene, st.tool_corners).min(-1).values
         return torch.stack([body.clamp(-0.1, 0.5), tool.clamp(-0.1, 0.5), self.v_perception[:, 0],
                             self.v_perception[:, 1]], -1)
 
