@@ -102,3 +102,51 @@ def test_quality_metrics_hand_checked_and_evaluate_smoke(tmp_path):
         assert 0.0 <= out[k] <= 1.0, k
     assert [b["ticks"][0] for b in out["occlusion_memory"]] == [0, 1, 9, 26, 51, 101]
     assert [t["tercile"] for t in out["tool_cells_predicted_occupied_by_size"]] == ["small", "medium", "large"]
+
+
+def test_clearance_head_learns_and_old_models_still_start_runs(tmp_path):
+    """The auxiliary clearance head: on by default, its loss weighs near links and corners up and falls when
+    fitted to one rollout; a model file without the head (the paper's model) loads and seeds a run with it."""
+    from cobotguard.learn.perception import PerceptionConfig, load_model, save_model
+    from cobotguard_train.perception.train import PerceptionTrainer
+    from cobotguard_train.sim.clearance import feature_scale, privileged_feature_dim
+
+    save_model(tmp_path / "old.pt", PerceptionNet(), {})
+    old, _ = load_model(tmp_path / "old.pt")
+    assert old.clearance_head is None
+    with pytest.raises(ValueError, match="no clearance head"):
+        old.clearance(torch.zeros(1, 128), torch.zeros(1, PROPRIO_DIM))
+    tr = PerceptionTrainer(PerceptionTrainConfig(out_dir=tmp_path / "run", num_envs=2, unroll=2, device="cpu",
+                                                 init_from=tmp_path / "old.pt", lr=1e-3))
+    n_feat = privileged_feature_dim(tr.sim.kin)
+    assert tr.model.cfg.clearance_dim == n_feat and tr.n_entities * 5 == n_feat
+    assert torch.equal(tr.model.encoder[0].weight, old.encoder[0].weight)  # the old weights, a new head
+    # weighting, by hand: one entity near (0.1 m), one far (0.5 m); a unit error on each clearance column
+    tr.n_entities, tr.scale = 2, feature_scale(2)
+    feats = torch.zeros(1, 1, 10)
+    feats[..., 0], feats[..., 1] = 0.1, 0.5
+    pred = feats / tr.scale
+    pred[..., 0] += 1.0  # 1 scaled unit on the near one: smooth-L1 0.5, weight 4 of a total weight 5 * 4 + 5
+    loss, mae = tr._clearance_loss(pred, feats)
+    assert torch.isclose(loss, torch.tensor(0.5 * 4 / 25)) and mae == pytest.approx(0.05)
+    tr.n_entities, tr.scale = n_feat // 5, feature_scale(n_feat // 5)
+    d = tr.rollout()
+    assert d["clearance"].shape == (3, 2, n_feat)
+    first = [tr._learn(d, torch.zeros_like(tr.prev_occ))[1]["loss_clearance"] for _ in range(25)]
+    assert first[-1] < 0.7 * first[0]
+    with pytest.raises(ValueError, match="clearance head has"):
+        PerceptionTrainer(PerceptionTrainConfig(out_dir=tmp_path / "bad", num_envs=2, unroll=2, device="cpu",
+                                                model=PerceptionConfig(clearance_dim=7)))
+
+
+def test_evaluate_scores_the_clearance_head(tmp_path):
+    from cobotguard.learn.perception import PerceptionConfig, save_model
+    from cobotguard_train.perception.evaluate import evaluate
+    from cobotguard_train.sim.clearance import privileged_feature_dim
+
+    save_model(tmp_path / "m.pt", PerceptionNet(PerceptionConfig(clearance_dim=privileged_feature_dim())),
+               {"camera_stride": 4.0, "camera_period_steps": 3})
+    out = evaluate(str(tmp_path / "m.pt"), envs=2, steps=3, seed=1)
+    assert set(out["clearance_mae_within_0.2m"]) == {"links", "tool_corners"}
+    save_model(tmp_path / "m0.pt", PerceptionNet(), {"camera_stride": 4.0})  # the paper's model: no head
+    assert "clearance_mae_within_0.2m" not in evaluate(str(tmp_path / "m0.pt"), envs=2, steps=3, seed=1)

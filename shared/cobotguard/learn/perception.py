@@ -34,10 +34,16 @@ class PerceptionConfig:
     latent_dim: int = 128
     hidden_dim: int = 512
     critic_hidden: int = 256
+    clearance_dim: int = 0
+    """outputs of the auxiliary clearance head (0: none). Training fits it to the ground-truth clearances of
+    the robot's links and tool corners, so that the latent the policy reads carries them; the services never
+    run it. Model files from before the head load with 0."""
 
     def __post_init__(self) -> None:
         if any(d % 4 for d in self.grid_dims):
             raise ValueError(f"grid dims must be multiples of 4 (two stride-2 stages), got {self.grid_dims}")
+        if self.clearance_dim < 0:
+            raise ValueError(f"clearance_dim must be >= 0, got {self.clearance_dim}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -84,6 +90,9 @@ class PerceptionNet(nn.Module):
         self.critic = nn.Sequential(nn.Linear(cfg.latent_dim + PROPRIO_DIM, cfg.critic_hidden), nn.ELU(),
                                     nn.Linear(cfg.critic_hidden, cfg.critic_hidden), nn.ELU(),
                                     nn.Linear(cfg.critic_hidden, 2))
+        self.clearance_head = (nn.Sequential(nn.Linear(cfg.latent_dim + PROPRIO_DIM, cfg.critic_hidden), nn.ELU(),
+                                             nn.Linear(cfg.critic_hidden, cfg.clearance_dim))
+                               if cfg.clearance_dim else None)
 
     def forward(self, voxels: torch.Tensor, prev_occupancy: torch.Tensor, proprio: torch.Tensor):
         """-> latent (B, latent_dim), occupancy logits (B, X, Y, Z), critic (B, 2) = (V_body, V_tool) in [0, 1]."""
@@ -101,6 +110,13 @@ class PerceptionNet(nn.Module):
         logits = self.decoder(h).squeeze(1)
         critic = torch.sigmoid(self.critic(torch.cat([latent, proprio], -1)))
         return latent, logits, critic
+
+    def clearance(self, latent: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        """The auxiliary head: latent (B, L) and proprioception (B, P) -> (B, clearance_dim), the training's
+        scaled clearance features (``cobotguard_train.sim.clearance``)."""
+        if self.clearance_head is None:
+            raise ValueError("this perception model has no clearance head (clearance_dim = 0)")
+        return self.clearance_head(torch.cat([latent, proprio], -1))
 
 
 def parameter_count(model: nn.Module) -> int:

@@ -11,6 +11,8 @@ every ``camera_period`` ticks at the model's training stride), and reports:
   and for the tool box alone by tool size (the episodes' tool volumes split in thirds);
 - occlusion memory: recall on obstacle cells by the time since the camera last saw them (a cell seen occupied,
   then occluded while still occupied), and the first time bucket where it falls below half the visible recall;
+- clearance head (models trained with it): mean absolute error [m] of the predicted clearance of each link and
+  tool corner closer than 0.2 m to the scene, against the ground truth (``sim/clearance.py``);
 - critic: AUROC of V_body for "a body collision within the next 1 s" (V_tool likewise in Protective mode),
   calibration against the Monte-Carlo values of Eq. 1 (c + (1 - c) gamma G', per episode), and the share of
   ticks at which the switch (V = max(V_body, V_tool in Protective) >= 0.8) would hand over to the policy.
@@ -26,6 +28,7 @@ import numpy as np
 import torch
 from cobotguard.learn.perception import JOINT_HISTORY, load_model, proprio_vector
 
+from ..sim.clearance import feature_scale, privileged_features, split_clearance
 from ..sim.config import TASKS
 from ..sim.env import BatchedSim
 from ..sim.nominal import BatchedNominal, nominal_action
@@ -112,12 +115,22 @@ def evaluate(model_path: str, envs: int = 64, steps: int = 500, seed: int = 123,
     mem = np.zeros((len(MEMORY_BUCKETS), 2), dtype=np.int64)  # per bucket: cells, cells predicted occupied
     tool_cells = torch.zeros(envs, dtype=torch.long, device=device)
     tool_fp = torch.zeros(envs, dtype=torch.long, device=device)
+    head = model.clearance_head is not None
+    prev_clear = None
+    clear_err = np.zeros((2, 2))  # links, corners: (sum of |error| [m], count) over those within 0.2 m
     for _ in range(min(steps, cfg.episode_steps)):
         state = sim.step(state, nominal_action(sim, state, nominal), gen, auto_reset=False)
         prop = proprio_vector(state.q_hist[:, :JOINT_HISTORY], state.target_pos, state.target_R, state.protective,
                               state.tool_size, state.tool_offset)
-        _, logits, critic = model(state.voxels.float(), prev, prop)
+        latent, logits, critic = model(state.voxels.float(), prev, prop)
         prev = torch.sigmoid(logits)
+        if head:
+            _, prev_clear = privileged_features(sim, state, prev_clear)
+            n = prev_clear.shape[1]
+            pred_c = model.clearance(latent, prop)[:, :n] * feature_scale(n, device)[:n]
+            for i, (p_c, t_c) in enumerate(zip(split_clearance(pred_c), split_clearance(prev_clear))):
+                m = t_c < 0.2
+                clear_err[i] += (float((p_c - t_c).abs()[m].sum()), int(m.sum()))
         pred, lab, occl = logits > 0, state.occupancy, state.occluded
         for key, m in (("", None), ("_v", ~occl), ("_o", occl)):
             p, lb = (pred, lab) if m is None else (pred & m, lab & m)
@@ -178,6 +191,9 @@ def evaluate(model_path: str, envs: int = 64, steps: int = 500, seed: int = 123,
         out["tool_cells_predicted_occupied_by_size"].append(
             {"tercile": name, "volume_l": [round(float(vol[m].min() * 1e3), 2), round(float(vol[m].max() * 1e3), 2)]
              if m.any() else None, "cells": n, "fraction": round(float(tf[m].sum() / n), 4) if n else None})
+    if head:
+        out["clearance_mae_within_0.2m"] = {k: round(float(e / n), 4) if n else None
+                                            for k, (e, n) in zip(("links", "tool_corners"), clear_err)}
     Vs = np.where(prot_mask[None], V.max(-1), V[..., 0])
     out["switch_rate_at_0.8"] = float((Vs >= 0.8).mean())
     return out

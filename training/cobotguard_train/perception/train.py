@@ -36,6 +36,7 @@ from cobotguard.learn.perception import (
 
 from ..chunks import run_chunk
 from ..sim import camera as cam
+from ..sim.clearance import entity_columns, feature_scale, privileged_feature_dim, privileged_features
 from ..sim.config import TASKS
 from ..sim.env import BatchedSim
 from ..sim.nominal import BatchedNominal, nominal_action
@@ -76,6 +77,13 @@ class PerceptionTrainConfig:
     """env groups per pass; each is one optimizer step over the whole window (epochs x minibatches steps per
     iteration)"""
     critic_weight: float = 2.0
+    clearance_weight: float = 1.0
+    """weight of the auxiliary clearance loss: a head regresses, from the latent and the proprioception, the
+    ground-truth clearance features of the links and the tool corners (``sim/clearance.py``, the privileged
+    teacher's observation), so that the latent the policy reads carries them. 0: no head (the paper's model)"""
+    clearance_near_m: float = 0.2
+    """links and corners closer than this to the scene weigh ``clearance_near_weight`` times more in that loss"""
+    clearance_near_weight: float = 4.0
     grad_clip: float = 1.0
     seed: int = 0
     device: str = "auto"
@@ -101,6 +109,8 @@ class PerceptionTrainConfig:
             raise ValueError("epochs >= 1 and 1 <= minibatches <= num_envs")
         if self.near_weight < 0 or self.near_m < 0:
             raise ValueError("near_weight and near_m must be >= 0")
+        if self.clearance_weight < 0 or self.clearance_near_weight < 1:
+            raise ValueError("clearance_weight >= 0 and clearance_near_weight >= 1")
 
 
 def observation(state) -> tuple[torch.Tensor, torch.Tensor]:
@@ -164,11 +174,23 @@ class PerceptionTrainer:
             cam.use_compiled(True)
         self.sim = BatchedSim(task, cfg.num_envs, self.device)
         self.nominal = BatchedNominal(self.sim.kin, dt_s=self.sim.cfg.control_dt_s)
-        self.model = PerceptionNet(cfg.model).to(self.device)
+        model_cfg = cfg.model
+        if cfg.clearance_weight > 0:
+            n_feat = privileged_feature_dim(self.sim.kin)
+            if model_cfg.clearance_dim not in (0, n_feat):
+                raise ValueError(f"the clearance head has {n_feat} outputs, the model config says "
+                                 f"{model_cfg.clearance_dim}")
+            model_cfg = dataclasses.replace(model_cfg, clearance_dim=n_feat)
+        self.n_entities = model_cfg.clearance_dim // 5
+        self.scale = feature_scale(self.n_entities, self.device)
+        self.model = PerceptionNet(model_cfg).to(self.device)
         if cfg.init_from is not None:
             init, _ = load_model(cfg.init_from, self.device)
-            self.model.load_state_dict(init.state_dict())
-        self.target = PerceptionNet(cfg.model).to(self.device)
+            missing, unexpected = self.model.load_state_dict(init.state_dict(), strict=False)
+            if unexpected or any(not k.startswith("clearance_head.") for k in missing):
+                raise ValueError(f"{cfg.init_from} does not fit this model: missing {missing}, unexpected "
+                                 f"{unexpected}")  # a new clearance head alone may start from scratch
+        self.target = PerceptionNet(model_cfg).to(self.device)
         self.target.load_state_dict(self.model.state_dict())
         self.target.requires_grad_(False)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
@@ -176,6 +198,7 @@ class PerceptionTrainer:
         self.frames = 0
         self.state = self.sim.reset(self.gen)
         self.prev_occ = torch.zeros(cfg.num_envs, *self.sim.dims, device=self.device)
+        self.prev_clearance: torch.Tensor | None = None
         self.step_fn = self.model
         if cfg.compile:
             self.step_fn = torch.compile(self.model)
@@ -194,7 +217,7 @@ class PerceptionTrainer:
             save_checkpoint(folder / f"adam_{n}.pt", {k: m[n] for k, m in moments.items()})
         save_checkpoint(folder / "meta.pt", {"iteration": self.iteration, "frames": self.frames,
                                              "gen": self.gen.get_state().cpu(), "config": asdict(self.cfg),
-                                             "model_config": self.cfg.model.to_dict(), "adam_steps": steps,
+                                             "model_config": self.model.cfg.to_dict(), "adam_steps": steps,
                                              "param_groups": opt["param_groups"]})
 
     def load(self, folder: Path) -> None:
@@ -217,6 +240,8 @@ class PerceptionTrainer:
         """``unroll + 1`` steps of the nominal controller: observations, labels, costs and episode starts."""
         cfg = self.cfg
         keys = ("voxels", "proprio", "occupancy", "occluded", "near", "cost", "start", "end")
+        if self.n_entities:
+            keys += ("clearance",)
         buf: dict[str, list] = {k: [] for k in keys}
         for _ in range(cfg.unroll + 1):
             prev_done = self.state.done
@@ -231,6 +256,9 @@ class PerceptionTrainer:
                          ("occluded", st.occluded), ("near", near), ("cost", torch.stack([c_body, c_tool], -1)),
                          ("start", prev_done), ("end", st.done)):
                 buf[k].append(v)
+            if self.n_entities:
+                feats, self.prev_clearance = privileged_features(self.sim, st, self.prev_clearance, prev_done)
+                buf["clearance"].append(feats)
             self.state = self.sim.reset_done(st, self.gen)  # the next step starts the new episodes
         self.frames += cfg.unroll * cfg.num_envs
         return {k: torch.stack(v) for k, v in buf.items()}
@@ -264,13 +292,15 @@ class PerceptionTrainer:
         memory after the window (detached) and the step's metrics."""
         cfg = self.cfg
         T = cfg.unroll
-        logits_all, critic_all, v_tgt = [], [], []
+        logits_all, critic_all, v_tgt, clear_all = [], [], [], []
         for t in range(T + 1):
             prev = torch.where(d["start"][t][:, None, None, None], torch.zeros_like(prev), prev)
             if t < T:
-                _, logits, critic = self.step_fn(d["voxels"][t], prev, d["proprio"][t])
+                latent, logits, critic = self.step_fn(d["voxels"][t], prev, d["proprio"][t])
                 logits_all.append(logits)
                 critic_all.append(critic)
+                if self.n_entities:
+                    clear_all.append(self.model.clearance(latent, d["proprio"][t]))
             with torch.no_grad():
                 _, _, v = self.target(d["voxels"][t], prev.detach(), d["proprio"][t])
                 v_tgt.append(v)
@@ -286,6 +316,9 @@ class PerceptionTrainer:
             y = lambda_targets(d["cost"][:T], v_tgt[1:], d["end"][:T], v_tgt[:T], cfg.gamma, cfg.lam)
         loss_critic = F.binary_cross_entropy(critic.clamp(1e-6, 1 - 1e-6), y)
         loss = loss_occ + cfg.critic_weight * loss_critic
+        if self.n_entities:
+            loss_clear, clear_mae = self._clearance_loss(torch.stack(clear_all), d["clearance"][:T])
+            loss = loss + cfg.clearance_weight * loss_clear
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
@@ -306,7 +339,24 @@ class PerceptionTrainer:
                 "v_body_mean": critic[..., 0].mean().item(), "v_tool_mean": critic[..., 1].mean().item(),
                 "target_body_mean": y[..., 0].mean().item(),
             }
+            if self.n_entities:
+                metrics["loss_clearance"] = loss_clear.item()
+                metrics["clearance_mae_near_m"] = clear_mae
         return prev.detach(), metrics
+
+    def _clearance_loss(self, pred: torch.Tensor, feats: torch.Tensor) -> tuple[torch.Tensor, float]:
+        """Smooth-L1 between the head's output and the scaled ground-truth features (T, E, F), the links and
+        corners near the scene weighted up; and the mean absolute clearance error [m] of those near ones."""
+        cfg, n = self.cfg, self.n_entities
+        clear = feats[..., :n]
+        near = clear < cfg.clearance_near_m
+        w = entity_columns(1.0 + (cfg.clearance_near_weight - 1.0) * near.float(), n)
+        per = F.smooth_l1_loss(pred, feats / self.scale, reduction="none")
+        loss = (per * w).sum() / w.sum()
+        with torch.no_grad():
+            err = (pred[..., :n] * self.scale[:n] - clear).abs()
+            mae = float(err[near].mean()) if near.any() else float("nan")
+        return loss, mae
 
 
 def train(cfg: PerceptionTrainConfig, progress: bool = True) -> dict:
@@ -320,11 +370,13 @@ def train(cfg: PerceptionTrainConfig, progress: bool = True) -> dict:
                     total=cfg.iterations, out_dir=cfg.out_dir, budget_min=cfg.budget_min,
                     checkpoint_every=cfg.checkpoint_every, desc="perception", progress=progress,
                     postfix=lambda r: {"occ": f"{r['loss_occupancy']:.3f}", "iou": f"{r['iou']:.2f}",
-                                       "critic": f"{r['loss_critic']:.3f}"})
+                                       "critic": f"{r['loss_critic']:.3f}",
+                                       "clear": f"{r.get('clearance_mae_near_m', float('nan')):.3f}"})
     info = {"iterations": trainer.iteration, "frames": trainer.frames, "task": cfg.task, "seed": cfg.seed,
             "camera_stride": trainer.sim.cfg.camera.stride, "camera_period_steps": cfg.camera_period,
             "gamma": cfg.gamma, "lam": cfg.lam, "num_envs": cfg.num_envs, "unroll": cfg.unroll, "lr": cfg.lr,
             "epochs": cfg.epochs, "minibatches": cfg.minibatches, "near_weight": cfg.near_weight,
+            "clearance_weight": cfg.clearance_weight,
             "init_from": str(cfg.init_from) if cfg.init_from else None,
             "device": str(trainer.device)}
     save_model(cfg.out_dir / "perception.pt", trainer.model, info)

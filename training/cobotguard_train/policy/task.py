@@ -31,71 +31,20 @@ from cobotguard.learn.perception import PerceptionNet, proprio_vector
 from cobotguard.learn.policy import DOF, PolicyConfig, policy_observation, residual
 
 from ..sim import costs as cost_fns
+from ..sim.clearance import (  # noqa: F401  (re-exported: the teacher's features are this task's)
+    CLEARANCE_CLIP_M,
+    N_CORNERS,
+    privileged_feature_dim,
+    privileged_features,
+    split_clearance,
+)
 from ..sim.config import TASKS, TaskConfig
 from ..sim.env import BatchedSim, State
-from ..sim.kinematics import TorchKinematics
 from ..sim.nominal import BatchedNominal
 from ..sim.scene import scene_sdf
 
 COSTS = ("collision", "tool_violation", "ee_speed", "joint_speed")
 PRIVILEGED_DIM = 4
-CLEARANCE_CLIP_M = (-0.1, 0.5)
-GRAD_STEP_M = 0.01
-N_CORNERS = 8
-
-
-def privileged_feature_dim(kin: TorchKinematics | None = None) -> int:
-    """Size of :func:`privileged_features`: per collision link and per tool corner, clearance, its gradient
-    (3) and its change over the last tick."""
-    links = int((kin or TorchKinematics()).sphere_link.unique().numel())
-    return 5 * (links + N_CORNERS)
-
-
-def _clearance_and_grad(scene, points: torch.Tensor, radius: torch.Tensor | float):
-    """Scene SDF minus ``radius`` at points (E, P, 3), clipped, and its central-difference gradient (E, P, 3)."""
-    E, P, _ = points.shape
-    h = GRAD_STEP_M
-    offs = torch.eye(3, device=points.device, dtype=points.dtype) * h
-    probe = torch.cat([points, points.unsqueeze(2).add(offs).reshape(E, 3 * P, 3),
-                       points.unsqueeze(2).sub(offs).reshape(E, 3 * P, 3)], 1)
-    d = scene_sdf(scene, probe)
-    d0, dp, dm = d[:, :P], d[:, P:4 * P].reshape(E, P, 3), d[:, 4 * P:].reshape(E, P, 3)
-    grad = (dp - dm) / (2 * h)
-    return (d0 - radius).clamp(*CLEARANCE_CLIP_M), grad
-
-
-def split_clearance(clearance: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`privileged_features`' clearance (E, links + 8) -> (per collision link (E, links), per tool-box
-    corner (E, 8))."""
-    return clearance[:, :-N_CORNERS], clearance[:, -N_CORNERS:]
-
-
-def privileged_features(sim: BatchedSim, st: State, prev_clearance: torch.Tensor | None,
-                        fresh: torch.Tensor | None = None):
-    """The privileged teacher's view of the scene, from ground truth: for each collision link the smallest
-    sphere clearance (scene SDF minus radius) with the SDF gradient at that sphere, and for each tool-box
-    corner its clearance and gradient; each clearance's change since ``prev_clearance`` (zero when None, and
-    for the envs where ``fresh`` (E,) bool: an episode just started).
-    Clearances clipped to ``CLEARANCE_CLIP_M``. Returns (features (E, privileged_feature_dim), clearance
-    (E, links + 8) for the next tick)."""
-    kin = sim.kin
-    centres, radii = kin.spheres(kin.link_transforms(st.q))
-    d, g = _clearance_and_grad(st.scene, centres, radii)  # (E, S), (E, S, 3)
-    links = kin.sphere_link.unique()
-    member = kin.sphere_link[None, :] == links[:, None]  # (L, S)
-    masked = torch.where(member[None], d[:, None, :], torch.full_like(d[:, None, :], float("inf")))
-    d_link, arg = masked.min(-1)  # (E, L)
-    g_link = torch.gather(g, 1, arg[..., None].expand(-1, -1, 3))  # (E, L, 3)
-    d_c, g_c = _clearance_and_grad(st.scene, st.tool_corners, 0.0)
-    clearance = torch.cat([d_link, d_c], 1)
-    change = clearance - prev_clearance if prev_clearance is not None else torch.zeros_like(clearance)
-    if fresh is not None:
-        change = torch.where(fresh[:, None], torch.zeros_like(change), change)
-    E = clearance.shape[0]
-    grads = torch.cat([g_link, g_c], 1).reshape(E, -1)
-    return torch.cat([clearance, grads, change], 1), clearance
-
-
 def perceive(perception: PerceptionNet, st: State, prev_occ: torch.Tensor):
     """One tick of the frozen perception model as the service runs it: (latent (E, L), the new recurrent
     occupancy (E, X, Y, Z) in [0, 1], critic (E, 2))."""

@@ -1,0 +1,90 @@
+"""Ground-truth clearance features of the robot's collision geometry and tool box (training only).
+
+Per collision link (the smallest sphere clearance) and per tool-box corner: the clearance to the scene (the
+scene SDF minus the sphere radius, clipped to ``CLEARANCE_CLIP_M``), the SDF gradient there (central
+differences, ``GRAD_STEP_M``) and the clearance's change over the last tick. The privileged policy teacher reads
+them as its observation (docs/policy.md); the perception model learns to predict them from its latent (an
+auxiliary head, docs/perception.md), so that the latent carries what the teacher acts on.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .env import BatchedSim, State
+from .kinematics import TorchKinematics
+from .scene import scene_sdf
+
+CLEARANCE_CLIP_M = (-0.1, 0.5)
+GRAD_STEP_M = 0.01
+N_CORNERS = 8
+
+
+def privileged_feature_dim(kin: TorchKinematics | None = None) -> int:
+    """Size of :func:`privileged_features`: per collision link and per tool corner, clearance, its gradient
+    (3) and its change over the last tick."""
+    links = int((kin or TorchKinematics()).sphere_link.unique().numel())
+    return 5 * (links + N_CORNERS)
+
+
+def _clearance_and_grad(scene, points: torch.Tensor, radius: torch.Tensor | float):
+    """Scene SDF minus ``radius`` at points (E, P, 3), clipped, and its central-difference gradient (E, P, 3)."""
+    E, P, _ = points.shape
+    h = GRAD_STEP_M
+    offs = torch.eye(3, device=points.device, dtype=points.dtype) * h
+    probe = torch.cat([points, points.unsqueeze(2).add(offs).reshape(E, 3 * P, 3),
+                       points.unsqueeze(2).sub(offs).reshape(E, 3 * P, 3)], 1)
+    d = scene_sdf(scene, probe)
+    d0, dp, dm = d[:, :P], d[:, P:4 * P].reshape(E, P, 3), d[:, 4 * P:].reshape(E, P, 3)
+    grad = (dp - dm) / (2 * h)
+    return (d0 - radius).clamp(*CLEARANCE_CLIP_M), grad
+
+
+def split_clearance(clearance: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`privileged_features`' clearance (E, links + 8) -> (per collision link (E, links), per tool-box
+    corner (E, 8))."""
+    return clearance[:, :-N_CORNERS], clearance[:, -N_CORNERS:]
+
+
+def privileged_features(sim: BatchedSim, st: State, prev_clearance: torch.Tensor | None,
+                        fresh: torch.Tensor | None = None):
+    """The privileged teacher's view of the scene, from ground truth: for each collision link the smallest
+    sphere clearance (scene SDF minus radius) with the SDF gradient at that sphere, and for each tool-box
+    corner its clearance and gradient; each clearance's change since ``prev_clearance`` (zero when None, and
+    for the envs where ``fresh`` (E,) bool: an episode just started).
+    Clearances clipped to ``CLEARANCE_CLIP_M``. Returns (features (E, privileged_feature_dim), clearance
+    (E, links + 8) for the next tick)."""
+    kin = sim.kin
+    centres, radii = kin.spheres(kin.link_transforms(st.q))
+    d, g = _clearance_and_grad(st.scene, centres, radii)  # (E, S), (E, S, 3)
+    links = kin.sphere_link.unique()
+    member = kin.sphere_link[None, :] == links[:, None]  # (L, S)
+    masked = torch.where(member[None], d[:, None, :], torch.full_like(d[:, None, :], float("inf")))
+    d_link, arg = masked.min(-1)  # (E, L)
+    g_link = torch.gather(g, 1, arg[..., None].expand(-1, -1, 3))  # (E, L, 3)
+    d_c, g_c = _clearance_and_grad(st.scene, st.tool_corners, 0.0)
+    clearance = torch.cat([d_link, d_c], 1)
+    change = clearance - prev_clearance if prev_clearance is not None else torch.zeros_like(clearance)
+    if fresh is not None:
+        change = torch.where(fresh[:, None], torch.zeros_like(change), change)
+    E = clearance.shape[0]
+    grads = torch.cat([g_link, g_c], 1).reshape(E, -1)
+    return torch.cat([clearance, grads, change], 1), clearance
+
+
+FEATURE_SCALES_M = (0.05, 1.0, 0.01)
+"""typical size of each feature group (clearance [m], SDF gradient [1], change per tick [m]; 0.5 m/s is 0.01 m a
+tick): features divided by these are of order one, the perception model's clearance head regresses those."""
+
+
+def feature_scale(n_entities: int, device=None) -> torch.Tensor:
+    """(5 * n_entities,) divisors of :func:`privileged_features`' columns (clearance, gradient, change)."""
+    c, g, d = FEATURE_SCALES_M
+    return torch.cat([torch.full((n_entities,), c), torch.full((3 * n_entities,), g),
+                      torch.full((n_entities,), d)]).to(device)
+
+
+def entity_columns(values: torch.Tensor, n_entities: int) -> torch.Tensor:
+    """Per-entity values (..., n) -> the same value on each of that entity's 5 feature columns (..., 5 n), in
+    :func:`privileged_features`' layout."""
+    return torch.cat([values, values.repeat_interleave(3, -1), values], -1)
