@@ -26,9 +26,10 @@ def test_perception_then_policy_chunks_resume(tmp_path):
                               str(b / "perception.pt"), "--set", pol]) == 0
     assert device_chunk.main(["policy", "--minutes", "1e-6", "--resume", str(c), "--out", str(d), "--device", "cpu",
                               "--perception", str(b / "perception.pt"), "--eval-episodes", "2",
-                              "--eval-episode-s", "0.1", "--set", json.dumps({"steps_per_env": 2})]) == 0
+                              "--eval-episode-s", "0.1", "--eval-tasks", "default,static",
+                              "--set", json.dumps({"steps_per_env": 2})]) == 0
     rows = [json.loads(x) for x in (d / "curves.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in rows] == [1, 2]
     table = [json.loads(x) for x in (d / "table3.jsonl").read_text().splitlines()]
-    assert [(r["mode"], r["critic_threshold"]) for r in table] == [("protective", 0.8), ("protective", 0.0),
-                                                                  ("engage", 0.8), ("engage", 0.0)]
+    assert [(r["task"], r["mode"], r["critic_threshold"]) for r in table] == [
+        (t, m, c) for t in ("default", "static") for m in ("protective", "engage") for c in (0.8, 0.0)]

@@ -112,17 +112,19 @@ def _table3(out: Path, perception, row: dict, args) -> None:
     from .eval_batched import BatchedEvalArgs, evaluate
 
     with open(out / "table3.jsonl", "a") as f:
-        for mode in ("protective", "engage"):
-            for thr in (0.8, 0.0):
-                r = evaluate(BatchedEvalArgs(controller="ours", mode=mode, episodes=args.eval_episodes,
-                                             batch=min(args.eval_episodes, 4096), seed=7, device=args.device,
-                                             perception=str(perception), policy=str(out / "policy.pt"),
-                                             critic_threshold=thr, episode_s=args.eval_episode_s),
-                             progress=False)
-                r["policy_iterations"] = row.get("iteration")
-                f.write(json.dumps(r) + "\n")
-                print(mode, thr, r["success_rate"]["value"], r["collision_rate"]["value"],
-                      r["tool_collision_rate"]["value"], flush=True)
+        for task in args.eval_tasks.split(","):
+            for mode in ("protective", "engage"):
+                for thr in (0.8, 0.0):
+                    r = evaluate(BatchedEvalArgs(controller="ours", mode=mode, episodes=args.eval_episodes,
+                                                 batch=min(args.eval_episodes, 4096), seed=7, device=args.device,
+                                                 task=task, perception=str(perception),
+                                                 policy=str(out / "policy.pt"), critic_threshold=thr,
+                                                 episode_s=args.eval_episode_s),
+                                 progress=False)
+                    r["policy_iterations"] = row.get("iteration")
+                    f.write(json.dumps(r) + "\n")
+                    print(task, mode, thr, r["success_rate"]["value"], r["collision_rate"]["value"],
+                          r["tool_collision_rate"]["value"], flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -136,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--teacher", default=None, help="distill: the privileged teacher's policy file")
     ap.add_argument("--eval-episodes", type=int, default=0, help="policy, distill: Table III rows after training")
     ap.add_argument("--eval-episode-s", type=float, default=10.0, help="policy: episode length of those rows")
+    ap.add_argument("--eval-tasks", default="default", help="tasks of those rows, comma-separated (sim/config.py)")
     ap.add_argument("--set", default=None, help='config overrides as JSON, e.g. \'{"num_envs": 2048}\'')
     args = ap.parse_args(argv)
     t0 = time.monotonic()
