@@ -60,3 +60,31 @@ def test_soak_command_checker_flags_what_passes_the_limits():
     bad[0] = INDY7.upper_rad[0] + 0.01
     chk.add(cmd(11, bad, 220))
     assert chk.counts["position"] == 1
+
+
+def test_perception_sim2sim_labels_and_scores_by_hand():
+    """bench/perception_sim2sim.py's ground truth: the table's bottom layer and a box's cells are collidable, the
+    robot's own cells are not; the 1 s look-ahead and the AUROC on hand-built series."""
+    import importlib.util
+
+    import numpy as np
+    from cobotguard.robot.table import INDY7
+    from cobotguard.scenario import Obstacle
+
+    spec = importlib.util.spec_from_file_location("sim2sim", "bench/perception_sim2sim.py")
+    m = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(m)
+    grid = m.Grid()
+    X, Y, Z = INDY7.workspace.dims
+    # x 0.51-0.59, y -0.04-0.04, z 0-0.18: the centres of cells i 6-7, j 9-10, k 0-3 inside, the next ones 35 mm
+    # or more away (the label counts centres within half a voxel of a surface)
+    box = Obstacle("box", (0.08, 0.08, 0.18), (0.55, 0.0, 0.09))
+    coll, near, inside = grid.labels((box,), np.asarray(INDY7.q_home_rad))
+    coll = coll.reshape(X, Y, Z)
+    assert coll[:, :, 0].all()  # the table top lies on the lowest voxel face
+    above = coll[:, :, 1:]
+    assert above.sum() == 2 * 2 * 3 and above[6:8, 9:11, :3].all()  # the box's cells above the table layer
+    assert inside.any() and not (inside & coll.reshape(-1)).any() and near.sum() <= coll.sum()
+    assert m.within(np.array([0, 0, 0, 1, 0], bool), 2).tolist() == [False, True, True, True, False]
+    assert m.auroc(np.array([0.1, 0.9, 0.2, 0.8]), np.array([False, True, False, True])) == 1.0
+    assert np.isnan(m.auroc(np.array([0.1, 0.2]), np.array([False, False])))
