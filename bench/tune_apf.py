@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import tyro
 from cobotguard import eval as ev
-from cobotguard.control.apf import ApfConfig
+from cobotguard.control.apf import ApfConfig, ApfController
 from cobotguard.scenario import load_scenario
 
 SCENARIOS = ("free_space", "static_center", "crossing_0.2", "crossing_0.4", "clutter")
@@ -34,20 +34,42 @@ class TuneArgs:
     """``name=v`` overrides applied to every setting (the defaults otherwise)."""
 
 
-def _parse(items: tuple[str, ...]) -> dict[str, list[float]]:
+def _value(text: str):
+    return int(text) if text.lstrip("-").isdigit() else float(text)
+
+
+def parse_grid(items: tuple[str, ...]) -> dict[str, list]:
+    """``name=v1,v2`` items -> {name: [values]} (whole numbers as int, the rest as float)."""
     out = {}
     for it in items:
         name, _, vals = it.partition("=")
-        out[name] = [float(v) for v in vals.split(",")]
+        out[name] = [_value(v) for v in vals.split(",")]
     return out
 
 
-def run(cfg: ApfConfig, args: TuneArgs) -> dict:
+def replace_field(cfg, name: str, value):
+    """``cfg`` with field ``name`` set; ``a.b`` sets field ``b`` of the nested config ``a``."""
+    head, _, rest = name.partition(".")
+    return dataclasses.replace(cfg, **{head: replace_field(getattr(cfg, head), rest, value) if rest else value})
+
+
+def settings(base, args: TuneArgs) -> list[tuple[str, object]]:
+    """The base config (``--base`` applied to ``base``), then one setting per value of each ``--grid`` field."""
+    for name, values in parse_grid(args.base).items():
+        base = replace_field(base, name, values[0])
+    out = [("base", base)]
+    for name, values in parse_grid(args.grid).items():
+        out += [(f"{name}={v:g}", replace_field(base, name, v)) for v in values]
+    return out
+
+
+def run(controller: str, make, args: TuneArgs) -> dict:
+    """Trials of registry entry ``controller`` built by ``make(nominal)`` (a config of it), same pipeline."""
     per, t0 = {}, time.perf_counter()
     for name in args.scenario:
         sc = load_scenario(name)
-        runner = ev.EvalRunner("apf")
-        runner.pipeline.controller.__init__(runner.pipeline.nominal, cfg)  # these gains, same pipeline
+        runner = ev.EvalRunner(controller)
+        runner.use(make(runner.pipeline.nominal))
         per[name] = ev.summarize([ev.run_trial(sc, runner, args.seed + i) for i in range(args.trials)])
     n = sum(s["trials"] for s in per.values())
     return {"success_rate": round(sum(s["success_rate"] * s["trials"] for s in per.values()) / n, 3),
@@ -59,12 +81,9 @@ def run(cfg: ApfConfig, args: TuneArgs) -> dict:
 
 
 def main(args: TuneArgs) -> None:
-    base = ApfConfig(**{k: v[0] for k, v in _parse(args.base).items()})
-    settings = [("base", base)]
-    for name, values in _parse(args.grid).items():
-        settings += [(f"{name}={v:g}", dataclasses.replace(base, **{name: v})) for v in values]
-    for label, cfg in settings:
-        print(json.dumps({"setting": label, **run(cfg, args)}), flush=True)
+    for label, cfg in settings(ApfConfig(), args):
+        result = run("apf", lambda nominal, cfg=cfg: ApfController(nominal, cfg), args)
+        print(json.dumps({"setting": label, **result}), flush=True)
 
 
 if __name__ == "__main__":

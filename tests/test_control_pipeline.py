@@ -287,12 +287,12 @@ def test_observation_holds_only_declared_inputs():
 
 
 def test_registry_names_real_controllers_only():
-    assert registry.names() == ["apf", "nominal", "ours"]
+    assert registry.names() == ["apf", "mppi", "nominal", "ours"]
     assert registry.spec("nominal").needs == frozenset() and not registry.spec("nominal").requires_policy
     assert registry.spec("apf").needs == {"ground_truth"} and not registry.spec("apf").requires_policy
     ours = registry.spec("ours")
     assert ours.needs == {"latent", "critic"} and ours.requires_policy
-    with pytest.raises(ValueError, match="known: \\['apf', 'nominal', 'ours'\\]"):
+    with pytest.raises(ValueError, match="known: \\['apf', 'mppi', 'nominal', 'ours'\\]"):
         registry.spec("end_to_end")
     for name in registry.names():
         pipe = make_pipeline(name)

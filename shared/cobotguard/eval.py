@@ -63,6 +63,16 @@ class EvalRunner:
                              "stack (perception and policy models)")
         self.stack = stack
 
+    def use(self, controller) -> EvalRunner:
+        """Drive with ``controller`` instead of the registry's default build of the same entry (another config of
+        it, for the gain sweeps in ``bench/``): it must be that entry's controller (name and inputs)."""
+        old = self.pipeline.controller
+        if (controller.name, controller.needs, registry.requires_policy(controller)) != (
+                old.name, old.needs, registry.requires_policy(old)):
+            raise ValueError(f"controller {controller.name!r} is not the registry's {old.name!r}")
+        self.pipeline.controller = controller
+        return self
+
     @property
     def perception(self) -> list[str]:
         return sorted(self.observe.needs)

@@ -37,9 +37,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from cobotguard.control.distance import scene_distances
+from cobotguard.control.ground_truth import GroundTruthBaseline
 from cobotguard.control.observation import Observation
-from cobotguard.geometry import make_T, rpy_to_matrix
-from cobotguard.interface.commands import Goal, Tool
+from cobotguard.interface.commands import Tool
 from cobotguard.robot.spheres import link_spheres
 from cobotguard.robot.table import INDY7, RobotTable
 from cobotguard.scenario import Obstacle
@@ -188,50 +188,29 @@ def _tangents(v: np.ndarray, n: np.ndarray) -> np.ndarray:
     return np.where(norm > 1e-9, t / np.maximum(norm, 1e-9), 0.0)
 
 
-class ApfController:
+class ApfController(GroundTruthBaseline):
     """Registry entry ``apf``: the APF baseline on ground-truth obstacles."""
 
     name = "apf"
     active = "apf"  # the name reported as the active controller while this one drives the arm
-    needs: frozenset[str] = frozenset({"ground_truth"})
-    requires_policy = False
 
     def __init__(self, nominal: NominalIk, cfg: ApfConfig | None = None):
+        super().__init__(nominal.robot)
         self.cfg = cfg or ApfConfig()
         self.dt_s = nominal.dt_s
-        self.robot = nominal.robot
         self.apf = Apf(self.cfg, nominal.kin, nominal.robot)
-        self._goal: Goal | None = None
-        self._T_goal: np.ndarray | None = None
         self.last: ApfTerms | None = None
 
     def reset(self) -> None:
         self.last = None
 
-    def _goal_pose(self, goal: Goal) -> np.ndarray | None:
-        if goal != self._goal:
-            p, rpy = np.asarray(goal.position, dtype=float), np.asarray(goal.rpy, dtype=float)
-            lo, hi = np.asarray(self.robot.goal_lower_m), np.asarray(self.robot.goal_upper_m)
-            ok = np.all(np.isfinite(p)) and np.all(np.isfinite(rpy)) and np.all((lo <= p) & (p <= hi))
-            self._goal, self._T_goal = goal, make_T(rpy_to_matrix(rpy), p) if ok else None
-        return self._T_goal
-
     def act(self, obs: Observation, q_ref_rad: np.ndarray) -> np.ndarray | None:
-        gt = obs.input("ground_truth")
-        if gt is None or gt.age_s(obs.now_s) > self.cfg.ground_truth_max_age_s or obs.command.goal is None:
+        inputs = self.inputs(obs, self.cfg.ground_truth_max_age_s)
+        if inputs is None:
             return None
-        obstacles = tuple(gt.value)
-        if not all(_finite(ob) for ob in obstacles):
-            return None
-        T_goal = self._goal_pose(obs.command.goal)
-        if T_goal is None:
-            return None
+        obstacles, T_goal = inputs
         tool = obs.command.tool if obs.command.mode == "protective" else None
         self.last = self.apf.terms(q_ref_rad, T_goal, obstacles, tool)
         if not np.all(np.isfinite(self.last.qd_rad_s)):
             return None
         return np.asarray(q_ref_rad, dtype=float) + self.last.qd_rad_s * self.dt_s
-
-
-def _finite(ob: Obstacle) -> bool:
-    return bool(np.all(np.isfinite(ob.position)) and np.all(np.isfinite(ob.size)) and np.isfinite(ob.yaw))

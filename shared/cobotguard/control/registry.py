@@ -59,6 +59,12 @@ def _apf(nominal: NominalIk) -> Controller:
     return ApfController(nominal)
 
 
+def _mppi(nominal: NominalIk) -> Controller:
+    from cobotguard.control.mppi import MppiController  # torch: only where mppi is chosen
+
+    return MppiController(nominal)
+
+
 def _ours(nominal: NominalIk) -> Controller:
     from cobotguard.control.ours import PolicySwitchController
 
@@ -71,6 +77,8 @@ CONTROLLERS: dict[str, ControllerSpec] = {
         ControllerSpec("nominal", "differential IK with iterative refinement (no perception)", frozenset(), _nominal),
         ControllerSpec("apf", "artificial potential field (Khatib 1986) on ground-truth obstacles (privileged)",
                        frozenset({"ground_truth"}), _apf),
+        ControllerSpec("mppi", "sampling MPC in the style of STORM (4000 samples, 0.5 s) on ground-truth obstacles "
+                       "(privileged)", frozenset({"ground_truth"}), _mppi),
         ControllerSpec("ours", "P3O policy + safety critic switch (Eq. 3) + IK refinement",
                        frozenset({"latent", "critic"}), _ours, requires_policy=True),
     )
@@ -80,6 +88,7 @@ CONTROLLERS: dict[str, ControllerSpec] = {
 ACTIVE_LABELS: dict[str, str] = {
     "ik": "IK (nominal, or refining the policy target)",
     "apf": "APF (potential field on ground truth)",
+    "mppi": "MPPI (sampling MPC on ground truth)",
     "policy": "RL policy (critic ≥ threshold)",
     "hold": "hold (stopped / no state / no goal / policy or critic stale)",
 }

@@ -1,0 +1,131 @@
+"""Signed distances from points to the sim's obstacle shapes and the table top, batched in torch over samples
+and horizon steps, for the MPPI baseline's collision cost (:mod:`cobotguard.control.mppi_costs`).
+
+The same shapes and sign as :mod:`cobotguard.control.distance` (numpy, with normals, for APF) and
+:mod:`cobotguard.sim.esdf`: negative inside, the exact Euclidean distance outside, the depth to the nearest face
+inside; ``tests/test_mppi.py`` pins these to ``control/distance.py``. MPPI needs no gradient, so no normals.
+
+Moving obstacles: :class:`SceneTensors` keeps each obstacle's centre now and its velocity; a query at horizon
+times ``t_s`` (H,) moves the centres along their velocity (the ground truth's constant-velocity model), or keeps
+them where they are when the scene was built with ``predict_motion=False``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from cobotguard.robot.table import TableTop
+from cobotguard.scenario import Obstacle
+
+
+def _combine(qx: torch.Tensor, qy: torch.Tensor, qz: torch.Tensor | None = None) -> torch.Tensor:
+    """Per-axis ``|p_local| - h`` -> signed distance of the box (or, without ``qz``, the slab) they describe:
+    the length of the positive parts outside, the largest (negative) one inside."""
+    if qz is None:
+        return torch.hypot(qx.clamp(min=0.0), qy.clamp(min=0.0)) + torch.maximum(qx, qy).clamp(max=0.0)
+    outside = (qx.clamp(min=0.0).square() + qy.clamp(min=0.0).square() + qz.clamp(min=0.0).square()).sqrt()
+    return outside + torch.maximum(torch.maximum(qx, qy), qz).clamp(max=0.0)
+
+
+def _box(x, y, z, centre: torch.Tensor, half: torch.Tensor, yaw: torch.Tensor | None) -> torch.Tensor:
+    """Components (...) of the points, centre (..., 3) broadcastable -> signed distance to the box; ``yaw`` None:
+    axis-aligned (the table top)."""
+    dx, dy = x - centre[..., 0], y - centre[..., 1]
+    if yaw is not None:  # the point in the box frame: R_z(-yaw) d
+        c, s = torch.cos(yaw), torch.sin(yaw)
+        dx, dy = c * dx + s * dy, c * dy - s * dx
+    return _combine(dx.abs() - half[0], dy.abs() - half[1], (z - centre[..., 2]).abs() - half[2])
+
+
+def _cylinder(x, y, z, centre: torch.Tensor, radius: torch.Tensor, half_height: torch.Tensor) -> torch.Tensor:
+    """The box case in the (radial, z) half-plane of an upright cylinder."""
+    return _combine(torch.hypot(x - centre[..., 0], y - centre[..., 1]) - radius,
+                    (z - centre[..., 2]).abs() - half_height)
+
+
+def box_sdf(points: torch.Tensor, centre: torch.Tensor, half: torch.Tensor, yaw: float | torch.Tensor = 0.0
+            ) -> torch.Tensor:
+    """Points (..., 3) [m] -> signed distance (...) to a box: centre (..., 3) broadcastable to the points, half
+    sizes (3,), rotated ``yaw`` rad about z."""
+    yaw = torch.as_tensor(yaw, device=points.device, dtype=points.dtype)
+    return _box(*points.unbind(-1), centre, half, yaw)
+
+
+def cylinder_sdf(points: torch.Tensor, centre: torch.Tensor, radius: float | torch.Tensor,
+                 half_height: float | torch.Tensor) -> torch.Tensor:
+    """Points (..., 3) [m] -> signed distance (...) to an upright cylinder (centre (..., 3) broadcastable, radius,
+    half its height)."""
+    kw = dict(device=points.device, dtype=points.dtype)
+    return _cylinder(*points.unbind(-1), centre, torch.as_tensor(radius, **kw), torch.as_tensor(half_height, **kw))
+
+
+@dataclass(frozen=True)
+class SceneTensors:
+    """The obstacles and the table top as tensors on one device. Boxes: centre now ``box_c`` (Mb, 3), velocity
+    ``box_v`` (Mb, 3) [m/s], half sizes ``box_h`` (Mb, 3), yaw ``box_yaw`` (Mb,); cylinders likewise with radius
+    ``cyl_r`` and half height ``cyl_hh``; the table as a box (centre, half sizes), or None."""
+
+    box_c: torch.Tensor
+    box_v: torch.Tensor
+    box_h: torch.Tensor
+    box_yaw: torch.Tensor
+    cyl_c: torch.Tensor
+    cyl_v: torch.Tensor
+    cyl_r: torch.Tensor
+    cyl_hh: torch.Tensor
+    table: tuple[torch.Tensor, torch.Tensor] | None
+
+    @property
+    def shapes(self) -> int:
+        return len(self.box_c) + len(self.cyl_c) + (self.table is not None)
+
+
+def scene_tensors(obstacles: Sequence[Obstacle], table: TableTop | None, device: torch.device | str,
+                  dtype: torch.dtype, predict_motion: bool = True) -> SceneTensors:
+    """Obstacles as they are now (``position`` = the current centre, ``velocity`` their ground-truth velocity)
+    -> :class:`SceneTensors`; ``predict_motion=False`` zeroes the velocities (each obstacle stays put over the
+    horizon)."""
+    def t(x, shape):
+        return torch.tensor(np.asarray(x, dtype=float).reshape(shape), device=device, dtype=dtype)
+
+    boxes = [ob for ob in obstacles if ob.shape == "box"]
+    cyls = [ob for ob in obstacles if ob.shape == "cylinder"]
+    scale = 1.0 if predict_motion else 0.0
+    tab = None
+    if table is not None:
+        lo, hi = np.asarray(table.lower_m), np.asarray(table.upper_m)
+        tab = (t((lo + hi) / 2.0, (3,)), t((hi - lo) / 2.0, (3,)))
+    return SceneTensors(
+        box_c=t([ob.position for ob in boxes], (-1, 3)), box_v=t([ob.velocity for ob in boxes], (-1, 3)) * scale,
+        box_h=t([np.asarray(ob.size) / 2.0 for ob in boxes], (-1, 3)), box_yaw=t([ob.yaw for ob in boxes], (-1,)),
+        cyl_c=t([ob.position for ob in cyls], (-1, 3)), cyl_v=t([ob.velocity for ob in cyls], (-1, 3)) * scale,
+        cyl_r=t([ob.size[0] for ob in cyls], (-1,)), cyl_hh=t([ob.size[1] / 2.0 for ob in cyls], (-1,)),
+        table=tab)
+
+
+def scene_min_sdf(points: torch.Tensor, scene: SceneTensors, t_s: torch.Tensor, table_mask: torch.Tensor | None = None
+                  ) -> torch.Tensor:
+    """Points (N, H, P, 3) at horizon times ``t_s`` (H,) [s from now] -> the smallest signed distance (N, H, P) to
+    any shape, each obstacle at ``c + v t``; +inf where no shape is. ``table_mask`` (P,) bool: the points that
+    the table top counts for (default all).
+
+    One shape at a time, keeping a running minimum: the (N, H, P) temporaries stay the only large tensors."""
+    x, y, z = points.permute(3, 0, 1, 2).contiguous()  # each (N, H, P), contiguous for the element-wise passes
+    out = torch.full_like(x, float("inf"))
+    tt = t_s.view(-1, 1, 1)  # (H, 1, 1) against centres (3,): (H, 1, 3), broadcast over (N, H, P)
+    for i in range(len(scene.box_c)):
+        c = (scene.box_c[i] + scene.box_v[i] * tt).unsqueeze(0)  # (1, H, 1, 3)
+        out = torch.minimum(out, _box(x, y, z, c, scene.box_h[i], scene.box_yaw[i]))
+    for i in range(len(scene.cyl_c)):
+        c = (scene.cyl_c[i] + scene.cyl_v[i] * tt).unsqueeze(0)
+        out = torch.minimum(out, _cylinder(x, y, z, c, scene.cyl_r[i], scene.cyl_hh[i]))
+    if scene.table is not None:
+        d = _box(x, y, z, scene.table[0], scene.table[1], None)
+        if table_mask is not None:
+            d = torch.where(table_mask, d, torch.full_like(d, float("inf")))
+        out = torch.minimum(out, d)
+    return out
