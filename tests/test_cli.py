@@ -147,3 +147,28 @@ def test_launch_send_status_and_clean_shutdown(tmp_path):
     assert "[launch] ik restarted (restart 1)" in out and "[launch] router restarted (restart 1)" in out, out
     assert p.returncode == 0
     time.sleep(0.2)
+
+
+@pytest.mark.slow
+def test_bench_latency_with_the_learned_stack(tmp_path):
+    """``cobotguard bench-latency --launch`` with both model files starts perception and the policy beside router,
+    sim and ik (``--controller ours``) and reports the chain from each depth frame to the joint command; the two
+    model options go together."""
+    from cobotguard.learn.perception import PerceptionNet, save_model
+    from cobotguard.learn.policy import Actor, PolicyConfig, save_policy
+
+    save_model(tmp_path / "perception.pt", PerceptionNet(), {"camera_stride": 4.0, "camera_period_steps": 3})
+    save_policy(tmp_path / "policy.pt", Actor(PolicyConfig(latent_dim=128)), {})
+    bad = run("bench-latency", "--perception-model", str(tmp_path / "perception.pt"))
+    assert bad.returncode == 2 and "go together" in bad.stderr
+    r = subprocess.run([*CLI, "bench-latency", "--launch", "--seconds", "6", "--perception-model",
+                        str(tmp_path / "perception.pt"), "--policy-model", str(tmp_path / "policy.pt"), "--json",
+                        str(tmp_path / "lat.json")], capture_output=True, text=True, timeout=180, cwd=tmp_path,
+                       env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)))
+    assert r.returncode == 0, r.stderr[-3000:]
+    rep = json.loads((tmp_path / "lat.json").read_text())
+    chain = rep["learned_chain_ms"]
+    assert chain["frame->received"]["n"] > 30 and chain["frame->latent"]["n"] > 10, chain
+    assert chain["frame->target"]["n"] > 10 and chain["frame->command"]["n"] > 10, chain
+    assert chain["frame->received"]["p50"] < chain["frame->latent"]["p50"] < chain["frame->command"]["p50"]
+    assert rep["models"]["policy"].endswith("policy.pt") and rep["joint_command"]["n"] > 100

@@ -8,10 +8,17 @@ Measured on every JointCommand (the ik output) that a subscriber sees:
 - ``ik->robot``: receipt time here - ``cmd.stamp`` (command transit to a robot-side subscriber);
 - ``end-to-end``: receipt time here - ``cmd.origin_stamp`` (sensor frame -> command at the robot).
 Rates and missed ticks (sequence gaps and arrival gaps > 1.5 periods) for joint state and commands.
+With the learned stack running (perception and policy), the chain from each depth frame (its stamp, the origin
+stamp the latent and the policy target carry) to the robot: ``frame->received`` (the frame's own receipt here:
+render or exposure, encoding and transit; the stamp is taken when the frame is captured), ``frame->latent`` and
+``frame->target`` (first receipt here of a latent / target of that origin), ``frame->command`` (the first joint
+command received after that target), ``received->command`` (the same from the frame's receipt: what the learned
+stack and the ik add) and ``target->command`` (the wait for the ik's next tick, which runs on joint state).
 Baseline in the same run: a raw Zenoh ping-pong through the same router with a payload of the same size,
 so the report also gives our pipeline's one-way latency as a ratio of the bus's own one-way floor.
-With ``--launch`` it starts router + sim + ik itself on a free port, with a goal sequence that keeps the
-arm moving; otherwise it attaches to a running system (``make demo``).
+With ``--launch`` it starts router + sim + ik itself on a free port (and perception + policy with
+``--perception-model`` and ``--policy-model``, the ik then ``--controller ours``), with a goal sequence that keeps
+the arm moving; otherwise it attaches to a running system (``make demo``).
 """
 
 from __future__ import annotations
@@ -98,6 +105,37 @@ def measure(cfg: BusConfig, seconds: float, goals: list[list[float]] | None) -> 
     depth_stats = StreamStats(1 / 15)
     controllers: dict[str, int] = {}
     cmd_size = [0]
+    lock = threading.Lock()
+    latent_at: dict[int, int] = {}  # frame origin -> first receipt here [ns] of a latent / target of that origin
+    target_at: dict[int, int] = {}
+    pending: list[int] = []  # origins whose target came and whose first command after it has not
+    received_at: dict[int, int] = {}  # frame stamp -> its receipt here [ns]
+    chain: dict[str, list[int]] = {"frame->received": [], "frame->latent": [], "frame->target": [],
+                                   "frame->command": [], "received->command": [], "target->command": []}
+
+    def first(store: dict[int, int], key: str, s) -> int | None:
+        now = time.time_ns()
+        try:
+            o = M.decode_stream(key, s.payload.to_bytes()).header.origin_stamp_ns
+        except M.DecodeError:
+            return None
+        with lock:
+            if not o or o in store:
+                return None
+            store[o] = now
+        return o
+
+    def on_latent(s):
+        o = first(latent_at, "latent", s)
+        if o is not None:
+            chain["frame->latent"].append(latent_at[o] - o)
+
+    def on_target(s):
+        o = first(target_at, "policy_target", s)
+        if o is not None:
+            chain["frame->target"].append(target_at[o] - o)
+            with lock:
+                pending.append(o)
 
     def on_cmd(s):
         now = time.time_ns()
@@ -111,17 +149,29 @@ def measure(cfg: BusConfig, seconds: float, goals: list[list[float]] | None) -> 
             hop_ik.append(h.stamp_ns - h.origin_stamp_ns)
             e2e.append(now - h.origin_stamp_ns)
         hop_robot.append(now - h.stamp_ns)
+        with lock:
+            done, pending[:] = list(pending), []
+        for o in done:
+            chain["frame->command"].append(now - o)
+            chain["target->command"].append(now - target_at[o])
+            if o in received_at:
+                chain["received->command"].append(now - received_at[o])
 
     def on_js(s):
         js = M.decode(M.JointState, s.payload.to_bytes())
         js_stats.add(js.header.seq, time.monotonic())
 
     def on_depth(s):
+        now = time.time_ns()
         f = M.decode(M.DepthFrame, s.payload.to_bytes())
         depth_stats.add(f.header.seq, time.monotonic())
+        with lock:
+            received_at[f.header.stamp_ns] = now
+        chain["frame->received"].append(now - f.header.stamp_ns)
 
     subs = [session.declare_subscriber(keys.joint_command, on_cmd), session.declare_subscriber(keys.joint_state, on_js),
-            session.declare_subscriber(keys.depth, on_depth)]
+            session.declare_subscriber(keys.depth, on_depth), session.declare_subscriber(keys.latent, on_latent),
+            session.declare_subscriber(keys.policy_target, on_target)]
     time.sleep(1.0)
     t_end = time.time() + seconds
     i = 0
@@ -136,6 +186,7 @@ def measure(cfg: BusConfig, seconds: float, goals: list[list[float]] | None) -> 
     return {
         "seconds": seconds,
         "hops_ms": {"state->ik": _stats_ms(hop_ik), "ik->robot": _stats_ms(hop_robot), "end_to_end": _stats_ms(e2e)},
+        "learned_chain_ms": {k: _stats_ms(v) for k, v in chain.items()},
         "joint_state": js_stats.summary(),
         "joint_command": cmd_stats.summary(),
         "depth": depth_stats.summary(),
@@ -147,22 +198,31 @@ def measure(cfg: BusConfig, seconds: float, goals: list[list[float]] | None) -> 
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="cobotguard bench-latency", description=__doc__.splitlines()[0])
     ap.add_argument("--launch", action="store_true", help="start router + sim + ik on a free port first")
+    ap.add_argument("--perception-model", type=Path, default=None,
+                    help="with --launch: also start perception on this model (and --policy-model)")
+    ap.add_argument("--policy-model", type=Path, default=None, help="with --launch: also start the policy on it")
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--json", type=Path, default=None, help="also write the report here")
     a = ap.parse_args(argv)
+    if (a.perception_model is None) != (a.policy_model is None) or (a.perception_model and not a.launch):
+        ap.error("--perception-model and --policy-model go together, with --launch")
+    learned = a.perception_model is not None
+    args = {"perception": ["--model", str(a.perception_model)],
+            "policy": ["--model", str(a.policy_model), "--perception-model", str(a.perception_model)],
+            "ik": ["--controller", "ours"]} if learned else {}
     procs = []
     if a.launch:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         os.environ["COBOTGUARD_ZENOH_CONNECT"] = endpoint
         logs = Path("runs/bench")
         logs.mkdir(parents=True, exist_ok=True)
-        for name in ("router", "sim", "ik"):
+        for name in ("router", "sim", "ik") + (("perception", "policy") if learned else ()):
             env = dict(os.environ, PYTHONUNBUFFERED="1")
             if name == "router":
                 env["COBOTGUARD_ZENOH_LISTEN"] = endpoint
-            procs.append(start_service(name, [], env, logs, log_mode="wb"))
+            procs.append(start_service(name, args.get(name, []), env, logs, log_mode="wb"))
             time.sleep(1.0 if name == "router" else 0.2)
-        time.sleep(4.0)
+        time.sleep(15.0 if learned else 4.0)  # torch, Warp's kernels and the models load
     cfg = BusConfig.from_env()
     try:
         report = measure(cfg, a.seconds, GOALS)
@@ -172,6 +232,8 @@ def main(argv: list[str]) -> int:
         if base.get("n") and e2e.get("n"):
             report["ratio_end_to_end_vs_two_bus_hops_p50"] = round(e2e["p50"] / (2 * base["p50"]), 2)
         report["machine"] = {"cpus": os.cpu_count(), "python": sys.version.split()[0]}
+        if learned:
+            report["models"] = {"perception": str(a.perception_model), "policy": str(a.policy_model)}
     finally:
         for p in reversed(procs):
             p.terminate()
