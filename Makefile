@@ -13,6 +13,9 @@ $(STAMP): pyproject.toml setup.py
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[$(EXTRAS)]'
+	@nodeps=$$($(PYTHON) docker/requirements.py pyproject.toml $(EXTRAS) --no-deps); if [ -n "$$nodeps" ]; then \
+	  echo "== without their dependencies (pyproject.toml [tool.cobotguard.no-deps]): $$nodeps"; \
+	  $(BIN)/pip install -q --no-deps $$nodeps; fi
 	@touch $(STAMP)
 
 setup: $(STAMP) system-deps
@@ -85,9 +88,12 @@ DOCKER_BASE_IMAGE ?= python:3.11-slim-bookworm
 COMPOSE ?= $(shell docker compose version >/dev/null 2>&1 && echo "docker compose" || echo docker-compose)
 COMPOSE_PROJECT ?= cobotguard
 # Images to build (docker/Dockerfile targets) and the extras their wheels come from; rerun-sdk is left out
-# of the images (offline viewing only, ~500 MB).
-DOCKER_TARGETS ?= core ui
-DOCKER_EXTRAS ?= ui
+# of the images (offline viewing only, ~500 MB). ARM=real: the Indy7 bridge in place of the sim (its image, the
+# `real` profile, the sim scaled to 0; docs/real_robot.md).
+ARM ?= sim
+REAL := $(filter real,$(ARM))
+DOCKER_TARGETS ?= core ui $(if $(REAL),bridge)
+DOCKER_EXTRAS ?= ui$(if $(REAL),$(comma)bridge)
 DOCKER_EXCLUDE ?= rerun-sdk
 WHEELS := docker/wheels
 # Wheels for the image's Python (3.11, manylinux x86_64), whatever the host's Python is.
@@ -111,6 +117,8 @@ $(WHEELS_STAMP): pyproject.toml docker/requirements.py
 	@echo "== filling $(WHEELS) (pip download)"
 	$(PYTHON) docker/requirements.py pyproject.toml $(DOCKER_EXTRAS) --exclude "$(DOCKER_EXCLUDE)" > $(WHEELS)/requirements.txt
 	$(HOST_PIP) download -q -d $(WHEELS) $(WHEEL_TARGET) -r $(WHEELS)/requirements.txt "setuptools>=68" wheel
+	@nodeps=$$($(PYTHON) docker/requirements.py pyproject.toml $(DOCKER_EXTRAS) --no-deps); [ -z "$$nodeps" ] || \
+	  $(HOST_PIP) download -q --no-deps -d $(WHEELS) $(WHEEL_TARGET) $$nodeps
 	@touch $@
 
 # Rebuilt when a file that goes into the image changed (or the image is gone): even a fully cached
@@ -126,7 +134,7 @@ docker/.image-%: $(DOCKER_SOURCES) $(WHEELS_STAMP)
 	@touch $@
 
 docker-up: docker-build
-	$(COMPOSE) -p $(COMPOSE_PROJECT) up -d
+	$(COMPOSE) -p $(COMPOSE_PROJECT) $(if $(REAL),--profile real) up -d $(if $(REAL),--scale sim=0)
 	@docker/wait-healthy.sh $(COMPOSE) -p $(COMPOSE_PROJECT)
 
 docker-down:

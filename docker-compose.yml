@@ -14,8 +14,9 @@
 #   COBOTGUARD_DASHBOARD_PORT host port of the dashboard, on 127.0.0.1 only (default 8080)
 #   BASE_IMAGE                base of every image (default: the public python:3.11-slim-bookworm; on machines
 #                             without a registry `make docker-base` builds a local image under that name)
-# Profiles: (none) the nodes of the graph that need no GPU; `gpu` adds the torch nodes (perception, policy) once
-# they exist; `real` adds the hardware bridge (slot at the end).
+# Profiles: (none) the nodes of the graph that need no GPU, with the sim; `gpu` adds the torch nodes (perception,
+# policy); `real` adds the Indy7 bridge, which runs *in place of* the sim: `--profile real up -d --scale sim=0`
+# (what `make docker-up ARM=real` runs; the bridge refuses to move while a sim is alive on the bus).
 #
 # Topology (Zenoh): the router is found by its service name; every other service is a peer that connects to it,
 # listens on all container interfaces (peers gossip their locators through the router and connect to each
@@ -87,6 +88,19 @@ services:
     depends_on: *needs-router
     healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "sim", "--quiet"] }
 
+  # indy7_bridge (image bridge: core + the bridge extra, neuromeka without its pins) runs in the real profile
+  # only, in place of the sim: `make docker-up ARM=real` (compose `--profile real up -d --scale sim=0`). The
+  # controller's address goes in COBOTGUARD_INDY7_BRIDGE_ARGS='--robot-ip 192.168.0.10' (docs/real_robot.md). It
+  # refuses to move while a sim is alive on the bus.
+  indy7_bridge:
+    <<: *service
+    image: cobotguard:bridge
+    build: { <<: *build, target: bridge }
+    profiles: ["real"]
+    command: indy7_bridge ${COBOTGUARD_INDY7_BRIDGE_ARGS:-}
+    depends_on: *needs-router
+    healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "indy7_bridge", "--quiet"] }
+
   # ik needs no sim to start: without joint state it holds, and picks the arm up when the state appears. It runs
   # the nominal controller; with the gpu profile (perception and policy) set COBOTGUARD_IK_ARGS='--controller
   # ours' (`cobotguard launch` does so itself when both model files exist).
@@ -148,14 +162,8 @@ services:
     depends_on: *needs-router
     healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "recorder", "--quiet"] }
 
-  # Slot, profile `real`: the Indy7 hardware bridge, in place of the sim (a node of the graph once it exists):
-  #   docker-compose --profile real up -d router ik bridge
-  # bridge:
-  #   <<: *service
-  #   profiles: ["real"]
-  #   command: bridge ${COBOTGUARD_BRIDGE_ARGS:-}  # e.g. the robot controller's address
-  #   depends_on: *needs-router
-  #   healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "bridge", "--quiet"] }
+  # Slot, profile `real`: the RealSense depth bridge, in place of the sim's camera (a node of the graph once it
+  # exists).
 
 volumes:
   recordings:

@@ -2,7 +2,8 @@
 #
 #   core   router, sim, ik (and every service that needs only the base dependencies): no torch, no viser
 #   ui     core + the `ui` extra less rerun-sdk (dashboard, recorder; rerun is for offline viewing)
-#   learn  core + the `learn` extra (perception, policy; torch)   -- built once those services land
+#   bridge core + the `bridge` extra and neuromeka without its pins (indy7_bridge; compose profile `real`)
+#   learn  core + the `learn` extra (perception, policy; torch)
 #
 # Each service runs the same image with its own command (`cobotguard <service>`), set in docker-compose.yml.
 #
@@ -66,6 +67,17 @@ RUN sh /docker/install.sh deps /src/pyproject.toml ui "$UI_EXCLUDE" && sh /docke
 
 FROM runtime AS ui
 COPY --from=build-ui /opt/venv /opt/venv
+COPY --from=build-app /opt/app/ /
+
+# The Indy7 bridge: the extra, then the packages installed without their dependencies (pyproject.toml
+# [tool.cobotguard.no-deps]: neuromeka's own pins would downgrade numpy and protobuf). Before `learn` in the file,
+# so building the bridge never builds torch; building `learn` passes through here (DOCKER_EXTRAS needs `bridge`).
+FROM build AS build-bridge
+RUN sh /docker/install.sh deps /src/pyproject.toml bridge && sh /docker/install.sh nodeps /src/pyproject.toml bridge \
+    && sh /docker/install.sh slim
+
+FROM runtime AS bridge
+COPY --from=build-bridge /opt/venv /opt/venv
 COPY --from=build-app /opt/app/ /
 
 FROM build AS build-learn

@@ -2,6 +2,7 @@
 # Steps of the image build (docker/Dockerfile), kept here because the classic builder has no heredocs.
 #   install.sh deps PYPROJECT [EXTRA [EXCLUDE]]   pinned requirements of the package (or of one extra,
 #                                                 less the comma-separated EXCLUDE names)
+#   install.sh nodeps PYPROJECT EXTRA   the extra's packages that install without their dependencies
 #   install.sh self SRC                 the cobotguard package itself, no dependencies
 #   install.sh stage DIR                copy the installed package's files (its RECORD) under DIR, same paths
 #   install.sh slim                     drop what a runtime never reads (headers, tests, pip caches)
@@ -24,6 +25,11 @@ case "$1" in
     fi
     # shellcheck disable=SC2086
     pip install -q $index -r /tmp/req.txt
+    ;;
+  nodeps)
+    reqs=$(python3 /docker/requirements.py "$2" "$3" --no-deps)
+    # shellcheck disable=SC2086
+    [ -z "$reqs" ] || pip install -q $index --no-deps $reqs
     ;;
   self)
     # Build isolation would fetch setuptools again: use the wheelhouse/PyPI one once, explicitly.

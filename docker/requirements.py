@@ -3,7 +3,10 @@
 pyproject.toml stays the only place where versions are pinned: the image build installs from this list, and
 `make docker-wheels` fills the host wheelhouse from the same list.
 
-usage: python3 docker/requirements.py [PYPROJECT] [EXTRA ...] [--exclude NAME ...]
+usage: python3 docker/requirements.py [PYPROJECT] [EXTRA ...] [--exclude NAME ...] [--no-deps]
+
+``--no-deps``: instead, the packages of those extras that are installed with ``pip install --no-deps``
+(``[tool.cobotguard.no-deps]``: a client whose own pins would downgrade the stack; none for the base).
 """
 
 from __future__ import annotations
@@ -19,16 +22,17 @@ def _name(req: str) -> str:
     return req.lower().replace("_", "-")
 
 
-def requirements(pyproject: Path, extras: list[str], exclude: tuple[str, ...] = ()) -> list[str]:
-    project = tomllib.loads(pyproject.read_text())["project"]
-    out = list(project["dependencies"])
+def _expand(pyproject: Path, extras: list[str]) -> tuple[dict, list[str], list[str]]:
+    """(the parsed file, the extras with those they pull in, in order, the extras' own requirement lines)."""
+    data = tomllib.loads(pyproject.read_text())
+    project = data["project"]
     optional = project.get("optional-dependencies", {})
-    pending, seen = list(extras), set()
+    pending, seen, reqs = list(extras), [], []
     while pending:
         extra = pending.pop()
         if extra in seen:
             continue
-        seen.add(extra)
+        seen.append(extra)
         if extra not in optional:
             raise SystemExit(f"requirements.py: no extra {extra!r} in {pyproject}; have {sorted(optional)}")
         for req in optional[extra]:
@@ -36,9 +40,22 @@ def requirements(pyproject: Path, extras: list[str], exclude: tuple[str, ...] = 
             if req.startswith(project["name"] + "["):
                 pending.extend(e.strip() for e in req[req.index("[") + 1 : req.index("]")].split(","))
             else:
-                out.append(req)
+                reqs.append(req)
+    return data, seen, reqs
+
+
+def requirements(pyproject: Path, extras: list[str], exclude: tuple[str, ...] = ()) -> list[str]:
+    data, _seen, reqs = _expand(pyproject, extras)
+    out = list(data["project"]["dependencies"]) + reqs
     drop = {_name(e) for e in exclude}
     return [r for r in dict.fromkeys(out) if _name(r) not in drop]
+
+
+def no_deps(pyproject: Path, extras: list[str]) -> list[str]:
+    """The ``[tool.cobotguard.no-deps]`` packages of ``extras`` (and the extras they pull in)."""
+    data, seen, _reqs = _expand(pyproject, extras)
+    table = data.get("tool", {}).get("cobotguard", {}).get("no-deps", {})
+    return list(dict.fromkeys(r for e in seen for r in table.get(e, ())))
 
 
 if __name__ == "__main__":
@@ -49,4 +66,6 @@ if __name__ == "__main__":
         i = args.index("--exclude")
         exclude += [e for e in args[i + 1].split(",") if e]
         del args[i : i + 2]
-    print("\n".join(requirements(path, [e for a in args for e in a.split(",") if e], tuple(exclude))))
+    flag = "--no-deps" in args
+    extras = [e for a in args if a != "--no-deps" for e in a.split(",") if e]
+    print("\n".join(no_deps(path, extras) if flag else requirements(path, extras, tuple(exclude))))

@@ -32,3 +32,20 @@ def test_config_is_validated():
         GuardConfig(max_jump_rad=0.0)
     with pytest.raises(ValueError, match="reset_grace_s"):
         GuardConfig(reset_grace_s=-1.0)
+
+
+def test_a_target_outside_the_joint_limits_is_refused_never_clamped_and_never_quiet():
+    from cobotguard.robot.table import INDY7
+
+    g = CommandGuard(GuardConfig(reset_grace_s=10.0), now_s=0.0)
+    near = INDY7.upper_rad - 0.01
+    assert g.check(near, near - 0.05, now_s=0.5).accept  # inside, within the jump limit
+    beyond = near.copy()
+    beyond[5] = INDY7.upper_rad[5] + 0.005  # 5 mrad past joint5's +215 deg: a small step, still refused
+    v = g.check(beyond, near, now_s=0.5)
+    assert not v.accept and not v.quiet and v.kind == "joint_limit" and "joint5" in v.reason
+    low = INDY7.lower_rad.copy()
+    low[0] -= 1e-6
+    assert g.check(low, INDY7.lower_rad, now_s=5.0).kind == "joint_limit"
+    assert g.check(INDY7.lower_rad, INDY7.lower_rad + 0.1, now_s=5.0).accept  # the limit itself is inside
+    assert g.check(Q0 + 0.5, Q0, now_s=5.0).kind == "joint_command_jump"

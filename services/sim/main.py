@@ -107,7 +107,7 @@ class SimNode:
             if verdict.quiet:
                 log.info("%s (just after an episode reset)", verdict.reason)
             else:
-                self.events.error("joint_command_jump", verdict.reason)
+                self.events.error(verdict.kind, verdict.reason)
 
     def on_command_state(self, payload: bytes) -> None:
         try:

@@ -47,7 +47,10 @@ class NodeSpec:
     image: str = "core"
     """Compose image ``cobotguard:<image>`` = docker/Dockerfile target: core (no torch), ui (viser, rerun), learn."""
     profile: str = ""
-    """Compose profile that enables it ("gpu": reserves an NVIDIA GPU); "" = always."""
+    """Compose profile that enables it ("gpu": reserves an NVIDIA GPU; "real": the hardware bridge); "" = always."""
+    arm: str = ""
+    """"sim" or "real": the node runs only with that arm (``cobotguard launch --arm``; in compose, the real arm is
+    profile ``real`` with ``--scale sim=0``, see ``make docker-up ARM=real``); "" = with either."""
     compose_args: tuple[str, ...] = ()
     """Arguments in compose only (a container binds all interfaces)."""
     ports: tuple[str, ...] = ()
@@ -109,7 +112,16 @@ _STATUS_QUERIES = ("status", "sim_status", "recorder_start", "recorder_stop", "r
 NODES: tuple[NodeSpec, ...] = (
     NodeSpec("router", "Zenoh router (a Python session in router mode)", reads=(), writes=(), router=True),
     NodeSpec("sim", "MuJoCo Indy7, depth camera, obstacles, scenarios",
-             reads=("joint_command", "command_state", "scenario"), writes=("joint_state", "depth", "sim_status")),
+             reads=("joint_command", "command_state", "scenario"), writes=("joint_state", "depth", "sim_status"),
+             arm="sim"),
+    NodeSpec("indy7_bridge", "the real Indy7 over IndyDCP3 (teleop joint absolute), in place of the sim",
+             reads=("joint_command", "goal", "alive"), writes=("joint_state", "bridge_status"), image="bridge",
+             profile="real", arm="real",
+             compose_note="indy7_bridge (image bridge: core + the bridge extra, neuromeka without its pins) runs in "
+                          "the real profile only, in place of the sim: `make docker-up ARM=real` (compose "
+                          "`--profile real up -d --scale sim=0`). The controller's address goes in "
+                          "COBOTGUARD_INDY7_BRIDGE_ARGS='--robot-ip 192.168.0.10' (docs/real_robot.md). It "
+                          "refuses to move while a sim is alive on the bus."),
     NodeSpec("ik", "controller pipeline, safety filter, hold: the last stage before the robot",
              reads=("joint_state", "policy_target", "critic", "goal", "mode", "tool", "stop", "events", "alive"),
              writes=("joint_command", "command_state", "status"),
@@ -152,7 +164,7 @@ NODES: tuple[NodeSpec, ...] = (
 # Who else is on the bus, as named in keys.TABLE's producer and consumer columns.
 OUTSIDE = {
     "any client": "CLI tools (send, status, health, hz/echo/list, replay, rerun) or any Zenoh program",
-    "bridge": "the Indy7 hardware bridge (planned), in place of the sim: compose profile `real`",
+    "bridge": "the RealSense depth bridge (planned), in place of the sim's camera: compose profile `real`",
     "every service": "every node of the graph",
 }
 
@@ -166,6 +178,16 @@ def by_name(name: str) -> NodeSpec:
 
 def available_nodes() -> list[NodeSpec]:
     return [n for n in NODES if n.available()]
+
+
+ARMS = ("sim", "real")
+
+
+def for_arm(nodes, arm: str) -> list[NodeSpec]:
+    """The nodes of ``nodes`` that run with ``arm`` ("sim": the MuJoCo sim; "real": the Indy7 bridge)."""
+    if arm not in ARMS:
+        raise ValueError(f"arm must be one of {list(ARMS)}, got {arm!r}")
+    return [n for n in nodes if n.arm in ("", arm)]
 
 
 def environment(node: NodeSpec, endpoint: str, listen: str, router_listen: str | None = None) -> dict[str, str]:
@@ -231,8 +253,9 @@ _COMPOSE_HEAD = """\
 #   COBOTGUARD_DASHBOARD_PORT host port of the dashboard, on 127.0.0.1 only (default 8080)
 #   BASE_IMAGE                base of every image (default: the public python:3.11-slim-bookworm; on machines
 #                             without a registry `make docker-base` builds a local image under that name)
-# Profiles: (none) the nodes of the graph that need no GPU; `gpu` adds the torch nodes (perception, policy) once
-# they exist; `real` adds the hardware bridge (slot at the end).
+# Profiles: (none) the nodes of the graph that need no GPU, with the sim; `gpu` adds the torch nodes (perception,
+# policy); `real` adds the Indy7 bridge, which runs *in place of* the sim: `--profile real up -d --scale sim=0`
+# (what `make docker-up ARM=real` runs; the bridge refuses to move while a sim is alive on the bus).
 #
 # Topology (Zenoh): the router is found by its service name; every other service is a peer that connects to it,
 # listens on all container interfaces (peers gossip their locators through the router and connect to each
@@ -290,14 +313,8 @@ services:
 """
 
 _COMPOSE_TAIL = """\
-  # Slot, profile `real`: the Indy7 hardware bridge, in place of the sim (a node of the graph once it exists):
-  #   docker-compose --profile real up -d router ik bridge
-  # bridge:
-  #   <<: *service
-  #   profiles: ["real"]
-  #   command: bridge ${COBOTGUARD_BRIDGE_ARGS:-}  # e.g. the robot controller's address
-  #   depends_on: *needs-router
-  #   healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "bridge", "--quiet"] }
+  # Slot, profile `real`: the RealSense depth bridge, in place of the sim's camera (a node of the graph once it
+  # exists).
 """
 
 

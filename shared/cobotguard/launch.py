@@ -5,7 +5,8 @@ as ``cobotguard <node>`` with its bus environment (:func:`cobotguard.graph.envir
 (restarted with back-off when it exits: a crash, or exit 70 from a node whose supervised loop crashed), and
 stopped with SIGTERM on Ctrl-C. A node whose required files are missing (perception before
 ``models/perception.pt`` exists, the policy before ``models/policy.pt``: ``NodeSpec.requires``) is skipped with a
-line that names the file, so ``make demo`` runs without a trained model; the ik runs ``--controller ours`` only when
+line that names the file, so ``make demo`` runs without a trained model; ``--arm real`` starts the Indy7 bridge
+in place of the sim (``NodeSpec.arm``; docs/real_robot.md); the ik runs ``--controller ours`` only when
 perception and policy both start (``NodeSpec.launch_args_with``), the nominal controller otherwise. Logs go to
 ``--log-dir`` (default ``runs/launch``).
 """
@@ -21,7 +22,7 @@ import sys
 import time
 from pathlib import Path
 
-from cobotguard.graph import NODES, NodeSpec, environment
+from cobotguard.graph import ARMS, NODES, NodeSpec, environment, for_arm
 
 
 def free_port() -> int:
@@ -104,10 +105,10 @@ class Launcher:
                 p.kill()
 
 
-def nodes_to_start(only: list[str] | None = None) -> tuple[list[NodeSpec], list[str]]:
-    """The nodes to start, in order (those that exist; with ``only``, those and the router), and a line for each
-    node left out because a file it requires is missing."""
-    nodes = [n for n in NODES if n.available() and (not only or n.name in only or n.router)]
+def nodes_to_start(only: list[str] | None = None, arm: str = "sim") -> tuple[list[NodeSpec], list[str]]:
+    """The nodes to start, in order (those that exist and run with ``arm``; with ``only``, those and the router),
+    and a line for each node left out because a file it requires is missing."""
+    nodes = [n for n in for_arm(NODES, arm) if n.available() and (not only or n.name in only or n.router)]
     skipped = [f"[launch] {n.name} skipped: {', '.join(n.missing())} does not exist (train one with `cobotguard "
                f"train {n.name}`; `cobotguard {n.name} --help` for its options)" for n in nodes if n.missing()]
     return [n for n in nodes if not n.missing()], skipped
@@ -131,8 +132,14 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--log-dir", default="runs/launch")
     ap.add_argument("--port", type=int, default=int(os.environ.get("COBOTGUARD_ROUTER_PORT", "7447")))
     ap.add_argument("--scenario", default=None, help="scenario the sim starts with (name or file)")
+    ap.add_argument("--arm", choices=ARMS, default=os.environ.get("COBOTGUARD_ARM", "sim"),
+                    help="sim: the MuJoCo sim; real: the Indy7 bridge in its place (docs/real_robot.md); "
+                         "default $COBOTGUARD_ARM or sim")
+    ap.add_argument("--robot-ip", default=None, help="with --arm real: the robot controller's address")
     a = ap.parse_args(argv)
-    nodes, skipped = nodes_to_start(a.only)
+    if a.robot_ip and a.arm != "real":
+        ap.error("--robot-ip needs --arm real")
+    nodes, skipped = nodes_to_start(a.only, a.arm)
     for line in skipped:
         print(line, flush=True)
     endpoint = f"tcp/127.0.0.1:{a.port}"
@@ -143,6 +150,8 @@ def main(argv: list[str]) -> int:
         print(f"[launch] {name} runs with {' '.join(args)}", flush=True)
     if a.scenario:
         extra.setdefault("sim", []).extend(["--scenario", a.scenario])
+    if a.robot_ip:
+        extra.setdefault("indy7_bridge", []).extend(["--robot-ip", a.robot_ip])
     launcher = Launcher(nodes, node_env, Path(a.log_dir), extra)
     stop_flag = [False]
 

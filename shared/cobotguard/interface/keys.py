@@ -20,14 +20,14 @@ RATE_DEPTH_HZ = 15.0
 # (attribute, relative key, kind, encoding, producer, consumers, description).
 # kind: stream | command | query | event | token. producer / consumers: nodes of the process graph
 # (``cobotguard.graph``, which tests/test_graph.py holds these two columns to), "any client", "bridge" (the
-# planned hardware bridge, in place of the sim), "every service"; ", " lists, " / " alternatives. The
+# planned RealSense bridge, in place of the sim's camera), "every service"; ", " lists, " / " alternatives. The
 # recorder, which records every key, is not listed as a consumer.
 TABLE: tuple[tuple[str, str, str, str, str, str, str], ...] = (
-    ("joint_state", "state/joints", "stream", "JointState", "sim / bridge", "ik, perception, policy, dashboard",
+    ("joint_state", "state/joints", "stream", "JointState", "sim / indy7_bridge", "ik, perception, policy, dashboard",
      "measured joints, 50 Hz"),
     ("depth", "sensor/depth", "stream", "DepthFrame", "sim / bridge", "perception, dashboard",
      "depth frames, >= 15 Hz"),
-    ("joint_command", "control/joint_command", "stream", "JointCommand", "ik", "sim / bridge, dashboard",
+    ("joint_command", "control/joint_command", "stream", "JointCommand", "ik", "sim / indy7_bridge, dashboard",
      "safe joint targets, 50 Hz"),
     ("command_state", "state/command", "stream", "json", "ik", "sim, perception, policy, dashboard",
      "accepted goal/mode/tool/stop (on change + 2 Hz)"),
@@ -39,7 +39,8 @@ TABLE: tuple[tuple[str, str, str, str, str, str, str], ...] = (
      "safety critic (body, tool; unknown without depth)"),
     ("policy_target", "policy/target", "stream", "PolicyTarget", "policy", "ik, dashboard",
      "policy joint target, 50 Hz"),
-    ("goal", "cmd/goal", "command", "json", "dashboard, any client", "ik", '{"position": [x,y,z], "rpy": [r,p,y]}'),
+    ("goal", "cmd/goal", "command", "json", "dashboard, any client", "ik, indy7_bridge",
+     '{"position": [x,y,z], "rpy": [r,p,y]}'),
     ("mode", "cmd/mode", "command", "json", "dashboard, any client", "ik", '{"mode": "engage" | "protective"}'),
     ("tool", "cmd/tool", "command", "json", "dashboard, any client", "ik",
      '{"size": [sx,sy,sz], "offset": [ox,oy,oz]}'),
@@ -50,6 +51,8 @@ TABLE: tuple[tuple[str, str, str, str, str, str, str], ...] = (
     ("status", "status", "query", "json", "ik", "dashboard, any client", "system status"),
     ("sim_status", "sim/status", "query", "json", "sim", "dashboard, any client",
      "sim time, obstacles, collision counts"),
+    ("bridge_status", "bridge/status", "query", "json", "indy7_bridge", "any client",
+     "Indy7 bridge: state (idle / streaming / faulted), armed, fault, counts"),
     ("recorder_start", "recorder/start", "query", "json", "recorder", "dashboard, any client",
      'start MCAP recording {"key_expr", "name", ...}'),
     ("recorder_stop", "recorder/stop", "query", "json", "recorder", "dashboard, any client",
@@ -58,7 +61,7 @@ TABLE: tuple[tuple[str, str, str, str, str, str, str], ...] = (
      "recording?, files, messages per key"),
     ("events", "events", "event", "json", "every service", "ik, dashboard, any client",
      "errors and notable events"),
-    ("alive", "alive", "token", "-", "every service", "ik, dashboard, any client",
+    ("alive", "alive", "token", "-", "every service", "ik, indy7_bridge, dashboard, any client",
      "liveliness tokens alive/<service>, held while the service works"),
 )
 
@@ -94,6 +97,7 @@ PAYLOAD_MAX_BYTES: dict[str, int] = {
     "scenario": 64 * 1024,
     "status": 64 * 1024,
     "sim_status": 64 * 1024,
+    "bridge_status": 64 * 1024,
     "recorder_start": 64 * 1024,
     "recorder_stop": 64 * 1024,
     "recorder_status": 64 * 1024,
