@@ -4,7 +4,8 @@
     .venv/bin/python bench/tune_apf.py --trials 3 --seed 100
     .venv/bin/python bench/tune_apf.py --trials 3 --seed 100 --grid eta=1e-4,2e-4,4e-4 rho0_m=0.08,0.1,0.15
 
-Prints one line per setting: success and collision rates over all scenarios, per scenario, and the wall time.
+Prints one line per setting: success and collision rates over all scenarios, per scenario (success, collision, tool
+violation, mean end error in mm), and the wall time.
 Tune on seeds other than the reported ones (docs/baselines.md reports seed 0).
 """
 
@@ -29,7 +30,8 @@ class TuneArgs:
     seed: int = 100
     scenario: tuple[str, ...] = SCENARIOS
     grid: tuple[str, ...] = ()
-    """``name=v1,v2,...`` per ApfConfig field; each value is run with the other gains at their defaults."""
+    """``name=v1,v2,...`` per config field (``a.b``: field b of the nested a); each value is run with the other
+    fields at their defaults."""
     base: tuple[str, ...] = field(default_factory=tuple)
     """``name=v`` overrides applied to every setting (the defaults otherwise)."""
 
@@ -75,8 +77,8 @@ def run(controller: str, make, args: TuneArgs) -> dict:
     return {"success_rate": round(sum(s["success_rate"] * s["trials"] for s in per.values()) / n, 3),
             "collision_rate": round(sum(max(s["collision_rate"], s["tool_collision_rate"]) * s["trials"]
                                         for s in per.values()) / n, 3),
-            "scenarios": {k: (v["success_rate"], v["collision_rate"], v["tool_collision_rate"])
-                          for k, v in per.items()},
+            "scenarios": {k: (v["success_rate"], v["collision_rate"], v["tool_collision_rate"],
+                              v["mean_final_error_mm"]) for k, v in per.items()},
             "wall_s": round(time.perf_counter() - t0, 1)}
 
 
