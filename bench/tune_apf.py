@@ -82,10 +82,16 @@ def run(controller: str, make, args: TuneArgs) -> dict:
             "wall_s": round(time.perf_counter() - t0, 1)}
 
 
-def main(args: TuneArgs) -> None:
-    for label, cfg in settings(ApfConfig(), args):
-        result = run("apf", lambda nominal, cfg=cfg: ApfController(nominal, cfg), args)
+def sweep(controller: str, make, base, args: TuneArgs) -> None:
+    """One line per setting of ``base`` (:func:`settings`) for registry entry ``controller``, built by
+    ``make(nominal, cfg)``."""
+    for label, cfg in settings(base, args):
+        result = run(controller, lambda nominal, cfg=cfg: make(nominal, cfg), args)
         print(json.dumps({"setting": label, **result}), flush=True)
+
+
+def main(args: TuneArgs) -> None:
+    sweep("apf", ApfController, ApfConfig(), args)
 
 
 if __name__ == "__main__":

@@ -8,17 +8,13 @@ One line per setting, as ``bench/tune_apf.py`` prints. Tune on seeds other than 
 
 from __future__ import annotations
 
-import json
-
 import tyro
 from cobotguard.control.mppi import MppiConfig, MppiController
-from tune_apf import TuneArgs, run, settings
+from tune_apf import TuneArgs, sweep
 
 
 def main(args: TuneArgs) -> None:
-    for label, cfg in settings(MppiConfig(), args):
-        result = run("mppi", lambda nominal, cfg=cfg: MppiController(nominal, cfg), args)
-        print(json.dumps({"setting": label, **result}), flush=True)
+    sweep("mppi", MppiController, MppiConfig(), args)
 
 
 if __name__ == "__main__":
