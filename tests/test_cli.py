@@ -161,7 +161,7 @@ def test_bench_latency_with_the_learned_stack(tmp_path):
     save_policy(tmp_path / "policy.pt", Actor(PolicyConfig(latent_dim=128)), {})
     bad = run("bench-latency", "--perception-model", str(tmp_path / "perception.pt"))
     assert bad.returncode == 2 and "go together" in bad.stderr
-    r = subprocess.run([*CLI, "bench-latency", "--launch", "--seconds", "6", "--perception-model",
+    r = subprocess.run([*CLI, "bench-latency", "--launch", "--seconds", "5", "--perception-model",
                         str(tmp_path / "perception.pt"), "--policy-model", str(tmp_path / "policy.pt"), "--json",
                         str(tmp_path / "lat.json")], capture_output=True, text=True, timeout=180, cwd=tmp_path,
                        env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)))

@@ -231,6 +231,11 @@ def test_bus_worker_crash_is_published_and_the_worker_restarted(bus, watch):
     def flaky(hb):
         calls.append(1)
         if len(calls) == 1:
+            # crash once the node is on the bus (its token seen here): an event put in the session's first
+            # moments, before the router has the subscription's interest, can be lost under load
+            deadline = time.monotonic() + 20
+            while not health.snapshot().get("flaky_node") and time.monotonic() < deadline:
+                hb.wait(0.05)
             raise RuntimeError("injected fault")
         while not hb.wait(0.05):
             pass

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cobotguard.bus import BusConfig, open_session, stream_publisher
+from cobotguard.bus import BusConfig, Health, open_session, stream_publisher
 from cobotguard.interface import messages as M
 from cobotguard.launch import free_port, start_service
 
@@ -70,6 +70,21 @@ class StreamStats:
         return {"n": len(t), "rate_hz": round((len(t) - 1) / (t[-1] - t[0]), 2),
                 "gap_p99_ms": round(float(np.percentile(gaps, 99)) * 1e3, 2),
                 "gap_max_ms": round(float(gaps.max()) * 1e3, 2), "seq_missed": seq_missed, "late_ticks": late}
+
+
+def wait_alive(cfg: BusConfig, names: tuple[str, ...], timeout_s: float) -> None:
+    """Wait until every service in ``names`` holds its liveliness token (working); RuntimeError past the timeout."""
+    session = open_session(cfg)
+    health = Health(cfg.keys).attach(session)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while not all(health.snapshot().get(n) for n in names):
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"not alive after {timeout_s:.0f} s: "
+                                   f"{[n for n in names if not health.snapshot().get(n)]} (logs: runs/bench)")
+            time.sleep(0.2)
+    finally:
+        session.close()
 
 
 def ping_pong_baseline(cfg: BusConfig, payload_size: int, n: int = 500) -> dict:
@@ -222,7 +237,9 @@ def main(argv: list[str]) -> int:
                 env["COBOTGUARD_ZENOH_LISTEN"] = endpoint
             procs.append(start_service(name, args.get(name, []), env, logs, log_mode="wb"))
             time.sleep(1.0 if name == "router" else 0.2)
-        time.sleep(15.0 if learned else 4.0)  # torch, Warp's kernels and the models load
+        if learned:  # torch, Warp's kernels and the models load: wait for every token, then a moment more
+            wait_alive(BusConfig.from_env(), ("sim", "ik", "perception", "policy"), 60.0)
+        time.sleep(4.0 if not learned else 1.0)
     cfg = BusConfig.from_env()
     try:
         report = measure(cfg, a.seconds, GOALS)
