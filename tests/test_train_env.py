@@ -182,6 +182,34 @@ def test_camera_period_keeps_the_last_frame_between_renders():
         dataclasses.replace(base.camera, period_steps=0)
 
 
+def test_camera_latency_delivers_each_frame_latency_steps_later():
+    """camera.latency_steps = 2 at period 3: the voxels at tick c are those a delay-free sim shows at c - 2 (same
+    seed, same renders), a new episode's first frame at once; the latency must stay below the period."""
+    import torch
+    from cobotguard_train.sim.config import TASKS
+    from cobotguard_train.sim.env import BatchedSim
+
+    base = TASKS["dynamic"]
+    runs = []
+    for latency in (0, 2):
+        cam_cfg = dataclasses.replace(base.camera, period_steps=3, latency_steps=latency, stride=6.0)
+        sim = BatchedSim(dataclasses.replace(base, camera=cam_cfg), 2, "cpu")
+        g = torch.Generator().manual_seed(0)
+        st = sim.reset(g)
+        vox = [st.voxels]
+        for _ in range(9):
+            st = sim.step(st, torch.zeros(2, 6), g, auto_reset=False)
+            vox.append(st.voxels)
+        runs.append(vox)
+    now, late = runs
+    assert torch.equal(late[0], now[0]) and torch.equal(late[1], now[0])  # the first frame at once
+    for c in range(2, 10):
+        assert torch.equal(late[c], now[c - 2]), c
+    assert not torch.equal(now[3], now[0]) and not torch.equal(late[4], late[5])  # frames do change
+    with pytest.raises(ValueError, match="latency_steps"):
+        dataclasses.replace(base.camera, period_steps=3, latency_steps=3)
+
+
 def test_without_labels_the_rollout_is_the_same():
     """labels=False skips the grid labels only: the same seed gives the same joints, voxels, costs and rewards."""
     task = dataclasses.replace(TASKS["default"], camera=dataclasses.replace(TASKS["default"].camera, stride=8.0))

@@ -100,6 +100,10 @@ class CameraConfig:
     cull_margin_m: float | None = 0.1  # cast only rays crossing the workspace grown by this; None: all rays
     period_steps: int = 3  # render every n-th control step (3 = 16.7 Hz, the deployed camera's ~15 Hz); between
     # frames the observation keeps the last frame, as perception does with a real camera
+    latency_steps: int = 0
+    """ticks from a frame's render to its delivery in ``voxels`` (< period_steps): the deployed stack's frame ->
+    latent takes ~2.3 ticks on 2 cores (render, transit, perception's tick; docs/benchmarks.md). 0 = delivered at
+    once, what every model so far was trained with"""
 
     def __post_init__(self) -> None:
         if self.stride < 1:
@@ -110,6 +114,9 @@ class CameraConfig:
             raise ValueError(f"camera.env_chunk must be >= 1, got {self.env_chunk}")
         if self.period_steps < 1:
             raise ValueError(f"camera.period_steps must be >= 1, got {self.period_steps}")
+        if not 0 <= self.latency_steps < self.period_steps:
+            raise ValueError(f"camera.latency_steps must be in [0, period_steps = {self.period_steps}), got "
+                             f"{self.latency_steps}")
         for name in ("depth_quantum_m", "jitter_pos_m", "jitter_rot_rad"):
             if getattr(self, name) < 0:
                 raise ValueError(f"camera.{name} must be >= 0, got {getattr(self, name)}")

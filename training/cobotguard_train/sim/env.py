@@ -46,7 +46,8 @@ class State:
     tool_corners (E, 8, 3) [base]; protective (E,) bool (else Engage); target_pos (E, 3), target_R (E, 3, 3);
     scene: obstacles; cam_pos (E, 3), cam_R (E, 3, 3): the true (jittered) camera pose; cam_noise: the episode's
     depth sensor model (``camera.SensorNoise``, (E,) each); t (E,) step in episode;
-    depth (E, H', W') measured depth [m] (0 = no return); voxels (E, X, Y, Z) uint8 observed point cloud;
+    depth (E, H', W') measured depth [m] (0 = no return); voxels (E, X, Y, Z) uint8 observed point cloud (the
+    last frame delivered); voxels_next: a frame rendered and not yet delivered (``camera.latency_steps`` > 0);
     esdf (E, X, Y, Z) [m], occupancy (E, X, Y, Z) bool, occluded (E, X, Y, Z) bool: labels;
     costs / rewards: dicts of (E,) float (Table I, rewards unscaled); done (E,) bool.
     Costs are evaluated on the state after the step (the speeds over the step), so they belong to this frame.
@@ -77,6 +78,7 @@ class State:
     t: torch.Tensor
     depth: torch.Tensor
     voxels: torch.Tensor
+    voxels_next: torch.Tensor
     esdf: torch.Tensor
     occupancy: torch.Tensor
     occluded: torch.Tensor
@@ -244,7 +246,7 @@ class BatchedSim:
             target_pos=target_pos, target_R=target_R, target_vel=self._sample_target_vel(n, gen), scene=scene,
             cam_pos=self.cam_pos0 + jp, cam_R=self.cam_R0 @ axis_angle_to_matrix(jr),
             t=torch.zeros(n, device=self.device, dtype=torch.long),
-            depth=torch.empty(0), voxels=torch.empty(0), esdf=torch.empty(0),
+            depth=torch.empty(0), voxels=torch.empty(0), voxels_next=torch.empty(0), esdf=torch.empty(0),
             occupancy=torch.empty(0), occluded=torch.empty(0),
             costs={k: zeros for k in ("collision", "tool_violation", "ee_speed", "joint_speed")},
             rewards={k: zeros for k in ("position_tracking", "orientation_tracking", "smoothness_1", "smoothness_2")},
@@ -297,8 +299,11 @@ class BatchedSim:
             new = new.replace(target_pos=_where(resample, pos, new.target_pos),
                               target_R=_where(resample, R, new.target_R),
                               target_vel=_where(resample, vel, new.target_vel))
-        frame = cfg.camera.period_steps == 1 or int(new.clock) % cfg.camera.period_steps == 0
-        new = self.observe(new, T, gen, camera=frame)
+        cc = cfg.camera
+        phase = int(new.clock) % cc.period_steps
+        new = self.observe(new, T, gen, camera=cc.period_steps == 1 or phase == 0, deliver=cc.latency_steps == 0)
+        if cc.latency_steps and phase == cc.latency_steps and new.voxels_next.numel():
+            new = new.replace(voxels=new.voxels_next)  # the frame rendered latency_steps ago arrives
         return self.reset_done(new, gen) if auto_reset else new
 
     def _move_target(self, pos: torch.Tensor, vel: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -347,10 +352,12 @@ class BatchedSim:
         )
 
     def observe(self, state: State, T: torch.Tensor | None = None, gen: torch.Generator | None = None,
-                camera: bool = True) -> State:
+                camera: bool = True, deliver: bool = True) -> State:
         """Render the camera and compute the grid labels for ``state`` (``T``: its link transforms, if known).
         With ``camera=False`` (between frames, ``camera.period_steps``) only the labels are recomputed and the
-        last frame's depth, voxels and occlusion are kept."""
+        last frame's depth, voxels and occlusion are kept. ``deliver=False`` (``camera.latency_steps``): the new
+        frame's voxels wait in ``voxels_next`` and ``voxels`` keeps the last delivered frame (:meth:`step`
+        delivers it ``latency_steps`` later); a new episode's first frame is delivered at once."""
         if T is None:
             T = self.kin.link_transforms(state.q)
         cfg, cc = self.cfg, self.cfg.camera
@@ -375,4 +382,8 @@ class BatchedSim:
         if self.labels:
             grid["occluded"] = lab.occluded(clean, state.cam_pos, state.cam_R, self.centres, self.camera, cc.stride,
                                             cfg.voxel_m, self.dims)
-        return state.replace(depth=depth, voxels=voxels, **grid)
+        if not cc.latency_steps:
+            return state.replace(depth=depth, voxels=voxels, **grid)
+        if not deliver:
+            return state.replace(depth=depth, voxels_next=voxels, **grid)
+        return state.replace(depth=depth, voxels=voxels, voxels_next=voxels, **grid)
