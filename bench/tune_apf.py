@@ -34,6 +34,8 @@ class TuneArgs:
     fields at their defaults."""
     base: tuple[str, ...] = field(default_factory=tuple)
     """``name=v`` overrides applied to every setting (the defaults otherwise)."""
+    perception: str = "ground_truth"
+    """the controller's perception variant: ground_truth or hull (``cobotguard eval --perception``)"""
 
 
 def _value(text: str):
@@ -66,11 +68,12 @@ def settings(base, args: TuneArgs) -> list[tuple[str, object]]:
 
 
 def run(controller: str, make, args: TuneArgs) -> dict:
-    """Trials of registry entry ``controller`` built by ``make(nominal)`` (a config of it), same pipeline."""
+    """Trials of registry entry ``controller`` (its perception variant ``args.perception``) built by
+    ``make(nominal)`` (a config of it), same pipeline."""
     per, t0 = {}, time.perf_counter()
     for name in args.scenario:
         sc = load_scenario(name)
-        runner = ev.EvalRunner(controller)
+        runner = ev.EvalRunner(controller, perception=args.perception)
         runner.use(make(runner.pipeline.nominal))
         per[name] = ev.summarize([ev.run_trial(sc, runner, args.seed + i) for i in range(args.trials)])
     n = sum(s["trials"] for s in per.values())
@@ -84,9 +87,9 @@ def run(controller: str, make, args: TuneArgs) -> dict:
 
 def sweep(controller: str, make, base, args: TuneArgs) -> None:
     """One line per setting of ``base`` (:func:`settings`) for registry entry ``controller``, built by
-    ``make(nominal, cfg)``."""
+    ``make(nominal, cfg, perception)``."""
     for label, cfg in settings(base, args):
-        result = run(controller, lambda nominal, cfg=cfg: make(nominal, cfg), args)
+        result = run(controller, lambda nominal, cfg=cfg: make(nominal, cfg, args.perception), args)
         print(json.dumps({"setting": label, **result}), flush=True)
 
 

@@ -1,6 +1,7 @@
 """``cobotguard eval``: run scenarios in the MuJoCo sim, headless and faster than real time, and score them.
 
     cobotguard eval --scenario crossing_0.2 static_center --controller nominal --trials 10 --seed 0 [--detail]
+    cobotguard eval --scenario crossing_0.2 --controller apf --perception hull   # convex hulls of the depth frames
     cobotguard eval --scenario crossing_0.2 --controller ours --perception-model P.pt --policy-model Q.pt
     cobotguard eval --scenario crossing_0.2 --realtime      # on the live services over Zenoh (eval_live.py)
     cobotguard eval --backend batched --mode protective --episodes 2000   # Table III on the training sim
@@ -20,7 +21,9 @@ perception inputs the controller declared (``perception``) and counts the ticks 
 A controller that requires the policy (``ours``) runs with the deployed stack in-process
 (:mod:`cobotguard.eval_stack`: the sim's camera at its rate, the perception and policy services' cores on the
 ``--perception-model`` and ``--policy-model`` files), whose latent, critic and policy target enter the builder
-as the ik's inputs; the report then names both model files.
+as the ik's inputs; the report then names both model files. A baseline on the ``hull`` perception
+(``--perception hull``) reads tracked convex hulls of the same camera's frames (:mod:`cobotguard.eval_camera`),
+never ground truth; the report then gives the hull pipeline's parameters (``hull``).
 """
 
 from __future__ import annotations
@@ -52,16 +55,26 @@ class EvalRunner:
     command, and perception inputs come from sources the builder calls only for declared inputs (ground
     truth from the sim's own obstacles, for a controller that declares ``ground_truth``). ``stack``: the
     deployed perception + policy (:class:`cobotguard.eval_stack.DeployedStack`), required by a controller
-    that requires the policy; its latent, critic and policy target are the ik's inputs of those names."""
+    that requires the policy; its latent, critic and policy target are the ik's inputs of those names.
+    ``perception``: a perception variant of the controller (``registry.perceptions``); one that reads ``hull``
+    gets the hull pipeline on the sim's camera (``hull``: a :class:`cobotguard.eval_camera.HullSource`, else the
+    default one)."""
 
-    def __init__(self, controller: str, cfg: PipelineConfig | None = None, stack=None):
+    def __init__(self, controller: str, cfg: PipelineConfig | None = None, stack=None, perception: str | None = None,
+                 hull=None):
         self.controller_name = controller
-        self.pipeline: ControlPipeline = make_pipeline(controller, cfg or PipelineConfig(rate_hz=CONTROL_HZ))
+        self.pipeline: ControlPipeline = make_pipeline(controller, cfg or PipelineConfig(rate_hz=CONTROL_HZ),
+                                                       perception=perception)
         self.observe = ObservationBuilder(self.pipeline.controller.needs)
         if registry.spec(controller).requires_policy and stack is None:
             raise ValueError(f"controller {controller!r} moves only on the policy's targets: it needs the deployed "
                              "stack (perception and policy models)")
         self.stack = stack
+        self.hull = None
+        if "hull" in self.observe.needs:
+            from cobotguard.eval_camera import HullSource
+
+            self.hull = hull or HullSource()
 
     def use(self, controller) -> EvalRunner:
         """Drive with ``controller`` instead of the registry's default build of the same entry (another config of
@@ -81,11 +94,15 @@ class EvalRunner:
         self.pipeline.reset()
         if self.stack is not None:
             self.stack.reset(seed)
+        if self.hull is not None:
+            self.hull.reset(seed)
 
     def tick(self, world: SimWorld, t_s: float, command: CommandState) -> TickOutput:
         """One tick at sim time ``t_s``: the pipeline's output (command, active controller, events)."""
         joints = Stamped((world.q, world.qd), t_s)
         sources = {"ground_truth": lambda: Stamped(world.current_obstacles(), t_s)}
+        if self.hull is not None:
+            sources["hull"] = lambda: self.hull.step(world, t_s, command)
         policy_target = critic = None
         if self.stack is not None:  # perception and the policy for this tick, then the ik's tick on their outputs
             s = self.stack.step(world, t_s, command)
@@ -175,6 +192,9 @@ class EvalArgs:
     """scenario files or packaged names"""
     controller: str = "nominal"
     """a name from the controller registry (cobotguard.control.registry)"""
+    perception: str | None = None
+    """the controller's perception variant (apf, mppi: ground_truth, the default, or hull: tracked convex hulls of
+    the sim camera's depth frames)"""
     trials: int = 10
     seed: int = 0
     detail: bool = False
@@ -191,7 +211,7 @@ class EvalArgs:
     """ours: cpu, cuda, cuda:N or auto, for the networks and the voxelizer (the services' default: cpu)"""
 
     def __post_init__(self) -> None:
-        registry.spec(self.controller)  # unknown -> ValueError naming the known ones
+        registry.spec(self.controller, self.perception)  # unknown -> ValueError naming the known ones
         if self.trials < 1:
             raise ValueError("trials must be >= 1")
         if self.goal_rate_hz <= 0:
@@ -239,11 +259,13 @@ def _trials(args: EvalArgs, scenarios: list[Scenario], run) -> tuple[list[TrialR
 
 
 def evaluate(args: EvalArgs) -> dict:
-    uses_policy = registry.spec(args.controller).requires_policy
-    if args.realtime and "ground_truth" in registry.spec(args.controller).needs:
-        # no bus key carries the sim's obstacles (docs/baselines.md): the ik would hold every trial
-        raise RuntimeError(f"controller {args.controller!r} reads ground truth, which the live services do not carry "
-                           "yet; run it headless (without --realtime)")
+    spec = registry.spec(args.controller, args.perception)
+    uses_policy = spec.requires_policy
+    if args.realtime and spec.needs & {"ground_truth", "hull"}:
+        # no bus key carries the sim's obstacles, no service the hulls (docs/baselines.md): the ik would hold
+        what = "ground truth" if "ground_truth" in spec.needs else "tracked hulls (--perception hull)"
+        raise RuntimeError(f"controller {args.controller!r} reads {what}, which the live services do not carry yet; "
+                           "run it headless (without --realtime)")
     if uses_policy:  # before anything loads or launches: a missing model file is named, exit 2
         from cobotguard.eval_stack import require_model_files
         from cobotguard.learn.checkpoint import file_sha256
@@ -251,6 +273,7 @@ def evaluate(args: EvalArgs) -> dict:
         require_model_files(args.perception_model, args.policy_model)
     scenarios = [load_scenario(s) for s in args.scenario]
     models: dict = {}
+    hull: dict = {}
     if args.realtime:
         from cobotguard.eval_live import LiveSystem
 
@@ -264,7 +287,9 @@ def evaluate(args: EvalArgs) -> dict:
                                             lambda sc, seed: run_live_trial(sc, live, seed, args.goal_rate_hz))
     else:
         stack = _stack(args)
-        runner = EvalRunner(args.controller, stack=stack)
+        runner = EvalRunner(args.controller, stack=stack, perception=args.perception)
+        if runner.hull is not None:
+            hull = runner.hull.describe()
         if stack is not None:
             models = stack.describe()
             if models["policy_model"]["trained_on_this_perception"] is False:
@@ -274,8 +299,8 @@ def evaluate(args: EvalArgs) -> dict:
         results, per_scenario = _trials(args, scenarios, lambda sc, seed: run_trial(sc, runner, seed))
     wall = time.perf_counter() - t0
     sim_s = sum(sc.duration_s for sc in scenarios) * args.trials
-    out = {"controller": args.controller, "perception": sorted(registry.spec(args.controller).needs),
-           **({"models": models} if models else {}),
+    out = {"controller": args.controller, "perception": sorted(spec.needs),
+           **({"models": models} if models else {}), **({"hull": hull} if hull else {}),
            "backend": "live" if args.realtime else "headless", "seed": args.seed, **summarize(results),
            "scenarios": per_scenario, "wall_s": round(wall, 2), "real_time_factor": round(sim_s / wall, 2)}
     if args.detail:

@@ -3,13 +3,9 @@ tick on the :class:`~cobotguard.sim.world.SimWorld`, with the very cores the ser
 
 Per control tick at sim time ``t`` (:meth:`DeployedStack.step`), in the order the data flows on the bus:
 
-1. **Camera** (``services/sim``): a depth frame is rendered when one is due. The sim service's depth loop is a
-   :class:`cobotguard.node.Pacer` at ``depth_hz`` (15 Hz, ``RATE_DEPTH_HZ``); here the same pacer runs on sim time,
-   so frames come at 0, 1/15, 2/15 ... s, the first tick at or after each (every 3 or 4 ticks at 50 Hz),
-   deterministically. The sim service's camera and sensor model (``DepthCamera``, ``DepthNoise``; its generator
-   seeded ``[seed, 1]``), encoded to a ``DepthFrame`` message and decoded by ``CameraFrame.from_message`` as
-   perception's shell decodes it (uint16 millimetres). Its stamp is the sim time (plus ``EPOCH_NS``, so that the
-   first frame's is not 0, the cores' "none yet").
+1. **Camera** (``services/sim``): a depth frame is rendered when one is due, by
+   :class:`cobotguard.eval_camera.SimDepthFeed` (the sim service's camera and sensor model, paced at ``depth_hz``
+   on sim time, encoded and decoded as on the bus).
 2. **Perception** (``services/perception``): :class:`cobotguard.perception.core.PerceptionCore` with the Warp
    voxelizer, every tick on the measured joints and the command; the frame is strided for the model's training
    camera (its ``camera_stride``, ``deploy_stride``); recurrent, advancing each tick; critic unknown without depth.
@@ -30,22 +26,17 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from cobotguard.control.observation import CommandState, Stamped
-from cobotguard.interface import messages as M
+from cobotguard.eval_camera import EPOCH_NS, SimDepthFeed
 from cobotguard.interface.keys import RATE_DEPTH_HZ
 from cobotguard.learn.checkpoint import file_sha256
 from cobotguard.learn.policy import JOINT_HISTORY
-from cobotguard.node import Pacer
 from cobotguard.perception.core import PerceptionCore, PerceptionCoreConfig, PerceptionInputs
-from cobotguard.perception.frame import CameraFrame
 from cobotguard.policy.core import PolicyCore, PolicyCoreConfig, PolicyInputs
-from cobotguard.sim.camera import DepthCamera, DepthNoise
+from cobotguard.sim.camera import DepthNoise
 from cobotguard.sim.world import SimWorld
-
-EPOCH_NS = 1_000_000_000  # sim time 0 as a frame stamp [ns]: the cores take stamp 0 for "no frame yet"
 
 
 class StackError(RuntimeError):
@@ -125,7 +116,8 @@ class DeployedStack:
                              f"{cfg.perception_model} gives {self.model.cfg.latent_dim}")
         self.voxelizer = Voxelizer(VoxelizerConfig(device=str(self.device) if self.device.type == "cuda" else "cpu"))
         self.fk = ArmKinematics().fk
-        self.camera = DepthCamera(noise=cfg.depth_noise)
+        self.feed = SimDepthFeed(cfg.depth_hz, cfg.depth_noise)
+        self.camera = self.feed.camera
         self.reset(0)
         self.voxelizer.warmup(self.camera.shape)  # Warp's kernels compiled / loaded before the first trial
 
@@ -133,35 +125,26 @@ class DeployedStack:
         self.perception = PerceptionCore(self.model, self.voxelizer.voxelize, self.cfg.perception,
                                          self.perception_info, self.device)
         self.policy = PolicyCore(self.actor, self.fk, self.dt_s, self.cfg.policy, self.device)
-        self.rng = np.random.default_rng([seed, 1])  # the sim service's camera generator
-        self.pacer = Pacer(1.0 / self.cfg.depth_hz, 0.0)
+        self.feed.reset(seed)
         self.depth: Stamped | None = None
         self.latent: Stamped | None = None
         self.latent_origin_ns = 0
         self.target: Stamped | None = None
         self.joints: deque[Stamped] = deque(maxlen=JOINT_HISTORY)  # newest first, as the policy shell keeps them
-        self.seq = self.frames = self.unknown_ticks = 0
+        self.unknown_ticks = 0
 
     @property
     def stride(self) -> int:
         return self.perception.stride
 
-    def _frame(self, world: SimWorld, t_s: float) -> Stamped | None:
-        """A new frame if one is due at ``t_s`` (the sim's Pacer, on sim time), else None."""
-        if t_s + 1e-9 < self.pacer.due_s:
-            return None
-        self.pacer.advance(t_s)
-        stamp_ns = EPOCH_NS + int(round(t_s * 1e9))
-        model, data = world.snapshot()  # the geometry with its kinematics, as the sim's depth loop reads it
-        msg = self.camera.to_message(self.camera.render_data(model, data, self.rng), self.seq, stamp_ns)
-        self.seq += 1
-        self.frames += 1
-        return Stamped(CameraFrame.from_message(M.decode_stream("depth", msg.SerializeToString())), t_s)
+    @property
+    def frames(self) -> int:
+        return self.feed.frames
 
     @torch.inference_mode()
     def step(self, world: SimWorld, t_s: float, command: CommandState) -> StackOutput:
         """One tick at sim time ``t_s`` with ``world`` as it is now (before this tick's command)."""
-        frame = self._frame(world, t_s)
+        frame = self.feed.frame(world, t_s)
         if frame is not None:
             self.depth = frame
         q = Stamped(world.q, t_s)

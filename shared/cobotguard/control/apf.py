@@ -25,8 +25,9 @@ Per tick of ``dt`` with the previous safe command ``q`` (what the arm tracks):
   every controller.
 
 Perception: ground truth (``needs={"ground_truth"}``: the sim's obstacle poses and shapes, privileged), with
-analytic distances (:mod:`cobotguard.control.distance`). No answer (the arm holds) without a ground-truth
-sample, with a stale one, a non-finite obstacle, or a goal outside the robot table's goal box.
+analytic distances (:mod:`cobotguard.control.distance`), or ``perception="hull"`` (``needs={"hull"}``: tracked
+convex hulls from the depth frames, exact distances to their triangles). No answer (the arm holds) without an
+obstacle sample, with a stale one, a non-finite obstacle, or a goal outside the robot table's goal box.
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from cobotguard.control.distance import scene_distances
 from cobotguard.control.ground_truth import GroundTruthBaseline
 from cobotguard.control.observation import Observation
 from cobotguard.interface.commands import Tool
+from cobotguard.perception.hull import HullObstacle
 from cobotguard.robot.spheres import link_spheres
 from cobotguard.robot.table import INDY7, RobotTable
 from cobotguard.scenario import Obstacle
@@ -66,12 +68,13 @@ class ApfConfig:
     pinv_damping: float = 1e-2  # lambda^2 of the attractive pseudo-inverse
     joint_speed_fraction: float = 0.8  # uniform scaling of qd to this fraction of each joint's limit
     ground_truth_max_age_s: float = 0.1  # an older ground-truth sample is stale: hold
+    hull_max_age_s: float = 0.2  # an older hull frame is stale: hold (3 frame periods at 15 Hz)
     table: bool = True  # repel from the table top too
 
     def __post_init__(self) -> None:
         for name in ("k_position_1_s", "k_rotation_1_s", "max_speed_m_s", "max_angular_speed_rad_s", "eta",
                      "rho0_m", "rho_min_m", "max_repulsive_m_s", "max_tangential_m_s", "pinv_damping",
-                     "ground_truth_max_age_s"):
+                     "ground_truth_max_age_s", "hull_max_age_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ApfConfig.{name} must be > 0, got {getattr(self, name)}")
         if not self.rho_min_m < self.rho0_m:
@@ -140,7 +143,7 @@ class Apf:
         return (np.concatenate([p, pt]), np.concatenate([self.sphere_radius, rad]),
                 np.concatenate([self.sphere_link, tcp_link]))
 
-    def terms(self, q_rad: np.ndarray, T_goal: np.ndarray, obstacles: tuple[Obstacle, ...],
+    def terms(self, q_rad: np.ndarray, T_goal: np.ndarray, obstacles: tuple[Obstacle | HullObstacle, ...],
               tool: Tool | None = None) -> ApfTerms:
         """The field at ``q`` (6,) toward ``T_goal`` (4, 4) among ``obstacles`` (as they are now)."""
         cfg = self.cfg
@@ -189,13 +192,14 @@ def _tangents(v: np.ndarray, n: np.ndarray) -> np.ndarray:
 
 
 class ApfController(GroundTruthBaseline):
-    """Registry entry ``apf``: the APF baseline on ground-truth obstacles."""
+    """Registry entry ``apf``: the APF baseline on ground-truth obstacles, or on tracked hulls
+    (``perception="hull"``)."""
 
     name = "apf"
     active = "apf"  # the name reported as the active controller while this one drives the arm
 
-    def __init__(self, nominal: NominalIk, cfg: ApfConfig | None = None):
-        super().__init__(nominal.robot)
+    def __init__(self, nominal: NominalIk, cfg: ApfConfig | None = None, perception: str = "ground_truth"):
+        super().__init__(nominal.robot, perception)
         self.cfg = cfg or ApfConfig()
         self.dt_s = nominal.dt_s
         self.apf = Apf(self.cfg, nominal.kin, nominal.robot)
@@ -205,7 +209,7 @@ class ApfController(GroundTruthBaseline):
         self.last = None
 
     def act(self, obs: Observation, q_ref_rad: np.ndarray) -> np.ndarray | None:
-        inputs = self.inputs(obs, self.cfg.ground_truth_max_age_s)
+        inputs = self.inputs(obs, self.cfg.ground_truth_max_age_s, self.cfg.hull_max_age_s)
         if inputs is None:
             return None
         obstacles, T_goal = inputs

@@ -5,7 +5,9 @@ as its value.
 Signed like :mod:`cobotguard.sim.esdf` (the reference the tests pin these to): negative inside, the exact
 Euclidean distance outside, the depth to the nearest face inside. The normal ``n`` (unit, (N, 3), base frame)
 points from the shape toward the point (the direction the point must move to get away: grad of the distance).
-Obstacles are taken as they are now (``SimWorld.current_obstacles``: ``position`` is the current centre).
+Obstacles are taken as they are now (``SimWorld.current_obstacles``: ``position`` is the current centre), or
+are convex hulls from the point cloud (:class:`cobotguard.perception.hull.HullObstacle`, moved to now): exact
+distances to their triangles (:func:`hull_distance`).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from cobotguard.perception.hull import HullObstacle
 from cobotguard.robot.table import INDY7, TableTop
 from cobotguard.scenario import Obstacle
 
@@ -65,8 +68,54 @@ def cylinder_distance(points: np.ndarray, center, radius: float, height: float) 
     return dist, n
 
 
-def obstacle_distance(points: np.ndarray, obstacle: Obstacle) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 3) -> distance (N,) and normal (N, 3) of one obstacle at its ``position`` (its centre now)."""
+def _segment_closest(x: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Points (N, 3), segments (E, 3) -> (N, E, 3) the closest point of each segment to each point."""
+    ab = b - a
+    t = np.einsum("nek,ek->ne", x[:, None] - a[None], ab) / np.maximum(np.sum(ab * ab, axis=1), _EPS)
+    return a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
+
+
+def hull_distance(points: np.ndarray, hull: HullObstacle) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) points [m] -> signed distance (N,) and outward normal (N, 3) of a convex hull, exact.
+
+    Inside (every half-space holds): the largest ``n . x + d`` (the nearest face plane, which for a convex body
+    is the distance to its boundary) and that face's normal. Outside: the closest point of the boundary lies in
+    a face the point is in front of (its projection inside that triangle) or on an edge, so the distance is the
+    smallest of those; the normal points from the closest point to the point."""
+    x = np.asarray(points, dtype=float).reshape(-1, 3)
+    n, d = hull.planes[:, :3], hull.planes[:, 3]
+    s = x @ n.T + d  # (N, T) signed plane distances
+    inside = (s <= 0).all(axis=1)
+    V = hull.vertices
+    A, B, C = (V[hull.triangles[:, k]] for k in range(3))  # (T, 3) each
+    proj = x[:, None] - s[..., None] * n[None]  # (N, T, 3) onto each face plane
+    # barycentric inside test of the projection: on the inner side of each edge, within the face's plane
+    in_face = s > 0
+    for P, Q in ((A, B), (B, C), (C, A)):
+        in_face &= np.einsum("ntk,tk->nt", np.cross(Q - P, proj - P[None]), n) >= -1e-12
+    face_d = np.where(in_face, s, np.inf)
+    edges = np.unique(np.sort(np.concatenate([hull.triangles[:, [0, 1]], hull.triangles[:, [1, 2]],
+                                              hull.triangles[:, [2, 0]]]), axis=1), axis=0)
+    closest_e = _segment_closest(x, V[edges[:, 0]], V[edges[:, 1]])  # (N, E, 3)
+    edge_d = np.linalg.norm(x[:, None] - closest_e, axis=2)
+    k_face, k_edge = face_d.argmin(axis=1), edge_d.argmin(axis=1)
+    rows = np.arange(len(x))
+    use_face = face_d[rows, k_face] <= edge_d[rows, k_edge]
+    closest = np.where(use_face[:, None], proj[rows, k_face], closest_e[rows, k_edge])
+    out_d = np.minimum(face_d[rows, k_face], edge_d[rows, k_edge])
+    out_n = _unit(x - closest, np.array([0.0, 0.0, 1.0]))
+    out_n = np.where(use_face[:, None], n[k_face], out_n)  # exact on a face (no division by a small distance)
+    k_in = s.argmax(axis=1)
+    dist = np.where(inside, s[rows, k_in], out_d)
+    normal = np.where(inside[:, None], n[k_in], out_n)
+    return dist, normal
+
+
+def obstacle_distance(points: np.ndarray, obstacle: Obstacle | HullObstacle) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) -> distance (N,) and normal (N, 3) of one obstacle at its ``position`` (its centre now), or of a
+    convex hull where it is."""
+    if isinstance(obstacle, HullObstacle):
+        return hull_distance(points, obstacle)
     c = np.asarray(obstacle.position, dtype=float)
     if obstacle.shape == "box":
         return box_distance(points, c, np.asarray(obstacle.size) / 2.0, obstacle.yaw)
@@ -79,8 +128,8 @@ def table_distance(points: np.ndarray, table: TableTop = INDY7.table) -> tuple[n
     return box_distance(points, (lo + hi) / 2.0, (hi - lo) / 2.0)
 
 
-def scene_distances(points: np.ndarray, obstacles: Sequence[Obstacle], table: TableTop | None = INDY7.table
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def scene_distances(points: np.ndarray, obstacles: Sequence[Obstacle | HullObstacle],
+                    table: TableTop | None = INDY7.table) -> tuple[np.ndarray, np.ndarray]:
     """(N, 3) points -> distances (M, N) and normals (M, N, 3) to each of the M shapes: the obstacles in order,
     then the table top (``table=None`` leaves it out)."""
     parts = [obstacle_distance(points, ob) for ob in obstacles]

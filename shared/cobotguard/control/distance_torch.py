@@ -8,6 +8,15 @@ inside; ``tests/test_mppi.py`` pins these to ``control/distance.py``. MPPI needs
 Moving obstacles: :class:`SceneTensors` keeps each obstacle's centre now and its velocity; a query at horizon
 times ``t_s`` (H,) moves the centres along their velocity (the ground truth's constant-velocity model), or keeps
 them where they are when the scene was built with ``predict_motion=False``.
+
+Convex hulls from the point cloud (:class:`cobotguard.perception.hull.HullObstacle`): each is replaced by its
+bounding **k-DOP**, the intersection of the half-spaces ``u_k . x <= h_k`` over 26 fixed directions (a cube's
+faces, edges and corners, turned about z to the hull's principal horizontal axis) with ``h_k`` the hull's support
+``max_v u_k . v``. It contains the hull (so it errs on the safe side), is exact for an upright box of that yaw,
+and has 26 planes whatever the point cloud, so the batched cost stays bounded (the hulls have 50-250 triangles).
+Its signed distance is taken as ``max_k (u_k . x - h_k)``: exact inside and in front of a face, a lower bound of
+the true distance near an edge or corner (again the safe side). A moving hull's planes move with its velocity:
+``h_k + u_k . v t``.
 """
 
 from __future__ import annotations
@@ -18,8 +27,30 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from cobotguard.perception.hull import HullObstacle
 from cobotguard.robot.table import TableTop
 from cobotguard.scenario import Obstacle
+
+
+def kdop_directions() -> np.ndarray:
+    """(26, 3) unit directions: the faces, edges and corners of a cube about its centre."""
+    d = np.array([[x, y, z] for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1) if (x, y, z) != (0, 0, 0)],
+                 dtype=float)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def principal_yaw(points: np.ndarray) -> float:
+    """The yaw [rad] of the principal axis of points (N, 3) projected on the xy plane (0 for a round cloud)."""
+    xy = points[:, :2] - points[:, :2].mean(axis=0)
+    w, v = np.linalg.eigh(xy.T @ xy)
+    return float(np.arctan2(v[1, 1], v[0, 1]))
+
+
+def hull_kdop(hull: HullObstacle) -> tuple[np.ndarray, np.ndarray]:
+    """A hull -> its bounding k-DOP (module docstring): directions (26, 3) and supports (26,) [m]."""
+    c, s = np.cos(principal_yaw(hull.vertices)), np.sin(principal_yaw(hull.vertices))
+    U = kdop_directions() @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T  # R_z(yaw) u
+    return U, (hull.vertices @ U.T).max(axis=0)
 
 
 def _combine(qx: torch.Tensor, qy: torch.Tensor, qz: torch.Tensor | None = None) -> torch.Tensor:
@@ -78,13 +109,17 @@ class SceneTensors:
     cyl_r: torch.Tensor
     cyl_hh: torch.Tensor
     table: tuple[torch.Tensor, torch.Tensor] | None
+    hull_u: torch.Tensor | None = None  # (Mh, 26, 3) k-DOP directions of the hulls
+    hull_h: torch.Tensor | None = None  # (Mh, 26) their supports now [m]
+    hull_v: torch.Tensor | None = None  # (Mh, 3) their velocities [m/s]
 
     @property
     def shapes(self) -> int:
-        return len(self.box_c) + len(self.cyl_c) + (self.table is not None)
+        hulls = 0 if self.hull_u is None else len(self.hull_u)
+        return len(self.box_c) + len(self.cyl_c) + hulls + (self.table is not None)
 
 
-def scene_tensors(obstacles: Sequence[Obstacle], table: TableTop | None, device: torch.device | str,
+def scene_tensors(obstacles: Sequence[Obstacle | HullObstacle], table: TableTop | None, device: torch.device | str,
                   dtype: torch.dtype, predict_motion: bool = True) -> SceneTensors:
     """Obstacles as they are now (``position`` = the current centre, ``velocity`` their ground-truth velocity)
     -> :class:`SceneTensors`; ``predict_motion=False`` zeroes the velocities (each obstacle stays put over the
@@ -92,9 +127,11 @@ def scene_tensors(obstacles: Sequence[Obstacle], table: TableTop | None, device:
     def t(x, shape):
         return torch.tensor(np.asarray(x, dtype=float).reshape(shape), device=device, dtype=dtype)
 
-    boxes = [ob for ob in obstacles if ob.shape == "box"]
-    cyls = [ob for ob in obstacles if ob.shape == "cylinder"]
+    hulls = [ob for ob in obstacles if isinstance(ob, HullObstacle)]
+    boxes = [ob for ob in obstacles if not isinstance(ob, HullObstacle) and ob.shape == "box"]
+    cyls = [ob for ob in obstacles if not isinstance(ob, HullObstacle) and ob.shape == "cylinder"]
     scale = 1.0 if predict_motion else 0.0
+    kdops = [hull_kdop(h) for h in hulls]
     tab = None
     if table is not None:
         lo, hi = np.asarray(table.lower_m), np.asarray(table.upper_m)
@@ -104,7 +141,8 @@ def scene_tensors(obstacles: Sequence[Obstacle], table: TableTop | None, device:
         box_h=t([np.asarray(ob.size) / 2.0 for ob in boxes], (-1, 3)), box_yaw=t([ob.yaw for ob in boxes], (-1,)),
         cyl_c=t([ob.position for ob in cyls], (-1, 3)), cyl_v=t([ob.velocity for ob in cyls], (-1, 3)) * scale,
         cyl_r=t([ob.size[0] for ob in cyls], (-1,)), cyl_hh=t([ob.size[1] / 2.0 for ob in cyls], (-1,)),
-        table=tab)
+        table=tab, hull_u=t([u for u, _ in kdops], (-1, 26, 3)), hull_h=t([h for _, h in kdops], (-1, 26)),
+        hull_v=t([ob.velocity for ob in hulls], (-1, 3)) * scale)
 
 
 def scene_min_sdf(points: torch.Tensor, scene: SceneTensors, t_s: torch.Tensor, table_mask: torch.Tensor | None = None
@@ -123,6 +161,10 @@ def scene_min_sdf(points: torch.Tensor, scene: SceneTensors, t_s: torch.Tensor, 
     for i in range(len(scene.cyl_c)):
         c = (scene.cyl_c[i] + scene.cyl_v[i] * tt).unsqueeze(0)
         out = torch.minimum(out, _cylinder(x, y, z, c, scene.cyl_r[i], scene.cyl_hh[i]))
+    for i in range(0 if scene.hull_u is None else len(scene.hull_u)):
+        U = scene.hull_u[i]  # (26, 3)
+        h = scene.hull_h[i] + (U @ scene.hull_v[i]) * t_s.view(-1, 1)  # (H, 26): the planes moved to each step
+        out = torch.minimum(out, (torch.matmul(points, U.T) - h[None, :, None]).amax(dim=-1))
     if scene.table is not None:
         d = _box(x, y, z, scene.table[0], scene.table[1], None)
         if table_mask is not None:

@@ -1,8 +1,11 @@
-"""What the ground-truth baselines (``apf``, ``mppi``) check before they answer a tick: one definition, so that
-both hold the arm on the same inputs (docs/baselines.md).
+"""What the obstacle baselines (``apf``, ``mppi``) check before they answer a tick: one definition, so that
+both hold the arm on the same inputs (docs/baselines.md), whichever perception they read.
 
-A baseline holds (no answer) without a ground-truth sample, with one older than its ``max_age_s``, with a
-non-finite obstacle, without a goal, or with a goal outside the robot table's goal box.
+A baseline holds (no answer) without an obstacle sample, with one older than its ``max_age_s``, with a
+non-finite obstacle, without a goal, or with a goal outside the robot table's goal box. Perception variants
+(:data:`OBSTACLE_INPUTS`): ``ground_truth`` (the sim's obstacles, privileged) or ``hull`` (tracked convex hulls
+from the depth frames, :mod:`cobotguard.perception.tracking`; also held on a frame that could not be used, and
+the hulls are moved along their Kalman velocity from the frame's time to now).
 """
 
 from __future__ import annotations
@@ -12,8 +15,11 @@ import numpy as np
 from cobotguard.control.observation import Observation
 from cobotguard.geometry import make_T, rpy_to_matrix
 from cobotguard.interface.commands import Goal
+from cobotguard.perception.hull import HullObstacle
 from cobotguard.robot.table import RobotTable
 from cobotguard.scenario import Obstacle
+
+OBSTACLE_INPUTS = ("ground_truth", "hull")  # the perception inputs an obstacle baseline can read
 
 
 def fresh_obstacles(obs: Observation, max_age_s: float) -> tuple[Obstacle, ...] | None:
@@ -24,6 +30,17 @@ def fresh_obstacles(obs: Observation, max_age_s: float) -> tuple[Obstacle, ...] 
         return None
     obstacles = tuple(gt.value)
     return obstacles if all(finite(ob) for ob in obstacles) else None
+
+
+def fresh_hulls(obs: Observation, max_age_s: float) -> tuple[HullObstacle, ...] | None:
+    """The tracked hulls of ``obs`` moved to now along their velocity, or None: none arrived, the newest frame
+    could not be used, it is older than ``max_age_s``, a hull is not finite, or no goal to go to."""
+    h = obs.input("hull")
+    if h is None or not h.value.ok or h.age_s(obs.now_s) > max_age_s or obs.command.goal is None:
+        return None
+    if not all(ob.finite() for ob in h.value.obstacles):
+        return None
+    return tuple(ob.moved(obs.now_s - ob.stamp_s) for ob in h.value.obstacles)
 
 
 def finite(ob: Obstacle) -> bool:
@@ -41,15 +58,17 @@ def goal_pose(goal: Goal, robot: RobotTable) -> np.ndarray | None:
 
 
 class GroundTruthBaseline:
-    """The shell the ground-truth baselines share: their registry attributes (``needs``, ``requires_policy``),
-    the checks above and a per-goal cache of the goal pose (:meth:`goal_value` turns it into what the subclass
-    computes with)."""
+    """The shell the obstacle baselines share: their registry attributes (``needs``: the one perception input
+    they read, ``requires_policy``), the checks above and a per-goal cache of the goal pose (:meth:`goal_value`
+    turns it into what the subclass computes with)."""
 
-    needs: frozenset[str] = frozenset({"ground_truth"})
     requires_policy = False
 
-    def __init__(self, robot: RobotTable):
-        self.robot = robot
+    def __init__(self, robot: RobotTable, perception: str = "ground_truth"):
+        if perception not in OBSTACLE_INPUTS:
+            raise ValueError(f"perception {perception!r} unknown; known: {list(OBSTACLE_INPUTS)}")
+        self.robot, self.perception = robot, perception
+        self.needs: frozenset[str] = frozenset({perception})
         self._goal: Goal | None = None
         self._goal_value = None
 
@@ -57,9 +76,14 @@ class GroundTruthBaseline:
         """``T_base_goal`` (4, 4) -> the goal as the subclass uses it (default: itself)."""
         return T_goal
 
-    def inputs(self, obs: Observation, max_age_s: float) -> tuple[tuple[Obstacle, ...], object] | None:
-        """(obstacles now, the goal's :meth:`goal_value`), or None when the baseline must hold this tick."""
-        obstacles = fresh_obstacles(obs, max_age_s)
+    def inputs(self, obs: Observation, max_age_s: float, hull_max_age_s: float | None = None
+               ) -> tuple[tuple[Obstacle | HullObstacle, ...], object] | None:
+        """(obstacles now, the goal's :meth:`goal_value`), or None when the baseline must hold this tick;
+        ``hull_max_age_s``: the age limit of a hull frame (default ``max_age_s``)."""
+        if self.perception == "hull":
+            obstacles = fresh_hulls(obs, max_age_s if hull_max_age_s is None else hull_max_age_s)
+        else:
+            obstacles = fresh_obstacles(obs, max_age_s)
         if obstacles is None:
             return None
         goal = obs.command.goal

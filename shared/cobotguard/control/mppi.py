@@ -21,7 +21,9 @@ Per 50 Hz tick, from the state ``(q0, qd0)`` (the previous safe command and its 
    shifted one step for the next tick (warm start; the last step repeated, STORM's ``base_action: repeat``).
 
 Perception: ground truth (``needs={"ground_truth"}``, privileged: the sim's obstacle poses, shapes and
-velocities), re-read every tick. No answer (the arm holds) without a ground-truth sample, with a stale one, a
+velocities), re-read every tick; or ``perception="hull"`` (``needs={"hull"}``): tracked convex hulls from the
+depth frames, each as its bounding 26-DOP moved along its Kalman velocity (:mod:`cobotguard.control.distance_torch`).
+No answer (the arm holds) without a ground-truth sample, with a stale one, a
 non-finite obstacle, or a goal outside the robot table's goal box. Not in STORM's list here: manipulability and
 self-collision (the sim does not score self-contact; the Indy7's joint limits keep the links apart).
 """
@@ -40,6 +42,7 @@ from cobotguard.control.distance_torch import SceneTensors, scene_min_sdf, scene
 from cobotguard.control.ground_truth import GroundTruthBaseline
 from cobotguard.control.observation import Observation
 from cobotguard.interface.commands import Tool
+from cobotguard.perception.hull import HullObstacle
 from cobotguard.robot.table import INDY7, RobotTable
 from cobotguard.robot.torch_fk import TorchArm
 from cobotguard.scenario import Obstacle
@@ -94,12 +97,13 @@ class MppiConfig:
     threads: int = 0  # torch.set_num_threads(threads) when > 0 (process-wide); 0 leaves torch's default
     seed: int = 0  # of the sample bank
     ground_truth_max_age_s: float = 0.1  # an older ground-truth sample is stale: hold
+    hull_max_age_s: float = 0.2  # an older hull frame is stale: hold (3 frame periods at 15 Hz)
 
     def __post_init__(self) -> None:
         if self.samples < 8:
             raise ValueError(f"MppiConfig.samples must be >= 8, got {self.samples}")
         for name in ("horizon_s", "step_s", "max_accel_rad_s2", "beta", "collision_threshold_m",
-                     "stop_decel_rad_s2", "ground_truth_max_age_s"):
+                     "stop_decel_rad_s2", "ground_truth_max_age_s", "hull_max_age_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"MppiConfig.{name} must be > 0, got {getattr(self, name)}")
         steps = self.horizon_s / self.step_s
@@ -212,7 +216,7 @@ class Mppi:
     def zero_mean(self) -> torch.Tensor:
         return torch.zeros(self.cfg.steps, self.robot.dof, device=self.device, dtype=self.dtype)
 
-    def scene(self, obstacles: tuple[Obstacle, ...]) -> SceneTensors:
+    def scene(self, obstacles: tuple[Obstacle | HullObstacle, ...]) -> SceneTensors:
         return scene_tensors(obstacles, self.robot.table if self.cfg.table else None, self.device, self.dtype,
                              self.cfg.predict_obstacle_motion)
 
@@ -301,13 +305,14 @@ def shift(mean: torch.Tensor) -> torch.Tensor:
 
 
 class MppiController(GroundTruthBaseline):
-    """Registry entry ``mppi``: the MPPI baseline on ground-truth obstacles."""
+    """Registry entry ``mppi``: the MPPI baseline on ground-truth obstacles, or on tracked hulls
+    (``perception="hull"``)."""
 
     name = "mppi"
     active = "mppi"  # the name reported as the active controller while this one drives the arm
 
-    def __init__(self, nominal: NominalIk, cfg: MppiConfig | None = None):
-        super().__init__(nominal.robot)
+    def __init__(self, nominal: NominalIk, cfg: MppiConfig | None = None, perception: str = "ground_truth"):
+        super().__init__(nominal.robot, perception)
         self.cfg = cfg or MppiConfig()
         if abs(self.cfg.step_s - nominal.dt_s) > 1e-9:
             raise ValueError(f"MppiConfig.step_s {self.cfg.step_s} must be the control period {nominal.dt_s}")
@@ -336,7 +341,7 @@ class MppiController(GroundTruthBaseline):
         return torch.tensor(q_ref, **kw), torch.tensor(qd, **kw)
 
     def act(self, obs: Observation, q_ref_rad: np.ndarray) -> np.ndarray | None:
-        inputs = self.inputs(obs, self.cfg.ground_truth_max_age_s)
+        inputs = self.inputs(obs, self.cfg.ground_truth_max_age_s, self.cfg.hull_max_age_s)
         if inputs is None:
             return None
         obstacles, goal = inputs

@@ -26,8 +26,9 @@ from cobotguard.interface.commands import Goal, Tool
 # - occupancy: the predicted collidable occupancy (perception/occupancy);
 # - latent: the encoder latent (perception/latent);
 # - critic: the safety critic (V_body, V_tool) (perception/critic);
-# - ground_truth: the sim's obstacle poses and shapes (privileged: eval and sim only, never a real robot).
-PERCEPTION_INPUTS = ("voxels", "occupancy", "latent", "critic", "ground_truth")
+# - ground_truth: the sim's obstacle poses and shapes (privileged: eval and sim only, never a real robot);
+# - hull: convex hulls clustered from the depth frames, Kalman-tracked (perception.tracking.HullScene).
+PERCEPTION_INPUTS = ("voxels", "occupancy", "latent", "critic", "ground_truth", "hull")
 
 
 class UndeclaredInput(LookupError):

@@ -127,10 +127,12 @@ class ControlPipeline:
 
 
 def make_pipeline(controller_name: str = "nominal", cfg: PipelineConfig | None = None,
-                  kin: ArmKinematics | None = None, robot: RobotTable = INDY7) -> ControlPipeline:
-    """The pipeline with a registry controller (its own kinematics unless ``kin`` is given)."""
+                  kin: ArmKinematics | None = None, robot: RobotTable = INDY7, perception: str | None = None
+                  ) -> ControlPipeline:
+    """The pipeline with a registry controller (its own kinematics unless ``kin`` is given; ``perception``: one
+    of its perception variants, ``registry.perceptions``)."""
     from cobotguard.control import registry
 
     cfg = cfg or PipelineConfig()
     nominal = NominalIk(cfg.nominal, cfg.dt_s, kin=kin, robot=robot)
-    return ControlPipeline(cfg, registry.build(controller_name, nominal), nominal, robot)
+    return ControlPipeline(cfg, registry.build(controller_name, nominal, perception), nominal, robot)

@@ -5,6 +5,11 @@ Each entry declares the perception inputs its controller reads (``needs``, see
 :data:`cobotguard.control.observation.PERCEPTION_INPUTS`), so a result row can say which perception it
 used, and ground truth reaches only a controller that declares it. Factories import lazily: the registry
 itself stays light (the dashboard imports it; torch-backed controllers must not load there).
+
+Perception variants (:data:`VARIANTS`): the same controller on another perception input, chosen by name
+(``cobotguard eval --controller apf --perception hull``); each is a spec of its own with the same ``name``, so a
+row names the perception it read. A controller's own entry is its default variant, named by its inputs
+(:func:`default_perception`: ``ground_truth`` for ``apf``).
 """
 
 from __future__ import annotations
@@ -65,6 +70,18 @@ def _mppi(nominal: NominalIk) -> Controller:
     return MppiController(nominal)
 
 
+def _apf_hull(nominal: NominalIk) -> Controller:
+    from cobotguard.control.apf import ApfController
+
+    return ApfController(nominal, perception="hull")
+
+
+def _mppi_hull(nominal: NominalIk) -> Controller:
+    from cobotguard.control.mppi import MppiController
+
+    return MppiController(nominal, perception="hull")
+
+
 def _ours(nominal: NominalIk) -> Controller:
     from cobotguard.control.ours import PolicySwitchController
 
@@ -84,6 +101,15 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     )
 }
 
+_HULL = ("tracked convex hulls of the depth frames (Euclidean clusters, scipy ConvexHull, constant-velocity Kalman "
+         "filter on the centroids; docs/baselines.md)")
+VARIANTS: dict[str, dict[str, ControllerSpec]] = {
+    "apf": {"hull": ControllerSpec("apf", f"artificial potential field (Khatib 1986) on {_HULL}", frozenset({"hull"}),
+                                   _apf_hull)},
+    "mppi": {"hull": ControllerSpec("mppi", f"sampling MPC in the style of STORM on {_HULL}", frozenset({"hull"}),
+                                    _mppi_hull)},
+}
+
 # Labels of the active-controller names the pipeline reports (JointCommand.controller, status).
 ACTIVE_LABELS: dict[str, str] = {
     "ik": "IK (nominal, or refining the policy target)",
@@ -98,15 +124,32 @@ def names() -> list[str]:
     return sorted(CONTROLLERS)
 
 
-def spec(name: str) -> ControllerSpec:
+def default_perception(s: ControllerSpec) -> str:
+    """The name of a controller's own entry as a perception variant: its inputs joined by ``+`` (``none``)."""
+    return "+".join(sorted(s.needs)) or "none"
+
+
+def perceptions(name: str) -> list[str]:
+    """The perception variants of controller ``name``, its default first."""
+    return [default_perception(spec(name)), *sorted(VARIANTS.get(name, {}))]
+
+
+def spec(name: str, perception: str | None = None) -> ControllerSpec:
+    """The entry of controller ``name`` (its variant ``perception``; None: the default)."""
     try:
-        return CONTROLLERS[name]
+        base = CONTROLLERS[name]
     except KeyError:
         raise ValueError(f"unknown controller {name!r}; known: {names()}") from None
+    if perception is None or perception == default_perception(base):
+        return base
+    try:
+        return VARIANTS.get(name, {})[perception]
+    except KeyError:
+        raise ValueError(f"controller {name!r} has no perception {perception!r}; known: {perceptions(name)}") from None
 
 
-def build(name: str, nominal: NominalIk) -> Controller:
-    s = spec(name)
+def build(name: str, nominal: NominalIk, perception: str | None = None) -> Controller:
+    s = spec(name, perception)
     controller = s.factory(nominal)
     if check_needs(controller.needs) != s.needs:
         raise RuntimeError(f"controller {name!r} declares {sorted(controller.needs)}, registry says {sorted(s.needs)}")
