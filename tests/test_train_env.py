@@ -228,3 +228,17 @@ def test_without_labels_the_rollout_is_the_same():
         assert torch.equal(a.costs[k], b.costs[k])
     for k in a.rewards:
         assert torch.equal(a.rewards[k], b.rewards[k])
+
+
+def test_the_policy_trains_with_the_camera_of_its_perception_model():
+    """task_for: the stride, period and latency a perception model file records set the policy's camera."""
+    from cobotguard_train.perception.train import PerceptionTrainConfig
+    from cobotguard_train.policy.task import task_for
+    from cobotguard_train.sim.config import TASKS
+
+    cam = task_for(TASKS["default"], {"camera_stride": 2.0, "camera_period_steps": 3,
+                                      "camera_latency_steps": 2}).camera
+    assert (cam.stride, cam.period_steps, cam.latency_steps) == (2.0, 3, 2)
+    assert task_for(TASKS["default"], {}).camera.latency_steps == 0  # model files from before the option
+    with pytest.raises(ValueError, match="camera_latency"):
+        PerceptionTrainConfig(camera_period=3, camera_latency=3)

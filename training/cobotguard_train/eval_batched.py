@@ -180,7 +180,7 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
         critic_needed = args.critic_threshold > 0 and args.oracle_switch_m <= 0
         if not models["privileged"] or critic_needed:  # the latent or the critic is needed
             models["perception"], p_info = load_model(args.perception, device)
-            base = task_for(base, p_info.get("camera_stride"), p_info.get("camera_period_steps"))
+            base = task_for(base, p_info)
     task = dataclasses.replace(base, protective_prob=1.0 if args.mode == "protective" else 0.0,
                                moving_target_prob=0.0, episode_s=args.episode_s,
                                target_hold_s=min(base.target_hold_s, args.episode_s / 2))

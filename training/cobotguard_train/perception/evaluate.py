@@ -99,7 +99,8 @@ def evaluate(model_path: str, envs: int = 64, steps: int = 500, seed: int = 123,
     model, info = load_model(model_path, device)
     base = TASKS[task]
     cam = dataclasses.replace(base.camera, stride=float(info.get("camera_stride", base.camera.stride)),
-                              period_steps=int(info.get("camera_period_steps", 3)))
+                              period_steps=int(info.get("camera_period_steps", 3)),
+                              latency_steps=int(info.get("camera_latency_steps", 0)))
     prot = {"mixed": base.protective_prob, "protective": 1.0, "engage": 0.0}[mode]
     cfg = dataclasses.replace(base, camera=cam, protective_prob=prot)
     sim = BatchedSim(cfg, envs, device)

@@ -55,6 +55,9 @@ class PerceptionTrainConfig:
     learns to hold between frames, as it must on the bus)"""
     camera_stride: float = 0.0
     """camera ray stride in pixels; 0 keeps the task's (1.5). A coarser one trains faster (see docs/training_sim.md)"""
+    camera_latency: int = 0
+    """ticks from a frame's render to its delivery (``camera.latency_steps``, < camera_period; the deployed stack
+    takes ~2, docs/training_sim.md); the model file records it and the policy trains with the same"""
     unroll: int = 16
     """control steps per iteration: the BPTT window of the recurrent prediction"""
     iterations: int = 2000
@@ -103,6 +106,9 @@ class PerceptionTrainConfig:
             raise ValueError(f"unknown task {self.task!r}; known: {sorted(TASKS)}")
         if self.num_envs < 1 or self.unroll < 2 or self.iterations < 1 or self.camera_period < 1:
             raise ValueError("num_envs >= 1, unroll >= 2, iterations >= 1 and camera_period >= 1")
+        if not 0 <= self.camera_latency < self.camera_period:
+            raise ValueError(f"camera_latency must be in [0, camera_period = {self.camera_period}), got "
+                             f"{self.camera_latency}")
         if not (0 < self.gamma < 1 and 0 <= self.lam <= 1 and 0 < self.target_tau <= 1):
             raise ValueError("gamma in (0, 1), lam in [0, 1], target_tau in (0, 1]")
         if self.epochs < 1 or self.minibatches < 1 or self.minibatches > self.num_envs:
@@ -166,7 +172,7 @@ class PerceptionTrainer:
         self.gen = torch.Generator(device=self.device).manual_seed(cfg.seed)
         torch.manual_seed(cfg.seed)
         task = TASKS[cfg.task]
-        cam_cfg = dataclasses.replace(task.camera, period_steps=cfg.camera_period)
+        cam_cfg = dataclasses.replace(task.camera, period_steps=cfg.camera_period, latency_steps=cfg.camera_latency)
         if cfg.camera_stride > 0:
             cam_cfg = dataclasses.replace(cam_cfg, stride=cfg.camera_stride)
         task = dataclasses.replace(task, camera=cam_cfg)
@@ -374,6 +380,7 @@ def train(cfg: PerceptionTrainConfig, progress: bool = True) -> dict:
                                        "clear": f"{r.get('clearance_mae_near_m', float('nan')):.3f}"})
     info = {"iterations": trainer.iteration, "frames": trainer.frames, "task": cfg.task, "seed": cfg.seed,
             "camera_stride": trainer.sim.cfg.camera.stride, "camera_period_steps": cfg.camera_period,
+            "camera_latency_steps": cfg.camera_latency,
             "gamma": cfg.gamma, "lam": cfg.lam, "num_envs": cfg.num_envs, "unroll": cfg.unroll, "lr": cfg.lr,
             "epochs": cfg.epochs, "minibatches": cfg.minibatches, "near_weight": cfg.near_weight,
             "clearance_weight": cfg.clearance_weight,

@@ -93,7 +93,7 @@ class Distiller:
                 raise ValueError(f"{cfg.init_from}: policy config {init.cfg} != the student's {self.policy_cfg}")
             self.student.load_state_dict(init.state_dict())
         self.opt = torch.optim.Adam(self.student.parameters(), lr=cfg.lr)
-        task = task_for(TASKS[cfg.task], info.get("camera_stride"), info.get("camera_period_steps"))
+        task = task_for(TASKS[cfg.task], info)
         if cfg.compile_sim and self.device.type == "cuda":
             cam.use_compiled(True)
         self.env = PolicyTask(task, cfg.num_envs, self.device, self.policy_cfg, perception, self.gen,

@@ -205,11 +205,13 @@ def check_run_sizes(cfg) -> None:
         raise ValueError("num_envs, steps_per_env, iterations, epochs, minibatches must be >= 1")
 
 
-def task_for(task: TaskConfig, camera_stride: float | None, camera_period: int | None) -> TaskConfig:
-    """The task with the camera the perception model was trained with (its model file's train info)."""
+def task_for(task: TaskConfig, perception_info: dict) -> TaskConfig:
+    """The task with the camera the perception model was trained with (its model file's train info: stride,
+    period and latency of frames)."""
     cam = task.camera
-    if camera_stride:
-        cam = dataclasses.replace(cam, stride=float(camera_stride))
-    if camera_period:
-        cam = dataclasses.replace(cam, period_steps=int(camera_period))
+    if perception_info.get("camera_stride"):
+        cam = dataclasses.replace(cam, stride=float(perception_info["camera_stride"]))
+    if perception_info.get("camera_period_steps"):
+        cam = dataclasses.replace(cam, period_steps=int(perception_info["camera_period_steps"]))
+    cam = dataclasses.replace(cam, latency_steps=int(perception_info.get("camera_latency_steps", 0)))
     return dataclasses.replace(task, camera=cam)

@@ -140,7 +140,7 @@ class PolicyTrainer:
             policy_cfg = PolicyConfig(**{**policy_cfg.to_dict(), "latent_dim": 0})
         self.perception_info = info
         self.perception_sha = file_sha256(cfg.perception) if cfg.perception is not None else None
-        task = task_for(TASKS[cfg.task], info.get("camera_stride"), info.get("camera_period_steps"))
+        task = task_for(TASKS[cfg.task], info)
         task = replace(task, rewards=replace(task.rewards, position_tracking=cfg.position_reward))
         if cfg.compile_sim and self.device.type == "cuda":
             cam.use_compiled(True)
