@@ -52,7 +52,7 @@ class HullConfig:
     robot_margin_m: float = 0.03  # around each body collision sphere
     tool_margin_m: float = 0.02  # around the tool box
     downsample_m: float = 0.01  # one point per cube of this size
-    cluster_radius_m: float = 0.03  # the Euclidean clustering's link distance (LEARNING-NOTES: 2-5 cm)
+    cluster_radius_m: float = 0.03  # the Euclidean clustering's link distance (the usual 2-5 cm)
     min_cluster_points: int = 10  # after downsampling: ~10 cm^2 of surface at 1 cm (an obstacle the arm hides)
     shadow_depth_m: float = 0.03  # the hidden back: each vertex also this far further along its camera ray
     extrude_to_table: bool = True  # the hull reaches down to the table top
