@@ -10,7 +10,7 @@ import pytest
 from cobotguard.dashboard import commands as C
 from cobotguard.dashboard.history import CRITIC_THRESHOLD, CriticHistory
 from cobotguard.dashboard.latency import LatencyTracker, format_ms, latency_markdown, percentiles_ms
-from cobotguard.dashboard.panels import EventLog, health_html, state_markdown
+from cobotguard.dashboard.panels import EventLog, ToastThrottle, health_html, state_markdown
 from cobotguard.dashboard.scene import (
     CUBE_FACES,
     CUBE_VERTICES,
@@ -356,3 +356,18 @@ def test_tool_sliders_span_the_trained_range():
     assert all(lo <= c <= hi for (lo, hi), c in zip(offset, centre))
     assert tool_range_error(smallest, centre) is None  # the gripper's own box is accepted
     assert tool_range_error([hi + 0.01 for _, hi in size], centre) is not None
+
+
+def test_toasts_for_a_repeated_error_are_throttled_and_counted():
+    """A stale-frame rejection per frame pops up once, then at most once per 10 s with the count held back;
+    another kind or service pops up at once."""
+    t = ToastThrottle(min_interval_s=10.0)
+    ev = {"service": "perception", "level": "error", "kind": "stale_depth", "message": "depth frame rejected"}
+    assert t.admit(ev, 0.0) == ("Rejected by perception", "depth frame rejected")
+    assert [t.admit(ev, s) for s in (1.0, 2.0, 9.9)] == [None, None, None]
+    assert t.admit({**ev, "kind": "bad_frame"}, 3.0) is not None  # another kind
+    assert t.admit({**ev, "service": "ik"}, 3.0) == ("Rejected by ik", "depth frame rejected")
+    title, body = t.admit(ev, 12.0)
+    assert body == "depth frame rejected (3 more like it in the last 12 s)"
+    assert t.admit(ev, 13.0) is None
+    assert t.admit(ev, 22.5)[1] == "depth frame rejected (1 more like it in the last 10 s)"

@@ -18,7 +18,7 @@ import viser
 from cobotguard.dashboard import commands as C
 from cobotguard.dashboard.history import CriticHistory
 from cobotguard.dashboard.latency import LatencyTracker, latency_markdown
-from cobotguard.dashboard.panels import EventLog, health_html, recorder_markdown, state_markdown
+from cobotguard.dashboard.panels import EventLog, ToastThrottle, health_html, recorder_markdown, state_markdown
 from cobotguard.dashboard.scene import (
     CUBE_FACES,
     CUBE_VERTICES,
@@ -57,6 +57,7 @@ class DashboardView:
         self.latency = LatencyTracker(cfg.latency_window_s)
         self.critic = CriticHistory(cfg.critic_window_s)
         self.log = EventLog()
+        self.toasts = ToastThrottle()
         self._log_lock = threading.Lock()  # the event log is written by GUI callbacks and the render thread
         self.controller: str | None = None
         self.command_state: dict | None = None
@@ -418,8 +419,8 @@ class DashboardView:
                 self.log.add_event(ev)
             alert, events_md = self.log.alert_html(), self.log.markdown()
         for ev in events:
-            if ev.get("level") == "error":
-                self._notify(f"Rejected by {ev.get('service', '?')}", str(ev.get("message", "")))
+            if ev.get("level") == "error" and (toast := self.toasts.admit(ev, time.monotonic())) is not None:
+                self._notify(*toast)
         self._set_text("alert", self.html_alert, alert)
         self._set_text("events", self.md_events, events_md)
         critic = self.critic.latest()

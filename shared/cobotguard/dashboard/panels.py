@@ -32,6 +32,31 @@ def _escape(text: str) -> str:
     return str(text).replace("|", "\\|").replace("<", "&lt;").replace(">", "&gt;")
 
 
+class ToastThrottle:
+    """Which error events become a pop-up: the first of each (service, kind) at once, then at most one per
+    ``min_interval_s``, saying how many more came since (a camera starved on a loaded machine sends a stale-frame
+    rejection per frame; the event table and the banner still show every one)."""
+
+    def __init__(self, min_interval_s: float = 10.0):
+        self.min_interval_s = min_interval_s
+        self._last: dict[tuple[str, str], float] = {}
+        self._held: dict[tuple[str, str], int] = {}
+
+    def admit(self, ev: dict, now_s: float) -> tuple[str, str] | None:
+        """(title, body) of the pop-up for the error event ``ev`` at ``now_s``, or None (held back, counted)."""
+        key = (str(ev.get("service", "?")), str(ev.get("kind", "")))
+        last = self._last.get(key)
+        if last is not None and now_s - last < self.min_interval_s:
+            self._held[key] = self._held.get(key, 0) + 1
+            return None
+        self._last[key] = now_s
+        held = self._held.pop(key, 0)
+        body = str(ev.get("message", ""))
+        if held:
+            body += f" ({held} more like it in the last {now_s - last:.0f} s)"
+        return f"Rejected by {key[0]}", body
+
+
 class EventLog:
     """Last ``maxlen`` events from ``events`` plus the dashboard's own refusals; the current alert."""
 
