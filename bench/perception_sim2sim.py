@@ -14,7 +14,8 @@ they are now and the table top: ESDF at the voxel centre below half a voxel, the
 - self-filtering: cells inside the robot's spheres (not collidable) predicted occupied;
 - critic: AUROC of V_body for "a body contact within the next 1 s", and of V_tool for a tool-region violation
   within 1 s (Protective trials), the switch rate (V >= 0.8), and per scenario the same.
-The model card compares these with the training simulator's figures of the same model.
+The AUROC and the 1 s look-ahead are the training-sim evaluator's own (``cobotguard_train.perception.evaluate``),
+so the model card compares like with like.
 """
 
 from __future__ import annotations
@@ -27,41 +28,21 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+from cobotguard_train.perception.evaluate import auroc, future_within
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def auroc(score: np.ndarray, label: np.ndarray) -> float:
-    """Area under the ROC curve (Mann-Whitney, ties at their mean rank); NaN without both classes."""
-    from scipy.stats import rankdata
-
-    pos, neg = int(label.sum()), int((~label).sum())
-    if pos == 0 or neg == 0:
-        return float("nan")
-    r = rankdata(score)
-    return float((r[label].sum() - pos * (pos + 1) / 2) / (pos * neg))
-
-
-def within(flags: np.ndarray, horizon: int) -> np.ndarray:
-    """(T,) bool -> (T,) bool: a flag at some tick in [t, t + horizon]."""
-    idx = np.flatnonzero(flags)
-    out = np.zeros(len(flags), dtype=bool)
-    for i in idx:
-        out[max(0, i - horizon):i + 1] = True
-    return out
 
 
 class Grid:
     """Voxel centres of the one workspace grid, and the collision spheres of the robot at a configuration."""
 
     def __init__(self):
+        from cobotguard.perception.reference import cell_centres
         from cobotguard.robot.spheres import link_spheres
         from cobotguard.robot.table import INDY7
 
-        ws = INDY7.workspace
-        axes = [lo + (np.arange(n) + 0.5) * ws.voxel_m for lo, n in zip(ws.lower_m, ws.dims)]
-        self.dims, self.voxel_m = ws.dims, ws.voxel_m
-        self.centres = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        self.dims, self.voxel_m = INDY7.workspace.dims, INDY7.workspace.voxel_m
+        self.centres = cell_centres(INDY7.workspace).astype(np.float64)  # the bus's cell order (x slowest)
         self.sphere_link, self.sphere_local, self.radii = link_spheres(INDY7)
 
     def spheres(self, q: np.ndarray) -> np.ndarray:
@@ -150,8 +131,8 @@ def run(args) -> dict:
             s = series[name]
             s["v_body"] += vb
             s["v_tool"] += vt
-            s["body"] += within(np.array(body), horizon)[m].tolist()
-            s["tool"] += within(np.array(tool), horizon)[m].tolist()
+            s["body"] += future_within(np.array(body, float)[:, None], horizon)[m, 0].tolist()
+            s["tool"] += future_within(np.array(tool, float)[:, None], horizon)[m, 0].tolist()
             s["prot"] += [world.mode == "protective"] * int(m.sum())
             print(f"{name} seed {seed}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
 

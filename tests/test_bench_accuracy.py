@@ -64,7 +64,7 @@ def test_soak_command_checker_flags_what_passes_the_limits():
 
 def test_perception_sim2sim_labels_and_scores_by_hand():
     """bench/perception_sim2sim.py's ground truth: the table's bottom layer and a box's cells are collidable, the
-    robot's own cells are not; the 1 s look-ahead and the AUROC on hand-built series."""
+    robot's own cells are not (its look-ahead and AUROC are the training evaluator's, tested there)."""
     import importlib.util
 
     import numpy as np
@@ -85,6 +85,3 @@ def test_perception_sim2sim_labels_and_scores_by_hand():
     above = coll[:, :, 1:]
     assert above.sum() == 2 * 2 * 3 and above[6:8, 9:11, :3].all()  # the box's cells above the table layer
     assert inside.any() and not (inside & coll.reshape(-1)).any() and near.sum() <= coll.sum()
-    assert m.within(np.array([0, 0, 0, 1, 0], bool), 2).tolist() == [False, True, True, True, False]
-    assert m.auroc(np.array([0.1, 0.9, 0.2, 0.8]), np.array([False, True, False, True])) == 1.0
-    assert np.isnan(m.auroc(np.array([0.1, 0.2]), np.array([False, False])))
