@@ -356,7 +356,7 @@ class PerceptionTrainer:
         cfg, n = self.cfg, self.n_entities
         clear = feats[..., :n]
         near = clear < cfg.clearance_near_m
-        w = entity_columns(1.0 + (cfg.clearance_near_weight - 1.0) * near.float(), n)
+        w = entity_columns(1.0 + (cfg.clearance_near_weight - 1.0) * near.float())
         per = F.smooth_l1_loss(pred, feats / self.scale, reduction="none")
         loss = (per * w).sum() / w.sum()
         with torch.no_grad():

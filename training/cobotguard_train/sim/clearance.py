@@ -84,7 +84,7 @@ def feature_scale(n_entities: int, device=None) -> torch.Tensor:
                       torch.full((n_entities,), d)]).to(device)
 
 
-def entity_columns(values: torch.Tensor, n_entities: int) -> torch.Tensor:
+def entity_columns(values: torch.Tensor) -> torch.Tensor:
     """Per-entity values (..., n) -> the same value on each of that entity's 5 feature columns (..., 5 n), in
     :func:`privileged_features`' layout."""
     return torch.cat([values, values.repeat_interleave(3, -1), values], -1)
