@@ -131,3 +131,87 @@ def test_critic_values_from_the_teacher_features_equal_the_direct_ones():
         from_features = task.critic_obs[:, -4:-2]
         direct = task._privileged(task.state)[:, :2]
         assert torch.equal(from_features, direct)
+
+
+def _toy_teacher_and_perception():
+    from cobotguard.learn.perception import PerceptionConfig
+    from cobotguard.learn.policy import Actor, PolicyConfig
+
+    torch.manual_seed(1)
+    n = privileged_feature_dim()
+    teacher = Actor(PolicyConfig(latent_dim=n, hidden=(32, 16)))
+    with torch.no_grad():  # a teacher whose output depends on its input (a fresh actor's last layer is ~0)
+        teacher.net[-1].weight.normal_()
+        teacher.norm.mean.normal_()
+        teacher.norm.var.uniform_(0.5, 2.0)
+    perception = PerceptionNet(PerceptionConfig(clearance_dim=n, latent_dim=16, critic_hidden=24)).eval()
+    return teacher, perception
+
+
+def test_clearance_student_is_the_teacher_on_the_predicted_features(tmp_path):
+    """The student's front feeds the teacher's MLP what the perception model's clearance head predicts from the
+    latent and the proprioception (taken from the observation itself): the student equals the teacher on the
+    observation whose latent slot holds those features, survives the policy file, and its front is frozen."""
+    from cobotguard.learn.perception import proprio_vector
+    from cobotguard.learn.policy import obs_dim, policy_observation, save_policy
+    from cobotguard_train.policy.distill import clearance_student
+    from cobotguard_train.sim.clearance import feature_scale
+
+    teacher, perception = _toy_teacher_and_perception()
+    student = clearance_student(teacher, perception)
+    assert student.cfg.obs_dim == obs_dim(16) and student.cfg.clearance_input == teacher.cfg.latent_dim
+    assert not any(p.requires_grad for p in student.front.parameters())
+    B = 5
+    g = torch.Generator().manual_seed(2)
+    q = torch.randn(B, 3, 6, generator=g)
+    u, latent = torch.randn(B, 6, generator=g), torch.randn(B, 16, generator=g)
+    goal_p, tcp_p = torch.randn(B, 3, generator=g), torch.randn(B, 3, generator=g)
+    goal_R = torch.linalg.qr(torch.randn(B, 3, 3, generator=g))[0]
+    tcp_R = torch.linalg.qr(torch.randn(B, 3, 3, generator=g))[0]
+    prot = torch.tensor([True, False, True, False, True])
+    size, off = torch.rand(B, 3, generator=g), torch.rand(B, 3, generator=g)
+    with torch.no_grad():
+        feats = perception.clearance(latent, proprio_vector(q, goal_p, goal_R, prot, size, off))
+        feats = feats * feature_scale(teacher.cfg.latent_dim // 5)
+        want = teacher(policy_observation(q, u, feats, goal_p, goal_R, tcp_p, tcp_R, prot, size, off))
+        got = student(policy_observation(q, u, latent, goal_p, goal_R, tcp_p, tcp_R, prot, size, off))
+    assert want.abs().max() > 0.1
+    assert torch.allclose(got, want, atol=1e-5)
+    save_policy(tmp_path / "s.pt", student, {"student_input": "clearance"})
+    loaded, _ = load_policy(tmp_path / "s.pt")
+    with torch.no_grad():
+        again = loaded(policy_observation(q, u, latent, goal_p, goal_R, tcp_p, tcp_R, prot, size, off))
+    assert loaded.cfg == student.cfg and torch.allclose(again, want, atol=1e-5)
+
+
+def test_clearance_student_needs_a_head_of_the_teachers_input_size():
+    from cobotguard.learn.perception import PerceptionConfig
+    from cobotguard_train.policy.distill import clearance_student
+
+    teacher, _ = _toy_teacher_and_perception()
+    for cfg in (PerceptionConfig(latent_dim=16), PerceptionConfig(latent_dim=16, clearance_dim=10)):
+        with pytest.raises(ValueError, match="clearance head predicts"):
+            clearance_student(teacher, PerceptionNet(cfg))
+
+
+@pytest.mark.slow
+def test_clearance_student_distils_without_touching_its_front(tmp_path):
+    """A toy DAgger run of a clearance student: zero iterations export the teacher on the predicted features
+    as built; two more train the MLP and leave the copied clearance head as it was."""
+    from cobotguard.learn.policy import save_policy
+    from cobotguard_train.policy.distill import DistillConfig, distill
+
+    teacher, perception = _toy_teacher_and_perception()
+    save_policy(tmp_path / "teacher.pt", teacher, {"privileged": True})
+    save_model(tmp_path / "perc.pt", perception, {"camera_stride": 8.0, "camera_period_steps": 3}, half=False)
+    base = dict(teacher=tmp_path / "teacher.pt", perception=tmp_path / "perc.pt", num_envs=4, steps_per_env=4,
+                beta_iterations=0, device="cpu", student_input="clearance")
+    distill(DistillConfig(out_dir=tmp_path / "zero", iterations=0, **base), progress=False)
+    zero, info = load_policy(tmp_path / "zero" / "policy.pt")
+    assert info["student_input"] == "clearance" and info["iterations"] == 0
+    assert torch.equal(zero.net[0].weight, teacher.net[0].weight)
+    distill(DistillConfig(out_dir=tmp_path / "two", iterations=2, **base), progress=False)
+    two, _ = load_policy(tmp_path / "two" / "policy.pt")
+    assert not torch.equal(two.net[0].weight, teacher.net[0].weight)  # the MLP learnt
+    for a, b in zip(two.front.state_dict().values(), zero.front.state_dict().values()):
+        assert torch.equal(a, b)  # the front did not

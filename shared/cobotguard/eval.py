@@ -39,6 +39,7 @@ import numpy as np
 import tyro
 
 from cobotguard.control import registry
+from cobotguard.control.arbiter import ArbiterConfig
 from cobotguard.control.observation import CommandState, ObservationBuilder, Stamped
 from cobotguard.control.pipeline import ControlPipeline, PipelineConfig, TickOutput, make_pipeline
 from cobotguard.interface.commands import Goal
@@ -209,6 +210,9 @@ class EvalArgs:
     """ours: the policy model file"""
     device: str = "cpu"
     """ours: cpu, cuda, cuda:N or auto, for the networks and the voxelizer (the services' default: cpu)"""
+    critic_threshold: float = 0.8
+    """ours, headless: the arbiter's switch (the policy passes through at critic >= this, else the IK refines it;
+    paper 0.8). 1e-6 scores the policy alone (RL only), 0.999999 the IK refinement alone."""
 
     def __post_init__(self) -> None:
         registry.spec(self.controller, self.perception)  # unknown -> ValueError naming the known ones
@@ -216,6 +220,11 @@ class EvalArgs:
             raise ValueError("trials must be >= 1")
         if self.goal_rate_hz <= 0:
             raise ValueError("goal_rate_hz must be > 0")
+        if not 0.0 < self.critic_threshold < 1.0:
+            raise ValueError(f"critic_threshold must be in (0, 1), got {self.critic_threshold}")
+        if self.realtime and self.critic_threshold != 0.8:
+            raise ValueError("--critic-threshold is a headless option: the live ik service takes its own "
+                             "(ik --pipeline.arbiter.critic-threshold)")
 
 
 def _pop_backend(argv: list[str]) -> str:
@@ -287,7 +296,8 @@ def evaluate(args: EvalArgs) -> dict:
                                             lambda sc, seed: run_live_trial(sc, live, seed, args.goal_rate_hz))
     else:
         stack = _stack(args)
-        runner = EvalRunner(args.controller, stack=stack, perception=args.perception)
+        cfg = PipelineConfig(rate_hz=CONTROL_HZ, arbiter=ArbiterConfig(critic_threshold=args.critic_threshold))
+        runner = EvalRunner(args.controller, cfg, stack=stack, perception=args.perception)
         if runner.hull is not None:
             hull = runner.hull.describe()
         if stack is not None:
@@ -300,6 +310,7 @@ def evaluate(args: EvalArgs) -> dict:
     wall = time.perf_counter() - t0
     sim_s = sum(sc.duration_s for sc in scenarios) * args.trials
     out = {"controller": args.controller, "perception": sorted(spec.needs),
+           **({"critic_threshold": args.critic_threshold} if uses_policy else {}),
            **({"models": models} if models else {}), **({"hull": hull} if hull else {}),
            "backend": "live" if args.realtime else "headless", "seed": args.seed, **summarize(results),
            "scenarios": per_scenario, "wall_s": round(wall, 2), "real_time_factor": round(sim_s / wall, 2)}

@@ -114,7 +114,7 @@ def _table3(out: Path, perception, row: dict, args) -> None:
     with open(out / "table3.jsonl", "a") as f:
         for task in args.eval_tasks.split(","):
             for mode in ("protective", "engage"):
-                for thr in (0.8, 0.0):
+                for thr in (float(t) for t in args.eval_thresholds.split(",")):
                     r = evaluate(BatchedEvalArgs(controller="ours", mode=mode, episodes=args.eval_episodes,
                                                  batch=min(args.eval_episodes, 4096), seed=7, device=args.device,
                                                  task=task, perception=str(perception),
@@ -139,6 +139,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--eval-episodes", type=int, default=0, help="policy, distill: Table III rows after training")
     ap.add_argument("--eval-episode-s", type=float, default=10.0, help="policy: episode length of those rows")
     ap.add_argument("--eval-tasks", default="default", help="tasks of those rows, comma-separated (sim/config.py)")
+    ap.add_argument("--eval-thresholds", default="0.8,0",
+                    help="critic thresholds of those rows, comma-separated (0: the policy alone)")
     ap.add_argument("--set", default=None, help='config overrides as JSON, e.g. \'{"num_envs": 2048}\'')
     args = ap.parse_args(argv)
     t0 = time.monotonic()

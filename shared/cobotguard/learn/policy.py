@@ -17,6 +17,12 @@ Observation, one vector per robot (:func:`policy_observation`, ``OBS_DIM`` value
 The actor normalizes the vector with running statistics frozen at the end of training (stored in the model
 file), so the deployed policy sees its inputs exactly as trained.
 
+A policy with ``clearance_input`` > 0 (:class:`ClearanceFront`) takes the same observation, latent included, but
+its MLP reads, in the latent's place, the clearance features that a frozen copy of the perception model's
+clearance head predicts from that latent and the proprioception: an estimate of the privileged teacher's own
+input (docs/policy.md, "The student on predicted clearances"), so that the teacher's weights apply to it as
+they are and distillation starts from the teacher instead of from nothing.
+
 Imports torch: import this module lazily (the policy service and training do; router, sim and ik never).
 """
 
@@ -27,7 +33,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from cobotguard.learn.perception import rotation_6d
+from cobotguard.learn.perception import PROPRIO_DIM, rotation_6d
 
 JOINT_HISTORY = 3
 DOF = 6
@@ -45,16 +51,32 @@ class PolicyConfig:
     action_scale_rad: float = 0.05
     action_clip: float = 2.0
     init_std: float = 0.2  # exploration noise 0.01 rad: at 0.5 the noise alone trips the EE-speed cost (docs/policy.md)
+    clearance_input: int = 0
+    """0: the MLP reads the latent. N > 0: it reads, in the latent's place, the N features that a frozen copy of
+    the perception model's clearance head predicts from the latent and the proprioception (:class:`ClearanceFront`)."""
+    clearance_hidden: int = 256
+    """hidden width of that head (the perception model's ``critic_hidden``)"""
 
     def __post_init__(self) -> None:
         if self.latent_dim < 0 or not self.hidden or min(self.hidden) < 1:
             raise ValueError("latent_dim >= 0 and hidden layers of >= 1 unit")
         if self.action_scale_rad <= 0 or self.action_clip <= 0 or self.init_std <= 0:
             raise ValueError("action_scale_rad, action_clip and init_std must be positive")
+        if self.clearance_input < 0 or self.clearance_hidden < 1:
+            raise ValueError("clearance_input >= 0 and clearance_hidden >= 1")
+        if self.clearance_input and self.latent_dim == 0:
+            raise ValueError("a clearance front reads a latent: latent_dim must be > 0")
 
     @property
     def obs_dim(self) -> int:
+        """the observation's size (:func:`policy_observation`), latent included"""
         return obs_dim(self.latent_dim)
+
+    @property
+    def mlp_input_dim(self) -> int:
+        """what the normalizer and the MLP read: the observation, with the clearance features in the latent's
+        place when ``clearance_input``"""
+        return obs_dim(self.clearance_input or self.latent_dim)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -104,21 +126,58 @@ def mlp(sizes: list[int], out: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+_LATENT_AT = DOF * JOINT_HISTORY + DOF  # where the latent starts in the observation
+_GOAL_DIM = 3 + 6  # goal position and rotation (6-D), right after the latent
+_TCP_DIM = 3 + 6
+
+
+class ClearanceFront(nn.Module):
+    """A frozen copy of a perception model's clearance head (``PerceptionNet.clearance_head``: latent and
+    proprioception -> ``n`` scaled clearance features) and the scale that turns its output into the features'
+    units (``scale``: per feature, metres for clearances). Its weights are set from the perception model when a
+    policy is built on it (training) and are part of the policy file; they are never trained here."""
+
+    def __init__(self, latent_dim: int, hidden: int, n: int):
+        super().__init__()
+        self.latent_dim = latent_dim
+        self.head = nn.Sequential(nn.Linear(latent_dim + PROPRIO_DIM, hidden), nn.ELU(), nn.Linear(hidden, n))
+        self.register_buffer("scale", torch.ones(n))
+        self.requires_grad_(False)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """(B, obs_dim(latent_dim)) -> the observation with the predicted features in the latent's place. The
+        head's proprioception (``perception.proprio_vector``'s layout) is taken from the observation itself."""
+        a, b = _LATENT_AT, _LATENT_AT + self.latent_dim
+        latent, rest = obs[:, a:b], obs[:, b:]
+        proprio = torch.cat([obs[:, :DOF * JOINT_HISTORY], rest[:, :_GOAL_DIM], rest[:, _GOAL_DIM + _TCP_DIM:]], -1)
+        feats = self.head(torch.cat([latent, proprio], -1)) * self.scale
+        return torch.cat([obs[:, :a], feats, rest], -1)
+
+
 class Actor(nn.Module):
-    """Normalizer + MLP -> the Gaussian's mean (B, 6); a state-independent learnable log std."""
+    """[Clearance front +] normalizer + MLP -> the Gaussian's mean (B, 6); a state-independent learnable log std."""
 
     def __init__(self, cfg: PolicyConfig | None = None):
         super().__init__()
         self.cfg = cfg = cfg or PolicyConfig()
-        self.norm = RunningNorm(cfg.obs_dim)
-        self.net = mlp([cfg.obs_dim, *cfg.hidden], DOF)
+        self.front = (ClearanceFront(cfg.latent_dim, cfg.clearance_hidden, cfg.clearance_input)
+                      if cfg.clearance_input else None)
+        self.norm = RunningNorm(cfg.mlp_input_dim)
+        self.net = mlp([cfg.mlp_input_dim, *cfg.hidden], DOF)
         self.log_std = nn.Parameter(torch.full((DOF,), float(torch.log(torch.tensor(cfg.init_std)))))
         with torch.no_grad():  # start near a = 0 (hold still), as rsl_rl-style actors do with a small last layer
             self.net[-1].weight.mul_(0.01)
             self.net[-1].bias.zero_()
 
+    def mlp_input(self, obs: torch.Tensor) -> torch.Tensor:
+        """The observation as the normalizer sees it (through the clearance front, if any)."""
+        return obs if self.front is None else self.front(obs)
+
+    def update_norm(self, obs: torch.Tensor) -> None:
+        self.norm.update(self.mlp_input(obs))
+
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(self.norm(obs))
+        return self.net(self.norm(self.mlp_input(obs)))
 
     def residual(self, u: torch.Tensor) -> torch.Tensor:
         return residual(self.cfg, u)

@@ -11,6 +11,10 @@ exploration noise of std ``action_noise`` (actor units) so that the recovery sta
 the squared error between the student's mean and the teacher's mean, both clipped to the action range.
 The perception model runs in the loop exactly as in policy training (``task.PolicyTask``).
 
+``student_input="clearance"`` builds the student on the perception model's clearance head instead
+(:func:`clearance_student`): its MLP reads the head's prediction of the very features the teacher reads, and
+starts as the teacher (its weights copied), so that distillation only has to absorb the head's errors.
+
 Resumable in chunks like the other pipelines (``checkpoint.pt``, ``curves.jsonl``), the student exported to
 ``policy.pt`` (with the teacher's and the perception model's sha256) at the end of every chunk.
 """
@@ -30,6 +34,7 @@ from cobotguard.learn.policy import Actor, PolicyConfig, load_policy, save_polic
 
 from ..chunks import run_chunk
 from ..sim import camera as cam
+from ..sim.clearance import feature_scale
 from ..sim.config import TASKS
 from .task import EpisodeTally, PolicyTask, check_run_sizes, task_for
 
@@ -47,6 +52,8 @@ class DistillConfig:
     num_envs: int = 4096
     steps_per_env: int = 24
     iterations: int = 200
+    """0: no training, the student exported as built (for a clearance student, the teacher on predicted
+    clearances: its zero-shot rows)"""
     epochs: int = 2
     minibatches: int = 4
     lr: float = 1e-3
@@ -55,6 +62,9 @@ class DistillConfig:
     """the teacher drives with probability 1 -> 0 over these iterations (then the student alone)"""
     action_noise: float = 0.2
     """std of the exploration noise on the executed action [actor units] (the P3O policy's init std)"""
+    student_input: str = "latent"
+    """latent: an MLP over the latent; clearance: the teacher's MLP over the perception model's predicted
+    clearances (:func:`clearance_student`; needs a model with a clearance head of the teacher's input size)"""
     init_from: Path | None = None
     """start the student from this policy file (same latent size) instead of from scratch"""
     hidden: tuple[int, ...] = (256, 128, 64)
@@ -65,9 +75,33 @@ class DistillConfig:
     budget_min: float = 0.0
 
     def __post_init__(self) -> None:
-        check_run_sizes(self)
+        check_run_sizes(self, min_iterations=0)  # 0: export the student as built (a clearance student: the teacher)
         if self.beta_iterations < 0 or self.action_noise < 0 or self.lr <= 0:
             raise ValueError("beta_iterations >= 0, action_noise >= 0, lr > 0")
+        if self.student_input not in ("latent", "clearance"):
+            raise ValueError(f"student_input must be 'latent' or 'clearance', got {self.student_input!r}")
+
+
+def clearance_student(teacher: Actor, perception) -> Actor:
+    """A deployable actor that is the privileged ``teacher`` on ``perception``'s predicted clearances: its
+    :class:`ClearanceFront` holds the perception model's clearance head (and the features' scale), its normalizer,
+    MLP and log std are the teacher's. ``perception``: a ``PerceptionNet`` whose clearance head predicts the
+    teacher's input (``clearance_dim`` = the teacher's ``latent_dim``), else ValueError."""
+    tcfg, pcfg = teacher.cfg, perception.cfg
+    if pcfg.clearance_dim != tcfg.latent_dim:
+        raise ValueError(f"the perception model's clearance head predicts {pcfg.clearance_dim} features; the "
+                         f"teacher reads {tcfg.latent_dim} (train the perception model with its clearance head)")
+    cfg = PolicyConfig(**{**tcfg.to_dict(), "latent_dim": pcfg.latent_dim, "clearance_input": tcfg.latent_dim,
+                          "clearance_hidden": pcfg.critic_hidden})
+    student = Actor(cfg).to(next(teacher.parameters()).device)
+    for name in ("norm", "net"):
+        getattr(student, name).load_state_dict(getattr(teacher, name).state_dict())
+    assert student.front is not None
+    student.front.head.load_state_dict(perception.clearance_head.state_dict())
+    with torch.no_grad():
+        student.log_std.copy_(teacher.log_std)
+        student.front.scale.copy_(feature_scale(tcfg.latent_dim // 5, student.front.scale.device))
+    return student
 
 
 class Distiller:
@@ -83,16 +117,20 @@ class Distiller:
         perception, info = load_model(cfg.perception, self.device)
         perception.requires_grad_(False)
         tcfg = self.teacher.cfg
-        self.policy_cfg = PolicyConfig(latent_dim=perception.cfg.latent_dim, hidden=tuple(cfg.hidden),
-                                       action_scale_rad=tcfg.action_scale_rad, action_clip=tcfg.action_clip,
-                                       init_std=float(self.teacher.log_std.exp().mean()))
-        self.student = Actor(self.policy_cfg).to(self.device)
+        if cfg.student_input == "clearance":
+            self.student = clearance_student(self.teacher, perception)
+            self.policy_cfg = self.student.cfg
+        else:
+            self.policy_cfg = PolicyConfig(latent_dim=perception.cfg.latent_dim, hidden=tuple(cfg.hidden),
+                                           action_scale_rad=tcfg.action_scale_rad, action_clip=tcfg.action_clip,
+                                           init_std=float(self.teacher.log_std.exp().mean()))
+            self.student = Actor(self.policy_cfg).to(self.device)
         if cfg.init_from is not None:
             init, _ = load_policy(cfg.init_from, self.device)
             if init.cfg != self.policy_cfg:
                 raise ValueError(f"{cfg.init_from}: policy config {init.cfg} != the student's {self.policy_cfg}")
             self.student.load_state_dict(init.state_dict())
-        self.opt = torch.optim.Adam(self.student.parameters(), lr=cfg.lr)
+        self.opt = torch.optim.Adam([p for p in self.student.parameters() if p.requires_grad], lr=cfg.lr)
         task = task_for(TASKS[cfg.task], info)
         if cfg.compile_sim and self.device.type == "cuda":
             cam.use_compiled(True)
@@ -131,7 +169,7 @@ class Distiller:
         t_sim = 0.0
         for _ in range(cfg.steps_per_env):
             obs = env.obs
-            self.student.norm.update(obs)
+            self.student.update_norm(obs)
             u_teacher = self.teacher(env.teacher_obs).clamp(-clip, clip)
             u_student = self.student(obs)
             drive = torch.rand(env.E, 1, device=self.device, generator=self.gen) < beta
@@ -182,6 +220,7 @@ class Distiller:
                 "teacher": str(cfg.teacher), "teacher_sha256": self.teacher_sha,
                 "teacher_train": {k: v for k, v in self.teacher_info.items() if k != "device"},
                 "beta_iterations": cfg.beta_iterations, "action_noise": cfg.action_noise,
+                "student_input": cfg.student_input,
                 "device": str(self.device), **(extra or {})}
         save_policy(path, self.student.cpu(), info)
         self.student.to(self.device)

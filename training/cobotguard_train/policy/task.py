@@ -197,12 +197,13 @@ class EpisodeTally:
                 "final_error_m": rate(self.final_error)}
 
 
-def check_run_sizes(cfg) -> None:
-    """The checks every policy-side run config shares: a known task and positive batch sizes."""
+def check_run_sizes(cfg, min_iterations: int = 1) -> None:
+    """The checks every policy-side run config shares: a known task and positive batch sizes (``iterations`` at
+    least ``min_iterations``)."""
     if cfg.task not in TASKS:
         raise ValueError(f"unknown task {cfg.task!r}; known: {sorted(TASKS)}")
-    if min(cfg.num_envs, cfg.steps_per_env, cfg.iterations, cfg.epochs, cfg.minibatches) < 1:
-        raise ValueError("num_envs, steps_per_env, iterations, epochs, minibatches must be >= 1")
+    if min(cfg.num_envs, cfg.steps_per_env, cfg.epochs, cfg.minibatches) < 1 or cfg.iterations < min_iterations:
+        raise ValueError(f"num_envs, steps_per_env, epochs, minibatches must be >= 1, iterations >= {min_iterations}")
 
 
 def task_for(task: TaskConfig, perception_info: dict) -> TaskConfig:

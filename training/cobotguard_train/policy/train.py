@@ -190,7 +190,7 @@ class PolicyTrainer:
         std = ac.std(cfg.min_std, cfg.max_std)
         for _ in range(T):
             obs, cobs = env.obs, env.critic_obs
-            ac.actor.norm.update(obs)
+            ac.actor.update_norm(obs)
             ac.critic_norm.update(cobs)
             mu = ac.actor(obs)
             dist = torch.distributions.Normal(mu, std)
