@@ -195,20 +195,20 @@ def test_format_ms():
 def test_critic_threshold_is_the_ik_switch_threshold():
     from cobotguard.control.pipeline import PipelineConfig
 
-    assert CRITIC_THRESHOLD == PipelineConfig().arbiter.critic_threshold == 0.8
+    assert CRITIC_THRESHOLD == PipelineConfig().arbiter.critic_threshold == 0.65
 
 
 def test_critic_history_window_and_threshold():
     h = CriticHistory(window_s=10.0, max_points=5)
     x, body, tool, thr = h.uplot_data(now_s=100.0)
-    assert x.tolist() == [-10.0, 0.0] and np.isnan(body).all() and thr.tolist() == [0.8, 0.8]
+    assert x.tolist() == [-10.0, 0.0] and np.isnan(body).all() and thr.tolist() == [CRITIC_THRESHOLD] * 2
     for i in range(8):
         h.append(90.0 + i, 0.1 * i, 0.05 * i)
     h.append(80.0, 1.0, 1.0)  # out of order: ignored
     assert len(h) == 5 and h.latest() == pytest.approx((0.7, 0.35))
     x, body, tool, thr = h.uplot_data(now_s=100.0)
     assert x.tolist() == [-7.0, -6.0, -5.0, -4.0, -3.0]
-    assert body.tolist() == pytest.approx([0.3, 0.4, 0.5, 0.6, 0.7]) and (thr == 0.8).all()
+    assert body.tolist() == pytest.approx([0.3, 0.4, 0.5, 0.6, 0.7]) and (thr == CRITIC_THRESHOLD).all()
     x, *_ = h.uplot_data(now_s=106.5)  # samples older than the window are dropped
     assert x.tolist() == [-9.5]
 

@@ -33,3 +33,13 @@ def test_perception_then_policy_chunks_resume(tmp_path):
     table = [json.loads(x) for x in (d / "table3.jsonl").read_text().splitlines()]
     assert [(r["task"], r["mode"], r["critic_threshold"]) for r in table] == [
         (t, m, c) for t in ("default", "static") for m in ("protective", "engage") for c in (0.8, 0.0)]
+    # eval: a trained pair's rows, no training, the nominal controller's first, at the thresholds asked for
+    e = tmp_path / "e"
+    assert device_chunk.main(["eval", "--out", str(e), "--device", "cpu", "--perception", str(b / "perception.pt"),
+                              "--policy", str(d / "policy.pt"), "--eval-episodes", "2", "--eval-episode-s", "0.1",
+                              "--eval-tasks", "static", "--eval-thresholds", "0.65,0", "--nominal"]) == 0
+    table = [json.loads(x) for x in (e / "table3.jsonl").read_text().splitlines()]
+    assert [(r["mode"], r["controller"], r.get("critic_threshold")) for r in table] == [
+        (m, c, t) for m in ("protective", "engage") for c, t in (("nominal", None), ("ours", 0.65), ("ours", 0.0))]
+    with pytest.raises(SystemExit):
+        device_chunk.main(["distill", "--out", str(e)])  # training needs --minutes

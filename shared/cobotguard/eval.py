@@ -210,9 +210,10 @@ class EvalArgs:
     """ours: the policy model file"""
     device: str = "cpu"
     """ours: cpu, cuda, cuda:N or auto, for the networks and the voxelizer (the services' default: cpu)"""
-    critic_threshold: float = 0.8
+    critic_threshold: float = ArbiterConfig().critic_threshold
     """ours, headless: the arbiter's switch (the policy passes through at critic >= this, else the IK refines it;
-    paper 0.8). 1e-6 scores the policy alone (RL only), 0.999999 the IK refinement alone."""
+    the ik's default, ``ArbiterConfig``; the paper's 0.8). 1e-6 scores the policy alone (RL only), 0.999999 the
+    IK refinement alone."""
 
     def __post_init__(self) -> None:
         registry.spec(self.controller, self.perception)  # unknown -> ValueError naming the known ones
@@ -222,7 +223,7 @@ class EvalArgs:
             raise ValueError("goal_rate_hz must be > 0")
         if not 0.0 < self.critic_threshold < 1.0:
             raise ValueError(f"critic_threshold must be in (0, 1), got {self.critic_threshold}")
-        if self.realtime and self.critic_threshold != 0.8:
+        if self.realtime and self.critic_threshold != ArbiterConfig().critic_threshold:
             raise ValueError("--critic-threshold is a headless option: the live ik service takes its own "
                              "(ik --pipeline.arbiter.critic-threshold)")
 

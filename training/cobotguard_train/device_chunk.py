@@ -108,29 +108,43 @@ def run_distill(args) -> dict:
     return row
 
 
-def _table3(out: Path, perception, row: dict, args) -> None:
+def run_eval(args) -> dict:
+    """Table III rows of a trained pair, no training (``--policy``, ``--perception``), with ``--nominal``
+    the nominal controller's rows on the same scenes first."""
+    if not (args.policy and args.perception and args.eval_episodes):
+        raise SystemExit("eval needs --policy, --perception and --eval-episodes")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    _table3(out, args.perception, {}, args, policy=Path(args.policy))
+    return {}
+
+
+def _table3(out: Path, perception, row: dict, args, policy: Path | None = None) -> None:
     from .eval_batched import BatchedEvalArgs, evaluate
 
+    rows = [("ours", float(t)) for t in args.eval_thresholds.split(",")]
+    if getattr(args, "nominal", False):
+        rows.insert(0, ("nominal", 0.0))
     with open(out / "table3.jsonl", "a") as f:
         for task in args.eval_tasks.split(","):
             for mode in ("protective", "engage"):
-                for thr in (float(t) for t in args.eval_thresholds.split(",")):
-                    r = evaluate(BatchedEvalArgs(controller="ours", mode=mode, episodes=args.eval_episodes,
+                for controller, thr in rows:
+                    r = evaluate(BatchedEvalArgs(controller=controller, mode=mode, episodes=args.eval_episodes,
                                                  batch=min(args.eval_episodes, 4096), seed=7, device=args.device,
                                                  task=task, perception=str(perception),
-                                                 policy=str(out / "policy.pt"), critic_threshold=thr,
+                                                 policy=str(policy or out / "policy.pt"), critic_threshold=thr,
                                                  episode_s=args.eval_episode_s),
                                  progress=False)
                     r["policy_iterations"] = row.get("iteration")
                     f.write(json.dumps(r) + "\n")
-                    print(task, mode, thr, r["success_rate"]["value"], r["collision_rate"]["value"],
-                          r["tool_collision_rate"]["value"], flush=True)
+                    print(task, mode, controller, thr, r["success_rate"]["value"], r["collision_rate"]["value"],
+                          r["tool_collision_rate"]["value"], r.get("wall_s"), flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("what", choices=("perception", "policy", "distill"))
-    ap.add_argument("--minutes", type=float, required=True, help="training budget of this chunk (wall clock)")
+    ap.add_argument("what", choices=("perception", "policy", "distill", "eval"))
+    ap.add_argument("--minutes", type=float, default=0.0, help="training budget of this chunk (wall clock)")
     ap.add_argument("--out", required=True, help="the chunk's folder (under $OUT to bring it back)")
     ap.add_argument("--resume", type=Path, default=None, help="the previous chunk's folder")
     ap.add_argument("--device", default="cuda")
@@ -141,10 +155,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--eval-tasks", default="default", help="tasks of those rows, comma-separated (sim/config.py)")
     ap.add_argument("--eval-thresholds", default="0.8,0",
                     help="critic thresholds of those rows, comma-separated (0: the policy alone)")
+    ap.add_argument("--policy", default=None, help="eval: the policy file to score")
+    ap.add_argument("--nominal", action="store_true", help="eval: the nominal controller's rows first")
     ap.add_argument("--set", default=None, help='config overrides as JSON, e.g. \'{"num_envs": 2048}\'')
     args = ap.parse_args(argv)
+    if args.what != "eval" and args.minutes <= 0:
+        ap.error(f"{args.what} needs --minutes > 0")
     t0 = time.monotonic()
-    row = {"perception": run_perception, "policy": run_policy, "distill": run_distill}[args.what](args)
+    row = {"perception": run_perception, "policy": run_policy, "distill": run_distill,
+           "eval": run_eval}[args.what](args)
     print(json.dumps({"chunk_wall_s": round(time.monotonic() - t0, 1), **row}))
     if torch.cuda.is_available():
         print("peak_gpu_GB", round(torch.cuda.max_memory_allocated() / 1e9, 2))

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import torch
 from cobotguard.control import registry
+from cobotguard.control.arbiter import ArbiterConfig
 from cobotguard.learn.device import select_device
 from tqdm import tqdm
 
@@ -111,7 +112,8 @@ class BatchedEvalArgs:
     episode_s: float = 10.0  # the paper's protocol; shorter only for smoke tests
     perception: str = "models/perception.pt"  # ours: the perception model (its camera stride and period apply)
     policy: str = "models/policy.pt"  # ours: the policy model
-    critic_threshold: float = 0.8  # ours: Eq. 3's switch; 0 = the policy alone (RL only)
+    critic_threshold: float = ArbiterConfig().critic_threshold
+    """ours: Eq. 3's switch (the ik's default; the paper's 0.8); 0 = the policy alone (RL only)"""
     oracle_switch_m: float = 0.0  # ours, diagnostic: switch on the true clearance < this [m] instead of the critic
     compile_sim: bool = True  # on CUDA, the camera's ray tests through torch.compile (ignored on the CPU)
 

@@ -2,7 +2,8 @@
 
 V = max(V_body, V_tool), where V_tool counts only in Protective mode (in Engage the tool may touch the
 environment). With a fresh policy target and a fresh critic:
-- V < threshold (0.8): the state is safe, the policy's target *seeds* the iterative IK (precision);
+- V < threshold (0.65; the paper's 0.8, see ``ArbiterConfig``): the state is safe, the policy's target *seeds*
+  the iterative IK (precision);
 - V >= threshold: the policy's target is used directly (reactive avoidance).
 Without both (no policy running, or either stream stale), the pipeline's own controller drives the arm.
 
@@ -29,7 +30,11 @@ from cobotguard.control.observation import Observation
 
 @dataclass(frozen=True)
 class ArbiterConfig:
-    critic_threshold: float = 0.8  # paper Section I-B
+    critic_threshold: float = 0.65
+    """V >= this passes the policy through. The paper's 0.8 (Section I-B) is its own critic's; ours is discounted
+    by 0.99 per 50 Hz tick (training/perception), so V = 0.65 flags a violation ~0.86 s ahead where 0.8 flags it
+    0.44 s ahead. 0.65 was chosen for the shipped critic on MuJoCo validation seeds that no reported figure uses
+    (docs/benchmarks.md, "Choosing the switch threshold"); 0.8 is one option away."""
     policy_stale_ticks: int = 3  # policy target / critic older than this many periods are ignored
     unknown_critic: Literal["hold", "controller"] = "hold"
     """A fresh unknown critic and no policy: ``hold`` the arm, or let the ``controller`` drive."""

@@ -1,7 +1,7 @@
 """Registry entry ``ours``: the paper's deployed controller (Fig. 2). The P3O policy runs in its own service
 (``services/policy``: latent + proprioception + command -> ``policy/target``), perception gives the safety critic,
-and the pipeline's arbiter switches between them (Eq. 3): V < 0.8 the policy target seeds the IK refinement, V >= 0.8
-it passes through; the safety filter follows either way.
+and the pipeline's arbiter switches between them (Eq. 3): V below the threshold (0.65, ``ArbiterConfig``), the
+policy target seeds the IK refinement; at or above it, it passes through; the safety filter follows either way.
 
 The controller proposes nothing of its own: it *requires the policy* (``requires_policy``), so with the policy
 target or the critic stale or missing the pipeline holds the arm. It never falls back to driving the nominal law

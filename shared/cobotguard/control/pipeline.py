@@ -7,7 +7,7 @@ Per tick:
 1. hold: no fresh joint state -> repeat the last safe command (none before the first state);
    re-seed the command stream from the measurement after a large tracking error;
    stopped or no goal -> hold;
-2. arbiter (Eq. 3): a fresh policy target + critic -> pass the policy through (V >= 0.8) or seed the
+2. arbiter (Eq. 3): a fresh policy target + critic -> pass the policy through (V >= the threshold, 0.65) or seed the
    nominal IK with it (V < 0.8); otherwise the pipeline's controller (registry) proposes the target;
    an unknown critic (no depth) counts as V = 1.0: the policy passes through, or without one the arm holds;
    a controller that requires the policy (``ours``) holds while the policy target or the critic is stale;

@@ -1,7 +1,8 @@
 """Scrolling history of the safety critic (body, tool) for the dashboard's uPlot, with the switch threshold.
 
-The ik switches to the RL policy when V = max(V_body, V_tool) >= 0.8 (V_tool in Protective mode only; paper
-Eq. 3, Sections I-B and IV-B, Fig. 4E), so the plot draws that line too: the arbiter's default threshold.
+The ik switches to the RL policy when V = max(V_body, V_tool) >= its threshold (0.65, the paper's 0.8; V_tool in
+Protective mode only; paper Eq. 3, Sections I-B and IV-B, Fig. 4E), so the plot draws that line too: the
+arbiter's default threshold.
 """
 
 from __future__ import annotations
