@@ -137,6 +137,7 @@ def _table3(out: Path, perception, row: dict, args, policy: Path | None = None) 
                                  progress=False)
                     r["policy_iterations"] = row.get("iteration")
                     f.write(json.dumps(r) + "\n")
+                    f.flush()  # each row kept even if the call runs out of time
                     print(task, mode, controller, thr, r["success_rate"]["value"], r["collision_rate"]["value"],
                           r["tool_collision_rate"]["value"], r.get("wall_s"), flush=True)
 
