@@ -15,8 +15,8 @@ What it reports (one JSON object):
 - ``collisions``: the sim's body and tool collision counts (``sim/status``);
 - ``controllers``: commands per active controller (which shows whether the learned stack ran).
 The player sends a goal every ``--goal-period`` seconds (a fixed reachable cycle) and every
-``--obstacle-period`` seconds a new obstacle set: alternately a static box beside the goal cycle and a
-cylinder crossing the workspace at 0.1 m/s. The system runs what `make demo` runs: with `models/perception.pt`
+``--obstacle-period`` seconds a new obstacle set, in turn: a static box beside the goal cycle, a cylinder
+crossing the workspace at 0.1 m/s beside it, and one crossing through it (``OBSTACLE_SETS``). The system runs what `make demo` runs: with `models/perception.pt`
 and `models/policy.pt` present the learned stack, else the nominal controller; ``--perception-model`` and
 ``--policy-model`` run the learned stack on other files (launch then runs in a scratch folder whose
 ``models/`` links to them).
@@ -48,6 +48,9 @@ GOALS = [[0.5, 0.25, 0.3], [0.45, -0.3, 0.25], [0.6, 0.0, 0.45], [0.4, 0.1, 0.2]
 OBSTACLE_SETS = [
     [{"shape": "box", "size": [0.1, 0.1, 0.3], "position": [0.75, 0.45, 0.15]}],
     [{"shape": "cylinder", "size": [0.05, 0.4], "position": [0.65, 0.8, 0.2], "velocity": [0.0, -0.1, 0.0]}],
+    # through the goal cycle: Table II's crossing cylinder at half its speed, across x = 0.5 (the first goal lies
+    # inside its path), so that the policy has to take the arm out of the way
+    [{"shape": "cylinder", "size": [0.06, 0.35], "position": [0.5, 0.8, 0.175], "velocity": [0.0, -0.1, 0.0]}],
 ]
 FILTER_SPEED_FRACTION = 0.8  # the safety filter's joint-speed cap (docs/control.md)
 EE_SPEED_MAX_M_S = 0.5
