@@ -16,10 +16,10 @@ What it reports (one JSON object):
 - ``controllers``: commands per active controller (which shows whether the learned stack ran).
 The player sends a goal every ``--goal-period`` seconds (a fixed reachable cycle) and every
 ``--obstacle-period`` seconds a new obstacle set, in turn: a static box beside the goal cycle, a cylinder
-crossing the workspace at 0.1 m/s beside it, and one crossing through it (``OBSTACLE_SETS``). The system runs what `make demo` runs: with `models/perception.pt`
-and `models/policy.pt` present the learned stack, else the nominal controller; ``--perception-model`` and
-``--policy-model`` run the learned stack on other files (launch then runs in a scratch folder whose
-``models/`` links to them).
+crossing the workspace at 0.1 m/s beside it, and one crossing through it (``OBSTACLE_SETS``). The system runs
+what `make demo` runs: with `models/perception.pt` and `models/policy.pt` present the learned stack, else the
+nominal controller; ``--perception-model`` and ``--policy-model`` run the learned stack on other files (launch
+then runs in a scratch folder whose ``models/`` links to them).
 """
 
 from __future__ import annotations
