@@ -75,36 +75,62 @@ def test_a_missing_model_file_is_exit_2_naming_it(models, tmp_path, capsys, whic
         assert f"missing-{which}.pt" in err and ("--perception-model" if which == 0 else "--policy-model") in err
 
 
-def test_an_eval_step_of_ours_issues_exactly_the_pipelines_commands(models, stack):
-    """The runner's tick is the ik's tick on the stack's outputs: the same builder call as ``IkService.tick``
-    (policy target and critic, the critic as a source too) and the same pipeline give the same commands."""
+def _replay(models, stack, delay: int, ticks: int, check=None) -> list[str]:
+    """Run ``EvalRunner("ours", stack_delay_ticks=delay)`` on static_center for ``ticks`` ticks beside a reference:
+    its own stack, the ik's builder and pipeline fed the stack's outputs of ``delay`` ticks before (restamped
+    now); asserts every command equal; ``check(k, s)`` per tick on the reference stack's output. The controllers."""
     sc = load_scenario("static_center")
     world = SimWorld(sc, seed=0)
-    runner = ev.EvalRunner("ours", stack=stack)
+    runner = ev.EvalRunner("ours", stack=stack, stack_delay_ticks=delay)
     runner.reset(0)
     reference_stack = DeployedStack(StackConfig(*models), DT)
     reference_stack.reset(0)
     reference = make_pipeline("ours")
     build = ObservationBuilder(reference.controller.needs)
     goal = Goal(*map(lambda v: tuple(map(float, v)), sc.goal_path.target_at(0.0)))
-    seen, frames = set(), []
-    for k in range(30):
+    history, seen = [], []
+    for k in range(ticks):
         t = k * DT
         command = CommandState(goal, world.mode, world.tool)
         out = runner.tick(world, t, command)
-        s = reference_stack.step(world, t, command)
-        obs = build.build(t, command, ev.Stamped((world.q, world.qd), t), s.policy_target, s.critic,
-                          sources={"critic": lambda s=s: s.critic, "latent": lambda s=s: s.latent})
+        history.append(reference_stack.step(world, t, command))
+        if check is not None:
+            check(k, history[-1])
+        s = history[max(0, k - delay)]
+        now = {name: ev.Stamped(getattr(s, name).value, t) for name in ("latent", "critic", "policy_target")}
+        obs = build.build(t, command, ev.Stamped((world.q, world.qd), t), now["policy_target"], now["critic"],
+                          sources={"critic": lambda now=now: now["critic"], "latent": lambda now=now: now["latent"]})
         ref = reference.step(obs)
         assert np.array_equal(out.q_cmd_rad, ref.q_cmd_rad) and out.controller == ref.controller, k
-        assert s.critic.stamp_s == t and s.policy_target is not None and s.policy_target.stamp_s == t
-        seen.add(out.controller)
-        if s.new_frame:
-            frames.append(k)
+        seen.append(out.controller)
         world.apply_command(out.q_cmd_rad)
         world.step(DT)
-    assert seen <= {"ik", "policy"}  # never held: a fresh critic and policy target every tick
+    return seen
+
+
+def test_an_eval_step_of_ours_issues_exactly_the_pipelines_commands(models, stack):
+    """The runner's tick is the ik's tick on the stack's outputs: the same builder call as ``IkService.tick``
+    (policy target and critic, the critic as a source too) and the same pipeline give the same commands."""
+    frames = []
+
+    def check(k, s):
+        assert s.critic.stamp_s == k * DT and s.policy_target is not None and s.policy_target.stamp_s == k * DT
+        if s.new_frame:
+            frames.append(k)
+
+    seen = _replay(models, stack, 0, 30, check)
+    assert set(seen) <= {"ik", "policy"}  # never held: a fresh critic and policy target every tick
     assert frames == [0, 4, 7, 10, 14, 17, 20, 24, 27]  # the sim's 15 Hz camera schedule on sim time
+
+
+def test_stack_delay_hands_the_ik_the_stack_outputs_of_n_ticks_ago(models, stack):
+    """--stack-delay-ticks N: each tick the ik's inputs are the stack's outputs of N ticks before (the first
+    one until there are N), restamped on arrival; the same pipeline on those gives the same commands."""
+    _replay(models, stack, 3, 20)
+    with pytest.raises(ValueError, match="stack_delay_ticks"):
+        ev.EvalRunner("ours", stack=stack, stack_delay_ticks=-1)
+    with pytest.raises(ValueError, match="headless"):
+        ev.EvalArgs(controller="ours", realtime=True, stack_delay_ticks=2)
 
 
 def test_ours_needs_the_stack():
@@ -115,9 +141,9 @@ def test_ours_needs_the_stack():
 @pytest.mark.slow
 def test_realtime_eval_of_ours_on_live_services(models):
     """--realtime launches perception and policy on the model files beside router, sim and ik --controller ours."""
-    r = subprocess.run([sys.executable, "-m", "cobotguard.cli", "eval", "--realtime", *_argv(models)],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run([sys.executable, "-m", "cobotguard.cli", "eval", "--realtime", *_argv(models),
+                        "--critic-threshold", "0.7"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     report = json.loads(r.stdout)
-    assert report["backend"] == "live" and report["trials"] == 1
+    assert report["backend"] == "live" and report["trials"] == 1 and report["critic_threshold"] == 0.7
     assert report["models"]["policy_model"]["path"] == str(models[1])

@@ -31,8 +31,8 @@ from __future__ import annotations
 import json
 import sys
 import time
-from collections import Counter
-from dataclasses import dataclass, field
+from collections import Counter, deque
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -62,7 +62,11 @@ class EvalRunner:
     default one)."""
 
     def __init__(self, controller: str, cfg: PipelineConfig | None = None, stack=None, perception: str | None = None,
-                 hull=None):
+                 hull=None, stack_delay_ticks: int = 0):
+        if stack_delay_ticks < 0:
+            raise ValueError(f"stack_delay_ticks must be >= 0, got {stack_delay_ticks}")
+        self.stack_delay_ticks = stack_delay_ticks
+        self._delayed: deque = deque(maxlen=stack_delay_ticks + 1)
         self.controller_name = controller
         self.pipeline: ControlPipeline = make_pipeline(controller, cfg or PipelineConfig(rate_hz=CONTROL_HZ),
                                                        perception=perception)
@@ -95,6 +99,7 @@ class EvalRunner:
         self.pipeline.reset()
         if self.stack is not None:
             self.stack.reset(seed)
+        self._delayed.clear()
         if self.hull is not None:
             self.hull.reset(seed)
 
@@ -106,11 +111,24 @@ class EvalRunner:
             sources["hull"] = lambda: self.hull.step(world, t_s, command)
         policy_target = critic = None
         if self.stack is not None:  # perception and the policy for this tick, then the ik's tick on their outputs
-            s = self.stack.step(world, t_s, command)
+            s = self._delay(self.stack.step(world, t_s, command), t_s)
             policy_target, critic = s.policy_target, s.critic
             sources.update(latent=lambda: s.latent, critic=lambda: s.critic)
         obs = self.observe.build(t_s, command, joints, policy_target, critic, sources=sources)
         return self.pipeline.step(obs)
+
+    def _delay(self, s, t_s: float):
+        """The stack's output of ``stack_delay_ticks`` ticks ago (the oldest held until there are that many),
+        arriving now: restamped at ``t_s``, as the ik stamps a sample on arrival. 0: ``s`` itself."""
+        if not self.stack_delay_ticks:
+            return s
+        self._delayed.append(s)
+        old = self._delayed[0]
+
+        def now(x: Stamped | None) -> Stamped | None:
+            return None if x is None else Stamped(x.value, t_s)
+
+        return replace(old, latent=now(old.latent), critic=now(old.critic), policy_target=now(old.policy_target))
 
     def act(self, world: SimWorld, t_s: float, command: CommandState) -> np.ndarray | None:
         """One tick at sim time ``t_s``: the (6,) safe joint command, or None (no command yet)."""
@@ -211,9 +229,12 @@ class EvalArgs:
     device: str = "cpu"
     """ours: cpu, cuda, cuda:N or auto, for the networks and the voxelizer (the services' default: cpu)"""
     critic_threshold: float = ArbiterConfig().critic_threshold
-    """ours, headless: the arbiter's switch (the policy passes through at critic >= this, else the IK refines it;
+    """ours: the arbiter's switch (the policy passes through at critic >= this, else the IK refines it;
     the ik's default, ``ArbiterConfig``; the paper's 0.8). 1e-6 scores the policy alone (RL only), 0.999999 the
     IK refinement alone."""
+    stack_delay_ticks: int = 0
+    """ours, headless: deliver the latent, critic and policy target this many control ticks late, a probe of the
+    live system's latency (on 2 cores a depth frame reaches the joint command ~3 ticks after it is taken)"""
 
     def __post_init__(self) -> None:
         registry.spec(self.controller, self.perception)  # unknown -> ValueError naming the known ones
@@ -221,11 +242,12 @@ class EvalArgs:
             raise ValueError("trials must be >= 1")
         if self.goal_rate_hz <= 0:
             raise ValueError("goal_rate_hz must be > 0")
+        if self.stack_delay_ticks < 0:
+            raise ValueError("stack_delay_ticks must be >= 0")
         if not 0.0 < self.critic_threshold < 1.0:
             raise ValueError(f"critic_threshold must be in (0, 1), got {self.critic_threshold}")
-        if self.realtime and self.critic_threshold != ArbiterConfig().critic_threshold:
-            raise ValueError("--critic-threshold is a headless option: the live ik service takes its own "
-                             "(ik --pipeline.arbiter.critic-threshold)")
+        if self.realtime and self.stack_delay_ticks:
+            raise ValueError("--stack-delay-ticks is a headless option: live, the latency is the system's own")
 
 
 def _pop_backend(argv: list[str]) -> str:
@@ -291,14 +313,16 @@ def evaluate(args: EvalArgs) -> dict:
         if uses_policy:
             models = {name: {"path": str(path), "sha256": file_sha256(path)} for name, path in
                       (("perception_model", args.perception_model), ("policy_model", args.policy_model))}
+        ik_args = ("--pipeline.arbiter.critic-threshold", repr(args.critic_threshold)) if uses_policy else ()
         with LiveSystem(args.controller, models=(args.perception_model, args.policy_model) if uses_policy else None,
-                        device=args.device) as live:
+                        device=args.device, ik_args=ik_args) as live:
             results, per_scenario = _trials(args, scenarios,
                                             lambda sc, seed: run_live_trial(sc, live, seed, args.goal_rate_hz))
     else:
         stack = _stack(args)
         cfg = PipelineConfig(rate_hz=CONTROL_HZ, arbiter=ArbiterConfig(critic_threshold=args.critic_threshold))
-        runner = EvalRunner(args.controller, cfg, stack=stack, perception=args.perception)
+        runner = EvalRunner(args.controller, cfg, stack=stack, perception=args.perception,
+                            stack_delay_ticks=args.stack_delay_ticks)
         if runner.hull is not None:
             hull = runner.hull.describe()
         if stack is not None:
@@ -311,7 +335,8 @@ def evaluate(args: EvalArgs) -> dict:
     wall = time.perf_counter() - t0
     sim_s = sum(sc.duration_s for sc in scenarios) * args.trials
     out = {"controller": args.controller, "perception": sorted(spec.needs),
-           **({"critic_threshold": args.critic_threshold} if uses_policy else {}),
+           **({"critic_threshold": args.critic_threshold, "stack_delay_ticks": args.stack_delay_ticks}
+              if uses_policy else {}),
            **({"models": models} if models else {}), **({"hull": hull} if hull else {}),
            "backend": "live" if args.realtime else "headless", "seed": args.seed, **summarize(results),
            "scenarios": per_scenario, "wall_s": round(wall, 2), "real_time_factor": round(sim_s / wall, 2)}

@@ -35,8 +35,8 @@ class LiveSystem:
     (perception model, policy model) files, required by a controller that requires the policy; ``device``: theirs."""
 
     def __init__(self, controller: str, log_dir: Path | None = None, camera: bool | None = None,
-                 models: tuple[Path, Path] | None = None, device: str = "cpu"):
-        self.controller = controller
+                 models: tuple[Path, Path] | None = None, device: str = "cpu", ik_args: tuple[str, ...] = ()):
+        self.controller, self.ik_args = controller, tuple(ik_args)
         if registry.spec(controller).requires_policy and models is None:
             raise ValueError(f"controller {controller!r} moves only on the policy's targets: give the perception and "
                              "policy model files")
@@ -67,7 +67,8 @@ class LiveSystem:
                                                      self.log_dir, "wb")
             self.procs["policy"] = start_service("policy", ["--model", policy, "--perception-model", perception, *dev],
                                                  self.env, self.log_dir, "wb")
-        self.procs["ik"] = start_service("ik", ["--controller", self.controller], self.env, self.log_dir, "wb")
+        self.procs["ik"] = start_service("ik", ["--controller", self.controller, *self.ik_args], self.env,
+                                         self.log_dir, "wb")
         self.session = open_session(self.bus)
         k = self.bus.keys
         waits = ("sim", "ik", *(STACK_SERVICES if self.models is not None else ()))
