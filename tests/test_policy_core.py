@@ -77,7 +77,7 @@ def test_tcp_fk_of_the_ik_equals_the_training_sims(kin):
 
 def test_the_target_is_the_actors_mean_residual_on_the_observation_training_builds(kin):
     actor = _actor(gain=300.0)
-    core = PolicyCore(actor, kin.fk, DT)
+    core = PolicyCore(actor, kin.fk, DT, PolicyCoreConfig(previous_action="own"))
     tool = Tool((0.1, 0.15, 0.12), (0.0, 0.01, 0.06))
     feed = Feed(core, CommandState(GOAL, "protective", tool))
     outs = [feed.step() for _ in range(4)]
@@ -106,8 +106,36 @@ def test_the_target_is_the_actors_mean_residual_on_the_observation_training_buil
         feed.t, feed.latent, 1, tuple(feed.joints), CommandState(GOAL, "engage", tool))).u, outs[-1].u)
 
 
-def test_previous_action_resets_on_start_goal_change_history_restart_and_pauses(kin):
+def test_measured_previous_action_is_the_joint_step_in_actor_units(kin):
+    """The default previous action is the one the arm carried out: the last joint step over the action scale,
+    clipped to the action range; zeros when the history (re)starts from one repeated state."""
     core = PolicyCore(_actor(gain=300.0), kin.fk, DT)
+    assert core.cfg.previous_action == "measured"
+    feed = Feed(core, goal=True)
+    seen = []
+    orig = core.observation
+
+    def spy(latent, command):
+        obs = orig(latent, command)
+        seen.append(obs[0, 18:24].numpy().copy())
+        return obs
+
+    core.observation = spy
+    scale, clip = core.actor.cfg.action_scale_rad, core.actor.cfg.action_clip
+    feed.step(q=HOME)
+    assert np.all(seen[-1] == 0)  # one state, repeated: no motion yet
+    step = np.array([0.01, -0.02, 0.0, 0.005, 0.15, -0.15])
+    out = feed.step(q=HOME + step)
+    assert out.q_rad is not None
+    np.testing.assert_allclose(seen[-1], np.clip(step / scale, -clip, clip), atol=1e-5)  # 0.15 rad: 3 -> clipped 2
+    feed.step(q=HOME + step)
+    assert np.all(seen[-1] == 0)  # the arm stood still, whatever the policy had asked for
+    with pytest.raises(ValueError, match="previous_action"):
+        PolicyCoreConfig(previous_action="teacher")
+
+
+def test_previous_action_resets_on_start_goal_change_history_restart_and_pauses(kin):
+    core = PolicyCore(_actor(gain=300.0), kin.fk, DT, PolicyCoreConfig(previous_action="own"))
     feed = Feed(core)
     seen = []
     orig = core.observation

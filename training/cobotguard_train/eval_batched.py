@@ -52,15 +52,22 @@ class BatchedOurs:
     ``oracle_switch_m > 0`` replaces the perception critic by ground truth (a diagnostic, never deployed): the
     policy passes through on the ticks where the body's, or in Protective mode the tool box's, true clearance
     is below that margin (link 1 left out: it turns in place 0.04 m over the table), else the IK refines. It
-    separates what the critic costs from what the policy does."""
+    separates what the critic costs from what the policy does.
+
+    ``previous_action``: the observation's previous action, as the policy service takes it
+    (``PolicyCoreConfig.previous_action``): ``measured``, the last joint step over the action scale (the action
+    the arm carried out, whoever drove), or ``own``, the policy's last output."""
 
     def __init__(self, sim: BatchedSim, perception, actor, nominal: BatchedNominal, threshold: float,
-                 privileged: bool = False, oracle_switch_m: float = 0.0):
+                 privileged: bool = False, oracle_switch_m: float = 0.0, previous_action: str = "measured"):
         from cobotguard.learn.policy import DOF
 
         E = sim.num_envs
         self.perception, self.actor, self.nominal, self.threshold = perception, actor, nominal, threshold
         self.privileged, self.oracle_switch_m = privileged, oracle_switch_m
+        if previous_action not in ("measured", "own"):
+            raise ValueError(f"previous_action must be 'measured' or 'own', got {previous_action!r}")
+        self.previous_action = previous_action
         self.prev_occ = torch.zeros(E, *sim.dims, device=sim.device) if perception is not None else None
         self.prev_clearance = None
         self.prev_u = torch.zeros(E, DOF, device=sim.device)
@@ -83,8 +90,11 @@ class BatchedOurs:
                 # Link 1 turns in place on the mount, 0.04 m over the table whatever q: it is left out.
                 links, corners = split_clearance(self.prev_clearance < self.oracle_switch_m)
                 v = torch.stack([links[:, 1:].any(-1), corners.any(-1)], -1).float()
-        u = self.actor(actor_observation(st, self.prev_u, latent))
         cfg = self.actor.cfg
+        if self.previous_action == "measured":  # the episode's first tick repeats one state: zeros
+            self.prev_u = ((st.q_hist[:, 0] - st.q_hist[:, 1]) / cfg.action_scale_rad).clamp(-cfg.action_clip,
+                                                                                                cfg.action_clip)
+        u = self.actor(actor_observation(st, self.prev_u, latent))
         self.prev_u = u.clamp(-cfg.action_clip, cfg.action_clip)
         q_pol = st.q + self.actor.residual(u)
         V = torch.maximum(v[:, 0], torch.where(st.protective, v[:, 1], torch.zeros_like(v[:, 1])))
@@ -115,6 +125,8 @@ class BatchedEvalArgs:
     critic_threshold: float = ArbiterConfig().critic_threshold
     """ours: Eq. 3's switch (the ik's default; the paper's 0.8); 0 = the policy alone (RL only)"""
     oracle_switch_m: float = 0.0  # ours, diagnostic: switch on the true clearance < this [m] instead of the critic
+    previous_action: str = "measured"
+    """ours: the policy's previous-action input, as deployed (``PolicyCoreConfig.previous_action``): measured or own"""
     compile_sim: bool = True  # on CUDA, the camera's ray tests through torch.compile (ignored on the CPU)
 
     def __post_init__(self) -> None:
@@ -200,7 +212,8 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
 
         if args.controller == "ours":
             controller = BatchedOurs(sim, models["perception"], models["policy"], nominal, args.critic_threshold,
-                                     privileged=models["privileged"], oracle_switch_m=args.oracle_switch_m)
+                                     privileged=models["privileged"], oracle_switch_m=args.oracle_switch_m,
+                                     previous_action=args.previous_action)
         else:
             def controller(s, st, nominal=nominal):
                 return nominal_action(s, st, nominal)
@@ -219,8 +232,8 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
     n = args.episodes
     extra = {}
     if args.controller == "ours":
-        extra = {"critic_threshold": args.critic_threshold, "privileged_teacher": models["privileged"],
-                 "oracle_switch_m": args.oracle_switch_m,
+        extra = {"critic_threshold": args.critic_threshold, "previous_action": args.previous_action,
+                 "privileged_teacher": models["privileged"], "oracle_switch_m": args.oracle_switch_m,
                  "perception_model": args.perception if models["perception"] is not None else None,
                  "policy_model": args.policy, "policy_tick_share": round(float(res["policy_share"].mean()), 4)}
     return {

@@ -13,8 +13,9 @@ Per step (:meth:`PolicyCore.step`, driven by each new latent: perception publish
    more than ``stale_periods`` or a jump of more than ``joint_jump_rad`` between two of them (the sim or the robot
    restarted) starts it again from the newest, repeated (as an episode starts in training).
 3. **Observation** (:func:`cobotguard.learn.policy.policy_observation`, its layout is training's): the history; the
-   previous output u (zeros at start, after a history restart, when the goal changes and after any pause: the
-   previous action is the previous step's, and a pause has none); the latent; the goal position and rotation
+   previous action (``PolicyCoreConfig.previous_action``: by default the one the arm carried out, from the last two
+   joint states; or the previous output u, zeros at start, after a history restart, when the goal changes and
+   after any pause); the latent; the goal position and rotation
    (``geometry.rpy_to_matrix`` of the accepted rpy); the TCP pose of the newest joints by the ik's own Pinocchio FK
    (:meth:`cobotguard.control.kinematics.ArmKinematics.fk`, pinned to the training sim's torch FK by a test);
    Protective -> 1.0; the accepted tool box (size, offset: ``command_from_state``, the ik's defaults).
@@ -52,10 +53,20 @@ class PolicyCoreConfig:
     joint_jump_rad: float = 0.2
     """Two consecutive joint states further apart than this (any joint) restart the history: the arm cannot move
     that far in one tick (0.8 x its speed limit is at most 0.07 rad per 20 ms), so the source restarted."""
+    previous_action: str = "measured"
+    """What the observation's previous action is. ``measured``: the action the arm carried out, read off the last
+    two joint states, (q_newest - q_before) / action_scale_rad, clipped to the action range. In training the
+    previous action is always the executed one (the policy drives every tick); deployed, the IK drives most ticks,
+    and the policy's own last output was then never executed. ``own``: that last output anyway (reset to zeros on
+    a new goal). Measured on MuJoCo with the goal streamed at 10 Hz as the live system gets it (crossing_0.2 and
+    static_center, 10 trials each, seeds 1000-1009, switch 0.65): ``own`` 0 % success / 100 % collision on the
+    crossing, ``measured`` 100 % / 0 % on both (docs/policy.md, "The previous action")."""
 
     def __post_init__(self) -> None:
         if not (self.stale_periods > 0 and self.joint_jump_rad > 0):
             raise ValueError("stale_periods and joint_jump_rad must be > 0")
+        if self.previous_action not in ("measured", "own"):
+            raise ValueError(f"previous_action must be 'measured' or 'own', got {self.previous_action!r}")
 
 
 @dataclass(frozen=True)
@@ -165,7 +176,11 @@ class PolicyCore:
         def t(a) -> torch.Tensor:
             return torch.as_tensor(np.asarray(a, dtype=np.float32), device=self.device)[None]
 
-        u = np.zeros(DOF) if self._u is None else self._u
+        if self.cfg.previous_action == "measured":  # a restarted history repeats one state: zeros
+            c = self.actor.cfg
+            u = np.clip((self._hist[0] - self._hist[1]) / c.action_scale_rad, -c.action_clip, c.action_clip)
+        else:
+            u = np.zeros(DOF) if self._u is None else self._u
         protective = torch.tensor([command.mode == "protective"], device=self.device)
         return policy_observation(t(np.stack(self._hist)), t(u), t(latent), t(goal.position),
                                   t(rpy_to_matrix(goal.rpy)), t(T[:3, 3]), t(T[:3, :3]), protective,
