@@ -244,8 +244,7 @@ class EvalArgs:
             raise ValueError("goal_rate_hz must be > 0")
         if self.stack_delay_ticks < 0:
             raise ValueError("stack_delay_ticks must be >= 0")
-        if not 0.0 < self.critic_threshold < 1.0:
-            raise ValueError(f"critic_threshold must be in (0, 1), got {self.critic_threshold}")
+        ArbiterConfig(critic_threshold=self.critic_threshold)  # its own check: (0, 1), else ValueError
         if self.realtime and self.stack_delay_ticks:
             raise ValueError("--stack-delay-ticks is a headless option: live, the latency is the system's own")
 

@@ -123,7 +123,7 @@ def _table3(out: Path, perception, row: dict, args, policy: Path | None = None) 
     from .eval_batched import BatchedEvalArgs, evaluate
 
     rows = [("ours", float(t)) for t in args.eval_thresholds.split(",")]
-    if getattr(args, "nominal", False):
+    if args.nominal:
         rows.insert(0, ("nominal", 0.0))
     with open(out / "table3.jsonl", "a") as f:
         for task in args.eval_tasks.split(","):

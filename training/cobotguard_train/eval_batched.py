@@ -28,6 +28,7 @@ import torch
 from cobotguard.control import registry
 from cobotguard.control.arbiter import ArbiterConfig
 from cobotguard.learn.device import select_device
+from cobotguard.learn.policy import PREVIOUS_ACTIONS, measured_action
 from tqdm import tqdm
 
 from .sim.config import TASKS
@@ -65,8 +66,8 @@ class BatchedOurs:
         E = sim.num_envs
         self.perception, self.actor, self.nominal, self.threshold = perception, actor, nominal, threshold
         self.privileged, self.oracle_switch_m = privileged, oracle_switch_m
-        if previous_action not in ("measured", "own"):
-            raise ValueError(f"previous_action must be 'measured' or 'own', got {previous_action!r}")
+        if previous_action not in PREVIOUS_ACTIONS:
+            raise ValueError(f"previous_action must be one of {PREVIOUS_ACTIONS}, got {previous_action!r}")
         self.previous_action = previous_action
         self.prev_occ = torch.zeros(E, *sim.dims, device=sim.device) if perception is not None else None
         self.prev_clearance = None
@@ -92,8 +93,7 @@ class BatchedOurs:
                 v = torch.stack([links[:, 1:].any(-1), corners.any(-1)], -1).float()
         cfg = self.actor.cfg
         if self.previous_action == "measured":  # the episode's first tick repeats one state: zeros
-            self.prev_u = ((st.q_hist[:, 0] - st.q_hist[:, 1]) / cfg.action_scale_rad).clamp(-cfg.action_clip,
-                                                                                                cfg.action_clip)
+            self.prev_u = measured_action(cfg, st.q_hist[:, 0], st.q_hist[:, 1])
         u = self.actor(actor_observation(st, self.prev_u, latent))
         self.prev_u = u.clamp(-cfg.action_clip, cfg.action_clip)
         q_pol = st.q + self.actor.residual(u)

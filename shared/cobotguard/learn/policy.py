@@ -183,6 +183,18 @@ class Actor(nn.Module):
         return residual(self.cfg, u)
 
 
+PREVIOUS_ACTIONS = ("measured", "own")
+"""What a deployed policy's observation takes as its previous action (``PolicyCoreConfig.previous_action``):
+``measured``, :func:`measured_action`; ``own``, the policy's own last output."""
+
+
+def measured_action(cfg: PolicyConfig, q_newest: torch.Tensor, q_before: torch.Tensor) -> torch.Tensor:
+    """The action the arm carried out, in actor units: the last joint step (..., 6) [rad] over the action scale,
+    clipped to the action range (zeros for a history that repeats one state). The policy service and the batched
+    evaluator both take it for the previous action."""
+    return ((q_newest - q_before) / cfg.action_scale_rad).clamp(-cfg.action_clip, cfg.action_clip)
+
+
 def residual(cfg: PolicyConfig, u: torch.Tensor) -> torch.Tensor:
     """Actor output u -> joint residual a [rad] (clipped, then scaled): q_des = q + a."""
     return cfg.action_scale_rad * u.clamp(-cfg.action_clip, cfg.action_clip)

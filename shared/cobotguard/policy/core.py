@@ -38,7 +38,14 @@ import torch
 from cobotguard.control.observation import CommandState, Stamped
 from cobotguard.geometry import rpy_to_matrix
 from cobotguard.interface.commands import Goal
-from cobotguard.learn.policy import DOF, JOINT_HISTORY, Actor, policy_observation
+from cobotguard.learn.policy import (
+    DOF,
+    JOINT_HISTORY,
+    PREVIOUS_ACTIONS,
+    Actor,
+    measured_action,
+    policy_observation,
+)
 
 Event = tuple[str, str, str]  # (level, kind, message), as the control pipeline's
 
@@ -65,8 +72,8 @@ class PolicyCoreConfig:
     def __post_init__(self) -> None:
         if not (self.stale_periods > 0 and self.joint_jump_rad > 0):
             raise ValueError("stale_periods and joint_jump_rad must be > 0")
-        if self.previous_action not in ("measured", "own"):
-            raise ValueError(f"previous_action must be 'measured' or 'own', got {self.previous_action!r}")
+        if self.previous_action not in PREVIOUS_ACTIONS:
+            raise ValueError(f"previous_action must be one of {PREVIOUS_ACTIONS}, got {self.previous_action!r}")
 
 
 @dataclass(frozen=True)
@@ -177,8 +184,7 @@ class PolicyCore:
             return torch.as_tensor(np.asarray(a, dtype=np.float32), device=self.device)[None]
 
         if self.cfg.previous_action == "measured":  # a restarted history repeats one state: zeros
-            c = self.actor.cfg
-            u = np.clip((self._hist[0] - self._hist[1]) / c.action_scale_rad, -c.action_clip, c.action_clip)
+            u = measured_action(self.actor.cfg, torch.as_tensor(self._hist[0]), torch.as_tensor(self._hist[1])).numpy()
         else:
             u = np.zeros(DOF) if self._u is None else self._u
         protective = torch.tensor([command.mode == "protective"], device=self.device)
