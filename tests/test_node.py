@@ -7,7 +7,7 @@ import threading
 import time
 
 import pytest
-from cobotguard.node import EXIT_CRASHED, Heartbeat, Latest, Node, Pacer, Supervisor, describe
+from cobotguard.node import EXIT_CRASHED, Heartbeat, Latest, Node, Pacer, Supervisor, await_newer, describe
 from conftest import wait_until
 
 
@@ -50,6 +50,50 @@ def test_latest_keeps_the_last_valid_sample_and_reports_each_bad_one():
     assert [k for k, _ in errors] == ["bad_pair"] * 3
     assert "expected [value, origin]" in errors[0][1]
     assert errors[2][1].startswith("RecursionError") and len(errors[2][1]) < 400
+
+
+def _two_streams():
+    arrived = threading.Event()
+    return arrived, [Latest(lambda b: (b, 0), "bad", lambda k, r: None, arrived) for _ in range(2)]
+
+
+def test_await_newer_returns_when_every_stream_has_a_newer_sample():
+    """The ik's wait for the policy target and critic of its tick's joint state: it ends as soon as both came
+    after ``since`` (not at the deadline), and not before both."""
+    arrived, (a, b) = _two_streams()
+    a.offer(b"old"), b.offer(b"old")
+    since = time.monotonic()
+
+    def later():
+        time.sleep(0.01)
+        a.offer(b"new")
+        time.sleep(0.01)
+        b.offer(b"new")
+
+    t = threading.Thread(target=later)
+    t.start()
+    t0 = time.monotonic()
+    assert await_newer((a, b), since, since + 2.0, arrived, live_s=1.0)
+    waited = time.monotonic() - t0
+    t.join()
+    assert a.value == b.value == b"new" and 0.015 < waited < 1.0
+
+
+def test_await_newer_gives_up_at_the_deadline_and_skips_silent_streams():
+    arrived, (a, b) = _two_streams()
+    a.offer(b"x"), b.offer(b"x")
+    since = time.monotonic()
+    time.sleep(0.002)
+    a.offer(b"y")  # only one of the two is newer
+    t0 = time.monotonic()
+    assert not await_newer((a, b), since, since + 0.05, arrived, live_s=1.0)
+    assert 0.04 < time.monotonic() - t0 < 0.5
+    # a stream silent for longer than live_s (dead, paused) costs no wait at all
+    t0 = time.monotonic()
+    assert not await_newer((a, b), time.monotonic(), time.monotonic() + 1.0, arrived, live_s=0.0)
+    assert time.monotonic() - t0 < 0.05
+    _, (c, d) = _two_streams()  # never received
+    assert not await_newer((c, d), 0.0, time.monotonic() + 1.0, threading.Event(), live_s=10.0)
 
 
 def test_describe_names_foreign_exceptions_and_truncates():

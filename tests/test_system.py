@@ -240,6 +240,80 @@ def test_policy_target_passes_through_the_safety_filter(system, session, bus):
     reach(system, session, keys, (0.45, 0.0, 0.35))
 
 
+class ReactivePolicy:
+    """Stands in for perception + policy as they run: on each joint state, after ``delay_s`` (their compute), a
+    critic and a policy target computed from that state: q + delta on joint 1, delta's sign from the state's
+    origin stamp, so that each command tells which joint state's target it carries."""
+
+    def __init__(self, session, keys, delay_s=0.004, delta=1e-3):
+        self.delay_s, self.delta = delay_s, delta
+        self.states: dict[int, np.ndarray] = {}
+        self.cmds: list[tuple[int, np.ndarray]] = []
+        self._lock = threading.Lock()
+        self._pub_c = session.declare_publisher(keys.critic)
+        self._pub_p = session.declare_publisher(keys.policy_target)
+        self._seq = 0
+        self.subs = [session.declare_subscriber(keys.joint_state, self._on_js),
+                     session.declare_subscriber(keys.joint_command, self._on_cmd)]
+
+    def sign(self, origin_ns: int) -> float:
+        return 1.0 if (origin_ns // 1000) % 2 else -1.0
+
+    def _on_js(self, s):
+        js = M.decode(M.JointState, s.payload.to_bytes())
+        origin, q = js.header.origin_stamp_ns, np.array(js.q_rad)
+        with self._lock:
+            self.states[origin] = q
+        time.sleep(self.delay_s)  # (Zenoh delivers the next state after this callback returns)
+        self._seq += 1
+        self._pub_c.put(M.stamp(M.Critic(body=0.95, tool=0.1), self._seq, origin).SerializeToString())
+        pt = M.PolicyTarget()
+        pt.q_rad.extend((q + np.array([self.sign(origin) * self.delta, 0, 0, 0, 0, 0])).tolist())
+        self._pub_p.put(M.stamp(pt, self._seq, origin).SerializeToString())
+
+    def _on_cmd(self, s):
+        c = M.decode(M.JointCommand, s.payload.to_bytes())
+        if c.controller == "policy":
+            with self._lock:
+                self.cmds.append((c.header.origin_stamp_ns, np.array(c.q_rad)))
+
+    def carried_own_state(self) -> tuple[int, int]:
+        """(commands that carry the target computed from their own joint state, commands)."""
+        with self._lock:
+            cmds, states = list(self.cmds), dict(self.states)
+        own = sum(1 for origin, q in cmds if origin in states
+                  and abs(q[0] - states[origin][0] - self.sign(origin) * self.delta) < 1e-7)
+        return own, len(cmds)
+
+    def close(self):
+        for x in (*self.subs, self._pub_c, self._pub_p):
+            x.undeclare()
+
+
+def test_each_command_carries_the_policy_target_of_its_own_joint_state(system, session, bus):
+    """``policy_wait_s``: with perception + policy answering each joint state a few ms later, the ik's tick
+    waits for that answer, so the command carries the policy target computed from the same joint state
+    (not the last tick's, one period older); without the streams it does not wait (ticks stay on time)."""
+    keys = bus.keys
+    reach(system, session, keys, (0.45, 0.0, 0.35))
+    settle(system)
+    met0 = status(session, keys)["policy_waits"]["met"]
+    react = ReactivePolicy(session, keys)
+    try:
+        wait_until(lambda: react.carried_own_state()[1] >= 60, 10, what="60 policy commands")
+        own, n = react.carried_own_state()
+        st = status(session, keys)
+    finally:
+        react.close()
+    assert own >= 0.9 * n, f"{own} of {n} commands carried their own joint state's target"
+    assert st["policy_waits"]["met"] - met0 >= 0.9 * n
+    wait_until(lambda: status(session, keys)["controller"] == "ik", 5, what="nominal controller again")
+    t0 = status(session, keys)["policy_waits"]
+    time.sleep(0.5)
+    assert status(session, keys)["policy_waits"] == t0  # silent streams: no waits, met or timed out
+    reach(system, session, keys, (0.45, 0.0, 0.35))
+
+
 def test_flood_of_bad_joint_state_is_reported_within_budget(system, session, bus):
     """500 garbage joint states in a burst: a bounded number of error events plus one suppression notice,
     the next one after the window says how many were held back, and control carries on."""

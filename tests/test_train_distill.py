@@ -133,6 +133,36 @@ def test_critic_values_from_the_teacher_features_equal_the_direct_ones():
         assert torch.equal(from_features, direct)
 
 
+def test_previous_action_input_is_the_measured_joint_step_or_the_executed_action():
+    """``measured``: the actor's previous-action slot holds the last joint step over the action scale (what the
+    policy service feeds), zeros on an episode's first tick; ``own``: the executed (clipped) action. A teacher's
+    observation takes the executed action either way."""
+    from cobotguard.learn.policy import DOF, JOINT_HISTORY, PolicyConfig, measured_action
+    from cobotguard_train.policy.task import PolicyTask
+
+    cfg = PolicyConfig(latent_dim=privileged_feature_dim())
+    sl = slice(JOINT_HISTORY * DOF, (JOINT_HISTORY + 1) * DOF)
+    gen = torch.Generator().manual_seed(3)
+    measured = PolicyTask(TASKS["default"], 4, torch.device("cpu"), cfg, None, gen, actor_input="privileged",
+                          previous_action="measured")
+    assert torch.equal(measured.obs[:, sl], torch.zeros(4, DOF))  # the first tick repeats one state
+    u = 3.0 * torch.randn(4, DOF, generator=gen)  # beyond the clip
+    measured.step(u)
+    st = measured.state
+    step = measured_action(cfg, st.q_hist[:, 0], st.q_hist[:, 1])
+    assert step.abs().max() > 1e-3 and torch.allclose(measured.obs[:, sl], step)
+    assert not torch.allclose(step, u.clamp(-cfg.action_clip, cfg.action_clip), atol=1e-3)
+
+    own = PolicyTask(TASKS["default"], 4, torch.device("cpu"), cfg, None, torch.Generator().manual_seed(3),
+                     actor_input="privileged", previous_action="own", teacher_obs=True)
+    own.step(u)
+    assert torch.equal(own.obs[:, sl], u.clamp(-cfg.action_clip, cfg.action_clip))
+    assert torch.equal(own.teacher_obs[:, sl], own.obs[:, sl])
+    with pytest.raises(ValueError, match="previous_action"):
+        PolicyTask(TASKS["default"], 2, torch.device("cpu"), cfg, None, gen, actor_input="privileged",
+                   previous_action="commanded")
+
+
 def _toy_teacher_and_perception():
     from cobotguard.learn.perception import PerceptionConfig
     from cobotguard.learn.policy import Actor, PolicyConfig

@@ -136,7 +136,7 @@ class DashboardView:
                     {"label": "t (s)"},
                     {"label": "body", "stroke": "#2f6fd6", "width": 2},
                     {"label": "tool", "stroke": "#e08a1e", "width": 2},
-                    {"label": "switch 0.8", "stroke": "#d33", "width": 1, "dash": [6, 4]},
+                    {"label": f"switch {self.critic.threshold:g}", "stroke": "#d33", "width": 1, "dash": [6, 4]},
                 ),
                 scales={"x": {"time": False, "auto": True}, "y": {"auto": False, "range": (0.0, 1.0)}},
                 aspect=2.2,

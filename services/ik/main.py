@@ -31,7 +31,7 @@ from cobotguard.control.pipeline import PipelineConfig, make_pipeline
 from cobotguard.interface import messages as M
 from cobotguard.interface.commands import CommandError, parse_event, parse_goal, parse_mode, parse_stop, parse_tool
 from cobotguard.interface.inbox import CommandInbox
-from cobotguard.node import Latest, Node, triggered_ticks
+from cobotguard.node import Latest, Node, await_newer, triggered_ticks
 
 log = logging.getLogger("cobotguard.ik")
 SERVICE = "ik"
@@ -46,6 +46,11 @@ class IkServiceConfig:
     pipeline: PipelineConfig = PipelineConfig()
     """Rate, nominal IK, arbiter (critic threshold) and hold settings."""
     command_state_hz: float = 2.0  # republish rate of the accepted command state (and on every change)
+    policy_wait_s: float = 0.010
+    """While the policy target and the critic stream (a policy runs), a tick waits up to this long after its joint
+    state for the target and critic that perception and the policy compute from that same state, so that the
+    command carries this tick's decision, not the last one's (~one period less from depth frame to command,
+    docs/benchmarks.md); 0: tick at once on the last ones. Neither stream live: no wait."""
     loop_deadline_s: float = 0.5
     """The control loop must come round at least this often [s] (it does every 1.5 periods even without
     joint state), or ik withdraws its liveliness token ``alive/ik`` until it does again."""
@@ -56,6 +61,8 @@ class IkServiceConfig:
         registry.spec(self.controller)  # unknown name -> ValueError naming the known ones
         if not (self.loop_deadline_s > 0 and self.command_deadline_s > 0):
             raise ValueError("loop_deadline_s and command_deadline_s must be > 0")
+        if not 0.0 <= self.policy_wait_s <= 0.5 / self.pipeline.rate_hz:
+            raise ValueError(f"policy_wait_s must be in [0, half a period = {0.5 / self.pipeline.rate_hz:.3f} s]")
 
 
 def _stamped(slot: Latest) -> Stamped | None:
@@ -115,8 +122,11 @@ class IkService:
         self._stream_lock = threading.Lock()  # shared by the three holders: one snapshot of all per tick
         self.joint = node.latest(keys.joint_state, _joint_state, "bad_joint_state", self._joint_arrived,
                                  self._stream_lock)
-        self.policy = node.latest(keys.policy_target, _policy_target, "bad_policy_target", lock=self._stream_lock)
-        self.critic = node.latest(keys.critic, _critic, "bad_critic", lock=self._stream_lock)
+        self._learned_arrived = threading.Event()  # a policy target or critic came (policy_wait_s)
+        self.policy = node.latest(keys.policy_target, _policy_target, "bad_policy_target", self._learned_arrived,
+                                  self._stream_lock)
+        self.critic = node.latest(keys.critic, _critic, "bad_critic", self._learned_arrived, self._stream_lock)
+        self.waited = self.waits_timed_out = 0
         for name in ("goal", "mode", "tool", "stop"):
             node.subscribe(getattr(keys, name), self._enqueue(name))
         node.subscribe(keys.events, self._on_event)
@@ -224,6 +234,7 @@ class IkService:
                                                 "unknown": bool(critic[2]) if len(critic) > 2 else False},
             ticks=self.ticks,
             missed_ticks=self.missed,
+            policy_waits={"met": self.waited, "timed_out": self.waits_timed_out},
             commands_coalesced=self._inbox.coalesced,
             commands_dropped=self._inbox.dropped,
             stamp_ns=time.time_ns(),
@@ -234,6 +245,20 @@ class IkService:
     def publish_command_state(self) -> None:
         self.pub_state.put(json.dumps(self._command_state()).encode())
         self._state_dirty = False
+
+    def _await_learned(self, now: float) -> float:
+        """``policy_wait_s``: on a tick that its joint state triggered, wait for the policy target and critic
+        computed from that state (``node.await_newer``; none while either stream is silent for the arbiter's
+        stale age). The time to tick at."""
+        wait, t_joint = self.cfg.policy_wait_s, self.joint.stamp_s
+        if wait <= 0 or t_joint is None or now - t_joint > self.cfg.pipeline.dt_s:
+            return now
+        live_s = self.cfg.pipeline.arbiter.policy_stale_ticks * self.cfg.pipeline.dt_s
+        if await_newer((self.policy, self.critic), t_joint, t_joint + wait, self._learned_arrived, live_s):
+            self.waited += 1
+        elif time.monotonic() >= t_joint + wait:
+            self.waits_timed_out += 1
+        return time.monotonic()
 
     def run(self, stop: threading.Event) -> None:
         """Tick on each joint state (at most at ``rate_hz``), or after 1.5 periods without one
@@ -247,6 +272,7 @@ class IkService:
             if now - last[0] > 1.5 * dt and self.ticks > 0 and self.joint.value is not None:
                 self.missed += int((now - last[0]) / dt + 0.5) - 1
             last[0] = now
+            now = self._await_learned(now)
             self.tick(now)
             self.ticks += 1
             if self._state_dirty or now >= last[1]:

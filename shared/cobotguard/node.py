@@ -156,6 +156,31 @@ def triggered_ticks(hb, arrived: threading.Event, period_s: float, step: Callabl
         step(now)
 
 
+def await_newer(slots: tuple[Latest, ...], since_s: float, until_s: float, arrived: threading.Event,
+                live_s: float, clock: Callable[[], float] = time.monotonic) -> bool:
+    """Wait until every holder in ``slots`` holds a sample received after ``since_s`` (monotonic [s]), or until
+    ``until_s``; ``arrived`` is an event the holders set (``Latest(arrived=...)``). No wait at all when any of
+    them has received nothing for ``live_s`` (a dead or paused stream must not cost every tick the whole wait).
+    True iff all are newer. For a node whose tick should use outputs computed from the very sample that
+    triggered it (the ik waiting for the policy target of this joint state, instead of taking last tick's)."""
+
+    def newest() -> tuple[bool, bool]:
+        stamps = [s.stamp_s for s in slots]
+        now = clock()
+        if any(t is None or now - t > live_s for t in stamps):
+            return False, False
+        return all(t > since_s for t in stamps), True
+
+    while True:
+        arrived.clear()  # clear, then look: a sample landing in between sets it again, none is missed
+        fresh, live = newest()
+        if fresh or not live:
+            return fresh
+        left = until_s - clock()
+        if left <= 0 or not arrived.wait(left):
+            return newest()[0]
+
+
 # ---------------------------------------------------------------------------------------------- supervision
 class Heartbeat:
     """What a supervised worker runs on: the node's stop event, whose ``is_set()`` and ``wait()`` also

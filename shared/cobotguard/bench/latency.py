@@ -13,7 +13,10 @@ stamp the latent and the policy target carry) to the robot: ``frame->received`` 
 render or exposure, encoding and transit; the stamp is taken when the frame is captured), ``frame->latent`` and
 ``frame->target`` (first receipt here of a latent / target of that origin), ``frame->command`` (the first joint
 command received after that target), ``received->command`` (the same from the frame's receipt: what the learned
-stack and the ik add) and ``target->command`` (the wait for the ik's next tick, which runs on joint state).
+stack and the ik add) and ``target->command`` (from the target to the command that carries it: the ik's tick
+waits for the target of its own joint state, ``--policy-wait-s``, else the target waits for the next tick);
+``state->target``: from a joint state's receipt here to the next policy target's (what perception and the policy
+take from the state that ticks them), and the ik's own count of those waits (met / timed out).
 Baseline in the same run: a raw Zenoh ping-pong through the same router with a payload of the same size,
 so the report also gives our pipeline's one-way latency as a ratio of the bus's own one-way floor.
 With ``--launch`` it starts router + sim + ik itself on a free port (and perception + policy with
@@ -33,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cobotguard.bus import BusConfig, Health, open_session, stream_publisher
+from cobotguard.bus import BusConfig, Health, open_session, query_json, stream_publisher
 from cobotguard.interface import messages as M
 from cobotguard.launch import free_port, start_service
 
@@ -126,7 +129,9 @@ def measure(cfg: BusConfig, seconds: float, goals: list[list[float]] | None) -> 
     pending: list[int] = []  # origins whose target came and whose first command after it has not
     received_at: dict[int, int] = {}  # frame stamp -> its receipt here [ns]
     chain: dict[str, list[int]] = {"frame->received": [], "frame->latent": [], "frame->target": [],
-                                   "frame->command": [], "received->command": [], "target->command": []}
+                                   "frame->command": [], "received->command": [], "target->command": [],
+                                   "state->target": []}
+    last_js = [0]  # receipt here [ns] of the last joint state whose first policy target has not come
 
     def first(store: dict[int, int], key: str, s) -> int | None:
         now = time.time_ns()
@@ -146,6 +151,11 @@ def measure(cfg: BusConfig, seconds: float, goals: list[list[float]] | None) -> 
             chain["frame->latent"].append(latent_at[o] - o)
 
     def on_target(s):
+        now = time.time_ns()
+        with lock:
+            t_js, last_js[0] = last_js[0], 0
+        if t_js:
+            chain["state->target"].append(now - t_js)
         o = first(target_at, "policy_target", s)
         if o is not None:
             chain["frame->target"].append(target_at[o] - o)
@@ -175,6 +185,8 @@ def measure(cfg: BusConfig, seconds: float, goals: list[list[float]] | None) -> 
     def on_js(s):
         js = M.decode(M.JointState, s.payload.to_bytes())
         js_stats.add(js.header.seq, time.monotonic())
+        with lock:
+            last_js[0] = time.time_ns()
 
     def on_depth(s):
         now = time.time_ns()
@@ -197,8 +209,10 @@ def measure(cfg: BusConfig, seconds: float, goals: list[list[float]] | None) -> 
         time.sleep(min(2.0, max(0.0, t_end - time.time())))
     for s in subs:
         s.undeclare()
+    ik_status = query_json(session, keys.status, timeout_s=3.0) or {}
     session.close()
     return {
+        "ik": {k: ik_status.get(k) for k in ("ticks", "missed_ticks", "policy_waits")},
         "seconds": seconds,
         "hops_ms": {"state->ik": _stats_ms(hop_ik), "ik->robot": _stats_ms(hop_robot), "end_to_end": _stats_ms(e2e)},
         "learned_chain_ms": {k: _stats_ms(v) for k, v in chain.items()},
@@ -216,6 +230,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--perception-model", type=Path, default=None,
                     help="with --launch: also start perception on this model (and --policy-model)")
     ap.add_argument("--policy-model", type=Path, default=None, help="with --launch: also start the policy on it")
+    ap.add_argument("--ik-arg", action="append", default=[], metavar="ARG",
+                    help="with --launch: one more argument of the ik (repeat), e.g. --ik-arg=--policy-wait-s=0 "
+                         "for the ik that ticks at once on the last policy target (the baseline of its wait)")
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--json", type=Path, default=None, help="also write the report here")
     a = ap.parse_args(argv)
@@ -225,6 +242,7 @@ def main(argv: list[str]) -> int:
     args = {"perception": ["--model", str(a.perception_model)],
             "policy": ["--model", str(a.policy_model), "--perception-model", str(a.perception_model)],
             "ik": ["--controller", "ours"]} if learned else {}
+    args["ik"] = args.get("ik", []) + list(a.ik_arg)
     procs = []
     if a.launch:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -251,6 +269,8 @@ def main(argv: list[str]) -> int:
         report["machine"] = {"cpus": os.cpu_count(), "python": sys.version.split()[0]}
         if learned:
             report["models"] = {"perception": str(a.perception_model), "policy": str(a.policy_model)}
+        if a.ik_arg:
+            report["ik_args"] = list(a.ik_arg)
     finally:
         for p in reversed(procs):
             p.terminate()

@@ -65,6 +65,9 @@ class DistillConfig:
     student_input: str = "latent"
     """latent: an MLP over the latent; clearance: the teacher's MLP over the perception model's predicted
     clearances (:func:`clearance_student`; needs a model with a clearance head of the teacher's input size)"""
+    previous_action: str = "measured"
+    """the student's previous-action input (``task.PolicyTask``): measured, the last joint step, as the policy
+    service feeds it; own, the executed action (the shipped student, policy-dagger-it188, trained on it)"""
     init_from: Path | None = None
     """start the student from this policy file (same latent size) instead of from scratch"""
     hidden: tuple[int, ...] = (256, 128, 64)
@@ -135,7 +138,7 @@ class Distiller:
         if cfg.compile_sim and self.device.type == "cuda":
             cam.use_compiled(True)
         self.env = PolicyTask(task, cfg.num_envs, self.device, self.policy_cfg, perception, self.gen,
-                              teacher_obs=True)
+                              teacher_obs=True, previous_action=cfg.previous_action)
         self.perception_sha = file_sha256(cfg.perception)
         self.teacher_sha = file_sha256(cfg.teacher)
         self.iteration = 0
@@ -220,7 +223,7 @@ class Distiller:
                 "teacher": str(cfg.teacher), "teacher_sha256": self.teacher_sha,
                 "teacher_train": {k: v for k, v in self.teacher_info.items() if k != "device"},
                 "beta_iterations": cfg.beta_iterations, "action_noise": cfg.action_noise,
-                "student_input": cfg.student_input,
+                "student_input": cfg.student_input, "previous_action": cfg.previous_action,
                 "device": str(self.device), **(extra or {})}
         save_policy(path, self.student.cpu(), info)
         self.student.to(self.device)

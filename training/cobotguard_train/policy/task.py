@@ -19,6 +19,12 @@ A *privileged teacher* (``actor_input="privileged"``) reads, in the latent's slo
 features of :func:`privileged_features` instead of the perception latent: no camera is rendered and no network
 runs, so it trains several times faster, on the GPU or the CPU. ``teacher_obs=True`` computes that teacher's
 observation beside the student's, for distillation (``distill.py``, docs/policy.md).
+
+``previous_action``: the observation's previous action. ``own``: the action executed last tick (zeros when an
+episode starts), as the first runs trained; ``measured``: the last joint step over the action scale
+(``cobotguard.learn.policy.measured_action``), what the deployed policy service feeds (its default), where the IK
+drives most ticks and the policy's own output is seldom what the arm did. A teacher's observation always takes
+the executed action, which it was trained on.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ import dataclasses
 import torch
 from cobotguard.learn.perception import JOINT_HISTORY as PERCEPTION_HISTORY
 from cobotguard.learn.perception import PerceptionNet, proprio_vector
-from cobotguard.learn.policy import DOF, PolicyConfig, policy_observation, residual
+from cobotguard.learn.policy import DOF, PREVIOUS_ACTIONS, PolicyConfig, measured_action, policy_observation, residual
 
 from ..sim import costs as cost_fns
 from ..sim.clearance import (  # noqa: F401  (re-exported: the teacher's features are this task's)
@@ -63,9 +69,12 @@ def actor_observation(st: State, prev_u: torch.Tensor, latent: torch.Tensor) -> 
 class PolicyTask:
     def __init__(self, task: TaskConfig, num_envs: int, device: torch.device, policy_cfg: PolicyConfig,
                  perception: PerceptionNet | None, gen: torch.Generator, actor_input: str = "latent",
-                 teacher_obs: bool = False):
+                 teacher_obs: bool = False, previous_action: str = "own"):
         if actor_input not in ("latent", "privileged"):
             raise ValueError(f"actor_input must be 'latent' or 'privileged', got {actor_input!r}")
+        if previous_action not in PREVIOUS_ACTIONS:
+            raise ValueError(f"previous_action must be one of {PREVIOUS_ACTIONS}, got {previous_action!r}")
+        self.previous_action = previous_action
         self.sim = BatchedSim(task, num_envs, device, render=perception is not None, labels=False)
         self.priv_dim = privileged_feature_dim(self.sim.kin)
         self.actor_input, self.with_teacher_obs = actor_input, teacher_obs
@@ -109,8 +118,10 @@ class PolicyTask:
             latent, self.prev_occ, self.v_perception = perceive(self.perception, st, self.prev_occ)
         else:
             latent = st.q.new_zeros(self.E, 0)
-        obs = actor_observation(st, self.prev_u, latent)
-        if self.with_teacher_obs:
+        prev = measured_action(self.policy_cfg, st.q_hist[:, 0], st.q_hist[:, 1]) \
+            if self.previous_action == "measured" else self.prev_u
+        obs = actor_observation(st, prev, latent)
+        if self.with_teacher_obs:  # the teacher reads what it was trained on: the executed action
             self.teacher_obs = actor_observation(st, self.prev_u, priv)
         return obs, torch.cat([obs, self._privileged(st, self.prev_clearance if priv is not None else None)], -1)
 

@@ -47,6 +47,9 @@ class PolicyTrainConfig:
     """train a privileged teacher: the actor reads ground-truth clearances (``task.privileged_features``) in
     the latent's place, no camera, no perception model (``perception`` is ignored); distil it with
     ``cobotguard train distill`` (docs/policy.md)"""
+    previous_action: str = "measured"
+    """the actor's previous-action input (``task.PolicyTask``): measured, the last joint step, as the policy
+    service feeds it; own, the executed action (runs before session 6 trained on it)"""
     position_reward: float = 10.0
     """weight of Table I's position term ``1 - clip(|dp|^2)`` (the other weights as in Table I). At 1 the
     term differs by only 0.16 per tick between 0.4 m away and on target, a tenth of what the orientation term
@@ -145,7 +148,8 @@ class PolicyTrainer:
         if cfg.compile_sim and self.device.type == "cuda":
             cam.use_compiled(True)
         self.env = PolicyTask(task, cfg.num_envs, self.device, policy_cfg, perception, self.gen,
-                              actor_input="privileged" if cfg.privileged else "latent")
+                              actor_input="privileged" if cfg.privileged else "latent",
+                              previous_action=cfg.previous_action)
         self.ac = ActorCritic(policy_cfg, self.env.critic_obs_dim).to(self.device)
         self.opt_actor = torch.optim.Adam(self.ac.actor.parameters(), lr=cfg.lr)
         critic_params = list(self.ac.value.parameters()) + list(self.ac.cost_value.parameters())
@@ -312,7 +316,8 @@ class PolicyTrainer:
                 "num_envs": cfg.num_envs, "steps_per_env": cfg.steps_per_env, "gamma": cfg.gamma,
                 "perception": str(cfg.perception) if cfg.perception else None,
                 "perception_sha256": self.perception_sha, "bc_iterations": cfg.bc_iterations,
-                "privileged": cfg.privileged, "cost_adv_scale": cfg.cost_adv_scale,
+                "privileged": cfg.privileged, "previous_action": cfg.previous_action,
+                "cost_adv_scale": cfg.cost_adv_scale,
                 "position_reward": cfg.position_reward,
                 "device": str(self.device), **(extra or {})}
         save_policy(path, self.ac.actor.cpu(), info)
