@@ -12,7 +12,10 @@ What it reports (one JSON object):
 - ``limit_violations``: joint commands outside the joint limits, joint steps over the safety filter's cap
   (0.8 x the joint speed limit over the commands' own stamp interval, 1 % tolerance) and command-to-command TCP
   speed over 0.5 m/s (1 % tolerance), checked on every command the robot side receives;
-- ``collisions``: the sim's body and tool collision counts (``sim/status``);
+- ``collisions``: the sim's body and tool collision counts (``sim/status``), and ``collision_log``: each new
+  body or tool collision as the sim's status showed it (polled at ``--status-hz``): when, the obstacle set and how
+  long it had run, the goal, the contact pairs, the obstacle and TCP positions, the latest critic and the active
+  controllers over the second before;
 - ``controllers``: commands per active controller (which shows whether the learned stack ran).
 The player sends a goal every ``--goal-period`` seconds (a fixed reachable cycle) and every
 ``--obstacle-period`` seconds a new obstacle set, in turn: a static box beside the goal cycle, a cylinder
@@ -124,6 +127,7 @@ def main() -> int:
     ap.add_argument("--obstacle-period", type=float, default=30.0)
     ap.add_argument("--memory-period", type=float, default=60.0)
     ap.add_argument("--warmup", type=float, default=20.0, help="seconds after start before the first memory sample")
+    ap.add_argument("--status-hz", type=float, default=5.0, help="sim/status polls for the collision log")
     ap.add_argument("--log-dir", type=Path, default=Path("runs/soak"))
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--perception-model", type=Path, default=None)
@@ -162,14 +166,29 @@ def main() -> int:
                 cmd_stats.add(c.header.seq, time.monotonic())
                 controllers[c.controller] = controllers.get(c.controller, 0) + 1
                 checker.add(c)
+                now = time.monotonic()
+                recent.append((now, c.controller))
+                while recent and recent[0][0] < now - 1.0:
+                    recent.pop(0)
 
         def on_js(s):
             js = M.decode(M.JointState, s.payload.to_bytes())
             with lock:
                 js_stats.add(js.header.seq, time.monotonic())
 
+        def on_critic(s):
+            c = M.decode(M.Critic, s.payload.to_bytes())
+            with lock:
+                critic[:] = [round(c.body, 3), round(c.tool, 3), bool(c.unknown)]
+
+        critic: list = []
+        recent: list[tuple[float, str]] = []  # (arrival, controller) of the last second's commands
+        collision_log: list[dict] = []
         subs = [session.declare_subscriber(keys.joint_command, on_cmd),
-                session.declare_subscriber(keys.joint_state, on_js)]
+                session.declare_subscriber(keys.joint_state, on_js),
+                session.declare_subscriber(keys.critic, on_critic)]
+        seen = {"body": 0, "tool": 0}
+        next_status = time.monotonic()
         start = service_processes(launch.pid)
         pids = {k: v[0] for k, v in start.items()}
         restarts: set[str] = set()
@@ -188,6 +207,28 @@ def main() -> int:
                 session.put(keys.scenario, json.dumps({"obstacles": OBSTACLE_SETS[i_obs % len(OBSTACLE_SETS)]}))
                 i_obs += 1
                 next_obs += a.obstacle_period
+            if now >= next_status:
+                next_status += 1.0 / a.status_hz
+                st = query_json(session, keys.sim_status, timeout_s=0.5) or {}
+                counts = st.get("collisions") or {}
+                for kind in ("body", "tool"):
+                    n = counts.get(kind)
+                    if n is not None and n > seen[kind]:
+                        with lock:
+                            active = {}
+                            for _, ctl in recent:
+                                active[ctl] = active.get(ctl, 0) + 1
+                            crit = list(critic)
+                        collision_log.append({
+                            "kind": kind, "new": n - seen[kind], "minute": round((now - t0) / 60, 3),
+                            "obstacle_set": (i_obs - 1) % len(OBSTACLE_SETS),
+                            "set_age_s": round(now - (next_obs - a.obstacle_period), 2),
+                            "goal": GOALS[(i_goal - 1) % len(GOALS)],
+                            "pairs": (st.get("contacts") or {}).get("last_body_pairs"), "tcp": st.get("tcp"),
+                            "obstacles": [o.get("position") for o in st.get("obstacles", [])],
+                            "critic": crit, "controllers_last_s": active})
+                    if n is not None:
+                        seen[kind] = n
             if now >= next_mem:
                 cur = service_processes(launch.pid)
                 for name, (pid, _) in cur.items():
@@ -211,7 +252,7 @@ def main() -> int:
             "restarts": sorted(restarts), "joint_state": js, "joint_command": cmd,
             "missed_tick_share": round(missed / max(cmd.get("n", 0), 1), 6),
             "limit_violations": checker.counts, "worst": checker.worst,
-            "collisions": sim.get("collisions"), "controllers": controllers,
+            "collisions": sim.get("collisions"), "collision_log": collision_log, "controllers": controllers,
             "ik_status": {k: status.get(k) for k in ("controller", "missed_ticks", "active") if k in status},
             "launch_exit": launch.poll(), "machine": {"cpus": os.cpu_count()},
             "models": None if cwd is None else {"perception": str(a.perception_model),

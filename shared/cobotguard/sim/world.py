@@ -109,6 +109,7 @@ class SimWorld:
         self._spawn_t = 0.0  # sim time at which the current obstacles were at their ``position``
         self._debt_s = 0.0
         self.counts = EpisodeCounts()
+        self.last_body_pairs: list[list[str]] = []  # the contact pairs at the last body collision's onset
         self._body_now = False
         self._grip_now = False
         self._tool_now = False
@@ -278,6 +279,8 @@ class SimWorld:
         c.tool_steps += tool
         c.gripper_steps += grip
         c.body_events += body and not self._body_now
+        if body and not self._body_now:  # which geoms: the soak's collision log reads it from the status
+            self.last_body_pairs = [list(p) for p in self.contacts().pairs]
         c.tool_events += tool and not self._tool_now
         self._body_now, self._grip_now, self._tool_now = body, grip, tool
         if self.episode is None and self.scenario is not None and d.time >= self.scenario.duration_s - 1e-9:
@@ -362,7 +365,8 @@ class SimWorld:
             "tool": self.tool.to_json(),
             "obstacles": [ob.to_dict() for ob in self.current_obstacles()],
             "contacts": {"body": c.body, "gripper": c.gripper, "tool": c.tool, "tool_raw": c.tool_raw,
-                         "tool_sdf_m": c.tool_sdf_m, "pairs": [list(p) for p in c.pairs]},
+                         "tool_sdf_m": c.tool_sdf_m, "pairs": [list(p) for p in c.pairs],
+                         "last_body_pairs": self.last_body_pairs},
             "collisions": {"body": self.counts.body_events, "tool": self.counts.tool_events,
                            **self.counts.to_dict()},
             "q": self.q.tolist(),
