@@ -45,7 +45,7 @@ def test_box_appears_at_the_right_depth(world):
     t = _slab_hit(p, R[:, 2], lo, hi)  # the optical axis aims at (0.5, 0, 0.2): inside the box
     assert depth[24, 32] == pytest.approx(t, abs=1e-5)
     # every return of the box or the table lies on its surface
-    gid = cam._geomid.reshape(depth.shape)
+    gid = cam.last_geomid.reshape(depth.shape)
     for name, sdf in (("obstacle0", lambda x: box_sdf(x, BOX.position, np.asarray(BOX.size) / 2)),
                       ("table", table_sdf)):
         mask = gid == world.model.geom(name).id
@@ -91,7 +91,7 @@ def test_camera_body_is_excluded_and_robot_is_seen():
     w = SimWorld()  # home pose: the arm stands in front of the camera
     cam = DepthCamera.with_resolution(106, 60, noise=IDEAL)
     cam.render_ideal(w.model, w.data)
-    seen = set(cam._geomid[cam._geomid >= 0].tolist())
+    seen = set(cam.last_geomid[cam.last_geomid >= 0].tolist())
     assert w.model.geom("camera_body").id not in seen
     assert w.model.geom("table").id in seen
     assert any(w.model.geom(g).name.startswith("link") for g in seen)
@@ -122,3 +122,27 @@ def test_depth_to_points_hand_computed():
     ray = np.array([(4 - cam.cx) / cam.fx, (0 - cam.cy) / cam.fy, 1.0])
     np.testing.assert_allclose(pts[0], p + R @ ray)
     assert depth_to_points(np.zeros((3, 5)), cam).shape == (0, 3)
+
+
+@pytest.mark.parametrize("width,height", [(424, 240), (97, 61)])
+def test_culled_render_is_the_full_render(width, height):
+    """Casting only the rays that may meet a moving geom (the rest from the cached image of the static ones) gives
+    the very image, and geom ids, of casting every ray: random arm configurations, a moving and a static
+    obstacle, and after the obstacle set changes (a recompiled model, a new cache)."""
+    rng = np.random.default_rng(4)
+    full = DepthCamera.with_resolution(width, height, noise=IDEAL, cull=False)
+    culled = DepthCamera.with_resolution(width, height, noise=IDEAL)
+    w = SimWorld()
+    sets = ([BOX, Obstacle("cylinder", (0.06, 0.35), (0.5, 0.3, 0.175), velocity=(0.0, -0.2, 0.0))],
+            [Obstacle("box", (0.1, 0.1, 0.1), (0.45, -0.2, 0.5), yaw=0.4)], [])
+    culled_rays = []
+    for obstacles in sets:
+        w.set_obstacles(obstacles)
+        for _ in range(8):
+            w.reset(tuple(rng.uniform(-2.0, 2.0, 6)))
+            w.step(0.05 * rng.uniform())  # obstacles move
+            a, b = full.render_ideal(w.model, w.data), culled.render_ideal(w.model, w.data)
+            assert np.array_equal(a, b) and np.array_equal(full.last_geomid, culled.last_geomid)
+            dynamic = culled._split(w.model)[0]
+            culled_rays.append(culled._dynamic_mask(w.model, w.data, dynamic).mean())
+    assert 0.0 < np.mean(culled_rays) < 0.6  # it does cull: the moving geoms cover part of the image

@@ -51,7 +51,9 @@ class SimConfig:
     camera: bool = True
     """Simulate and publish the depth camera."""
     depth_hz: float = RATE_DEPTH_HZ
-    """Depth frame rate (a frame costs ~20-25 ms of one core at 424x240, see cobotguard.sim.camera)."""
+    """Depth frame rate (a frame costs ~8 ms of one core at 424x240, culled; see cobotguard.sim.camera)."""
+    camera_cull: bool = True
+    """Cast only the rays that may meet a moving geom (the same image; ``--no-camera-cull``: every ray)."""
     camera_width: int = INDY7.camera.width_px
     """Depth image width [px]; intrinsics follow from the D435 field of view."""
     camera_height: int = INDY7.camera.height_px
@@ -184,7 +186,8 @@ class DepthStep:
     def __init__(self, sim: SimNode, pub):
         cfg = sim.cfg
         self.sim, self.pub = sim, pub
-        self.cam = DepthCamera.with_resolution(cfg.camera_width, cfg.camera_height, noise=cfg.depth_noise)
+        self.cam = DepthCamera.with_resolution(cfg.camera_width, cfg.camera_height, noise=cfg.depth_noise,
+                                               cull=cfg.camera_cull)
         self.rng = np.random.default_rng([cfg.seed, 1])
         self.seq = self.n_rate = 0
         self.t_rate = time.monotonic()
