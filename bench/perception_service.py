@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from cobotguard.bench.fuzz import cpu_s
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -131,12 +132,6 @@ def service_tick(model, info: dict, device: torch.device, n: int) -> dict:
     return out
 
 
-def _cpu_s(pid: int) -> float:
-    """User + system CPU seconds of a process so far (Linux /proc)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def bus(model_path: Path, device: str, seconds: float) -> dict:
     from cobotguard.bus import BusConfig, open_session
     from cobotguard.interface import messages as M
@@ -185,13 +180,13 @@ def bus(model_path: Path, device: str, seconds: float) -> dict:
                 errors="replace"):
             time.sleep(0.5)
         time.sleep(3.0)  # the first frames after start-up are not the steady state
-        cpu0, t0 = _cpu_s(procs[-1].pid), time.monotonic()
+        cpu0, t0 = cpu_s(procs[-1].pid), time.monotonic()
         subs = [session.declare_subscriber(cfg.keys.depth, on_depth),
                 session.declare_subscriber(cfg.keys.critic, on_critic)]
         time.sleep(seconds)
         for s in subs:
             s.undeclare()
-        cores = (_cpu_s(procs[-1].pid) - cpu0) / (time.monotonic() - t0)
+        cores = (cpu_s(procs[-1].pid) - cpu0) / (time.monotonic() - t0)
     finally:
         session.close()
         for p in reversed(procs):

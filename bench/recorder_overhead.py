@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from cobotguard.bench.fuzz import cpu_s
 from cobotguard.bench.latency import GOALS, measure
 from cobotguard.bus import BusConfig, open_session, query_json
 from cobotguard.launch import free_port, start_service
@@ -31,12 +32,6 @@ from cobotguard.record.writer import has_summary
 
 def _start(name: str, args: list[str], env: dict, logs: Path) -> subprocess.Popen:
     return start_service(name, args, env, logs, log_mode="wb")
-
-
-def _cpu_s(pid: int) -> float:
-    """user + system CPU seconds of a process (Linux /proc)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _status(cfg: BusConfig) -> dict:
@@ -88,9 +83,9 @@ def main() -> int:
             out_dir = tmp / f"mcap{cycle}"
             rec = _start("record", ["--recorder.out-dir", str(out_dir)], env, tmp)
             time.sleep(3.0)  # interpreter start, subscription
-            cpu0, t0 = _cpu_s(rec.pid), time.monotonic()
+            cpu0, t0 = cpu_s(rec.pid), time.monotonic()
             phases["with_recorder"].append(_figures(measure(cfg, a.seconds, GOALS)))
-            cpu1, t1 = _cpu_s(rec.pid), time.monotonic()
+            cpu1, t1 = cpu_s(rec.pid), time.monotonic()
             status = _status(cfg)
             rec.terminate()
             rec.wait(timeout=20)

@@ -290,27 +290,46 @@ class ReactivePolicy:
             x.undeclare()
 
 
+def _carried(react, n=40):
+    react.cmds.clear()
+    wait_until(lambda: react.carried_own_state()[1] >= n, 10, what=f"{n} policy commands")
+    return react.carried_own_state()
+
+
 def test_each_command_carries_the_policy_target_of_its_own_joint_state(system, session, bus):
-    """``policy_wait_s``: with perception + policy answering each joint state a few ms later, the ik's tick
-    waits for that answer, so the command carries the policy target computed from the same joint state
-    (not the last tick's, one period older); without the streams it does not wait (ticks stay on time)."""
+    """``--policy-wait-s``: with perception + policy answering each joint state a few ms later, an ik that waits
+    for that answer sends commands that carry the policy target computed from the same joint state; the default
+    ik (no wait) carries the last tick's, one period older. Without the streams it does not wait."""
     keys = bus.keys
     reach(system, session, keys, (0.45, 0.0, 0.35))
     settle(system)
-    met0 = status(session, keys)["policy_waits"]["met"]
     react = ReactivePolicy(session, keys)
     try:
-        wait_until(lambda: react.carried_own_state()[1] >= 60, 10, what="60 policy commands")
-        own, n = react.carried_own_state()
-        st = status(session, keys)
+        own, n = _carried(react)
+        assert own <= 0.2 * n, f"no wait: {own} of {n} commands carried their own joint state's target"
     finally:
         react.close()
-    assert own >= 0.9 * n, f"{own} of {n} commands carried their own joint state's target"
-    assert st["policy_waits"]["met"] - met0 >= 0.9 * n
-    wait_until(lambda: status(session, keys)["controller"] == "ik", 5, what="nominal controller again")
-    t0 = status(session, keys)["policy_waits"]
-    time.sleep(0.5)
-    assert status(session, keys)["policy_waits"] == t0  # silent streams: no waits, met or timed out
+    bus.start("ik", "--policy-wait-s", "0.01")
+    try:
+        wait_alive(session, keys, ["ik"])
+        reach(system, session, keys, (0.45, 0.0, 0.35))
+        settle(system)
+        met0 = status(session, keys)["policy_waits"]["met"]
+        react = ReactivePolicy(session, keys)
+        try:
+            own, n = _carried(react, 60)
+            st = status(session, keys)
+        finally:
+            react.close()
+        assert own >= 0.9 * n, f"{own} of {n} commands carried their own joint state's target"
+        assert st["policy_waits"]["met"] - met0 >= 0.9 * n
+        wait_until(lambda: status(session, keys)["controller"] == "ik", 5, what="nominal controller again")
+        t0 = status(session, keys)["policy_waits"]
+        time.sleep(0.5)
+        assert status(session, keys)["policy_waits"] == t0  # silent streams: no waits, met or timed out
+    finally:
+        bus.start("ik")
+        wait_alive(session, keys, ["ik"])
     reach(system, session, keys, (0.45, 0.0, 0.35))
 
 

@@ -46,11 +46,13 @@ class IkServiceConfig:
     pipeline: PipelineConfig = PipelineConfig()
     """Rate, nominal IK, arbiter (critic threshold) and hold settings."""
     command_state_hz: float = 2.0  # republish rate of the accepted command state (and on every change)
-    policy_wait_s: float = 0.010
-    """While the policy target and the critic stream (a policy runs), a tick waits up to this long after its joint
-    state for the target and critic that perception and the policy compute from that same state, so that the
-    command carries this tick's decision, not the last one's (~one period less from depth frame to command,
-    docs/benchmarks.md); 0: tick at once on the last ones. Neither stream live: no wait."""
+    policy_wait_s: float = 0.0
+    """While the policy target and the critic stream (a policy runs), a tick may wait up to this long after its
+    joint state for the target and critic that perception and the policy compute from that same state, so that the
+    command carries this tick's decision, not the last one's (one period less from depth frame to command where
+    they take less than the wait). Off by default: on the 2-core machine they take 9 ms p50 / 19 ms p99, so a
+    10 ms wait met half the ticks, did not shorten the chain measurably and made the command stream more jittery
+    (docs/benchmarks.md); 0.01 where perception and the policy have cores or a GPU of their own."""
     loop_deadline_s: float = 0.5
     """The control loop must come round at least this often [s] (it does every 1.5 periods even without
     joint state), or ik withdraws its liveliness token ``alive/ik`` until it does again."""

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -15,13 +16,17 @@ from tqdm import tqdm
 
 def run_chunk(step: Callable[[], dict], iteration: Callable[[], int], save: Callable[[], None], *, total: int,
               out_dir: Path, budget_min: float, checkpoint_every: int, desc: str,
-              postfix: Callable[[dict], dict], progress: bool = True) -> dict:
+              postfix: Callable[[dict], dict], progress: bool = True, dist=None, device=None) -> dict:
     """Call ``step()`` (one iteration, returns its row) until ``iteration()`` reaches ``total`` or the budget
-    (minutes, 0 = none) is spent; ``save()`` writes the checkpoint. Returns the last row."""
+    (minutes, 0 = none) is spent; ``save()`` writes the checkpoint. Returns the last row. ``dist``: a
+    ``distributed.Dist`` of several processes: only its rank 0 logs, shows progress and saves, and the ranks stop
+    together (the budget decision is reduced over them, on ``device``)."""
+    main = dist is None or dist.main
     t0 = time.monotonic()
     row: dict = {}
-    bar = tqdm(total=total, initial=iteration(), desc=desc, unit="it", disable=not progress)
-    with open(Path(out_dir) / "curves.jsonl", "a") as log:
+    bar = tqdm(total=total, initial=iteration(), desc=desc, unit="it", disable=not (progress and main))
+    log_path = Path(out_dir) / "curves.jsonl" if main else Path(os.devnull)
+    with open(log_path, "a") as log:
         while iteration() < total:
             row = step()
             row["wall_s"] = round(time.monotonic() - t0, 2)
@@ -31,10 +36,13 @@ def run_chunk(step: Callable[[], dict], iteration: Callable[[], int], save: Call
             bar.update(1)
             bar.set_postfix(**postfix(row))
             out_of_time = budget_min > 0 and time.monotonic() - t0 > 60 * budget_min
-            if iteration() % checkpoint_every == 0 or out_of_time:
+            if dist is not None:
+                out_of_time = dist.any(out_of_time, device)
+            if main and (iteration() % checkpoint_every == 0 or out_of_time):
                 save()
             if out_of_time:
                 break
     bar.close()
-    save()
+    if main:
+        save()
     return row

@@ -50,19 +50,25 @@ class P3OTerms:
 
 def p3o_loss(log_prob: torch.Tensor, old_log_prob: torch.Tensor, adv: torch.Tensor, cost_adv: torch.Tensor,
              cost_returns_mean: torch.Tensor, cost_limits: torch.Tensor, kappa: float, gamma: float,
-             clip: float, penalize: bool = True) -> P3OTerms:
+             clip: float, penalize: bool = True, batch_mean=None) -> P3OTerms:
     """The P3O policy loss on a batch of N samples.
 
     log_prob, old_log_prob, adv (N,); cost_adv (N, K); cost_returns_mean (K,): J_Ci, the batch's mean
     discounted cost-to-go; cost_limits (K,): eps_i (same units as J_C). ``penalize=False`` (the constraint
-    delay of the first iterations) drops the penalty."""
+    delay of the first iterations) drops the penalty. ``batch_mean``: when the batch is split over processes,
+    the mean over all of them of a (K,) tensor (``distributed.Dist.mean``): the penalty's ReLU acts on the whole
+    batch's cost surrogate, not each part's (the mean of the parts' gradients is then the whole batch's)."""
     ratio = torch.exp(log_prob - old_log_prob)
     clipped = ratio.clamp(1.0 - clip, 1.0 + clip)
     surrogate = -torch.min(ratio * adv, clipped * adv).mean()
     r, rc = ratio.unsqueeze(-1), clipped.unsqueeze(-1)
     cost_surr = torch.max(r * cost_adv, rc * cost_adv).mean(0)  # (K,)
     violations = (1.0 - gamma) * (cost_returns_mean - cost_limits)
-    penalty = kappa * torch.relu(cost_surr + violations).sum() if penalize else surrogate.new_zeros(())
+    if batch_mean is None:
+        penalty = kappa * torch.relu(cost_surr + violations).sum() if penalize else surrogate.new_zeros(())
+    else:  # relu(x) = x where the whole batch's x > 0: that part's gradient, summed over the parts, is exact
+        active = (batch_mean(cost_surr.detach()) + violations > 0).to(cost_surr.dtype)
+        penalty = kappa * (active * (cost_surr + violations)).sum() if penalize else surrogate.new_zeros(())
     return P3OTerms(surrogate + penalty, surrogate, penalty, cost_surr.detach(), violations.detach())
 
 

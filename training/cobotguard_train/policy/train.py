@@ -12,22 +12,26 @@ constraints, so that the device minutes go to avoidance (docs/policy.md).
 Resumable: ``checkpoint.pt`` (everything, < 16 MiB) after every ``checkpoint_every`` iterations and when the
 ``budget_min`` wall-clock budget of a chunk runs out; curves go to ``curves.jsonl``; the actor is exported to
 ``policy.pt`` (``cobotguard.learn.policy`` format) at the end of every chunk.
+Under ``torchrun --nproc-per-node N`` each process simulates ``num_envs / N`` envs and the update is one
+DistributedDataParallel step over all of them (``..distributed``); rank 0 writes the files, and a checkpoint
+resumes with any number of processes.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import torch
 from cobotguard.learn.checkpoint import file_sha256, load_checkpoint, save_checkpoint
-from cobotguard.learn.device import select_device
 from cobotguard.learn.perception import load_model
 from cobotguard.learn.policy import Actor, PolicyConfig, RunningNorm, mlp, save_policy
 
 from ..chunks import run_chunk
+from ..distributed import setup, world_size, wrap
 from ..sim import camera as cam
 from ..sim.config import TASKS
 from .algorithm import adapt_lr, gae, gaussian_kl, p3o_loss
@@ -115,6 +119,12 @@ class ActorCritic(torch.nn.Module):
         self.value = mlp([critic_obs_dim, *hidden], 1)
         self.cost_value = mlp([critic_obs_dim, *hidden], len(COSTS))
 
+    def forward(self, obs: torch.Tensor, critic_obs: torch.Tensor, min_std: float,
+                max_std: float) -> tuple[torch.Tensor, ...]:
+        """(actor mean, its std, value, cost values): the update's one forward pass, every trained parameter in
+        it (DistributedDataParallel reduces the gradients of what its forward uses)."""
+        return (self.actor(obs), self.std(min_std, max_std), *self.values(critic_obs))
+
     def values(self, critic_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = self.critic_norm(critic_obs)
         return self.value(x).squeeze(-1), self.cost_value(x)
@@ -126,9 +136,12 @@ class ActorCritic(torch.nn.Module):
 class PolicyTrainer:
     def __init__(self, cfg: PolicyTrainConfig):
         self.cfg = cfg
-        self.device = select_device(cfg.device)
-        self.gen = torch.Generator(device=self.device).manual_seed(cfg.seed)
-        torch.manual_seed(cfg.seed)
+        if cfg.num_envs % world_size():  # before joining the process group: a bad size must not hang it
+            raise ValueError(f"num_envs {cfg.num_envs} must divide among the {world_size()} processes")
+        self.dist, self.device = setup(cfg.device)
+        self.local_envs = cfg.num_envs // self.dist.world
+        self.gen = torch.Generator(device=self.device).manual_seed(self._rank_seed(cfg.seed))
+        torch.manual_seed(cfg.seed)  # the same initial weights on every rank
         perception, info = None, {}
         policy_cfg = cfg.policy
         if cfg.privileged:
@@ -147,10 +160,11 @@ class PolicyTrainer:
         task = replace(task, rewards=replace(task.rewards, position_tracking=cfg.position_reward))
         if cfg.compile_sim and self.device.type == "cuda":
             cam.use_compiled(True)
-        self.env = PolicyTask(task, cfg.num_envs, self.device, policy_cfg, perception, self.gen,
+        self.env = PolicyTask(task, self.local_envs, self.device, policy_cfg, perception, self.gen,
                               actor_input="privileged" if cfg.privileged else "latent",
                               previous_action=cfg.previous_action)
         self.ac = ActorCritic(policy_cfg, self.env.critic_obs_dim).to(self.device)
+        self.net = wrap(self.ac, self.dist, self.device)
         self.opt_actor = torch.optim.Adam(self.ac.actor.parameters(), lr=cfg.lr)
         critic_params = list(self.ac.value.parameters()) + list(self.ac.cost_value.parameters())
         self.opt_critic = torch.optim.Adam(critic_params, lr=cfg.critic_lr)
@@ -160,8 +174,14 @@ class PolicyTrainer:
         self.env_steps = 0
         self.cost_limits = torch.tensor(cfg.cost_limits, device=self.device)
 
+    def _rank_seed(self, seed: int) -> int:
+        """Rank 0 keeps the single process's stream; the others get streams of their own."""
+        return seed + 7919 * self.dist.rank
+
     # --------------------------------------------------------------------------------------- checkpoints
     def save(self, path: Path) -> None:
+        if not self.dist.main:
+            return
         save_checkpoint(path, {"ac": self.ac.state_dict(), "opt_actor": self.opt_actor.state_dict(),
                                "opt_critic": self.opt_critic.state_dict(), "lr": self.lr, "kappa": self.kappa,
                                "iteration": self.iteration, "env_steps": self.env_steps,
@@ -176,9 +196,11 @@ class PolicyTrainer:
         self.lr, self.kappa = ck["lr"], ck["kappa"]
         self.iteration, self.env_steps = ck["iteration"], ck["env_steps"]
         try:
+            if not self.dist.main:  # the checkpoint holds rank 0's stream
+                raise RuntimeError("another rank's random stream")
             self.gen.set_state(ck["gen"].cpu())
         except RuntimeError:  # a checkpoint from another device type: its random stream cannot go on here
-            self.gen.manual_seed(self.cfg.seed + self.iteration)
+            self.gen.manual_seed(self._rank_seed(self.cfg.seed + self.iteration))
 
     # --------------------------------------------------------------------------------------- rollout
     @torch.no_grad()
@@ -194,8 +216,8 @@ class PolicyTrainer:
         std = ac.std(cfg.min_std, cfg.max_std)
         for _ in range(T):
             obs, cobs = env.obs, env.critic_obs
-            ac.actor.update_norm(obs)
-            ac.critic_norm.update(cobs)
+            ac.actor.update_norm(self.dist.cat(obs))  # every rank's rows: equal normalisers on all
+            ac.critic_norm.update(self.dist.cat(cobs))
             mu = ac.actor(obs)
             dist = torch.distributions.Normal(mu, std)
             u = dist.sample()
@@ -223,6 +245,13 @@ class PolicyTrainer:
         d["cost_adv"], d["cost_returns"] = gae(d["costs"], d["cost_value"], d["done"], last_c, cfg.gamma, cfg.lam)
         self.env_steps += T * cfg.num_envs
         self._rollout_std = std
+        if self.dist.enabled:  # the curves count every rank's episodes
+            totals = self.dist.sum(torch.tensor([tally.episodes, tally.success, tally.collision, tally.tool,
+                                                 tally.ret, tally.final_error], dtype=torch.float64,
+                                                device=self.device)).tolist()
+            tally.episodes, tally.success, tally.collision, tally.tool = (int(v) for v in totals[:4])
+            tally.ret, tally.final_error = totals[4:]
+            cost_sum = self.dist.mean(cost_sum)
         stats = {**tally.rates(), "sim_s": t_sim}
         for i, name in enumerate(COSTS):
             stats[f"rate_{name}"] = cost_sum[i].item() / T
@@ -236,16 +265,18 @@ class PolicyTrainer:
 
     # --------------------------------------------------------------------------------------- update
     def update(self, d: dict[str, torch.Tensor]) -> dict[str, float]:
-        cfg, ac = self.cfg, self.ac
-        N = cfg.steps_per_env * cfg.num_envs
+        cfg, ac, dd = self.cfg, self.ac, self.dist
+        N = cfg.steps_per_env * self.local_envs
         flat = {k: v.reshape(N, *v.shape[2:]) for k, v in d.items()}
-        adv = flat["adv"]
-        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        adv = flat["adv"]  # the statistics of the whole batch, every rank's rows (``distributed``)
+        adv_mean, adv_std = dd.batch_mean_std(adv)
+        adv = (adv - adv_mean) / (adv_std + 1e-8)
         cadv = flat["cost_adv"]
-        cadv = cadv - cadv.mean(0)
+        cadv_mean, cadv_std = dd.batch_mean_std(cadv)
+        cadv = cadv - cadv_mean
         if cfg.cost_adv_scale:
-            cadv = cadv / (cadv.std(0) + 1e-8)
-        J_c = flat["cost_returns"].mean(0)
+            cadv = cadv / (cadv_std + 1e-8)
+        J_c = dd.mean(flat["cost_returns"].mean(0))
         penalize = self.iteration >= cfg.constraint_delay
         bc_w = self.bc_weight()
         sums: dict[str, float] = {}
@@ -253,23 +284,23 @@ class PolicyTrainer:
         for _ in range(cfg.epochs):
             perm = torch.randperm(N, device=self.device, generator=self.gen)
             for idx in perm.chunk(cfg.minibatches):
-                mu = ac.actor(flat["obs"][idx])
-                std = ac.std(cfg.min_std, cfg.max_std)
+                mu, std, v, cv = self.net(flat["obs"][idx], flat["critic_obs"][idx], cfg.min_std, cfg.max_std)
                 dist = torch.distributions.Normal(mu, std)
                 logp = dist.log_prob(flat["u"][idx]).sum(-1)
                 terms = p3o_loss(logp, flat["log_prob"][idx], adv[idx], cadv[idx], J_c, self.cost_limits,
-                                 self.kappa, cfg.gamma, cfg.clip, penalize)
+                                 self.kappa, cfg.gamma, cfg.clip, penalize,
+                                 batch_mean=dd.mean if dd.enabled else None)
                 entropy = dist.entropy().sum(-1).mean()
                 loss_actor = terms.loss - cfg.entropy * entropy
                 if bc_w > 0:
                     loss_bc = ((mu - flat["u_nominal"][idx]) ** 2).sum(-1).mean()
                     loss_actor = loss_actor + bc_w * loss_bc
                     sums["loss_bc"] = sums.get("loss_bc", 0.0) + loss_bc.item()
-                v, cv = ac.values(flat["critic_obs"][idx])
                 loss_v = ((v - flat["returns"][idx]) ** 2).mean()
                 loss_cv = ((cv - flat["cost_returns"][idx]) ** 2).mean()
                 with torch.no_grad():
-                    kl = gaussian_kl(flat["mu"][idx], self._rollout_std.expand_as(mu), mu, std.expand_as(mu))
+                    kl = dd.mean(gaussian_kl(flat["mu"][idx], self._rollout_std.expand_as(mu), mu,
+                                             std.expand_as(mu)))
                 self.opt_actor.zero_grad(set_to_none=True)
                 self.opt_critic.zero_grad(set_to_none=True)
                 (loss_actor + cfg.value_coef * (loss_v + loss_cv)).backward()
@@ -305,12 +336,14 @@ class PolicyTrainer:
         row.update({
             "iteration": self.iteration, "env_steps": self.env_steps, "kappa": self.kappa, "lr": self.lr,
             "bc_weight": self.bc_weight(), "std": self.ac.std(cfg.min_std, cfg.max_std).mean().item(),
-            "reward_per_step": d["reward"].mean().item(),
+            "reward_per_step": self.dist.mean(d["reward"].mean()).item(),
             **stats, "steps_per_s": steps / (t2 - t0), "rollout_s": t1 - t0, "update_s": t2 - t1,
         })
         return row
 
     def export(self, path: Path, extra: dict | None = None) -> None:
+        if not self.dist.main:
+            return
         cfg = self.cfg
         info = {"iterations": self.iteration, "env_steps": self.env_steps, "task": cfg.task, "seed": cfg.seed,
                 "num_envs": cfg.num_envs, "steps_per_env": cfg.steps_per_env, "gamma": cfg.gamma,
@@ -319,21 +352,23 @@ class PolicyTrainer:
                 "privileged": cfg.privileged, "previous_action": cfg.previous_action,
                 "cost_adv_scale": cfg.cost_adv_scale,
                 "position_reward": cfg.position_reward,
-                "device": str(self.device), **(extra or {})}
+                "device": str(self.device), "processes": self.dist.world, **(extra or {})}
         save_policy(path, self.ac.actor.cpu(), info)
         self.ac.actor.to(self.device)
 
 
 def train(cfg: PolicyTrainConfig, progress: bool = True) -> dict:
     """Run (or resume) to ``cfg.iterations``; returns the last logged row."""
-    cfg.out_dir.mkdir(parents=True, exist_ok=True)
     trainer = PolicyTrainer(cfg)
+    if trainer.dist.main:
+        cfg.out_dir.mkdir(parents=True, exist_ok=True)
     ckpt = cfg.out_dir / "checkpoint.pt"
     if ckpt.exists():
         trainer.load(ckpt)
     row = run_chunk(trainer.train_iteration, lambda: trainer.iteration, lambda: trainer.save(ckpt),
                     total=cfg.iterations, out_dir=cfg.out_dir, budget_min=cfg.budget_min,
-                    checkpoint_every=cfg.checkpoint_every, desc="policy", progress=progress,
+                    checkpoint_every=cfg.checkpoint_every, desc="policy", progress=progress, dist=trainer.dist,
+                    device=trainer.device,
                     postfix=lambda r: {"ret": f"{r['episode_return']:.0f}", "succ": f"{r['success_rate']:.2f}",
                                        "coll": f"{r['collision_episode_rate']:.2f}",
                                        "sps": f"{r['steps_per_s']:.0f}"})
@@ -344,7 +379,13 @@ def train(cfg: PolicyTrainConfig, progress: bool = True) -> dict:
 def main(argv: list[str] | None = None) -> int:
     import tyro
 
+    from ..distributed import teardown, world_size
+
     cfg = tyro.cli(PolicyTrainConfig, args=argv, prog="cobotguard train policy")
-    row = train(cfg)
-    print(json.dumps(row))
+    try:
+        row = train(cfg, progress=world_size() == 1 or os.environ.get("RANK") == "0")
+    finally:
+        teardown()
+    if os.environ.get("RANK", "0") == "0":
+        print(json.dumps(row))
     return 0
