@@ -19,7 +19,8 @@ What it reports (one JSON object):
 - ``controllers``: commands per active controller (which shows whether the learned stack ran).
 The player sends a goal every ``--goal-period`` seconds (a fixed reachable cycle) and every
 ``--obstacle-period`` seconds a new obstacle set, in turn: a static box beside the goal cycle, a cylinder
-crossing the workspace at 0.1 m/s beside it, and one crossing through it (``OBSTACLE_SETS``). The system runs
+crossing the workspace at 0.1 m/s at x = 0.65 (it sweeps into the wrist at the third goal: docs/benchmarks.md,
+the one-hour soak), and one crossing through the goal cycle (``OBSTACLE_SETS``). The system runs
 what `make demo` runs: with `models/perception.pt` and `models/policy.pt` present the learned stack, else the
 nominal controller; ``--perception-model`` and ``--policy-model`` run the learned stack on other files (launch
 then runs in a scratch folder whose ``models/`` links to them).
