@@ -135,7 +135,7 @@ def service_tick(model, info: dict, device: torch.device, n: int) -> dict:
 def bus(model_path: Path, device: str, seconds: float) -> dict:
     from cobotguard.bus import BusConfig, open_session
     from cobotguard.interface import messages as M
-    from cobotguard.launch import free_port, start_service
+    from cobotguard.launch import free_port, start_service, stop_services
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = dict(os.environ, PYTHONUNBUFFERED="1", COBOTGUARD_ZENOH_CONNECT=endpoint,
@@ -189,10 +189,7 @@ def bus(model_path: Path, device: str, seconds: float) -> dict:
         cores = (cpu_s(procs[-1].pid) - cpu0) / (time.monotonic() - t0)
     finally:
         session.close()
-        for p in reversed(procs):
-            p.terminate()
-        for p in procs:
-            p.wait(timeout=10)
+        stop_services(procs)
     with lock:
         frames = sorted(set(depth_rx) & set(critic_first))
         e2e = [(critic_first[f][1] - f) / 1e6 for f in frames]

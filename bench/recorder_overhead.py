@@ -26,7 +26,7 @@ import numpy as np
 from cobotguard.bench.fuzz import cpu_s
 from cobotguard.bench.latency import GOALS, measure
 from cobotguard.bus import BusConfig, open_session, query_json
-from cobotguard.launch import free_port, start_service
+from cobotguard.launch import free_port, start_service, stop_services
 from cobotguard.record.writer import has_summary
 
 
@@ -110,10 +110,7 @@ def main() -> int:
         report["added"] = added
         report["machine"]["loadavg_end"] = os.getloadavg()
     finally:
-        for p in reversed(procs):
-            p.terminate()
-        for p in procs:
-            p.wait(timeout=15)
+        stop_services(procs, timeout_s=15)
         shutil.rmtree(tmp, ignore_errors=True)
     text = json.dumps(report, indent=2)
     print(text)

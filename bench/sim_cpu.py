@@ -21,7 +21,7 @@ from pathlib import Path
 
 from cobotguard.bench.fuzz import cpu_s
 from cobotguard.bus import BusConfig, open_session, query_json
-from cobotguard.launch import free_port, start_service
+from cobotguard.launch import free_port, start_service, stop_services
 from cobotguard.scenario import load_scenario
 
 GOALS = [[0.5, 0.25, 0.3], [0.45, -0.3, 0.25], [0.6, 0.0, 0.45], [0.4, 0.1, 0.2]]
@@ -54,10 +54,7 @@ def run_variant(cull: bool, seconds: float, depth_hz: float, warmup_s: float, lo
         st = query_json(session, cfg.keys.sim_status) or {}
     finally:
         session.close()
-        for p in reversed(procs):
-            p.terminate()
-        for p in procs:
-            p.wait(timeout=10)
+        stop_services(procs)
     rates = st.get("rates", {})
     return {"cull": cull, "sim_cpu_cores": round(share, 3), "depth_hz": round(rates.get("depth_hz", 0.0), 2),
             "last_frame_ms": round(rates.get("depth_frame_ms", 0.0), 1)}

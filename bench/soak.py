@@ -37,6 +37,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections import Counter, deque
 from pathlib import Path
 
 import numpy as np
@@ -169,8 +170,8 @@ def main() -> int:
                 checker.add(c)
                 now = time.monotonic()
                 recent.append((now, c.controller))
-                while recent and recent[0][0] < now - 1.0:
-                    recent.pop(0)
+                while recent[0][0] < now - 1.0:
+                    recent.popleft()
 
         def on_js(s):
             js = M.decode(M.JointState, s.payload.to_bytes())
@@ -183,7 +184,7 @@ def main() -> int:
                 critic[:] = [round(c.body, 3), round(c.tool, 3), bool(c.unknown)]
 
         critic: list = []
-        recent: list[tuple[float, str]] = []  # (arrival, controller) of the last second's commands
+        recent: deque[tuple[float, str]] = deque()  # (arrival, controller) of the last second's commands
         collision_log: list[dict] = []
         subs = [session.declare_subscriber(keys.joint_command, on_cmd),
                 session.declare_subscriber(keys.joint_state, on_js),
@@ -216,9 +217,7 @@ def main() -> int:
                     n = counts.get(kind)
                     if n is not None and n > seen[kind]:
                         with lock:
-                            active = {}
-                            for _, ctl in recent:
-                                active[ctl] = active.get(ctl, 0) + 1
+                            active = dict(Counter(ctl for _, ctl in recent))
                             crit = list(critic)
                         collision_log.append({
                             "kind": kind, "new": n - seen[kind], "minute": round((now - t0) / 60, 3),

@@ -40,6 +40,15 @@ def start_service(name: str, args: list[str] | tuple[str, ...], env: dict, log_d
                             stderr=subprocess.STDOUT)
 
 
+def stop_services(procs: list[subprocess.Popen], timeout_s: float = 10.0) -> None:
+    """Terminate ``procs`` (the last started first), then wait for each (``subprocess.TimeoutExpired`` if one
+    outlives ``timeout_s``): the teardown of the benchmarks that start services with :func:`start_service`."""
+    for p in reversed(procs):
+        p.terminate()
+    for p in procs:
+        p.wait(timeout=timeout_s)
+
+
 def _wait_port(host: str, port: int, timeout_s: float) -> bool:
     deadline = time.time() + timeout_s
     while time.time() < deadline:

@@ -16,11 +16,11 @@ from tqdm import tqdm
 
 def run_chunk(step: Callable[[], dict], iteration: Callable[[], int], save: Callable[[], None], *, total: int,
               out_dir: Path, budget_min: float, checkpoint_every: int, desc: str,
-              postfix: Callable[[dict], dict], progress: bool = True, dist=None, device=None) -> dict:
+              postfix: Callable[[dict], dict], progress: bool = True, dist=None) -> dict:
     """Call ``step()`` (one iteration, returns its row) until ``iteration()`` reaches ``total`` or the budget
     (minutes, 0 = none) is spent; ``save()`` writes the checkpoint. Returns the last row. ``dist``: a
     ``distributed.Dist`` of several processes: only its rank 0 logs, shows progress and saves, and the ranks stop
-    together (the budget decision is reduced over them, on ``device``)."""
+    together (the budget decision is reduced over them)."""
     main = dist is None or dist.main
     t0 = time.monotonic()
     row: dict = {}
@@ -37,7 +37,7 @@ def run_chunk(step: Callable[[], dict], iteration: Callable[[], int], save: Call
             bar.set_postfix(**postfix(row))
             out_of_time = budget_min > 0 and time.monotonic() - t0 > 60 * budget_min
             if dist is not None:
-                out_of_time = dist.any(out_of_time, device)
+                out_of_time = dist.any(out_of_time)
             if main and (iteration() % checkpoint_every == 0 or out_of_time):
                 save()
             if out_of_time:

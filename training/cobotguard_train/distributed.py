@@ -24,11 +24,13 @@ from cobotguard.learn.device import select_device
 
 @dataclass(frozen=True)
 class Dist:
-    """This process's place in the run: ``rank`` of ``world`` processes (``local_rank``: its GPU on the host)."""
+    """This process's place in the run: ``rank`` of ``world`` processes (``local_rank``: its GPU on the host),
+    and its ``device`` (where the collectives' tensors live: NCCL reduces only CUDA tensors)."""
 
     rank: int = 0
     world: int = 1
     local_rank: int = 0
+    device: torch.device = torch.device("cpu")
 
     @property
     def enabled(self) -> bool:
@@ -60,11 +62,11 @@ class Dist:
         dist.all_gather(parts, x.contiguous())
         return torch.cat(parts, 0)
 
-    def any(self, flag: bool, device: torch.device) -> bool:
+    def any(self, flag: bool) -> bool:
         """True on every rank if it is on any (a collective decision, e.g. to stop for the time budget)."""
         if not self.enabled:
             return flag
-        t = torch.tensor([1.0 if flag else 0.0], device=device)
+        t = torch.tensor([1.0 if flag else 0.0], device=self.device)
         dist.all_reduce(t, op=dist.ReduceOp.MAX)
         return bool(t.item() > 0)
 
@@ -82,28 +84,28 @@ def world_size() -> int:
     return int(os.environ.get("WORLD_SIZE", "1"))
 
 
-def setup(device: str = "auto") -> tuple[Dist, torch.device]:
-    """(this process's :class:`Dist`, its device). Under torchrun (``WORLD_SIZE`` > 1) it joins the process
+def setup(device: str = "auto") -> Dist:
+    """This process's :class:`Dist`, with its device. Under torchrun (``WORLD_SIZE`` > 1) it joins the process
     group: on CUDA one GPU per local rank over NCCL, on the CPU gloo."""
     world = world_size()
     dev = select_device(device)
     if world <= 1:
-        return Dist(), dev
+        return Dist(device=dev)
     rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
     if dev.type == "cuda":
         dev = torch.device("cuda", local)
         torch.cuda.set_device(dev)
     if not dist.is_initialized():
         dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
-    return Dist(rank, world, local), dev
+    return Dist(rank, world, local, dev)
 
 
-def wrap(module: torch.nn.Module, d: Dist, device: torch.device) -> torch.nn.Module:
+def wrap(module: torch.nn.Module, d: Dist) -> torch.nn.Module:
     """``module`` in DistributedDataParallel when the run has several ranks (its buffers, the observation
     normalisers, are kept equal by the caller's reduced updates, not broadcast), else ``module`` itself."""
     if not d.enabled:
         return module
-    ids = [device.index] if device.type == "cuda" else None
+    ids = [d.device.index] if d.device.type == "cuda" else None
     return torch.nn.parallel.DistributedDataParallel(module, device_ids=ids, broadcast_buffers=False)
 
 

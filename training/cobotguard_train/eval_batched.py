@@ -28,7 +28,7 @@ import torch
 from cobotguard.control import registry
 from cobotguard.control.arbiter import ArbiterConfig
 from cobotguard.learn.device import select_device
-from cobotguard.learn.policy import PREVIOUS_ACTIONS, measured_action
+from cobotguard.learn.policy import check_previous_action
 from tqdm import tqdm
 
 from .sim.config import TASKS
@@ -66,9 +66,7 @@ class BatchedOurs:
         E = sim.num_envs
         self.perception, self.actor, self.nominal, self.threshold = perception, actor, nominal, threshold
         self.privileged, self.oracle_switch_m = privileged, oracle_switch_m
-        if previous_action not in PREVIOUS_ACTIONS:
-            raise ValueError(f"previous_action must be one of {PREVIOUS_ACTIONS}, got {previous_action!r}")
-        self.previous_action = previous_action
+        self.previous_action = check_previous_action(previous_action)
         self.prev_occ = torch.zeros(E, *sim.dims, device=sim.device) if perception is not None else None
         self.prev_clearance = None
         self.prev_u = torch.zeros(E, DOF, device=sim.device)
@@ -77,7 +75,7 @@ class BatchedOurs:
 
     @torch.no_grad()
     def __call__(self, sim: BatchedSim, st) -> torch.Tensor:
-        from .policy.task import actor_observation, perceive, privileged_features, split_clearance
+        from .policy.task import actor_observation, perceive, previous_input, privileged_features, split_clearance
 
         if self.perception is not None:
             latent, self.prev_occ, v = perceive(self.perception, st, self.prev_occ)
@@ -92,9 +90,7 @@ class BatchedOurs:
                 links, corners = split_clearance(self.prev_clearance < self.oracle_switch_m)
                 v = torch.stack([links[:, 1:].any(-1), corners.any(-1)], -1).float()
         cfg = self.actor.cfg
-        if self.previous_action == "measured":  # the episode's first tick repeats one state: zeros
-            self.prev_u = measured_action(cfg, st.q_hist[:, 0], st.q_hist[:, 1])
-        u = self.actor(actor_observation(st, self.prev_u, latent))
+        u = self.actor(actor_observation(st, previous_input(self.previous_action, cfg, st, self.prev_u), latent))
         self.prev_u = u.clamp(-cfg.action_clip, cfg.action_clip)
         q_pol = st.q + self.actor.residual(u)
         V = torch.maximum(v[:, 0], torch.where(st.protective, v[:, 1], torch.zeros_like(v[:, 1])))

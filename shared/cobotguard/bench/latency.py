@@ -38,7 +38,7 @@ import numpy as np
 
 from cobotguard.bus import BusConfig, Health, open_session, query_json, stream_publisher
 from cobotguard.interface import messages as M
-from cobotguard.launch import free_port, start_service
+from cobotguard.launch import free_port, start_service, stop_services
 
 # Goals sent every 2 s while measuring, so the arm keeps moving (all reachable, tool down).
 GOALS = [[0.5, 0.25, 0.3], [0.45, -0.3, 0.25], [0.6, 0.0, 0.45]]
@@ -272,10 +272,7 @@ def main(argv: list[str]) -> int:
         if a.ik_arg:
             report["ik_args"] = list(a.ik_arg)
     finally:
-        for p in reversed(procs):
-            p.terminate()
-        for p in procs:
-            p.wait(timeout=10)
+        stop_services(procs)
     text = json.dumps(report, indent=2)
     print(text)
     if a.json:

@@ -188,6 +188,13 @@ PREVIOUS_ACTIONS = ("measured", "own")
 ``measured``, :func:`measured_action`; ``own``, the policy's own last output."""
 
 
+def check_previous_action(kind: str) -> str:
+    """``kind`` if it is one of :data:`PREVIOUS_ACTIONS`, else ValueError naming them."""
+    if kind not in PREVIOUS_ACTIONS:
+        raise ValueError(f"previous_action must be one of {PREVIOUS_ACTIONS}, got {kind!r}")
+    return kind
+
+
 def measured_action(cfg: PolicyConfig, q_newest: torch.Tensor, q_before: torch.Tensor) -> torch.Tensor:
     """The action the arm carried out, in actor units: the last joint step (..., 6) [rad] over the action scale,
     clipped to the action range (zeros for a history that repeats one state). The policy service and the batched

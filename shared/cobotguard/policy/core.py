@@ -41,8 +41,8 @@ from cobotguard.interface.commands import Goal
 from cobotguard.learn.policy import (
     DOF,
     JOINT_HISTORY,
-    PREVIOUS_ACTIONS,
     Actor,
+    check_previous_action,
     measured_action,
     policy_observation,
 )
@@ -72,8 +72,7 @@ class PolicyCoreConfig:
     def __post_init__(self) -> None:
         if not (self.stale_periods > 0 and self.joint_jump_rad > 0):
             raise ValueError("stale_periods and joint_jump_rad must be > 0")
-        if self.previous_action not in PREVIOUS_ACTIONS:
-            raise ValueError(f"previous_action must be one of {PREVIOUS_ACTIONS}, got {self.previous_action!r}")
+        check_previous_action(self.previous_action)
 
 
 @dataclass(frozen=True)

@@ -38,6 +38,7 @@ from cobotguard.robot.table import INDY7, Camera
 
 DEPTH_SCALE_M = 0.001  # DepthFrame data unit: uint16 millimetres, as the D435 streams it
 _GEOMGROUP = np.array([1, 1, 0, 0, 0, 0], dtype=np.uint8)  # robot (0) + env (1); not viz (3)
+_ENV_GROUP = np.array([0, 1, 0, 0, 0, 0], dtype=np.uint8)  # env (1) alone: the static image of the culled cast
 
 
 @dataclass(frozen=True)
@@ -129,7 +130,7 @@ class DepthCamera:
         scratch = mujoco.MjData(model)  # the static env geoms alone: obstacles far away, the robot's group off
         scratch.mocap_pos[:] = 1e3
         mujoco.mj_kinematics(model, scratch)
-        self._split_cache = (dynamic, self._cast(model, scratch, self._vec, np.array([0, 1, 0, 0, 0, 0], np.uint8)))
+        self._split_cache = (dynamic, self._cast(model, scratch, self._vec, _ENV_GROUP))
         return self._split_cache
 
     def _dynamic_mask(self, model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray) -> np.ndarray:
@@ -155,7 +156,6 @@ class DepthCamera:
             if u1 > 0 and v1 > 0 and u0 < W and v0 < H:
                 mask[max(v0, 0):min(v1, H), max(u0, 0):min(u1, W)] = True
         return mask.reshape(-1)
-
 
     def render_data(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> np.ndarray:
         """(H, W) float32 z-depth [m] with the sensor model applied; 0 = no return."""

@@ -192,6 +192,7 @@ class SimWorld:
         self._t_cmd, self._dt_cmd = -1.0, 0.0
         self._spawn_t, self._debt_s = 0.0, 0.0
         self.counts = EpisodeCounts()
+        self.last_body_pairs = []
         self.episode: dict | None = None  # episode_result() at the scenario's duration (see step)
         self._place_obstacles()
         mujoco.mj_forward(m, d)

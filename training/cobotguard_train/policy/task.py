@@ -34,7 +34,14 @@ import dataclasses
 import torch
 from cobotguard.learn.perception import JOINT_HISTORY as PERCEPTION_HISTORY
 from cobotguard.learn.perception import PerceptionNet, proprio_vector
-from cobotguard.learn.policy import DOF, PREVIOUS_ACTIONS, PolicyConfig, measured_action, policy_observation, residual
+from cobotguard.learn.policy import (
+    DOF,
+    PolicyConfig,
+    check_previous_action,
+    measured_action,
+    policy_observation,
+    residual,
+)
 
 from ..sim import costs as cost_fns
 from ..sim.clearance import (  # noqa: F401  (re-exported: the teacher's features are this task's)
@@ -66,15 +73,19 @@ def actor_observation(st: State, prev_u: torch.Tensor, latent: torch.Tensor) -> 
                               st.protective, st.tool_size, st.tool_offset)
 
 
+def previous_input(kind: str, cfg: PolicyConfig, st: State, own: torch.Tensor) -> torch.Tensor:
+    """The observation's previous action (``PREVIOUS_ACTIONS``): ``measured``, the last joint step of ``st``
+    (zeros on an episode's first tick, whose history repeats one state); ``own``, the given executed action."""
+    return measured_action(cfg, st.q_hist[:, 0], st.q_hist[:, 1]) if kind == "measured" else own
+
+
 class PolicyTask:
     def __init__(self, task: TaskConfig, num_envs: int, device: torch.device, policy_cfg: PolicyConfig,
                  perception: PerceptionNet | None, gen: torch.Generator, actor_input: str = "latent",
                  teacher_obs: bool = False, previous_action: str = "own"):
         if actor_input not in ("latent", "privileged"):
             raise ValueError(f"actor_input must be 'latent' or 'privileged', got {actor_input!r}")
-        if previous_action not in PREVIOUS_ACTIONS:
-            raise ValueError(f"previous_action must be one of {PREVIOUS_ACTIONS}, got {previous_action!r}")
-        self.previous_action = previous_action
+        self.previous_action = check_previous_action(previous_action)
         self.sim = BatchedSim(task, num_envs, device, render=perception is not None, labels=False)
         self.priv_dim = privileged_feature_dim(self.sim.kin)
         self.actor_input, self.with_teacher_obs = actor_input, teacher_obs
@@ -118,9 +129,7 @@ class PolicyTask:
             latent, self.prev_occ, self.v_perception = perceive(self.perception, st, self.prev_occ)
         else:
             latent = st.q.new_zeros(self.E, 0)
-        prev = measured_action(self.policy_cfg, st.q_hist[:, 0], st.q_hist[:, 1]) \
-            if self.previous_action == "measured" else self.prev_u
-        obs = actor_observation(st, prev, latent)
+        obs = actor_observation(st, previous_input(self.previous_action, self.policy_cfg, st, self.prev_u), latent)
         if self.with_teacher_obs:  # the teacher reads what it was trained on: the executed action
             self.teacher_obs = actor_observation(st, self.prev_u, priv)
         return obs, torch.cat([obs, self._privileged(st, self.prev_clearance if priv is not None else None)], -1)

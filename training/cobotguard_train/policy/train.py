@@ -138,7 +138,8 @@ class PolicyTrainer:
         self.cfg = cfg
         if cfg.num_envs % world_size():  # before joining the process group: a bad size must not hang it
             raise ValueError(f"num_envs {cfg.num_envs} must divide among the {world_size()} processes")
-        self.dist, self.device = setup(cfg.device)
+        self.dist = setup(cfg.device)
+        self.device = self.dist.device
         self.local_envs = cfg.num_envs // self.dist.world
         self.gen = torch.Generator(device=self.device).manual_seed(self._rank_seed(cfg.seed))
         torch.manual_seed(cfg.seed)  # the same initial weights on every rank
@@ -164,7 +165,7 @@ class PolicyTrainer:
                               actor_input="privileged" if cfg.privileged else "latent",
                               previous_action=cfg.previous_action)
         self.ac = ActorCritic(policy_cfg, self.env.critic_obs_dim).to(self.device)
-        self.net = wrap(self.ac, self.dist, self.device)
+        self.net = wrap(self.ac, self.dist)
         self.opt_actor = torch.optim.Adam(self.ac.actor.parameters(), lr=cfg.lr)
         critic_params = list(self.ac.value.parameters()) + list(self.ac.cost_value.parameters())
         self.opt_critic = torch.optim.Adam(critic_params, lr=cfg.critic_lr)
@@ -368,7 +369,6 @@ def train(cfg: PolicyTrainConfig, progress: bool = True) -> dict:
     row = run_chunk(trainer.train_iteration, lambda: trainer.iteration, lambda: trainer.save(ckpt),
                     total=cfg.iterations, out_dir=cfg.out_dir, budget_min=cfg.budget_min,
                     checkpoint_every=cfg.checkpoint_every, desc="policy", progress=progress, dist=trainer.dist,
-                    device=trainer.device,
                     postfix=lambda r: {"ret": f"{r['episode_return']:.0f}", "succ": f"{r['success_rate']:.2f}",
                                        "coll": f"{r['collision_episode_rate']:.2f}",
                                        "sps": f"{r['steps_per_s']:.0f}"})
@@ -379,11 +379,11 @@ def train(cfg: PolicyTrainConfig, progress: bool = True) -> dict:
 def main(argv: list[str] | None = None) -> int:
     import tyro
 
-    from ..distributed import teardown, world_size
+    from ..distributed import teardown
 
     cfg = tyro.cli(PolicyTrainConfig, args=argv, prog="cobotguard train policy")
     try:
-        row = train(cfg, progress=world_size() == 1 or os.environ.get("RANK") == "0")
+        row = train(cfg)  # progress and files from rank 0 alone (run_chunk)
     finally:
         teardown()
     if os.environ.get("RANK", "0") == "0":
