@@ -15,8 +15,9 @@
 #   BASE_IMAGE                base of every image (default: the public python:3.11-slim-bookworm; on machines
 #                             without a registry `make docker-base` builds a local image under that name)
 # Profiles: (none) the nodes of the graph that need no GPU, with the sim; `gpu` adds the torch nodes (perception,
-# policy); `real` adds the Indy7 bridge, which runs *in place of* the sim: `--profile real up -d --scale sim=0`
-# (what `make docker-up ARM=real` runs; the bridge refuses to move while a sim is alive on the bus).
+# policy); `real` adds the Indy7 bridge and the RealSense bridge, which run *in place of* the sim: `--profile real
+# up -d --scale sim=0` (what `make docker-up ARM=real` runs; the bridges neither move the arm nor publish depth
+# while a sim is alive on the bus).
 #
 # Topology (Zenoh): the router is found by its service name; every other service is a peer that connects to it,
 # listens on all container interfaces (peers gossip their locators through the router and connect to each
@@ -101,6 +102,25 @@ services:
     depends_on: *needs-router
     healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "indy7_bridge", "--quiet"] }
 
+  # realsense_bridge (image bridge: core + the bridge extra, pyrealsense2 and libusb) runs in the real profile
+  # only, in place of the sim's camera. It reads the camera extrinsics ./calibration/camera_extrinsics.yaml
+  # (`cobotguard calibrate-camera` writes it; read-only here) and refuses to start without it. The camera over
+  # USB: /dev/bus/usb mounted and USB character devices (major 189) allowed, so a camera that re-enumerates
+  # (unplugged, reset) is found again; the host needs librealsense's udev rule for a non-root user
+  # (docs/real_robot.md). Other modes: COBOTGUARD_REALSENSE_BRIDGE_ARGS='--width-px 640 --height-px 480'.
+  realsense_bridge:
+    <<: *service
+    image: cobotguard:bridge
+    build: { <<: *build, target: bridge }
+    profiles: ["real"]
+    command: realsense_bridge ${COBOTGUARD_REALSENSE_BRIDGE_ARGS:-}
+    volumes:
+      - ./calibration:/var/lib/cobotguard/calibration:ro
+      - /dev/bus/usb:/dev/bus/usb
+    device_cgroup_rules: ["c 189:* rmw"]
+    depends_on: *needs-router
+    healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "realsense_bridge", "--quiet"] }
+
   # ik needs no sim to start: without joint state it holds, and picks the arm up when the state appears. It runs
   # the nominal controller; with the gpu profile (perception and policy) set COBOTGUARD_IK_ARGS='--controller
   # ours' (`cobotguard launch` does so itself when both model files exist).
@@ -161,9 +181,6 @@ services:
       - recordings:/var/lib/cobotguard/recordings
     depends_on: *needs-router
     healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "recorder", "--quiet"] }
-
-  # Slot, profile `real`: the RealSense depth bridge, in place of the sim's camera (a node of the graph once it
-  # exists).
 
 volumes:
   recordings:

@@ -2,7 +2,7 @@
 #
 #   core   router, sim, ik (and every service that needs only the base dependencies): no torch, no viser
 #   ui     core + the `ui` extra less rerun-sdk (dashboard, recorder; rerun is for offline viewing)
-#   bridge core + the `bridge` extra and neuromeka without its pins (indy7_bridge; compose profile `real`)
+#   bridge core + the `bridge` extra and neuromeka without its pins (indy7_bridge, realsense_bridge; profile `real`)
 #   learn  core + the `learn` extra (perception, policy; torch)
 #
 # Each service runs the same image with its own command (`cobotguard <service>`), set in docker-compose.yml.
@@ -77,6 +77,12 @@ RUN sh /docker/install.sh deps /src/pyproject.toml bridge && sh /docker/install.
     && sh /docker/install.sh slim
 
 FROM runtime AS bridge
+# pyrealsense2's wheel links libusb-1.0 and libudev (its RSUSB backend: no kernel module) but does not bundle them.
+USER root
+RUN ldconfig -p | grep -q libusb-1.0.so.0 && ldconfig -p | grep -q libudev.so.1 || { \
+      apt-get update && apt-get install -y --no-install-recommends libusb-1.0-0 libudev1 && \
+      rm -rf /var/lib/apt/lists/*; }
+USER cobotguard
 COPY --from=build-bridge /opt/venv /opt/venv
 COPY --from=build-app /opt/app/ /
 

@@ -65,8 +65,9 @@ def _services(text: str) -> dict:
 
 def test_compose_services_follow_the_graph():
     services = _services(graph.compose_yaml())
-    assert set(services) == {n.name for n in graph.available_nodes()}
-    for n in graph.available_nodes():
+    composed = [n for n in graph.available_nodes() if n.compose]  # the fake controller is a local set-up only
+    assert set(services) == {n.name for n in composed} and "fake_indy7" not in services
+    for n in composed:
         s = services[n.name]
         assert s["healthcheck"]["test"] == ["CMD", *n.health_check]
         assert s["image"] == f"cobotguard:{n.image}" and s["build"]["target"] == n.image

@@ -10,7 +10,15 @@ import time
 
 import numpy as np
 import pytest
-from cobotguard.hardware.indy7 import DEG_PER_RAD, BridgeConfig, Command, Indy7Bridge, LinkError, RobotReading
+from cobotguard.hardware.indy7 import (
+    DEG_PER_RAD,
+    BridgeConfig,
+    Command,
+    Indy7Bridge,
+    LinkError,
+    RobotReading,
+    TickOutput,
+)
 from cobotguard.interface import messages
 from cobotguard.robot.table import INDY7
 from conftest import put_json, wait_alive, wait_until
@@ -132,6 +140,34 @@ def test_a_robot_not_ready_stops_teleop_and_forwards_nothing():
     assert link.calls[-1] == ("stop",) and core.state == "faulted"
     link.op_state = "OP_IDLE"
     assert not core.tick(0.04, Command(HOME + 0.02, 3)).events and link.calls[-1] == ("stop",)
+
+
+def test_a_command_between_ticks_is_sent_at_once_by_the_ticks_rules():
+    """forward(): the ik's answer to this tick's joint state goes out now, not a period later; the gap rule still
+    counts ticks, the guards still judge it, and nothing is forwarded disarmed, faulted or not ready."""
+    link = ScriptedLink()
+    core = Indy7Bridge(BridgeConfig(), link, now_s=0.0)
+    core.tick(0.0, None)
+    assert core.forward(0.005, Command(HOME + 0.01, 1)) == () and link.calls == []  # disarmed: dropped
+    core.tick(0.02, None, goal=True)
+    assert _kinds(TickOutput(events=core.forward(0.025, Command(HOME + 0.01, 2))), "info") == ["teleop"]
+    assert [c[0] for c in link.calls] == ["start", "move"] and core.state == "streaming"
+    for k in range(3, 9):  # every answer between ticks, none at the ticks: never a gap
+        assert not core.tick(0.02 * k, None).events
+        assert core.forward(0.02 * k + 0.005, Command(HOME + 0.01, k)) == ()
+    assert core.counts["sent"] == 7 and core.state == "streaming"
+    events = core.forward(0.2, Command(HOME + 0.5, 9))  # a jump: refused, never sent, no gap counted yet
+    assert _kinds(TickOutput(events=events)) == ["joint_command_jump"] and core.counts["sent"] == 7
+    for k in range(2):
+        assert not core.tick(0.22 + 0.02 * k, None).events
+    assert _kinds(core.tick(0.26, None)) == ["command_gap"] and core.state == "faulted"
+    n = len(link.calls)
+    assert core.forward(0.27, Command(HOME + 0.01, 10)) == () and len(link.calls) == n  # faulted: nothing
+    core.tick(0.28, None, goal=True)
+    link.op_state = "OP_COLLISION"
+    core.tick(0.3, None)  # not ready: faulted at the tick
+    link.op_state = "OP_IDLE"
+    assert core.forward(0.31, Command(HOME + 0.01, 11)) == () and len(link.calls) == n
 
 
 def test_a_lost_controller_stops_publishing_and_reports_once():
@@ -353,12 +389,17 @@ def test_one_switch_selects_the_arm_in_launch_and_compose():
 
     import yaml
     from cobotguard import graph
-    from cobotguard.launch import nodes_to_start
+    from cobotguard.launch import launch_args, nodes_to_start
 
     sim = [n.name for n in nodes_to_start(arm="sim")[0]]
     real = [n.name for n in nodes_to_start(arm="real")[0]]
+    fake = nodes_to_start(arm="fake")[0]
     assert "sim" in sim and "indy7_bridge" not in sim and "indy7_bridge" in real and "sim" not in real
-    assert set(sim) - {"sim"} == set(real) - {"indy7_bridge"}
+    assert set(sim) - {"sim"} == set(real) - {"indy7_bridge", "realsense_bridge"}
+    # fake: the bridge to the sim behind a fake controller, with the slack of one loaded machine
+    assert {n.name for n in fake} == set(sim) - {"sim"} | {"fake_indy7", "indy7_bridge"}
+    assert launch_args(fake)["indy7_bridge"] == ["--rpc-timeout-s", "0.25", "--max-gap-ticks", "10"]
+    assert "indy7_bridge" not in launch_args(nodes_to_start(arm="real")[0])
     with pytest.raises(ValueError, match="arm"):
         graph.for_arm(graph.NODES, "mujoco")
     bridge = yaml.safe_load(graph.compose_yaml())["services"]["indy7_bridge"]

@@ -7,10 +7,16 @@ publishes joint state; an exception there leaves the world in an unknown state, 
 so physics never waits for a frame; it is restarted if it raises (a frame is lost, nothing else). One
 lock guards the world (loop, camera snapshot, status queryable). The robot-side command guards are
 :mod:`cobotguard.robot.guards`, shared with the hardware bridge.
+
+``--serve-indy7`` (the graph's ``fake_indy7`` node, ``cobotguard launch --arm fake``) puts the arm behind a fake
+Indy7 controller instead of on the bus: a real IndyDCP3 gRPC server (:class:`cobotguard.hardware.fake_indy7.
+FakeIndy7`) whose arm model is this world (:class:`WorldArm`), so the Indy7 bridge publishes the joint state and
+streams the commands exactly as with the real robot, while the sim keeps the camera, the obstacles and its status.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -32,6 +38,7 @@ from cobotguard.sim.world import SimWorld
 
 log = logging.getLogger("cobotguard.sim")
 SERVICE = "sim"
+FAKE_SERVICE = "fake_indy7"  # the same process serving its arm over IndyDCP3 (--serve-indy7)
 
 
 @dataclass(frozen=True)
@@ -66,6 +73,14 @@ class SimConfig:
     loop_deadline_s: float = 1.0
     """The physics loop must tick at least this often [s], or the sim withdraws its liveliness token
     (``alive/sim``) until it does again (the depth loop: 2 s + 3 frame periods)."""
+    serve_indy7: bool = False
+    """Serve the arm as a fake Indy7 controller (IndyDCP3 over gRPC, on ``indy7_host``) instead of on the bus:
+    no joint state published, no joint command read; the Indy7 bridge does both. Liveliness token
+    ``alive/fake_indy7``. Needs the ``bridge`` extra (``neuromeka``)."""
+    indy7_host: str = "127.0.0.1"
+    """With ``serve_indy7``: the address the fake controller listens on (IndyDCP3's ports are fixed)."""
+    indy7_port_index: int = 0
+    """With ``serve_indy7``: IndyDCP3 port set (0: control 20001, RTDE 20004; 1: 30001, 30004)."""
 
     def __post_init__(self) -> None:
         if self.physics_hz < 500.0:
@@ -79,6 +94,12 @@ class SimConfig:
             raise ValueError(f"camera size {self.camera_width}x{self.camera_height} is too small")
         if not self.loop_deadline_s > 0:
             raise ValueError(f"loop_deadline_s must be > 0, got {self.loop_deadline_s}")
+        if self.indy7_port_index not in (0, 1):
+            raise ValueError(f"indy7_port_index must be 0 or 1, got {self.indy7_port_index}")
+
+    @property
+    def service(self) -> str:
+        return FAKE_SERVICE if self.serve_indy7 else SERVICE
 
 
 class SimNode:
@@ -93,6 +114,7 @@ class SimNode:
         self.world = SimWorld(scenario, seed=cfg.seed, physics_hz=cfg.physics_hz)
         self.guard = CommandGuard(cfg.guards, time.monotonic())  # reset at start and on every scenario load
         self.rates = {"joint_state_hz": 0.0, "depth_hz": 0.0, "depth_frame_ms": 0.0}
+        self.on_reset = None  # called after a scenario load put the arm at its start (the fake controller's reset)
 
     def on_joint_command(self, payload: bytes) -> None:
         try:
@@ -135,6 +157,8 @@ class SimNode:
                 self.guard.reset(time.monotonic())
             else:
                 self.world.set_obstacles(obstacles)
+        if scenario is not None and self.on_reset is not None:
+            self.on_reset()
         what = f"scenario {scenario.name!r}" if scenario else f"{len(obstacles)} obstacle(s)"
         self.events.info("scenario", f"loaded {what}")
 
@@ -152,7 +176,34 @@ class SimNode:
     def status(self) -> dict:
         with self.lock:
             out = self.world.status()
-        return {"service": SERVICE, **out, "rates": dict(self.rates)}
+        return {"service": self.cfg.service, **out, "rates": dict(self.rates)}
+
+
+class WorldArm:
+    """The world's arm as the fake Indy7 controller's arm model (``cobotguard.hardware.fake_indy7.ArmModel``):
+    a teleop target goes through the sim's own guards to the position servos, as a bus command does. The
+    controller's own interpolation (``vel_ratio``) is not modelled: the ik's commands are speed-limited already."""
+
+    def __init__(self, sim: SimNode):
+        self.sim = sim
+
+    def read(self) -> tuple[np.ndarray, np.ndarray]:
+        with self.sim.lock:
+            return self.sim.world.q.copy(), self.sim.world.qd.copy()
+
+    def track(self, target_rad: np.ndarray, vel_ratio: float) -> str | None:
+        with self.sim.lock:
+            verdict = self.sim.guard.check(target_rad, self.sim.world.q_cmd, time.monotonic())
+            if verdict.accept:
+                self.sim.world.apply_command(target_rad)
+        if not verdict.accept:
+            log.warning("fake Indy7 refused a teleop target: %s", verdict.reason)
+            return verdict.reason
+        return None
+
+    def hold(self) -> None:
+        with self.sim.lock:  # the last target again: no velocity feed-forward, the servos stop the arm there
+            self.sim.world.apply_command(self.sim.world.q_cmd)
 
 
 class PhysicsStep:
@@ -172,7 +223,7 @@ class PhysicsStep:
         with self.sim.lock:
             self.sim.world.step(self.dt)
         now = time.monotonic()
-        if now >= self.next_js:
+        if self.js_pub is not None and now >= self.next_js:
             self.js_pub.put(self.sim.joint_state(self.seq).SerializeToString())
             self.seq, self.n_rate = self.seq + 1, self.n_rate + 1
             self.next_js = max(self.next_js + self.js_period, now - self.js_period)
@@ -205,25 +256,37 @@ class DepthStep:
 
 
 def run(cfg: SimConfig, bus: BusConfig, stop: threading.Event | None = None) -> int:
-    """Serve until SIGINT / SIGTERM or ``stop``: physics in real time, joint state + depth out, commands in.
-    Returns the exit code (``cobotguard.node``)."""
-    with Node(SERVICE, bus, stop=stop) as node:
+    """Serve until SIGINT / SIGTERM or ``stop``: physics in real time, joint state + depth out, commands in
+    (with ``serve_indy7``: the arm over IndyDCP3 instead). Returns the exit code (``cobotguard.node``)."""
+    with contextlib.ExitStack() as on_exit, Node(cfg.service, bus, stop=stop) as node:
         keys, session = node.keys, node.session
         sim = SimNode(cfg, node.events)
         inputs = [
             (session.declare_subscriber(keys.scenario, zenoh.handlers.FifoChannel(16)), sim.on_scenario),
             (session.declare_subscriber(keys.command_state, zenoh.handlers.RingChannel(1)), sim.on_command_state),
-            (session.declare_subscriber(keys.joint_command, zenoh.handlers.RingChannel(1)), sim.on_joint_command),
         ]
+        if cfg.serve_indy7:
+            from cobotguard.hardware.fake_indy7 import FakeIndy7
+
+            controller = on_exit.enter_context(FakeIndy7(cfg.indy7_host, cfg.indy7_port_index, arm=WorldArm(sim)))
+            # a scenario puts the arm at its start, which no real arm does: the controller reboots around it, so
+            # the bridge stops teleop (robot_not_ready) and waits for the next goal, as after a real reset
+            sim.on_reset = controller.reboot
+            js_pub = None
+        else:
+            inputs.append((session.declare_subscriber(keys.joint_command, zenoh.handlers.RingChannel(1)),
+                           sim.on_joint_command))
+            js_pub = stream_publisher(session, keys.joint_state)
         node.queryable(keys.sim_status, lambda _payload: {**sim.status(), "workers": node.supervisor.snapshot()})
-        physics = PhysicsStep(sim, stream_publisher(session, keys.joint_state), inputs)
+        physics = PhysicsStep(sim, js_pub, inputs)
         # 0.25 s behind real time (an overloaded machine): resync rather than race to catch up
         node.loop("physics", physics.dt, physics, on_crash="exit", deadline_s=cfg.loop_deadline_s, max_lag_s=0.25)
         if cfg.camera:
             depth = DepthStep(sim, stream_publisher(session, keys.depth))
             node.loop("depth", 1.0 / cfg.depth_hz, depth, on_crash="restart", deadline_s=2.0 + 3.0 / cfg.depth_hz)
-        log.info("sim up: scenario %s, physics %.0f Hz, joint state %.0f Hz, camera %s",
-                 cfg.scenario, cfg.physics_hz, cfg.joint_state_hz,
+        log.info("sim up: scenario %s, physics %.0f Hz, arm %s, camera %s", cfg.scenario, cfg.physics_hz,
+                 f"served over IndyDCP3 on {cfg.indy7_host} (port set {cfg.indy7_port_index})" if cfg.serve_indy7
+                 else f"on the bus, joint state {cfg.joint_state_hz:.0f} Hz",
                  f"{cfg.camera_width}x{cfg.camera_height} @ {cfg.depth_hz:.0f} Hz" if cfg.camera else "off")
         return node.run()
 
@@ -236,4 +299,20 @@ def main(argv: list[str] | None = None) -> int:
         except ScenarioError as exc:
             log.error("%s", exc)
             return 2
+    if cfg.serve_indy7:
+        try:
+            from cobotguard.hardware.dcp import import_client
+
+            import_client()
+        except ImportError as exc:
+            log.error("--serve-indy7: %s", exc)
+            return 2
     return run(cfg, BusConfig.from_env())
+
+
+def fake_indy7_main(argv: list[str] | None = None) -> int:
+    """``cobotguard fake_indy7``: this sim with its arm behind a fake Indy7 controller (``--serve-indy7``)."""
+    import sys
+
+    args = sys.argv[1:] if argv is None else list(argv)
+    return main(["--serve-indy7", *args])

@@ -31,6 +31,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "health": ("cobotguard.tools.health:main", "exit 0 iff a service's liveliness token is up (healthchecks)"),
     "bench-latency": ("cobotguard.bench.latency:main", "bus latency benchmark of the running system"),
     "gen-robot": ("cobotguard.robot.gen:main", "regenerate indy7.urdf / indy7.xml from the robot table"),
+    "calibrate-camera": ("cobotguard.tools.calibrate_camera:main",
+                         "camera-to-base calibration (ArUco on the flange): capture, solve, check"),
     "record": ("cobotguard_services.recorder.main:record_main", "record the bus to MCAP now (Ctrl-C stops)"),
     "replay": ("cobotguard.record.replay:main", "publish an MCAP recording back onto the keys"),
     "rerun": ("cobotguard.record.rerun_log:main", "rerun view (live or .rrd) of the bus or of an MCAP file"),

@@ -222,6 +222,9 @@ class EvalArgs:
     answers count as late. Default: headless, faster than real time, the sim waiting for each tick."""
     goal_rate_hz: float = 10.0
     """--realtime only: rate at which the goal path is streamed on cmd/goal (as `cobotguard play` does)"""
+    arm: str = "sim"
+    """--realtime only: sim (the sim's arm on the bus) or fake (the real robot's path: the Indy7 bridge to the sim
+    behind a fake Indy7 controller over IndyDCP3; docs/real_robot.md)"""
     perception_model: Path = Path("models/perception.pt")
     """ours: the perception model file (its camera_stride strides the frame for the voxelizer)"""
     policy_model: Path = Path("models/policy.pt")
@@ -247,6 +250,10 @@ class EvalArgs:
         ArbiterConfig(critic_threshold=self.critic_threshold)  # its own check: (0, 1), else ValueError
         if self.realtime and self.stack_delay_ticks:
             raise ValueError("--stack-delay-ticks is a headless option: live, the latency is the system's own")
+        if self.arm not in ("sim", "fake"):
+            raise ValueError(f"arm must be sim or fake, got {self.arm!r}")
+        if self.arm != "sim" and not self.realtime:
+            raise ValueError("--arm fake runs on the live services: add --realtime")
 
 
 def _pop_backend(argv: list[str]) -> str:
@@ -314,7 +321,7 @@ def evaluate(args: EvalArgs) -> dict:
                       (("perception_model", args.perception_model), ("policy_model", args.policy_model))}
         ik_args = ("--pipeline.arbiter.critic-threshold", repr(args.critic_threshold)) if uses_policy else ()
         with LiveSystem(args.controller, models=(args.perception_model, args.policy_model) if uses_policy else None,
-                        device=args.device, ik_args=ik_args) as live:
+                        device=args.device, ik_args=ik_args, arm=args.arm) as live:
             results, per_scenario = _trials(args, scenarios,
                                             lambda sc, seed: run_live_trial(sc, live, seed, args.goal_rate_hz))
     else:
@@ -337,7 +344,8 @@ def evaluate(args: EvalArgs) -> dict:
            **({"critic_threshold": args.critic_threshold, "stack_delay_ticks": args.stack_delay_ticks}
               if uses_policy else {}),
            **({"models": models} if models else {}), **({"hull": hull} if hull else {}),
-           "backend": "live" if args.realtime else "headless", "seed": args.seed, **summarize(results),
+           "backend": "live" if args.realtime else "headless", **({"arm": args.arm} if args.realtime else {}),
+           "seed": args.seed, **summarize(results),
            "scenarios": per_scenario, "wall_s": round(wall, 2), "real_time_factor": round(sim_s / wall, 2)}
     if args.detail:
         out["detail"] = [r.__dict__ for r in results]

@@ -10,12 +10,19 @@ perception and the policy, on the given model files (``models``). Each trial is 
 3. the sim freezes the trial's outcome at the scenario's duration (``sim/status`` ``episode``: the same
    success rule as the headless backend, ``SimWorld.episode_result``).
 Nothing waits for anybody: a late answer is late, so the deployed stack is measured as deployed.
+
+``arm="fake"`` (``cobotguard eval --realtime --arm fake``) runs the real robot's path instead of the sim's bus arm:
+the sim behind a fake Indy7 controller (``cobotguard fake_indy7``, IndyDCP3 over gRPC on a loopback address of
+its own) and the Indy7 bridge between it and the bus, as ``cobotguard launch --arm fake`` starts them. A
+scenario's reset reboots the fake controller (the arm is put at the start), so each trial begins with the bridge's
+``robot_not_ready`` fault and its resume on the next goal, as after a controller reset on the real arm.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import random
 import tempfile
 import time
 from pathlib import Path
@@ -28,6 +35,15 @@ from cobotguard.tools.play import stream_goal_path
 
 LIVE_SERVICES = ("router", "sim", "ik")
 STACK_SERVICES = ("perception", "policy")  # beside them for a controller that requires the policy
+ARM_SERVICES = {"sim": ("sim",), "fake": ("fake_indy7", "indy7_bridge")}  # in place of the sim, by arm
+# The bridge beside the sim and the whole stack on one loaded machine: docs/real_robot.md (as launch --arm fake)
+FAKE_BRIDGE_ARGS = ("--rpc-timeout-s", "0.25", "--max-gap-ticks", "10")
+
+
+def loopback_host() -> str:
+    """A loopback address of its own for a fake controller (IndyDCP3's ports are fixed; 127.0.0.0/8 is all
+    loopback on Linux)."""
+    return f"127.{random.randint(1, 250)}.{random.randint(1, 250)}.{random.randint(2, 250)}"
 
 
 class LiveSystem:
@@ -35,8 +51,11 @@ class LiveSystem:
     (perception model, policy model) files, required by a controller that requires the policy; ``device``: theirs."""
 
     def __init__(self, controller: str, log_dir: Path | None = None, camera: bool | None = None,
-                 models: tuple[Path, Path] | None = None, device: str = "cpu", ik_args: tuple[str, ...] = ()):
-        self.controller, self.ik_args = controller, tuple(ik_args)
+                 models: tuple[Path, Path] | None = None, device: str = "cpu", ik_args: tuple[str, ...] = (),
+                 arm: str = "sim", bridge_args: tuple[str, ...] = FAKE_BRIDGE_ARGS):
+        if arm not in ARM_SERVICES:
+            raise ValueError(f"arm must be one of {sorted(ARM_SERVICES)}, got {arm!r}")
+        self.controller, self.ik_args, self.arm, self.bridge_args = controller, tuple(ik_args), arm, tuple(bridge_args)
         if registry.spec(controller).requires_policy and models is None:
             raise ValueError(f"controller {controller!r} moves only on the policy's targets: give the perception and "
                              "policy model files")
@@ -59,7 +78,14 @@ class LiveSystem:
         self.procs["router"] = start_service("router", [], dict(self.env, COBOTGUARD_ZENOH_LISTEN=endpoint),
                                              self.log_dir, "wb")
         sim_args = [] if self.camera else ["--no-camera"]
-        self.procs["sim"] = start_service("sim", sim_args, self.env, self.log_dir, "wb")
+        if self.arm == "sim":
+            self.procs["sim"] = start_service("sim", sim_args, self.env, self.log_dir, "wb")
+        else:
+            host = loopback_host()
+            self.procs["fake_indy7"] = start_service("fake_indy7", [*sim_args, "--indy7-host", host], self.env,
+                                                     self.log_dir, "wb")
+            self.procs["indy7_bridge"] = start_service("indy7_bridge", ["--robot-ip", host, *self.bridge_args],
+                                                       self.env, self.log_dir, "wb")
         if self.models is not None:  # as `cobotguard launch` runs them beside ik --controller ours
             perception, policy = (str(p) for p in self.models)
             dev = ["--device", self.device]
@@ -71,7 +97,7 @@ class LiveSystem:
                                          self.log_dir, "wb")
         self.session = open_session(self.bus)
         k = self.bus.keys
-        waits = ("sim", "ik", *(STACK_SERVICES if self.models is not None else ()))
+        waits = (*ARM_SERVICES[self.arm], "ik", *(STACK_SERVICES if self.models is not None else ()))
         up_s = 60.0 if self.models is None else 120.0  # torch, the model files and Warp's kernels load first
         deadline = time.monotonic() + up_s
         while time.monotonic() < deadline:
@@ -106,6 +132,10 @@ class LiveSystem:
             except Exception:  # noqa: BLE001 - a stuck process is killed, whatever went wrong
                 p.kill()
 
+    @property
+    def _sim_log(self) -> Path:
+        return self.log_dir / f"{ARM_SERVICES[self.arm][0]}.log"
+
     def sim_status(self, timeout_s: float = 2.0) -> dict:
         return query_json(self.session, self.bus.keys.sim_status, timeout_s=timeout_s) or {}
 
@@ -124,15 +154,18 @@ class LiveSystem:
             if st.get("scenario") == sc.name and st.get("episode") is None and st.get("time_s", 1e9) < 1.0:
                 break
             if time.monotonic() > deadline:
-                raise RuntimeError(f"sim did not load scenario {sc.name!r} (log: {self.log_dir / 'sim.log'})")
+                raise RuntimeError(f"sim did not load scenario {sc.name!r} (log: {self._sim_log})")
             time.sleep(0.02)
         t_wall0 = time.monotonic()
         n_goals, late = stream_goal_path(self.pub["goal"], sc, goal_rate_hz, t0_s=float(st["time_s"]))
         deadline = time.monotonic() + 10.0
         while (episode := self.sim_status(1.0).get("episode")) is None:
             if time.monotonic() > deadline:
-                raise RuntimeError(f"sim did not end scenario {sc.name!r} (log: {self.log_dir / 'sim.log'})")
+                raise RuntimeError(f"sim did not end scenario {sc.name!r} (log: {self._sim_log})")
             time.sleep(0.02)
         ik = query_json(self.session, self.bus.keys.status, timeout_s=2.0) or {}
-        return {**episode, "goals_sent": n_goals, "goals_late": late, "ik_missed_ticks": ik.get("missed_ticks"),
-                "wall_s": time.monotonic() - t_wall0}
+        out = {**episode, "goals_sent": n_goals, "goals_late": late, "ik_missed_ticks": ik.get("missed_ticks"),
+               "wall_s": time.monotonic() - t_wall0}
+        if self.arm == "fake":
+            out["bridge"] = query_json(self.session, self.bus.keys.bridge_status, timeout_s=2.0) or {}
+        return out

@@ -48,11 +48,17 @@ class NodeSpec:
     """Compose image ``cobotguard:<image>`` = docker/Dockerfile target: core (no torch), ui (viser, rerun), learn."""
     profile: str = ""
     """Compose profile that enables it ("gpu": reserves an NVIDIA GPU; "real": the hardware bridge); "" = always."""
-    arm: str = ""
-    """"sim" or "real": the node runs only with that arm (``cobotguard launch --arm``; in compose, the real arm is
-    profile ``real`` with ``--scale sim=0``, see ``make docker-up ARM=real``); "" = with either."""
+    arms: tuple[str, ...] = ()
+    """The arms (:data:`ARMS`) it runs with (``cobotguard launch --arm``; in compose, the real arm is profile
+    ``real`` with ``--scale sim=0``, see ``make docker-up ARM=real``); () = with every one."""
+    service: str = ""
+    """The service package that runs it, ``services/<service>/`` (default: its name)."""
+    compose: bool = True
+    """It has a compose block (the fake controller is a local test set-up: ``cobotguard launch --arm fake``)."""
     compose_args: tuple[str, ...] = ()
     """Arguments in compose only (a container binds all interfaces)."""
+    device_cgroup_rules: tuple[str, ...] = ()
+    """Compose ``device_cgroup_rules``: device nodes the container may open (the RealSense camera's USB nodes)."""
     ports: tuple[str, ...] = ()
     """Compose port mappings, published on the host's loopback only."""
     volumes: tuple[str, ...] = ()
@@ -72,7 +78,7 @@ class NodeSpec:
 
     @property
     def module(self) -> str:
-        return f"cobotguard_services.{self.name}.main"
+        return f"cobotguard_services.{self.service or self.name}.main"
 
     @property
     def command(self) -> str:
@@ -113,15 +119,35 @@ NODES: tuple[NodeSpec, ...] = (
     NodeSpec("router", "Zenoh router (a Python session in router mode)", reads=(), writes=(), router=True),
     NodeSpec("sim", "MuJoCo Indy7, depth camera, obstacles, scenarios",
              reads=("joint_command", "command_state", "scenario"), writes=("joint_state", "depth", "sim_status"),
-             arm="sim"),
+             arms=("sim",)),
+    NodeSpec("fake_indy7", "the MuJoCo sim with its arm behind a fake Indy7 controller (IndyDCP3 over gRPC): "
+             "the real-arm path without hardware", reads=("command_state", "scenario"),
+             writes=("depth", "sim_status"), arms=("fake",), service="sim", entry="fake_indy7_main", compose=False,
+             image="bridge"),
     NodeSpec("indy7_bridge", "the real Indy7 over IndyDCP3 (teleop joint absolute), in place of the sim",
              reads=("joint_command", "goal", "alive"), writes=("joint_state", "bridge_status"), image="bridge",
-             profile="real", arm="real",
+             profile="real", arms=("real", "fake"),
+             # on one machine beside the sim and the whole stack, the joint state is late by load alone (p99
+             # 40-60 ms on 2 cores, docs/real_robot.md): the fake arm gets the shell tests' slack
+             launch_args_with=((("fake_indy7",), ("--rpc-timeout-s", "0.25", "--max-gap-ticks", "10")),),
              compose_note="indy7_bridge (image bridge: core + the bridge extra, neuromeka without its pins) runs in "
                           "the real profile only, in place of the sim: `make docker-up ARM=real` (compose "
                           "`--profile real up -d --scale sim=0`). The controller's address goes in "
                           "COBOTGUARD_INDY7_BRIDGE_ARGS='--robot-ip 192.168.0.10' (docs/real_robot.md). It "
                           "refuses to move while a sim is alive on the bus."),
+    NodeSpec("realsense_bridge", "the RealSense D435's depth (pyrealsense2) with the calibrated camera pose, in "
+             "place of the sim's camera", reads=("alive",), writes=("depth", "camera_status"), image="bridge",
+             profile="real", arms=("real",),
+             volumes=("./calibration:/var/lib/cobotguard/calibration:ro", "/dev/bus/usb:/dev/bus/usb"),
+             device_cgroup_rules=("c 189:* rmw",),
+             compose_note="realsense_bridge (image bridge: core + the bridge extra, pyrealsense2 and libusb) runs in "
+                          "the real profile only, in place of the sim's camera. It reads the camera extrinsics "
+                          "./calibration/camera_extrinsics.yaml (`cobotguard calibrate-camera` writes it; "
+                          "read-only here) and refuses to start without it. The camera over USB: /dev/bus/usb "
+                          "mounted and USB character devices (major 189) allowed, so a camera that re-enumerates "
+                          "(unplugged, reset) is found again; the host needs librealsense's udev rule for a "
+                          "non-root user (docs/real_robot.md). Other modes: COBOTGUARD_REALSENSE_BRIDGE_ARGS="
+                          "'--width-px 640 --height-px 480'."),
     NodeSpec("ik", "controller pipeline, safety filter, hold: the last stage before the robot",
              reads=("joint_state", "policy_target", "critic", "goal", "mode", "tool", "stop", "events", "alive"),
              writes=("joint_command", "command_state", "status"),
@@ -164,7 +190,6 @@ NODES: tuple[NodeSpec, ...] = (
 # Who else is on the bus, as named in keys.TABLE's producer and consumer columns.
 OUTSIDE = {
     "any client": "CLI tools (send, status, health, hz/echo/list, replay, rerun) or any Zenoh program",
-    "bridge": "the RealSense depth bridge (planned), in place of the sim's camera: compose profile `real`",
     "every service": "every node of the graph",
 }
 
@@ -180,14 +205,16 @@ def available_nodes() -> list[NodeSpec]:
     return [n for n in NODES if n.available()]
 
 
-ARMS = ("sim", "real")
+# sim: the MuJoCo sim on the bus; real: the Indy7 bridge to the robot; fake: the Indy7 bridge to the MuJoCo sim
+# behind a fake controller (docs/real_robot.md)
+ARMS = ("sim", "real", "fake")
 
 
 def for_arm(nodes, arm: str) -> list[NodeSpec]:
-    """The nodes of ``nodes`` that run with ``arm`` ("sim": the MuJoCo sim; "real": the Indy7 bridge)."""
+    """The nodes of ``nodes`` that run with ``arm`` (one of :data:`ARMS`)."""
     if arm not in ARMS:
         raise ValueError(f"arm must be one of {list(ARMS)}, got {arm!r}")
-    return [n for n in nodes if n.arm in ("", arm)]
+    return [n for n in nodes if not n.arms or arm in n.arms]
 
 
 def environment(node: NodeSpec, endpoint: str, listen: str, router_listen: str | None = None) -> dict[str, str]:
@@ -254,8 +281,9 @@ _COMPOSE_HEAD = """\
 #   BASE_IMAGE                base of every image (default: the public python:3.11-slim-bookworm; on machines
 #                             without a registry `make docker-base` builds a local image under that name)
 # Profiles: (none) the nodes of the graph that need no GPU, with the sim; `gpu` adds the torch nodes (perception,
-# policy); `real` adds the Indy7 bridge, which runs *in place of* the sim: `--profile real up -d --scale sim=0`
-# (what `make docker-up ARM=real` runs; the bridge refuses to move while a sim is alive on the bus).
+# policy); `real` adds the Indy7 bridge and the RealSense bridge, which run *in place of* the sim: `--profile real
+# up -d --scale sim=0` (what `make docker-up ARM=real` runs; the bridges neither move the arm nor publish depth
+# while a sim is alive on the bus).
 #
 # Topology (Zenoh): the router is found by its service name; every other service is a peer that connects to it,
 # listens on all container interfaces (peers gossip their locators through the router and connect to each
@@ -312,12 +340,6 @@ x-gpu: &gpu
 services:
 """
 
-_COMPOSE_TAIL = """\
-  # Slot, profile `real`: the RealSense depth bridge, in place of the sim's camera (a node of the graph once it
-  # exists).
-"""
-
-
 def _flow(items) -> str:
     return "[" + ", ".join(f'"{i}"' for i in items) + "]"
 
@@ -347,6 +369,8 @@ def _compose_block(n: NodeSpec, exists: bool) -> list[str]:
             out += ["    ports:", *(f'      - "{p}"' for p in n.ports)]
         if n.volumes:
             out += ["    volumes:", *(f"      - {v}" for v in n.volumes)]
+        if n.device_cgroup_rules:
+            out.append(f"    device_cgroup_rules: {_flow(n.device_cgroup_rules)}")
         out.append("    depends_on: *needs-router")
     out.append(f"    healthcheck: {{ <<: *health, test: {_flow(['CMD', *n.health_check])} }}")
     return out
@@ -365,10 +389,11 @@ def _wrap(text: str, width: int = 110) -> list[str]:
 
 def compose_yaml(exists=lambda n: n.available()) -> str:
     """docker-compose.yml for the graph: one block per node that exists, a commented slot per planned one."""
-    blocks = [_compose_block(n, exists(n)) for n in NODES]
-    volumes = sorted({v.split(":", 1)[0] for n in NODES if exists(n) for v in n.volumes
+    nodes = [n for n in NODES if n.compose]
+    blocks = [_compose_block(n, exists(n)) for n in nodes]
+    volumes = sorted({v.split(":", 1)[0] for n in nodes if exists(n) for v in n.volumes
                       if not v.startswith((".", "/"))})  # bind mounts are not named volumes
-    text = _COMPOSE_HEAD + "\n\n".join("\n".join(b) for b in blocks) + "\n\n" + _COMPOSE_TAIL
+    text = _COMPOSE_HEAD + "\n\n".join("\n".join(b) for b in blocks) + "\n"
     if volumes:
         text += "\nvolumes:\n" + "".join(f"  {v}:\n" for v in volumes)
     return text

@@ -6,7 +6,8 @@ as ``cobotguard <node>`` with its bus environment (:func:`cobotguard.graph.envir
 stopped with SIGTERM on Ctrl-C. A node whose required files are missing (perception before
 ``models/perception.pt`` exists, the policy before ``models/policy.pt``: ``NodeSpec.requires``) is skipped with a
 line that names the file, so ``make demo`` runs without a trained model; ``--arm real`` starts the Indy7 bridge
-in place of the sim (``NodeSpec.arm``; docs/real_robot.md); the ik runs ``--controller ours`` only when
+in place of the sim, ``--arm fake`` the bridge and the sim behind a fake Indy7 controller (``NodeSpec.arms``;
+docs/real_robot.md); the ik runs ``--controller ours`` only when
 perception and policy both start (``NodeSpec.launch_args_with``), the nominal controller otherwise. Logs go to
 ``--log-dir`` (default ``runs/launch``).
 """
@@ -142,8 +143,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--port", type=int, default=int(os.environ.get("COBOTGUARD_ROUTER_PORT", "7447")))
     ap.add_argument("--scenario", default=None, help="scenario the sim starts with (name or file)")
     ap.add_argument("--arm", choices=ARMS, default=os.environ.get("COBOTGUARD_ARM", "sim"),
-                    help="sim: the MuJoCo sim; real: the Indy7 bridge in its place (docs/real_robot.md); "
-                         "default $COBOTGUARD_ARM or sim")
+                    help="sim: the MuJoCo sim; real: the Indy7 bridge in its place (docs/real_robot.md); fake: the "
+                         "bridge to the sim behind a fake Indy7 controller (no hardware); default $COBOTGUARD_ARM "
+                         "or sim")
     ap.add_argument("--robot-ip", default=None, help="with --arm real: the robot controller's address")
     a = ap.parse_args(argv)
     if a.robot_ip and a.arm != "real":
@@ -158,7 +160,8 @@ def main(argv: list[str]) -> int:
     for name, args in extra.items():
         print(f"[launch] {name} runs with {' '.join(args)}", flush=True)
     if a.scenario:
-        extra.setdefault("sim", []).extend(["--scenario", a.scenario])
+        for name in {"sim", "fake_indy7"} & {n.name for n in nodes}:
+            extra.setdefault(name, []).extend(["--scenario", a.scenario])
     if a.robot_ip:
         extra.setdefault("indy7_bridge", []).extend(["--robot-ip", a.robot_ip])
     launcher = Launcher(nodes, node_env, Path(a.log_dir), extra)

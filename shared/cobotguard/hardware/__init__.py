@@ -1,2 +1,4 @@
 """Real hardware in place of the sim: the Indy7 bridge over IndyDCP3 (``indy7``: the core; ``dcp``: the client;
-``fake_indy7``: a protocol-level test double of the robot controller). docs/real_robot.md."""
+``fake_indy7``: a protocol-level test double of the robot controller) and the RealSense depth bridge
+(``realsense``: the core; ``depth_sources``: the camera through pyrealsense2 and frames from files; ``extrinsics``: the
+camera pose file). docs/real_robot.md."""

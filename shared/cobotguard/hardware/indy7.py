@@ -2,8 +2,10 @@
 
 :class:`Indy7Bridge` is synchronous and owns no thread, clock or socket: the shell (``services/indy7_bridge``)
 calls :meth:`Indy7Bridge.tick` once per period with the time, the newest joint command and whether a new goal
-arrived, and publishes what it returns (joint state, events as data). The robot is behind :class:`RobotLink`
-(``dcp.DcpLink`` over IndyDCP3 gRPC; a scripted link in the tests).
+arrived, and publishes what it returns (joint state, events as data). Between ticks the shell may hand it a command that
+just arrived (:meth:`Indy7Bridge.forward`, ``BridgeConfig.forward_on_arrival``): it is judged and sent at once,
+rather than up to a period later at the next tick. The robot is behind :class:`RobotLink` (``dcp.DcpLink`` over
+IndyDCP3 gRPC; a scripted link in the tests).
 
 States: ``idle`` (reading and publishing joint state, teleop off), ``streaming`` (teleop joint-absolute on:
 each accepted command is sent with ``movetelej_abs``), ``faulted`` (teleop stopped, commands ignored). Rules:
@@ -91,6 +93,10 @@ class BridgeConfig:
     """IndyDCP3 ``op_state`` names in which commands are forwarded; any other stops teleop (fault)."""
     guards: GuardConfig = field(default_factory=GuardConfig)
     """The robot side's command guards, shared with the sim (jump guard; joint limits always apply)."""
+    forward_on_arrival: bool = True
+    """Send a command as soon as it arrives, between ticks (``--no-forward-on-arrival``: at the next tick). The ik
+    answers each joint state a few ms after it is published, so at the tick it waits most of a period: measured
+    with the MuJoCo sim behind the fake controller, docs/real_robot.md. The gap rule still counts ticks."""
 
     def __post_init__(self) -> None:
         if not self.robot_ip or any(c.isspace() for c in self.robot_ip):
@@ -121,6 +127,8 @@ class Command:
 
     q_rad: np.ndarray
     seq: int
+    origin_ns: int = 0
+    """``header.origin_stamp_ns``: for the ik's commands, the stamp of the joint state it answers (0: unknown)."""
 
 
 @dataclass(frozen=True)
@@ -148,6 +156,7 @@ class Indy7Bridge:
         self.q_target_rad: np.ndarray | None = None  # last target sent while streaming
         self.missed = 0  # ticks without an accepted command while streaming
         self.last_seq: int | None = None
+        self.ready = False  # the last reading was in a ready state (forward() sends only then)
         self.counts = {"ticks": 0, "sent": 0, "refused": 0, "faults": 0, "teleop_starts": 0}
 
     # ---------------------------------------------------------------- transitions
@@ -198,7 +207,8 @@ class Indy7Bridge:
                                        f"qdot {list(reading.qd_deg_s)}", events)
             return TickOutput(events=tuple(events))
         self.q_rad = q
-        if reading.op_state not in self.cfg.ready_states:
+        self.ready = reading.op_state in self.cfg.ready_states
+        if not self.ready:
             self._fault("robot_not_ready", f"robot op_state is {reading.op_state} (ready: "
                                            f"{', '.join(self.cfg.ready_states)})", events)
         elif self.state != "faulted":
@@ -206,7 +216,17 @@ class Indy7Bridge:
         tracked = self.q_target_rad if self.state == "streaming" else q
         return TickOutput(q, qd, tracked.copy(), tuple(events))
 
-    def _forward(self, now_s: float, command: Command | None, q: np.ndarray, events: list) -> None:
+    def forward(self, now_s: float, command: Command) -> tuple[tuple[str, str, str], ...]:
+        """A command that arrived between ticks: judged and sent now, by the tick's rules, if the last reading was
+        ready and the bridge is not faulted (else it waits for the tick, where the fault rules apply). It counts
+        as the tick's accepted command for the gap rule. Returns the events."""
+        events: list[tuple[str, str, str]] = []
+        if self.ready and self.state != "faulted" and self.q_rad is not None and self.armed:
+            self._forward(now_s, command, self.q_rad, events, between_ticks=True)
+        return tuple(events)
+
+    def _forward(self, now_s: float, command: Command | None, q: np.ndarray, events: list,
+                 between_ticks: bool = False) -> None:
         accepted = None
         if command is not None and self.armed:
             if (self.state == "streaming" and self.last_seq is not None
@@ -224,6 +244,8 @@ class Indy7Bridge:
                 events.append(("error", verdict.kind, verdict.reason))
         if self.state == "streaming":
             if accepted is None:
+                if between_ticks:
+                    return  # refused between ticks: the next tick counts the gap
                 self.missed += 1
                 if self.missed > self.cfg.max_gap_ticks:
                     self._fault("command_gap", f"no accepted joint command for {self.missed} ticks (more than "

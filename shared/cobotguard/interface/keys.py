@@ -19,17 +19,16 @@ RATE_DEPTH_HZ = 15.0
 
 # (attribute, relative key, kind, encoding, producer, consumers, description).
 # kind: stream | command | query | event | token. producer / consumers: nodes of the process graph
-# (``cobotguard.graph``, which tests/test_graph.py holds these two columns to), "any client", "bridge" (the
-# planned RealSense bridge, in place of the sim's camera), "every service"; ", " lists, " / " alternatives. The
-# recorder, which records every key, is not listed as a consumer.
+# (``cobotguard.graph``, which tests/test_graph.py holds these two columns to), "any client", "every service";
+# ", " lists, " / " alternatives. The recorder, which records every key, is not listed as a consumer.
 TABLE: tuple[tuple[str, str, str, str, str, str, str], ...] = (
     ("joint_state", "state/joints", "stream", "JointState", "sim / indy7_bridge", "ik, perception, policy, dashboard",
      "measured joints, 50 Hz"),
-    ("depth", "sensor/depth", "stream", "DepthFrame", "sim / bridge", "perception, dashboard",
+    ("depth", "sensor/depth", "stream", "DepthFrame", "sim / fake_indy7 / realsense_bridge", "perception, dashboard",
      "depth frames, >= 15 Hz"),
     ("joint_command", "control/joint_command", "stream", "JointCommand", "ik", "sim / indy7_bridge, dashboard",
      "safe joint targets, 50 Hz"),
-    ("command_state", "state/command", "stream", "json", "ik", "sim, perception, policy, dashboard",
+    ("command_state", "state/command", "stream", "json", "ik", "sim, fake_indy7, perception, policy, dashboard",
      "accepted goal/mode/tool/stop (on change + 2 Hz)"),
     ("voxels", "perception/voxels", "stream", "VoxelGrid", "perception", "dashboard", "measured occupancy input grid"),
     ("occupancy", "perception/occupancy", "stream", "VoxelGrid", "perception", "dashboard",
@@ -46,13 +45,15 @@ TABLE: tuple[tuple[str, str, str, str, str, str, str], ...] = (
      '{"size": [sx,sy,sz], "offset": [ox,oy,oz]}'),
     ("stop", "cmd/stop", "command", "json", "dashboard, any client", "ik",
      "{} controlled stop, holds until the next goal"),
-    ("scenario", "sim/scenario", "command", "json", "dashboard, any client", "sim",
+    ("scenario", "sim/scenario", "command", "json", "dashboard, any client", "sim, fake_indy7",
      "sim only: scenario or {\"obstacles\": [...]}"),
     ("status", "status", "query", "json", "ik", "dashboard, any client", "system status"),
-    ("sim_status", "sim/status", "query", "json", "sim", "dashboard, any client",
+    ("sim_status", "sim/status", "query", "json", "sim / fake_indy7", "dashboard, any client",
      "sim time, obstacles, collision counts"),
     ("bridge_status", "bridge/status", "query", "json", "indy7_bridge", "any client",
      "Indy7 bridge: state (idle / streaming / faulted), armed, fault, counts"),
+    ("camera_status", "camera/bridge/status", "query", "json", "realsense_bridge", "any client",
+     "RealSense bridge: state, source, depth mode, extrinsics, counts (frames, dropped, timeouts, restarts)"),
     ("recorder_start", "recorder/start", "query", "json", "recorder", "dashboard, any client",
      'start MCAP recording {"key_expr", "name", ...}'),
     ("recorder_stop", "recorder/stop", "query", "json", "recorder", "dashboard, any client",
@@ -61,7 +62,7 @@ TABLE: tuple[tuple[str, str, str, str, str, str, str], ...] = (
      "recording?, files, messages per key"),
     ("events", "events", "event", "json", "every service", "ik, dashboard, any client",
      "errors and notable events"),
-    ("alive", "alive", "token", "-", "every service", "ik, indy7_bridge, dashboard, any client",
+    ("alive", "alive", "token", "-", "every service", "ik, indy7_bridge, realsense_bridge, dashboard, any client",
      "liveliness tokens alive/<service>, held while the service works"),
 )
 
@@ -98,6 +99,7 @@ PAYLOAD_MAX_BYTES: dict[str, int] = {
     "status": 64 * 1024,
     "sim_status": 64 * 1024,
     "bridge_status": 64 * 1024,
+    "camera_status": 64 * 1024,
     "recorder_start": 64 * 1024,
     "recorder_stop": 64 * 1024,
     "recorder_status": 64 * 1024,
