@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 EXTRAS ?= all
 
-.PHONY: setup demo test test-fast bench bench-accuracy lint gen-robot clean system-deps device-snapshot
+.PHONY: setup demo test test-fast bench bench-quick bench-latency bench-accuracy lint gen-robot clean system-deps device-snapshot
 
 $(STAMP): pyproject.toml setup.py
 	@echo "== setting up $(VENV) with $(PYTHON)"
@@ -64,7 +64,15 @@ test-setup: system-deps
 test-fast: setup
 	$(BIN)/python -m pytest -q -m "not slow and not docker and not browser"
 
+# The benchmark suite (bench/suite.py: Table II headless and live, per-tick timing, scalability) into docs/bench/suite/.
+# The full run takes hours on the 2-core CPU (the MPPI rows: 4000 samples, ~0.3 s a tick); bench-quick, minutes.
 bench: setup
+	$(BIN)/python bench/suite.py
+
+bench-quick: setup
+	$(BIN)/python bench/suite.py --quick --out runs/bench-quick
+
+bench-latency: setup
 	$(BIN)/cobotguard bench-latency --launch
 
 # Fig. 6 (free-space accuracy on MuJoCo, docs/fig6/) and the Table III protocol's static-arm collision floor.

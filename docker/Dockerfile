@@ -78,6 +78,7 @@ RUN sh /docker/install.sh deps /src/pyproject.toml bridge && sh /docker/install.
 
 FROM runtime AS bridge
 # pyrealsense2's wheel links libusb-1.0 and libudev (its RSUSB backend: no kernel module) but does not bundle them.
+# The local base from `make docker-base` has them already; the public image gets them from Debian.
 USER root
 RUN ldconfig -p | grep -q libusb-1.0.so.0 && ldconfig -p | grep -q libudev.so.1 || { \
       apt-get update && apt-get install -y --no-install-recommends libusb-1.0-0 libudev1 && \

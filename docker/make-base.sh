@@ -11,8 +11,9 @@ set -euo pipefail
 tag="${1:-python:3.11-slim-bookworm}"
 mirror="${DEBIAN_MIRROR:-http://deb.debian.org/debian}"
 # Python, plus the runtime libraries that the pinned wheels link against but don't bundle (Pinocchio: libgomp,
-# Boost: libquadmath). docker/Dockerfile installs the same two on the public image, where they are missing too.
-packages="python3,python3-venv,python3-pip,libgomp1,libquadmath0"
+# Boost: libquadmath; pyrealsense2, in the bridge image: libusb-1.0 and libudev). docker/Dockerfile installs the
+# same on the public image, where they are missing too.
+packages="python3,python3-venv,python3-pip,libgomp1,libquadmath0,libusb-1.0-0,libudev1"
 
 if docker image inspect "$tag" >/dev/null 2>&1; then
   echo "== base image $tag exists: skip (docker rmi $tag to rebuild)"

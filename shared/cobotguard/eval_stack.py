@@ -142,9 +142,11 @@ class DeployedStack:
         return self.feed.frames
 
     @torch.inference_mode()
-    def step(self, world: SimWorld, t_s: float, command: CommandState) -> StackOutput:
-        """One tick at sim time ``t_s`` with ``world`` as it is now (before this tick's command)."""
-        frame = self.feed.frame(world, t_s)
+    def step(self, world: SimWorld, t_s: float, command: CommandState, frame: Stamped | None = None) -> StackOutput:
+        """One tick at sim time ``t_s`` with ``world`` as it is now (before this tick's command). ``frame``: one
+        rendered for ``t_s`` already (a benchmark timing the stack without the render); None: the camera renders
+        one when it is due."""
+        frame = self.feed.frame(world, t_s) if frame is None else frame
         if frame is not None:
             self.depth = frame
         q = Stamped(world.q, t_s)
