@@ -282,6 +282,11 @@ def test_event_log_alerts_on_rejections():
 def test_health_and_state_markdown():
     md = health_html({"router": True, "sim": True, "ik": False, "recorder": True})
     assert "router: up" in md and "ik: lost" in md and "perception: not started" in md and "recorder: up" in md
+    assert "indy7_bridge" not in md and "fake_indy7" not in md  # the sim's system: no real-arm chips
+    fake = health_html({"router": True, "fake_indy7": True, "indy7_bridge": True})
+    assert "fake_indy7: up" in fake and "sim:" not in fake and "realsense_bridge" not in fake
+    real = health_html({"router": True, "indy7_bridge": False})
+    assert "indy7_bridge: lost" in real and "realsense_bridge: not started" in real and "sim:" not in real
     log = EventLog()
     log.refuse("<script>")
     assert "<script>" not in log.alert_html()  # event text is escaped, never HTML

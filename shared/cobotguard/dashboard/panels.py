@@ -12,11 +12,24 @@ from collections import deque
 from dataclasses import dataclass
 
 from cobotguard.control.registry import ACTIVE_LABELS, CONTROLLERS
-from cobotguard.graph import NODES
+from cobotguard.graph import NODES, for_arm
 
-# Services a running system has (the process graph, planned nodes included: "not started" until they land);
-# others that show up on the bus are listed too.
-EXPECTED_SERVICES = tuple(n.name for n in NODES)
+# Services a running system has (the process graph, planned nodes included: "not started" until they land), for
+# the arm it runs with (graph.ARMS): the arm is told by whose token is on the bus (the sim's, the fake controller's,
+# else the real arm's when its bridge is seen); others that show up on the bus are listed too.
+
+
+def running_arm(alive: dict[str, bool]) -> str:
+    """``sim``, ``fake`` or ``real``: the arm whose node has (or had) a token on the bus; ``sim`` when none did."""
+    if "fake_indy7" in alive:
+        return "fake"
+    if "sim" not in alive and ("indy7_bridge" in alive or "realsense_bridge" in alive):
+        return "real"
+    return "sim"
+
+
+def expected_services(alive: dict[str, bool]) -> list[str]:
+    return [n.name for n in for_arm(NODES, running_arm(alive))]
 
 
 @dataclass(frozen=True)
@@ -120,7 +133,8 @@ def _banner(level: str, text: str) -> str:
 
 def health_html(alive: dict[str, bool]) -> str:
     """Liveliness (``alive/<service>``: PUT = up, DELETE = gone) -> a coloured chip per service."""
-    names = list(EXPECTED_SERVICES) + sorted(set(alive) - set(EXPECTED_SERVICES))
+    expected = expected_services(alive)
+    names = expected + sorted(set(alive) - set(expected))
     chips = []
     for name in names:
         colour, word = _HEALTH[alive.get(name)]
