@@ -22,7 +22,7 @@ import tyro
 from cobotguard.eval_camera import SimDepthFeed
 from cobotguard.perception.hull import obstacle_points
 from cobotguard.perception.tracking import HullPerception
-from cobotguard.scenario import GoalPath, Obstacle, Scenario
+from cobotguard.scenario import GoalPath, Scenario, random_upright_obstacles
 from cobotguard.sim.world import SimWorld
 
 
@@ -33,29 +33,9 @@ class Args:
     seed: int = 0
 
 
-def scene(n: int, rng: np.random.Generator) -> tuple[Obstacle, ...]:
-    """``n`` obstacles on the table inside the workspace, footprints (circles of radius ``r``) at least 6 cm
-    apart."""
-    out: list[tuple[Obstacle, float]] = []
-    for _ in range(100_000):
-        if len(out) == n:
-            return tuple(o for o, _ in out)
-        h = rng.uniform(0.15, 0.35)
-        p = (rng.uniform(0.3, 0.75), rng.uniform(-0.42, 0.42), h / 2)
-        r = rng.uniform(0.03, 0.06)
-        if any(np.hypot(p[0] - o.position[0], p[1] - o.position[1]) < r + ro + 0.06 for o, ro in out):
-            continue
-        if rng.random() < 0.5:  # a box inside the circle: sides r sqrt(2) at most
-            ob = Obstacle("box", (1.4 * r, rng.uniform(0.7, 1.4) * r, h), p, yaw=float(rng.uniform(-0.8, 0.8)))
-        else:
-            ob = Obstacle("cylinder", (r, h), p)
-        out.append((ob, r))
-    raise RuntimeError(f"could not place {n} obstacles")
-
-
 def measure(n: int, args: Args) -> dict:
     rng = np.random.default_rng([args.seed, n])
-    sc = Scenario(f"hull_timing_{n}", 1.0, GoalPath(((0.5, 0.0, 0.5),)), obstacles=scene(n, rng))
+    sc = Scenario(f"hull_timing_{n}", 1.0, GoalPath(((0.5, 0.0, 0.5),)), obstacles=random_upright_obstacles(n, rng))
     world = SimWorld(sc, seed=args.seed)
     feed = SimDepthFeed()
     frames = []

@@ -9,8 +9,8 @@ Parts, each also runs alone (``--only``); every figure beside a baseline measure
   ``static_center`` / ``crossing_0.2`` / ``crossing_0.4`` scenarios (the EE target right -> left at 0.25 m/s, the
   obstacle still or moving at 0.2 / 0.4 m/s toward the target's path), seeds from ``--seed``, every row as
   ``cobotguard eval`` runs it (``cobotguard.eval.evaluate``). Rows (``ROWS``): nominal, ground truth + APF / MPPI,
-  convex hull + APF / MPPI, ours. Success and body collision with 95 % Wilson intervals, the paper's figures
-  beside. The learned-SDF rows of the paper are not implemented (listed as such).
+  convex hull + APF / MPPI, learned SDF + APF (``models/sdf.pt``), ours. Success and body collision with 95 % Wilson
+  intervals, the paper's figures beside. Learned SDF + MPPI is not implemented (listed as such).
 - ``table2-live``: the same in real time on the live services (``--realtime``: a late answer is late), for the
   rows the bus can carry (nominal, ours), and ours through the Indy7 bridge and the fake controller (``--arm
   fake``, the real robot's data path).
@@ -57,7 +57,7 @@ ROWS = (
     Row("gt-mppi", "ground truth + MPPI", "mppi", "ground_truth"),
     Row("hull-apf", "convex hull + APF", "apf", "hull"),
     Row("hull-mppi", "convex hull + MPPI", "mppi", "hull"),
-    Row("sdf-apf", "learned SDF + APF", "apf", implemented=False),
+    Row("sdf-apf", "learned SDF + APF", "apf", "sdf"),
     Row("sdf-mppi", "learned SDF + MPPI", "mppi", implemented=False),
     Row("ours", "ours (occupancy grid, RL + IK)", "ours", live=True),
 )
@@ -187,15 +187,14 @@ def scalability(obstacles: list[int], frames: int) -> list[dict]:
     from cobotguard.eval_camera import EPOCH_NS
     from cobotguard.perception.core import PerceptionInputs
     from cobotguard.perception.tracking import HullPerception
-    from cobotguard.scenario import GoalPath, Scenario
+    from cobotguard.scenario import GoalPath, Scenario, random_upright_obstacles
     from cobotguard.sim.world import SimWorld
-    from hull_timing import scene
 
     stack = _stack()
     out = []
     for n in obstacles:
-        sc = Scenario(f"scalability_{n}", 1.0, GoalPath(((0.5, 0.0, 0.5),)), obstacles=scene(n, np.random.default_rng(
-            [0, n])))
+        sc = Scenario(f"scalability_{n}", 1.0, GoalPath(((0.5, 0.0, 0.5),)),
+                      obstacles=random_upright_obstacles(n, np.random.default_rng([0, n])))
         world, command = SimWorld(sc, seed=0), _command(sc)
         rendered = []
         for k in range(frames + 3):

@@ -62,7 +62,7 @@ class EvalRunner:
     default one)."""
 
     def __init__(self, controller: str, cfg: PipelineConfig | None = None, stack=None, perception: str | None = None,
-                 hull=None, stack_delay_ticks: int = 0):
+                 hull=None, stack_delay_ticks: int = 0, sdf_model: Path = Path("models/sdf.pt")):
         if stack_delay_ticks < 0:
             raise ValueError(f"stack_delay_ticks must be >= 0, got {stack_delay_ticks}")
         self.stack_delay_ticks = stack_delay_ticks
@@ -75,11 +75,16 @@ class EvalRunner:
             raise ValueError(f"controller {controller!r} moves only on the policy's targets: it needs the deployed "
                              "stack (perception and policy models)")
         self.stack = stack
-        self.hull = None
-        if "hull" in self.observe.needs:
+        self.hull = None  # the tracked-perception source of a baseline: hulls or learned fields
+        self.hull_key = next((k for k in ("hull", "sdf") if k in self.observe.needs), None)
+        if self.hull_key == "hull":
             from cobotguard.eval_camera import HullSource
 
             self.hull = hull or HullSource()
+        elif self.hull_key == "sdf":
+            from cobotguard.eval_camera import SdfSource
+
+            self.hull = hull or SdfSource(sdf_model)
 
     def use(self, controller) -> EvalRunner:
         """Drive with ``controller`` instead of the registry's default build of the same entry (another config of
@@ -108,7 +113,7 @@ class EvalRunner:
         joints = Stamped((world.q, world.qd), t_s)
         sources = {"ground_truth": lambda: Stamped(world.current_obstacles(), t_s)}
         if self.hull is not None:
-            sources["hull"] = lambda: self.hull.step(world, t_s, command)
+            sources[self.hull_key] = lambda: self.hull.step(world, t_s, command)
         policy_target = critic = None
         if self.stack is not None:  # perception and the policy for this tick, then the ik's tick on their outputs
             s = self._delay(self.stack.step(world, t_s, command), t_s)
@@ -213,7 +218,9 @@ class EvalArgs:
     """a name from the controller registry (cobotguard.control.registry)"""
     perception: str | None = None
     """the controller's perception variant (apf, mppi: ground_truth, the default, or hull: tracked convex hulls of
-    the sim camera's depth frames)"""
+    the sim camera's depth frames; apf: sdf, learned signed distance fields of the same clusters, ``--sdf-model``)"""
+    sdf_model: Path = Path("models/sdf.pt")
+    """--perception sdf: the learned-SDF model file (``cobotguard train sdf``)"""
     trials: int = 10
     seed: int = 0
     detail: bool = False
@@ -299,11 +306,15 @@ def _trials(args: EvalArgs, scenarios: list[Scenario], run) -> tuple[list[TrialR
 def evaluate(args: EvalArgs) -> dict:
     spec = registry.spec(args.controller, args.perception)
     uses_policy = spec.requires_policy
-    if args.realtime and spec.needs & {"ground_truth", "hull"}:
+    if args.realtime and spec.needs & {"ground_truth", "hull", "sdf"}:
         # no bus key carries the sim's obstacles, no service the hulls (docs/baselines.md): the ik would hold
-        what = "ground truth" if "ground_truth" in spec.needs else "tracked hulls (--perception hull)"
+        what = "ground truth" if "ground_truth" in spec.needs else f"tracked {args.perception} (--perception " \
+                                                                   f"{args.perception})"
         raise RuntimeError(f"controller {args.controller!r} reads {what}, which the live services do not carry yet; "
                            "run it headless (without --realtime)")
+    if "sdf" in spec.needs and not Path(args.sdf_model).is_file():
+        raise FileNotFoundError(f"sdf model file {args.sdf_model} not found (train one with `cobotguard train sdf`; "
+                                "set it with --sdf-model)")
     if uses_policy:  # before anything loads or launches: a missing model file is named, exit 2
         from cobotguard.eval_stack import require_model_files
         from cobotguard.learn.checkpoint import file_sha256
@@ -328,7 +339,7 @@ def evaluate(args: EvalArgs) -> dict:
         stack = _stack(args)
         cfg = PipelineConfig(rate_hz=CONTROL_HZ, arbiter=ArbiterConfig(critic_threshold=args.critic_threshold))
         runner = EvalRunner(args.controller, cfg, stack=stack, perception=args.perception,
-                            stack_delay_ticks=args.stack_delay_ticks)
+                            stack_delay_ticks=args.stack_delay_ticks, sdf_model=args.sdf_model)
         if runner.hull is not None:
             hull = runner.hull.describe()
         if stack is not None:

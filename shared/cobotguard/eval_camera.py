@@ -17,6 +17,7 @@ builder stamped with the frame's time (so a baseline's age check sees the sensor
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -99,3 +100,32 @@ class HullSource:
         c = self.feed.camera.camera
         return {"camera": {"depth_hz": self.cfg.depth_hz, "width_px": c.width_px, "height_px": c.height_px},
                 **asdict(self.cfg.perception)}
+
+
+class SdfSource(HullSource):
+    """The ``sdf`` perception input in eval: the same camera frames and clusters as :class:`HullSource`, each
+    cluster a learned field (:class:`cobotguard.perception.sdf.SdfPerception` on the model file ``model``)."""
+
+    def __init__(self, model: Path, cfg: HullSourceConfig | None = None):
+        from cobotguard.learn.sdf import load_sdf_model
+        from cobotguard.perception.sdf import SdfPerception, SdfPerceptionConfig
+
+        self.cfg = cfg or HullSourceConfig()
+        self.feed = SimDepthFeed(self.cfg.depth_hz, self.cfg.depth_noise)
+        self.model_path = Path(model)
+        net, self.model_info = load_sdf_model(self.model_path)
+        self.perception = SdfPerception(net, SdfPerceptionConfig(self.cfg.perception))
+        self.reset(0)
+
+    def reset(self, seed: int) -> None:
+        self.feed.reset(seed)
+        self.perception.reset(seed)
+        self.latest = None
+        self.bad_frames = 0
+
+    def describe(self) -> dict:
+        from cobotguard.learn.checkpoint import file_sha256
+
+        return {**super().describe(), "model": {"path": str(self.model_path), "sha256": file_sha256(self.model_path),
+                                                **{k: v for k, v in self.model_info.items() if k in ("iterations",
+                                                                                                     "samples")}}}

@@ -384,3 +384,24 @@ def load_scenario(path_or_name: str | Path) -> Scenario:
 def list_scenarios() -> list[str]:
     """Names of the packaged scenarios (``shared/cobotguard/scenarios/*.yaml``)."""
     return sorted(p.stem for p in SCENARIO_DIR.glob("*.yaml"))
+
+
+def random_upright_obstacles(n: int, rng: np.random.Generator) -> tuple[Obstacle, ...]:
+    """``n`` upright boxes and cylinders on the table inside the workspace (footprints: circles of radius 3-6 cm,
+    at least 6 cm apart; heights 15-35 cm): the scenes of bench/hull_timing.py, bench/suite.py's scalability part
+    and the learned SDF's training data (``cobotguard train sdf``)."""
+    out: list[tuple[Obstacle, float]] = []
+    for _ in range(100_000):
+        if len(out) == n:
+            return tuple(o for o, _ in out)
+        h = rng.uniform(0.15, 0.35)
+        p = (rng.uniform(0.3, 0.75), rng.uniform(-0.42, 0.42), h / 2)
+        r = rng.uniform(0.03, 0.06)
+        if any(np.hypot(p[0] - o.position[0], p[1] - o.position[1]) < r + ro + 0.06 for o, ro in out):
+            continue
+        if rng.random() < 0.5:  # a box inside the circle: sides r sqrt(2) at most
+            ob = Obstacle("box", (1.4 * r, rng.uniform(0.7, 1.4) * r, h), p, yaw=float(rng.uniform(-0.8, 0.8)))
+        else:
+            ob = Obstacle("cylinder", (r, h), p)
+        out.append((ob, r))
+    raise RuntimeError(f"could not place {n} obstacles")

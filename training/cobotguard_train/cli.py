@@ -4,6 +4,7 @@
     cobotguard train policy --out-dir runs/policy --perception models/perception.pt --device cuda --budget-min 9
     cobotguard train policy --privileged --out-dir runs/teacher --device cuda --budget-min 9
     cobotguard train distill --teacher runs/teacher/policy.pt --perception models/perception.pt --out-dir runs/distill
+    cobotguard train sdf --out-dir runs/sdf
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ PIPELINES = {
     "perception": ("cobotguard_train.perception.train", "encoder-decoder + safety critic (Section III-D-3)"),
     "policy": ("cobotguard_train.policy.train", "P3O collision-avoidance policy, perception frozen (Section III-D-3)"),
     "distill": ("cobotguard_train.policy.distill", "the deployable policy from a privileged P3O teacher (DAgger)"),
+    "sdf": ("cobotguard_train.sdf.train", "learned per-obstacle SDF (ReDSDF) on hull clusters of sim frames (CPU)"),
 }
 
 

@@ -7,7 +7,8 @@ Euclidean distance outside, the depth to the nearest face inside. The normal ``n
 points from the shape toward the point (the direction the point must move to get away: grad of the distance).
 Obstacles are taken as they are now (``SimWorld.current_obstacles``: ``position`` is the current centre), or
 are convex hulls from the point cloud (:class:`cobotguard.perception.hull.HullObstacle`, moved to now): exact
-distances to their triangles (:func:`hull_distance`).
+distances to their triangles (:func:`hull_distance`), or learned fields (:class:`cobotguard.perception.sdf.
+SdfObstacle`): their model's distance and normal (:func:`cobotguard.perception.sdf.sdf_distances`).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from cobotguard.perception.hull import HullObstacle
+from cobotguard.perception.sdf import SdfObstacle, sdf_distances
 from cobotguard.robot.table import INDY7, TableTop
 from cobotguard.scenario import Obstacle
 
@@ -128,11 +130,16 @@ def table_distance(points: np.ndarray, table: TableTop = INDY7.table) -> tuple[n
     return box_distance(points, (lo + hi) / 2.0, (hi - lo) / 2.0)
 
 
-def scene_distances(points: np.ndarray, obstacles: Sequence[Obstacle | HullObstacle],
+def scene_distances(points: np.ndarray, obstacles: Sequence[Obstacle | HullObstacle | SdfObstacle],
                     table: TableTop | None = INDY7.table) -> tuple[np.ndarray, np.ndarray]:
     """(N, 3) points -> distances (M, N) and normals (M, N, 3) to each of the M shapes: the obstacles in order,
     then the table top (``table=None`` leaves it out)."""
-    parts = [obstacle_distance(points, ob) for ob in obstacles]
+    parts = [None if isinstance(ob, SdfObstacle) else obstacle_distance(points, ob) for ob in obstacles]
+    fields = [ob for ob in obstacles if isinstance(ob, SdfObstacle)]
+    if fields:  # the learned fields in one network call
+        d, n = sdf_distances(points, fields)
+        it = iter(zip(d, n))
+        parts = [next(it) if p is None else p for p in parts]
     if table is not None:
         parts.append(table_distance(points, table))
     n = len(np.asarray(points).reshape(-1, 3))

@@ -3,9 +3,10 @@ both hold the arm on the same inputs (docs/baselines.md), whichever perception t
 
 A baseline holds (no answer) without an obstacle sample, with one older than its ``max_age_s``, with a
 non-finite obstacle, without a goal, or with a goal outside the robot table's goal box. Perception variants
-(:data:`OBSTACLE_INPUTS`): ``ground_truth`` (the sim's obstacles, privileged) or ``hull`` (tracked convex hulls
-from the depth frames, :mod:`cobotguard.perception.tracking`; also held on a frame that could not be used, and
-the hulls are moved along their Kalman velocity from the frame's time to now).
+(:data:`OBSTACLE_INPUTS`): ``ground_truth`` (the sim's obstacles, privileged), ``hull`` (tracked convex hulls
+from the depth frames, :mod:`cobotguard.perception.tracking`) or ``sdf`` (tracked learned fields of the same
+clusters, :mod:`cobotguard.perception.sdf`); the last two are also held on a frame that could not be used, and
+moved along their Kalman velocity from the frame's time to now.
 """
 
 from __future__ import annotations
@@ -16,10 +17,11 @@ from cobotguard.control.observation import Observation
 from cobotguard.geometry import make_T, rpy_to_matrix
 from cobotguard.interface.commands import Goal
 from cobotguard.perception.hull import HullObstacle
+from cobotguard.perception.sdf import SdfObstacle
 from cobotguard.robot.table import RobotTable
 from cobotguard.scenario import Obstacle
 
-OBSTACLE_INPUTS = ("ground_truth", "hull")  # the perception inputs an obstacle baseline can read
+OBSTACLE_INPUTS = ("ground_truth", "hull", "sdf")  # the perception inputs an obstacle baseline can read
 
 
 def fresh_obstacles(obs: Observation, max_age_s: float) -> tuple[Obstacle, ...] | None:
@@ -32,10 +34,12 @@ def fresh_obstacles(obs: Observation, max_age_s: float) -> tuple[Obstacle, ...] 
     return obstacles if all(finite(ob) for ob in obstacles) else None
 
 
-def fresh_hulls(obs: Observation, max_age_s: float) -> tuple[HullObstacle, ...] | None:
-    """The tracked hulls of ``obs`` moved to now along their velocity, or None: none arrived, the newest frame
-    could not be used, it is older than ``max_age_s``, a hull is not finite, or no goal to go to."""
-    h = obs.input("hull")
+def fresh_tracked(obs: Observation, max_age_s: float, key: str = "hull"
+                  ) -> tuple[HullObstacle, ...] | tuple[SdfObstacle, ...] | None:
+    """The tracked obstacles of input ``key`` (``hull``: hulls, ``sdf``: learned fields) moved to now along their
+    velocity, or None: none arrived, the newest frame could not be used, it is older than ``max_age_s``, one is
+    not finite, or no goal to go to."""
+    h = obs.input(key)
     if h is None or not h.value.ok or h.age_s(obs.now_s) > max_age_s or obs.command.goal is None:
         return None
     if not all(ob.finite() for ob in h.value.obstacles):
@@ -77,11 +81,11 @@ class GroundTruthBaseline:
         return T_goal
 
     def inputs(self, obs: Observation, max_age_s: float, hull_max_age_s: float | None = None
-               ) -> tuple[tuple[Obstacle | HullObstacle, ...], object] | None:
+               ) -> tuple[tuple[Obstacle | HullObstacle | SdfObstacle, ...], object] | None:
         """(obstacles now, the goal's :meth:`goal_value`), or None when the baseline must hold this tick;
         ``hull_max_age_s``: the age limit of a hull frame (default ``max_age_s``)."""
-        if self.perception == "hull":
-            obstacles = fresh_hulls(obs, max_age_s if hull_max_age_s is None else hull_max_age_s)
+        if self.perception in ("hull", "sdf"):
+            obstacles = fresh_tracked(obs, max_age_s if hull_max_age_s is None else hull_max_age_s, self.perception)
         else:
             obstacles = fresh_obstacles(obs, max_age_s)
         if obstacles is None:

@@ -27,8 +27,9 @@ from cobotguard.interface.commands import Goal, Tool
 # - latent: the encoder latent (perception/latent);
 # - critic: the safety critic (V_body, V_tool) (perception/critic);
 # - ground_truth: the sim's obstacle poses and shapes (privileged: eval and sim only, never a real robot);
-# - hull: convex hulls clustered from the depth frames, Kalman-tracked (perception.tracking.HullScene).
-PERCEPTION_INPUTS = ("voxels", "occupancy", "latent", "critic", "ground_truth", "hull")
+# - hull: convex hulls clustered from the depth frames, Kalman-tracked (perception.tracking.HullScene);
+# - sdf: learned signed distance fields of the same clusters, Kalman-tracked (perception.sdf.SdfScene).
+PERCEPTION_INPUTS = ("voxels", "occupancy", "latent", "critic", "ground_truth", "hull", "sdf")
 
 
 class UndeclaredInput(LookupError):

@@ -82,6 +82,12 @@ def _mppi_hull(nominal: NominalIk) -> Controller:
     return MppiController(nominal, perception="hull")
 
 
+def _apf_sdf(nominal: NominalIk) -> Controller:
+    from cobotguard.control.apf import ApfController
+
+    return ApfController(nominal, perception="sdf")
+
+
 def _ours(nominal: NominalIk) -> Controller:
     from cobotguard.control.ours import PolicySwitchController
 
@@ -103,9 +109,13 @@ CONTROLLERS: dict[str, ControllerSpec] = {
 
 _HULL = ("tracked convex hulls of the depth frames (Euclidean clusters, scipy ConvexHull, constant-velocity Kalman "
          "filter on the centroids; docs/baselines.md)")
+_SDF = ("learned signed distance fields (ReDSDF, models/sdf.pt) of the depth frames' clusters, Kalman-tracked "
+        "(docs/baselines.md)")
 VARIANTS: dict[str, dict[str, ControllerSpec]] = {
     "apf": {"hull": ControllerSpec("apf", f"artificial potential field (Khatib 1986) on {_HULL}", frozenset({"hull"}),
-                                   _apf_hull)},
+                                   _apf_hull),
+            "sdf": ControllerSpec("apf", f"artificial potential field (Khatib 1986) on {_SDF}", frozenset({"sdf"}),
+                                  _apf_sdf)},
     "mppi": {"hull": ControllerSpec("mppi", f"sampling MPC in the style of STORM on {_HULL}", frozenset({"hull"}),
                                     _mppi_hull)},
 }

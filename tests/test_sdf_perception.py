@@ -1,0 +1,109 @@
+"""The learned-SDF perception variant: clusters of the sim camera's frames as tracked ReDSDF fields
+(perception/sdf.py), their distances in the APF's scene query (control/distance.py), and ``cobotguard eval
+--controller apf --perception sdf`` on it."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+from cobotguard import eval as ev  # noqa: E402
+from cobotguard.control.distance import obstacle_distance, scene_distances  # noqa: E402
+from cobotguard.eval_camera import SimDepthFeed  # noqa: E402
+from cobotguard.learn.sdf import RedSdfNet, SdfConfig, save_sdf_model  # noqa: E402
+from cobotguard.perception.sdf import SdfObstacle, SdfPerception, sdf_distances  # noqa: E402
+from cobotguard.perception.tracking import HullPerception  # noqa: E402
+from cobotguard.scenario import GoalPath, Obstacle, Scenario  # noqa: E402
+from cobotguard.sim.world import SimWorld  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+OBSTACLES = (Obstacle("box", (0.1, 0.1, 0.3), (0.55, 0.25, 0.15)),
+             Obstacle("cylinder", (0.05, 0.25), (0.5, -0.3, 0.125)))
+
+
+@pytest.fixture(scope="module")
+def net():
+    torch.manual_seed(0)
+    return RedSdfNet(SdfConfig()).eval()
+
+
+def _frames(n: int, velocity=(0.0, 0.0, 0.0)):
+    obs = (OBSTACLES[0], Obstacle("cylinder", (0.05, 0.25), (0.5, -0.3, 0.125), velocity=velocity))
+    world = SimWorld(Scenario("sdf_test", 2.0, GoalPath(((0.5, 0.0, 0.5),)), obstacles=obs), seed=0)
+    feed = SimDepthFeed()
+    out = []
+    for k in range(n):
+        world.step(1 / 15)
+        feed.pacer.due_s = 0.0
+        out.append((feed.frame(world, k / 15), world.q.copy()))
+    return world, out
+
+
+def test_each_cluster_becomes_a_tracked_field_with_the_hull_tracks(net):
+    world, frames = _frames(4, velocity=(0.0, 0.2, 0.0))
+    sdf, hull = SdfPerception(net), HullPerception()
+    for f, q in frames:
+        s = sdf.step(f.value, q, world.tool, f.stamp_s)
+        h = hull.step(f.value, q, world.tool, f.stamp_s)
+    assert s.ok and len(s.obstacles) == len(h.obstacles) == 2
+    assert sorted(o.track_id for o in s.obstacles) == sorted(o.track_id for o in h.obstacles) == [0, 1]
+    by_id = {o.track_id: o for o in h.obstacles}
+    for o in s.obstacles:
+        assert o.code.shape == (SdfConfig().code_dim,) and o.net is net and o.finite()
+        # the field's origin is the mean of the cluster's points, a few cm from its hull's centroid
+        assert np.linalg.norm(o.origin - by_id[o.track_id].centroid) < 0.06
+        np.testing.assert_allclose(o.velocity, by_id[o.track_id].velocity)
+    moving = max(s.obstacles, key=lambda o: o.velocity[1])
+    assert moving.velocity[1] > 0.05  # the crossing cylinder's track moves
+    np.testing.assert_allclose(moving.moved(0.5).origin, moving.origin + 0.5 * moving.velocity)
+
+
+def test_an_unusable_frame_is_not_ok(net):
+    world, frames = _frames(1)
+    f = frames[0][0].value
+    q = np.full(6, np.nan)
+    assert not SdfPerception(net).step(f, q, world.tool, 0.0).ok
+
+
+def test_scene_distances_query_the_fields_in_one_call_in_order(net):
+    code = np.zeros(SdfConfig().code_dim, dtype=np.float32)
+    a = SdfObstacle(np.array([0.5, 0.2, 0.2]), code, np.zeros(3), 0.0, 0, net)
+    b = SdfObstacle(np.array([0.4, -0.2, 0.1]), code + 0.1, np.zeros(3), 0.0, 1, net)
+    box = OBSTACLES[0]
+    p = np.random.default_rng(0).uniform([0.2, -0.5, 0.0], [0.8, 0.5, 0.6], (20, 3))
+    d, n = scene_distances(p, [a, box, b], table=None)
+    assert d.shape == (3, 20) and n.shape == (3, 20, 3)
+    d_ab, n_ab = sdf_distances(p, [a, b])
+    np.testing.assert_allclose(d[[0, 2]], d_ab)
+    np.testing.assert_allclose(n[[0, 2]], n_ab)
+    np.testing.assert_allclose(d[1], obstacle_distance(p, box)[0])
+    np.testing.assert_allclose(np.linalg.norm(n_ab, axis=2), 1.0, atol=1e-5)
+
+
+def test_eval_apf_on_the_sdf_perception(net, tmp_path, capsys):
+    model = tmp_path / "sdf.pt"
+    save_sdf_model(model, net, {"iterations": 0})
+    argv = ["--scenario", "free_space", "--controller", "apf", "--perception", "sdf", "--trials", "1",
+            "--sdf-model", str(model)]
+    assert ev.main(argv) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["perception"] == ["sdf"] and report["hull"]["model"]["path"] == str(model)
+    assert report["trials"] == 1 and report["success_rate"] == 1.0  # no obstacle: the APF reaches the goal
+    missing = ["--scenario", "free_space", "--controller", "apf", "--perception", "sdf", "--sdf-model",
+               str(tmp_path / "none.pt")]
+    assert ev.main(missing) == 2 and "train sdf" in capsys.readouterr().err
+    assert ev.main([*argv, "--realtime"]) == 2  # no service carries the fields on the bus
+
+
+@pytest.mark.slow
+def test_the_shipped_field_keeps_apf_off_the_static_box():
+    model = ROOT / "models" / "sdf.pt"
+    if not model.is_file():
+        pytest.skip("models/sdf.pt is not shipped in this checkout")
+    report = ev.evaluate(ev.EvalArgs(scenario=("static_center",), controller="apf", perception="sdf", trials=2,
+                                     seed=1000, sdf_model=model))
+    assert report["collision_rate"] == 0.0, report
