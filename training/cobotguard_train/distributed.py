@@ -109,6 +109,14 @@ def wrap(module: torch.nn.Module, d: Dist) -> torch.nn.Module:
     return torch.nn.parallel.DistributedDataParallel(module, device_ids=ids, broadcast_buffers=False)
 
 
-def teardown() -> None:
+def teardown(ok: bool = True) -> None:
+    """Leave the process group. ``ok`` (the run ended normally on this rank): first a barrier, so that no rank
+    destroys its gloo group while a peer still has work in flight: a rank that left early was seen to abort at
+    exit under load ("terminate called without an active exception", SIGABRT, tests/test_train_ddp.py). After
+    an error no barrier: the other ranks may never reach it (they end on their own collective's timeout)."""
     if dist.is_available() and dist.is_initialized():
-        dist.destroy_process_group()
+        try:
+            if ok:
+                dist.barrier()
+        finally:
+            dist.destroy_process_group()

@@ -384,8 +384,10 @@ def main(argv: list[str] | None = None) -> int:
     cfg = tyro.cli(PolicyTrainConfig, args=argv, prog="cobotguard train policy")
     try:
         row = train(cfg)  # progress and files from rank 0 alone (run_chunk)
-    finally:
-        teardown()
+    except BaseException:
+        teardown(ok=False)
+        raise
+    teardown()
     if os.environ.get("RANK", "0") == "0":
         print(json.dumps(row))
     return 0

@@ -10,7 +10,7 @@ validation when ``s % val_every == 0``.
 
 Per iteration: ``batch_clusters`` training clusters, each with ``SDF_POINTS`` points drawn afresh from all its
 observed points (``sample_cluster``: an augmentation the fixed stored draw would not give) and ``batch_queries``
-of its stored query points. Loss (LEARNING-NOTES, ReDSDF):
+of its stored query points. Loss (ReDSDF, Liu et al. 2022; docs/baselines.md):
 
     L = mean((d - d*)^2) / unit^2  +  w_n mean_{|d*| < near}(1 - cos(grad d, n*))  +  w_rho mean(rho)
 
