@@ -17,9 +17,8 @@ from cobotguard.robot.table import INDY7
 from conftest import wait_until
 
 pytest.importorskip("neuromeka", reason="the bridge extra (make setup) is not installed")
-from cobotguard.eval_live import loopback_host  # noqa: E402
 from cobotguard.hardware.dcp import DcpLink  # noqa: E402
-from cobotguard.hardware.fake_indy7 import FakeIndy7  # noqa: E402
+from cobotguard.hardware.fake_indy7 import FakeIndy7, loopback_host  # noqa: E402
 from cobotguard_services.sim.main import SimConfig, SimNode, WorldArm  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

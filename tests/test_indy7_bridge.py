@@ -4,7 +4,6 @@ package's own servicers); the service over a real router with ik driving the fak
 from __future__ import annotations
 
 import json
-import random
 import threading
 import time
 
@@ -201,16 +200,11 @@ def test_config_is_validated():
 # ------------------------------------------------------------------ IndyDCP3 against the fake controller
 pytest.importorskip("neuromeka", reason="the bridge extra (make setup) is not installed")
 from cobotguard.hardware.dcp import DcpLink  # noqa: E402
-from cobotguard.hardware.fake_indy7 import FakeIndy7  # noqa: E402
-
-
-def _host() -> str:
-    """A loopback address of its own (IndyDCP3's ports are fixed; 127.0.0.0/8 is all loopback on Linux)."""
-    return f"127.{random.randint(1, 250)}.{random.randint(1, 250)}.{random.randint(2, 250)}"
+from cobotguard.hardware.fake_indy7 import FakeIndy7, loopback_host  # noqa: E402
 
 
 def test_indydcp3_client_against_the_fake_controller():
-    host = _host()
+    host = loopback_host()
     with FakeIndy7(host, q0_deg=[10, -20, 30, -40, 50, -60]) as fake:
         link = DcpLink(host, 0, timeout_s=0.04)
         try:
@@ -252,7 +246,7 @@ class Events:
 @pytest.fixture(scope="module")
 def real(bus, session):
     """router + ik + indy7_bridge, the fake controller in this process on a loopback address of its own."""
-    host = _host()
+    host = loopback_host()
     fake = FakeIndy7(host).start()
     state = {"fake": fake, "host": host, "js": None}
     ev = Events(session, bus.keys)
@@ -447,6 +441,7 @@ def test_the_bridge_and_fake_controller_clis_run():
     r = subprocess.run([sys.executable, "-m", "cobotguard.cli", "indy7_bridge", "--vel-ratio", "2"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode != 0 and "vel_ratio" in r.stdout + r.stderr
-    r = subprocess.run([sys.executable, "-m", "cobotguard.hardware.fake_indy7", "--host", _host(), "--seconds", "0.2"],
+    r = subprocess.run([sys.executable, "-m", "cobotguard.hardware.fake_indy7", "--host", loopback_host(),
+                        "--seconds", "0.2"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "served 0 calls" in r.stdout, r.stderr

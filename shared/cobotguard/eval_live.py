@@ -22,28 +22,24 @@ from __future__ import annotations
 
 import json
 import os
-import random
 import tempfile
 import time
 from pathlib import Path
 
 from cobotguard.bus import BusConfig, command_publisher, open_session, query_json, wait_matching
 from cobotguard.control import registry
-from cobotguard.launch import free_port, start_service
+from cobotguard.graph import by_name
+from cobotguard.hardware.fake_indy7 import loopback_host
+from cobotguard.launch import free_port, launch_args, start_service
 from cobotguard.scenario import Scenario
 from cobotguard.tools.play import stream_goal_path
 
 LIVE_SERVICES = ("router", "sim", "ik")
 STACK_SERVICES = ("perception", "policy")  # beside them for a controller that requires the policy
 ARM_SERVICES = {"sim": ("sim",), "fake": ("fake_indy7", "indy7_bridge")}  # in place of the sim, by arm
-# The bridge beside the sim and the whole stack on one loaded machine: docs/real_robot.md (as launch --arm fake)
-FAKE_BRIDGE_ARGS = ("--rpc-timeout-s", "0.25", "--max-gap-ticks", "10")
-
-
-def loopback_host() -> str:
-    """A loopback address of its own for a fake controller (IndyDCP3's ports are fixed; 127.0.0.0/8 is all
-    loopback on Linux)."""
-    return f"127.{random.randint(1, 250)}.{random.randint(1, 250)}.{random.randint(2, 250)}"
+# The bridge beside the sim and the whole stack on one loaded machine, as `cobotguard launch --arm fake` runs it
+# (the graph's NodeSpec.launch_args_with; docs/real_robot.md)
+FAKE_BRIDGE_ARGS = tuple(launch_args([by_name("fake_indy7"), by_name("indy7_bridge")])["indy7_bridge"])
 
 
 class LiveSystem:

@@ -17,6 +17,7 @@ What it records for the tests: ``calls`` (method names in order), ``moves`` (eve
 
 from __future__ import annotations
 
+import random
 import threading
 import time
 from collections.abc import Sequence
@@ -30,6 +31,12 @@ from cobotguard.robot.table import INDY7
 
 # IndyDCP3's ports (port set 0; set 1 adds 10000): the two services the bridge uses.
 CONTROL_PORT, RTDE_PORT = 20001, 20004
+
+
+def loopback_host() -> str:
+    """A loopback address of its own for a fake controller (IndyDCP3's ports are fixed, so two fakes on one host
+    need two addresses; 127.0.0.0/8 is all loopback on Linux)."""
+    return f"127.{random.randint(1, 250)}.{random.randint(1, 250)}.{random.randint(2, 250)}"
 
 
 class ArmModel(Protocol):
@@ -160,8 +167,9 @@ class FakeIndy7:
             def StartTeleOp(self, request, context):
                 fake._answer("StartTeleOp")
                 with fake.lock:
-                    if fake._op_state() not in ("OP_IDLE", "TELE_OP"):
-                        return common.Response(code=1, msg=f"cannot start teleop in {fake._op_state()}")
+                    state = fake._op_state()
+                    if state not in ("OP_IDLE", "TELE_OP"):
+                        return common.Response(code=1, msg=f"cannot start teleop in {state}")
                     fake.teleop = True
                     fake.methods.append(int(request.method))
                     fake.arm.hold()
@@ -182,8 +190,8 @@ class FakeIndy7:
                     if not fake.teleop:
                         fake.moves_outside_teleop += 1
                         return common.Response(code=1, msg="not in teleop")
-                    if fake._op_state() != "TELE_OP":
-                        return common.Response(code=1, msg=f"not moving in {fake._op_state()}")
+                    if (state := fake._op_state()) != "TELE_OP":
+                        return common.Response(code=1, msg=f"not moving in {state}")
                     refused = fake.arm.track(np.asarray(request.jpos, dtype=np.float64) / DEG_PER_RAD,
                                              float(request.vel_ratio))
                     if refused is not None:

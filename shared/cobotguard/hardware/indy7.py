@@ -217,9 +217,10 @@ class Indy7Bridge:
         return TickOutput(q, qd, tracked.copy(), tuple(events))
 
     def forward(self, now_s: float, command: Command) -> tuple[tuple[str, str, str], ...]:
-        """A command that arrived between ticks: judged and sent now, by the tick's rules, if the last reading was
-        ready and the bridge is not faulted (else it waits for the tick, where the fault rules apply). It counts
-        as the tick's accepted command for the gap rule. Returns the events."""
+        """A command that arrived between ticks: judged and sent now, by the tick's rules, if the bridge is armed,
+        not faulted and its last reading was ready; else dropped, as a tick drops it then (a not-ready robot
+        faults at the next tick). An accepted one counts as the period's command for the gap rule, a refused one
+        is left to the next tick to count. Returns the events."""
         events: list[tuple[str, str, str]] = []
         if self.ready and self.state != "faulted" and self.q_rad is not None and self.armed:
             self._forward(now_s, command, self.q_rad, events, between_ticks=True)
