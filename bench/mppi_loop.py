@@ -17,12 +17,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import tyro
+from cobotguard.bench.commands import scenario_command
 from cobotguard.control.apf import Apf, ApfConfig
 from cobotguard.control.distance import scene_distances
 from cobotguard.control.mppi import MppiConfig, MppiController
-from cobotguard.control.observation import CommandState, ObservationBuilder, Stamped
+from cobotguard.control.observation import ObservationBuilder, Stamped
 from cobotguard.control.pipeline import make_pipeline
-from cobotguard.interface.commands import Goal
 from cobotguard.scenario import load_scenario
 from tune_apf import parse_grid, replace_field
 
@@ -49,10 +49,11 @@ def main(args: LoopArgs) -> None:
         ticks, t0 = int(round(sc.duration_s / cfg.step_s)), time.perf_counter()
         for k in range(ticks):
             t = k * cfg.step_s
-            p, rpy = sc.goal_path.target_at(t)
+            command = scenario_command(sc, t)
+            p = np.asarray(command.goal.position)
             now = tuple(dataclasses.replace(ob, position=tuple(ob.position_at(t))) for ob in sc.obstacles)
-            obs = build.build(t, CommandState(Goal(tuple(map(float, p)), tuple(map(float, rpy))), sc.mode, sc.tool),
-                              Stamped((q, None), t), sources={"ground_truth": lambda now=now, t=t: Stamped(now, t)})
+            obs = build.build(t, command, Stamped((q, None), t),
+                              sources={"ground_truth": lambda now=now, t=t: Stamped(now, t)})
             q_next = ctl.act(obs, q)
             q = q if q_next is None else q_next
             T, _, T_tcp, _ = kin.link_jacobians(q)

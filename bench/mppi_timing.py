@@ -18,9 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from cobotguard.bench.commands import scenario_command
 from cobotguard.control.mppi import MppiConfig, MppiController
-from cobotguard.control.observation import CommandState, ObservationBuilder, Stamped
-from cobotguard.interface.commands import Goal
+from cobotguard.control.observation import ObservationBuilder, Stamped
 from cobotguard.robot.table import INDY7
 from cobotguard.scenario import load_scenario
 
@@ -53,8 +53,7 @@ def time_ticks(cfg: MppiConfig, scenario: str, ticks: int, warmup: int) -> np.nd
     velocity each tick) toward its last waypoint, in its mode and tool."""
     sc = load_scenario(scenario)
     ctl = MppiController(_Period(), cfg)  # type: ignore[arg-type]
-    p, rpy = sc.goal_path.final_target()
-    command = CommandState(Goal(tuple(map(float, p)), tuple(map(float, rpy))), sc.mode, sc.tool)
+    command = scenario_command(sc)
     build = ObservationBuilder(ctl.needs)
     q = np.asarray(sc.q0_rad, dtype=float)
     out = []

@@ -11,9 +11,11 @@ Parts, each also runs alone (``--only``); every figure beside a baseline measure
   ``cobotguard eval`` runs it (``cobotguard.eval.evaluate``). Rows (``ROWS``): nominal, ground truth + APF / MPPI,
   convex hull + APF / MPPI, learned SDF + APF (``models/sdf.pt``), ours. Success and body collision with 95 % Wilson
   intervals, the paper's figures beside. Learned SDF + MPPI is not implemented (listed as such).
-- ``table2-live``: the same in real time on the live services (``--realtime``: a late answer is late), for the
-  rows the bus can carry (nominal, ours), and ours through the Indy7 bridge and the fake controller (``--arm
-  fake``, the real robot's data path).
+- ``table2-live``: the same in real time on the live services (``--realtime``: a late answer is late), every
+  implemented row (the ik reads a baseline's ground truth from ``sim/obstacles`` and runs its hull / SDF perception
+  on ``sensor/depth``; MPPI at 4000 samples on this CPU is far slower than a 50 Hz tick, so its rows show what that
+  costs live), and ours through the Indy7 bridge and the fake controller (``--arm fake``, the real robot's data
+  path).
 - ``timing``: per-tick cost of ours' stack (camera frame -> voxels -> network -> policy, in-process) and of MPPI
   at the paper's 4000 samples, on the same scene in the same run, and their ratio (issue goal: MPPI >= 10x ours).
 - ``scalability``: per-frame cost against the number of obstacles (1-10) of the convex-hull perception and of ours'
@@ -53,11 +55,11 @@ class Row:
 
 ROWS = (
     Row("nominal", "nominal (differential IK)", "nominal", live=True),
-    Row("gt-apf", "ground truth + APF", "apf", "ground_truth"),
-    Row("gt-mppi", "ground truth + MPPI", "mppi", "ground_truth"),
-    Row("hull-apf", "convex hull + APF", "apf", "hull"),
-    Row("hull-mppi", "convex hull + MPPI", "mppi", "hull"),
-    Row("sdf-apf", "learned SDF + APF", "apf", "sdf"),
+    Row("gt-apf", "ground truth + APF", "apf", "ground_truth", live=True),
+    Row("gt-mppi", "ground truth + MPPI", "mppi", "ground_truth", live=True),
+    Row("hull-apf", "convex hull + APF", "apf", "hull", live=True),
+    Row("hull-mppi", "convex hull + MPPI", "mppi", "hull", live=True),
+    Row("sdf-apf", "learned SDF + APF", "apf", "sdf", live=True),
     Row("sdf-mppi", "learned SDF + MPPI", "mppi", implemented=False),
     Row("ours", "ours (occupancy grid, RL + IK)", "ours", live=True),
 )
@@ -127,18 +129,11 @@ def _stack():
     return DeployedStack(StackConfig(Path("models/perception.pt"), Path("models/policy.pt")), 1.0 / CONTROL_HZ)
 
 
-def _command(sc):
-    from cobotguard.control.observation import CommandState
-    from cobotguard.interface.commands import Goal
-
-    p, rpy = sc.goal_path.final_target()
-    return CommandState(Goal(tuple(map(float, p)), tuple(map(float, rpy))), sc.mode, sc.tool)
-
-
 def timing(ticks: int, mppi_samples: int, scenario: str = "crossing_0.2") -> dict:
     """Per control tick on ``scenario``'s scene, one thread each, one after the other in this process: ours' stack
     with a new depth frame every tick (the worst tick: render, voxelize, encoder, head, policy) and without the
     render, and MPPI's ``act`` (sampling, rollouts, costs, update; ground-truth obstacles, so no perception)."""
+    from cobotguard.bench.commands import scenario_command
     from cobotguard.control.mppi import MppiConfig
     from cobotguard.eval import CONTROL_HZ
     from cobotguard.scenario import load_scenario
@@ -146,7 +141,7 @@ def timing(ticks: int, mppi_samples: int, scenario: str = "crossing_0.2") -> dic
     from mppi_timing import time_ticks
 
     sc = load_scenario(scenario)
-    world, stack, command = SimWorld(sc, seed=0), _stack(), _command(sc)
+    world, stack, command = SimWorld(sc, seed=0), _stack(), scenario_command(sc)
     whole, render = [], []
     for k in range(ticks + 3):
         stack.feed.pacer.due_s = 0.0  # a new frame every tick
@@ -183,6 +178,7 @@ def scalability(obstacles: list[int], frames: int) -> list[dict]:
     """Per frame, on the same rendered frames of ``n`` obstacles (``bench/hull_timing.py``'s scenes, the arm still):
     the hull pipeline's step against ours' perception step on them (voxelize + encoder + head). Rendering is not
     timed."""
+    from cobotguard.bench.commands import scenario_command
     from cobotguard.control.observation import Stamped
     from cobotguard.eval_camera import EPOCH_NS
     from cobotguard.perception.core import PerceptionInputs
@@ -195,7 +191,7 @@ def scalability(obstacles: list[int], frames: int) -> list[dict]:
     for n in obstacles:
         sc = Scenario(f"scalability_{n}", 1.0, GoalPath(((0.5, 0.0, 0.5),)),
                       obstacles=random_upright_obstacles(n, np.random.default_rng([0, n])))
-        world, command = SimWorld(sc, seed=0), _command(sc)
+        world, command = SimWorld(sc, seed=0), scenario_command(sc)
         rendered = []
         for k in range(frames + 3):
             stack.feed.pacer.due_s = 0.0

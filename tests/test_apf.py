@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 from cobotguard import eval as ev
+from cobotguard.bus import query_json
 from cobotguard.control import registry
 from cobotguard.control.apf import Apf, ApfConfig, firas, point_jacobians
 from cobotguard.control.distance import box_distance, cylinder_distance, scene_distances
@@ -162,6 +163,94 @@ def test_cli_eval_runs_apf(capsys):
     assert report["success_rate"] == 1.0 and report["collision_rate"] == 0.0
 
 
-def test_realtime_eval_refuses_apf_without_ground_truth_on_the_bus(capsys):
-    assert ev.main(["--scenario", "free_space", "--controller", "apf", "--realtime"]) == 2
-    assert "ground truth" in capsys.readouterr().err
+def test_apf_on_the_bus_moves_on_the_sims_obstacles_and_holds_without_them(bus, session):
+    """ik --controller apf over a real router: the test publishes the joint state and, as the sim does,
+    ``sim/obstacles``. Without that stream the ik holds; with it, APF drives; stopped, or turned bad (NaN, an
+    unknown shape), the ik holds again within the 0.1 s age limit, each bad message an error event."""
+    import json
+    import threading
+    import time
+
+    from cobotguard.interface import messages as M
+    from conftest import put_json, wait_alive, wait_until
+
+    keys = bus.keys
+    sc = load_scenario("static_center")
+    q0 = np.asarray(sc.q0_rad, dtype=float)
+    state = {"obstacles": None}  # None: not published; bytes: this payload every tick
+    cmds, events, lock, stop = [], [], threading.Lock(), threading.Event()
+
+    def on_cmd(sample):
+        m = M.decode_stream("joint_command", sample.payload.to_bytes())
+        with lock:
+            cmds.append((time.monotonic(), m.controller, np.asarray(m.q_rad)))
+
+    def on_event(sample):
+        with lock:
+            events.append((time.monotonic(), json.loads(sample.payload.to_bytes())))
+
+    def feed():
+        seq = 0
+        while not stop.is_set():
+            js = M.JointState()
+            js.q_rad[:] = q0.tolist()
+            session.put(keys.joint_state, M.stamp(js, seq).SerializeToString())
+            if state["obstacles"] is not None:
+                session.put(keys.sim_obstacles, state["obstacles"])
+            seq += 1
+            time.sleep(0.02)
+
+    subs = [session.declare_subscriber(keys.joint_command, on_cmd), session.declare_subscriber(keys.events, on_event)]
+    bus.start("ik", "--controller", "apf")
+    thread = threading.Thread(target=feed, daemon=True)
+    thread.start()
+
+    def controllers_since(t: float) -> set[str]:
+        with lock:
+            return {c for ts, c, _ in cmds if ts >= t}
+
+    def settled(t: float, want: str, s: float = 0.5) -> bool:
+        time.sleep(s)
+        return controllers_since(t + 0.25) == {want}
+
+    try:
+        wait_alive(session, keys, ["ik"], timeout_s=30)
+        put_json(session, keys.goal, {"position": [0.5, -0.3, 0.3], "rpy": [math.pi, 0.0, math.pi]})
+        t = time.monotonic()
+        assert settled(t, "hold"), controllers_since(t)  # no ground truth on the bus: no APF answer
+        box = Obstacle("box", (0.1, 0.1, 0.3), (0.45, 0.35, 0.15))
+        state["obstacles"] = M.stamp(M.obstacles_message([box]), 1).SerializeToString()
+        t = time.monotonic()
+        wait_until(lambda: "apf" in controllers_since(t), 5, what="APF driving on sim/obstacles")
+        wait_until(lambda: len([1 for ts, c, _ in cmds if ts >= t and c == "apf"]) > 10, 5, what="APF commands")
+        with lock:
+            moved = [q for ts, c, q in cmds if ts >= t and c == "apf"]
+        assert np.abs(moved[-1] - q0).max() > 1e-3  # toward the goal
+        nan = M.Obstacles()
+        nan.obstacles.add(shape="box", size_m=[0.1, 0.1, 0.3], position_m=[float("nan"), 0.0, 0.1],
+                          velocity_m_s=[0.0, 0.0, 0.0])
+        sphere = M.Obstacles()
+        sphere.obstacles.add(shape="sphere", size_m=[0.1], position_m=[0.5, 0.0, 0.1], velocity_m_s=[0.0, 0.0, 0.0])
+        for payload, what in ((None, "stopped"), (nan.SerializeToString(), "non-finite"),
+                              (sphere.SerializeToString(), "unknown")):
+            state["obstacles"] = payload
+            t = time.monotonic()
+            assert settled(t, "hold"), (what, controllers_since(t))
+            with lock:
+                held = [q for ts, c, q in cmds if ts >= t + 0.25]
+            assert np.ptp(np.stack(held), axis=0).max() < 1e-12, what  # not one joint moved
+            if payload is not None:
+                with lock:
+                    bad = [e for ts, e in events if ts >= t and e.get("kind") == "bad_sim_obstacles"]
+                assert bad and bad[0]["level"] == "error" and what in bad[0]["message"], (what, bad[:1])
+            state["obstacles"] = M.stamp(M.obstacles_message([box]), 1).SerializeToString()  # good again
+            t_good = time.monotonic()
+            wait_until(lambda t_good=t_good: "apf" in controllers_since(t_good), 5, what=f"APF again after {what}")
+        st = query_json(session, keys.status, timeout_s=3.0)
+        assert st["controller_name"] == "apf" and st["perception"] == "ground_truth"
+    finally:
+        stop.set()
+        thread.join(timeout=2)
+        for sub in subs:
+            sub.undeclare()
+        bus.stop("ik")

@@ -4,8 +4,9 @@ A scene has a ground-truth camera (the table's nominal mounting moved by ~40 mm 
 (T_flange_marker, 15 mm off the flange centre, turned 29 deg). For random joint vectors within the limits that
 put the marker in view and facing the camera, the flange pose comes from our FK and the image is rendered by
 warping cv2.aruco's marker (with its white margin) into the camera with the true intrinsics (a homography of
-the paper's corners, 2x supersampled and area-averaged, then blur and noise). The pipeline then runs from the
-images, as on the robot.
+the paper's corners, 2x supersampled and area-averaged, then blur and noise; ``hardware/calibration_synth.py``,
+which ``bench/calibration_noise.py`` sweeps over noise levels). The pipeline then runs from the images, as on
+the robot.
 """
 
 from __future__ import annotations
@@ -14,13 +15,13 @@ import json
 import logging
 import re
 import sys
+from pathlib import Path
 from types import SimpleNamespace
 
 import cv2
 import numpy as np
 import pytest
 from cobotguard import cli
-from cobotguard.control.kinematics import ArmKinematics
 from cobotguard.geometry import make_T, rpy_to_matrix
 from cobotguard.hardware import calibration as cal
 from cobotguard.hardware.calibration_capture import (
@@ -31,87 +32,19 @@ from cobotguard.hardware.calibration_capture import (
     suggest_goals,
 )
 from cobotguard.hardware.calibration_samples import load_samples, save_sample
+from cobotguard.hardware.calibration_synth import SyntheticCell, pose_errors
 from cobotguard.hardware.extrinsics import CameraExtrinsics
 from cobotguard.robot.kinematics import link_transforms
 from cobotguard.robot.table import INDY7
 from cobotguard.tools.calibrate_capture import run_capture
 
-# The D435's infrared 1 stream at 1280x720 (87 deg HFOV: fx ~ 674 px; a round 640 here)
-INTR = cal.Intrinsics(1280, 720, 640.0, 640.0, 639.5, 359.5)
-MARKER = cal.MarkerSpec("DICT_4X4_50", 7, 0.10)
+# The scene's truth and renderer (hardware/calibration_synth.py, shared with bench/calibration_noise.py)
+CELL = SyntheticCell.default()
+INTR, MARKER, T_BASE_CAM, T_FLANGE_MARKER = CELL.intr, CELL.marker, CELL.T_base_cam, CELL.T_flange_marker
 _cam = INDY7.camera
-T_BASE_CAM = make_T(_cam.R_base_cam() @ rpy_to_matrix((0.03, -0.02, 0.025)),
-                    np.asarray(_cam.position_m) + [0.03, -0.02, 0.015])
-T_FLANGE_MARKER = make_T(rpy_to_matrix((0.03, -0.02, 0.5)), (0.012, -0.008, 0.004))
-KIN = ArmKinematics()
-
-
-def truth_T_cam_marker(q) -> np.ndarray:
-    return np.linalg.inv(T_BASE_CAM) @ KIN.fk(q) @ T_FLANGE_MARKER
-
-
-def project(T_cam_marker, points=None) -> np.ndarray:
-    pts = MARKER.object_points() if points is None else points
-    uv, _ = cv2.projectPoints(pts, cv2.Rodrigues(T_cam_marker[:3, :3])[0], T_cam_marker[:3, 3], INTR.K(), None)
-    return uv.reshape(-1, 2)
-
-
-def render(T_cam_marker, rng, noise=2.0, blur=0.8, ss=2) -> np.ndarray:
-    """(720, 1280) uint8 infrared-like image of the marker (black square + 60/300 white margin) on grey."""
-    side, margin = 300, 60
-    tex = cv2.aruco.generateImageMarker(MARKER.aruco_dictionary(), MARKER.marker_id, side, borderBits=1)
-    tex = cv2.copyMakeBorder(tex, margin, margin, margin, margin, cv2.BORDER_CONSTANT, value=255)
-    n = tex.shape[0]
-    k = n / side * MARKER.size_m / 2  # the paper's half side [m]
-    paper = np.array([[-k, k, 0], [k, k, 0], [k, -k, 0], [-k, -k, 0]])
-    K = INTR.K().copy()  # the supersampled camera: pixel u's centre is at ss * u + (ss - 1) / 2 there
-    K[:2, :2] *= ss
-    K[0, 2], K[1, 2] = (INTR.cx + 0.5) * ss - 0.5, (INTR.cy + 0.5) * ss - 0.5
-    dst, _ = cv2.projectPoints(paper, cv2.Rodrigues(T_cam_marker[:3, :3])[0], T_cam_marker[:3, 3], K, None)
-    src = np.array([[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]], np.float32)
-    H = cv2.getPerspectiveTransform(src, dst.reshape(4, 2).astype(np.float32))
-    size = (INTR.width_px * ss, INTR.height_px * ss)
-    warped = cv2.warpPerspective(tex, H, size, flags=cv2.INTER_LINEAR).astype(float)
-    mask = cv2.warpPerspective(np.full_like(tex, 255), H, size, flags=cv2.INTER_LINEAR).astype(float) / 255
-    img = 90.0 * (1 - mask) + warped * mask
-    img = cv2.resize(img, (INTR.width_px, INTR.height_px), interpolation=cv2.INTER_AREA)
-    if blur:
-        img = cv2.GaussianBlur(img, (0, 0), blur)
-    return np.clip(img + rng.normal(0.0, noise, img.shape), 0, 255).astype(np.uint8)
-
-
-def visible(q) -> bool:
-    """The marker in front of the camera at 0.5-1.8 m, facing it within 50 deg, its paper inside the image;
-    the flange above the table and no link frame below it."""
-    T_cm = truth_T_cam_marker(q)
-    p = T_cm[:3, 3]
-    if not 0.5 < p[2] < 1.8 or -T_cm[:3, 2] @ (p / np.linalg.norm(p)) < np.cos(np.radians(50)):
-        return False
-    if KIN.fk(q)[2, 3] < 0.15 or min(T[2, 3] for T in link_transforms(q).values()) < 0.0:
-        return False
-    uv = project(T_cm, MARKER.object_points() * 1.5)
-    return uv.min() > 10 and uv[:, 0].max() < INTR.width_px - 10 and uv[:, 1].max() < INTR.height_px - 10
-
-
-def random_poses(rng, n) -> np.ndarray:
-    lo, hi = INDY7.lower_rad + 0.1, INDY7.upper_rad - 0.1
-    out = []
-    while len(out) < n:
-        q = rng.uniform(lo, hi)
-        if visible(q):
-            out.append(q)
-    return np.array(out)
-
-
-def errors(T_est, T_true) -> tuple[float, float]:
-    """(position error [mm], rotation error [deg])."""
-    dr = cv2.Rodrigues(T_est[:3, :3].T @ T_true[:3, :3])[0]
-    return float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]) * 1000), float(np.degrees(np.linalg.norm(dr)))
-
-
-def observations(qs) -> list[cal.Observation]:
-    """Exact corners (no image) for the checks that do not need one."""
-    return [cal.Observation(f"p{i}", q, project(truth_T_cam_marker(q))) for i, q in enumerate(qs)]
+KIN = CELL.kin
+truth_T_cam_marker, project, render = CELL.T_cam_marker, CELL.project, CELL.render
+random_poses, observations, errors = CELL.random_poses, CELL.observations, pose_errors
 
 
 @pytest.fixture(scope="module")
@@ -373,3 +306,19 @@ def test_capture_manual_mode_and_no_joint_state(tmp_path):
     arm.latest = lambda: None
     with pytest.raises(RuntimeError, match="no joint state"):
         run_capture(camera, arm, tmp_path, MARKER, None, clock=lambda: now[0], sleep=sleep, prompt=prompt)
+
+
+def test_noise_bench_writes_its_table(tmp_path, capsys):
+    """bench/calibration_noise.py (docs/real_robot.md's noise table) at its smallest: one scene, two levels."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    import calibration_noise
+
+    out = tmp_path / "noise.json"
+    assert calibration_noise.main(["--scenes", "1", "--levels", "0:0", "12:1.5", "--json", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["command"].startswith("bench/calibration_noise.py --scenes 1")
+    clean, heavy = rep["summary"]
+    assert (clean["noise"], heavy["noise"], clean["scenes"], clean["refused"]) == (0.0, 12.0, 1, 0)
+    assert clean["cam_mm"]["median"] < 2.0 and clean["rms_px"]["median"] < heavy["rms_px"]["median"] < 1.5
+    table = out.with_suffix(".md").read_text()
+    assert "| 12, 1.5 px |" in table and table.split("\n\n", 2)[2] in capsys.readouterr().out

@@ -197,6 +197,38 @@ def test_stream_limits():
                 M.decode_stream("latent", lat.SerializeToString())
 
 
+def _obstacles(**over) -> bytes:
+    o = {"shape": "box", "size_m": [0.1, 0.2, 0.3], "position_m": [0.5, 0.0, 0.2], "velocity_m_s": [0.0, 0.2, 0.0],
+         "yaw_rad": 0.3, **over}
+    m = M.Obstacles()
+    m.obstacles.add(**o)
+    return m.SerializeToString()
+
+
+def test_the_obstacle_stream_round_trips_and_refuses_what_no_scenario_could_hold():
+    from cobotguard.scenario import SCENARIO_MAX_OBSTACLES, Obstacle
+
+    obs = (Obstacle("box", (0.1, 0.2, 0.3), (0.5, 0.1, 0.2), (0.0, 0.2, 0.0), 0.3),
+           Obstacle("cylinder", (0.05, 0.4), (0.5, -0.3, 0.2)))
+    payload = M.stamp(M.obstacles_message(obs, 1.5), 1).SerializeToString()
+    assert M.obstacles_from_message(M.decode_stream("sim_obstacles", payload)) == obs
+    far = M.obstacles_from_message(M.decode_stream("sim_obstacles", _obstacles(position_m=[4.0, 0.0, 0.2])))
+    assert far[0].position == (4.0, 0.0, 0.2)  # a moving obstacle may leave a scenario's bounds: still the world
+    for over, reason in (({"position_m": [float("nan"), 0.0, 0.2]}, "non-finite"),
+                         ({"position_m": [0.5, 0.0]}, "expected 3 values"),
+                         ({"position_m": [1e6, 0.0, 0.0]}, "from the base"),
+                         ({"velocity_m_s": [0.0, 9.0, 0.0]}, "speed"),
+                         ({"size_m": [0.1, 0.2]}, "size must be 3 numbers"),
+                         ({"size_m": [0.1, -0.2, 0.3]}, "size must be"),
+                         ({"shape": "sphere"}, "unknown"),
+                         ({"yaw_rad": float("inf")}, "non-finite")):
+        with pytest.raises(M.DecodeError, match=reason):
+            M.obstacles_from_message(M.decode_stream("sim_obstacles", _obstacles(**over)))
+    many = M.obstacles_message([obs[1]] * (SCENARIO_MAX_OBSTACLES + 1)).SerializeToString()
+    with pytest.raises(M.DecodeError, match="at most"):
+        M.obstacles_from_message(M.decode_stream("sim_obstacles", many))
+
+
 def test_event_messages_are_cut_to_fit_the_events_limit():
     ev = json.loads(event("ik", "error", "rejected_command", "x" * 100_000))
     assert len(ev["message"]) == EVENT_MESSAGE_MAX_CHARS
@@ -239,7 +271,7 @@ def test_scenario_parser_raises_only_scenario_errors(value, field):
 
 @FUZZ
 @given(attr=st.sampled_from(["joint_state", "joint_command", "policy_target", "critic", "depth", "voxels",
-                             "occupancy", "latent"]), payload=st.binary(max_size=300))
+                             "occupancy", "latent", "sim_obstacles"]), payload=st.binary(max_size=300))
 def test_stream_decoders_raise_only_decode_errors(attr, payload):
     try:
         M.decode_stream(attr, payload)

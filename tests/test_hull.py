@@ -265,7 +265,46 @@ def test_eval_apf_on_hulls_moves_and_reports_its_perception(tmp_path, capsys):
     assert report["hull"]["tracker"]["max_misses"] == TrackerConfig().max_misses
     assert report["active_share"]["apf"] > 0.9 and report["collision_rate"] == 0.0
     assert report["detail"][0]["final_error_m"] < 0.65  # it moved toward the end of the path (0.7 m from its start)
-    assert ev.main(["--scenario", "free_space", "--controller", "apf", "--perception", "hull", "--realtime"]) == 2
-    assert "hull" in capsys.readouterr().err
     with pytest.raises(ValueError, match="no perception 'hull'"):
         ev.EvalArgs(controller="nominal", perception="hull")
+    # the same on the live services: the ik runs the tracked perception on sensor/depth (perception.tracked_input)
+    assert ev.main(["--scenario", str(text), "--controller", "apf", "--perception", "hull", "--trials", "1",
+                    "--detail", "--realtime"]) == 0
+    live = json.loads(capsys.readouterr().out)
+    assert live["backend"] == "live" and live["perception"] == ["hull"] and live["collision_rate"] == 0.0
+    counts = live["hull"]["counts"]
+    assert counts["frames"] >= 10 and counts["too_old"] == 0, counts  # 15 Hz for 1.5 s
+    assert counts["no_joints"] <= 2, counts  # a first frame may come before the first joint state
+    assert live["detail"][0]["final_error_m"] < 0.65
+
+
+def test_the_bus_input_takes_the_arm_at_the_frame_and_stamps_the_sensor_time():
+    """``TrackedInput`` (the ik's hull / sdf input): the joint state nearest the frame's origin stamp, the frame's
+    age taken off its arrival, and frames it cannot place refused with a reason, the last scene kept."""
+    from cobotguard.perception.tracked_input import JOINT_MATCH_S, TrackedInput, make_tracked_perception
+
+    world, frame = _frame("static_center")
+    perception, info = make_tracked_perception("hull")
+    tracked = TrackedInput(perception, "hull")
+    t0_ns = 10**18
+    assert tracked.process(frame, t0_ns, 0.03, 100.0, None) is not None  # no joint state yet
+    assert tracked.get() is None and tracked.counts.no_joints == 1
+    far = np.array(world.q) + 0.3
+    tracked.add_joints(t0_ns - 40_000_000, far)
+    tracked.add_joints(t0_ns - 5_000_000, world.q)  # nearer the frame's stamp: the arm as the camera saw it
+    tracked.add_joints(t0_ns + 45_000_000, far)
+    assert np.array_equal(tracked.joints_at(t0_ns), world.q)
+    assert tracked.joints_at(t0_ns + int(2 * JOINT_MATCH_S * 1e9) + 45_000_000) is None
+    assert tracked.process(frame, t0_ns, 0.03, 100.0, None) is None
+    got = tracked.get()
+    assert got.stamp_s == pytest.approx(99.97) and got.value.ok  # sensor time on the consumer's clock
+    assert len(got.value.obstacles) == 1  # the box; the arm's own points removed at its joints
+    for age in (0.6, -0.2):  # older than max_frame_age_s, or from the future (clocks out of step)
+        assert "old at arrival" in tracked.process(frame, t0_ns, age, 101.0, None)
+    assert tracked.counts.too_old == 2 and tracked.get() is got and tracked.counts.frames == 1
+    tracked.reset()
+    assert tracked.get() is None
+    with pytest.raises(FileNotFoundError, match="train sdf"):
+        make_tracked_perception("sdf", None)
+    with pytest.raises(ValueError, match="unknown"):
+        make_tracked_perception("voxels")

@@ -116,6 +116,22 @@ def test_goal_path_target_at():
     np.testing.assert_allclose(single.target_at(2.0)[0], [0.5, 0, 0.3])
 
 
+
+def test_scenario_command_holds_the_final_goal_or_the_goal_at_t():
+    """The benches' command (cobotguard.bench.commands): the goal path's final target or its target at t, plain
+    floats, in the scenario's mode and tool."""
+    from cobotguard.bench.commands import scenario_command
+    from cobotguard.control.observation import CommandState
+    from cobotguard.interface.commands import Goal
+
+    sc = Scenario("c", 10.0, GoalPath(((0.4, -0.2, 0.3), (0.4, 0.2, 0.3)), speed_m_s=0.1), mode="protective",
+                  tool=Tool((0.1, 0.1, 0.1), (0.0, 0.0, 0.06)))
+    final = scenario_command(sc)
+    assert final == CommandState(Goal((0.4, 0.2, 0.3), (math.pi, 0.0, math.pi)), "protective", sc.tool)
+    assert all(type(v) is float for v in (*final.goal.position, *final.goal.rpy))
+    np.testing.assert_allclose(scenario_command(sc, 2.0).goal.position, [0.4, 0.0, 0.3])
+    assert scenario_command(sc, 100.0) == final and not final.stopped
+
 def test_obstacle_position_at():
     ob = Obstacle("box", (0.1, 0.1, 0.1), (0.5, 0.4, 0.05), (0.0, -0.2, 0.0))
     np.testing.assert_allclose(ob.position_at(2.5), [0.5, -0.1, 0.05])

@@ -1,6 +1,7 @@
 """The learned SDF (``cobotguard.learn.sdf``, ReDSDF) and its training pipeline (``cobotguard train sdf``): the
 blend's limits, normals against finite differences, model files, cluster sampling, the data's labels, a tiny
-collect + train run through the CLI, and the shipped ``models/sdf.pt`` on a box it never saw."""
+collect + train run through the CLI, re-scoring a model file (``cobotguard train sdf-eval``), and the shipped
+``models/sdf.pt`` on a box it never saw."""
 
 from __future__ import annotations
 
@@ -197,12 +198,62 @@ def test_collect_and_train_cli_smoke(tmp_path):
     assert main([*args, "--iterations", "7"]) == 0  # resumes at 5, the data already there
     rows = [json.loads(line) for line in (out / "curves.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in rows] == [1, 2, 3, 4, 5, 6, 7]
+    # sdf-eval re-renders the held-out scene and scores the model file as the run did, to the bit
+    rep_path = tmp_path / "rescore.json"
+    assert main(["sdf-eval", "--model", str(out / "sdf.pt"), "--collect.scenes", "2", "--collect.scenes-per-shard",
+                 "1", "--collect.queries", "64", "--val-every", "2", "--no-progress", "--json", str(rep_path)]) == 0
+    rep, stored = json.loads(rep_path.read_text()), json.loads((out / "metrics.json").read_text())["val_metrics"]
+    assert rep["split_as_trained"] is True and rep["stored_max_abs_diff"] == 0.0
+    assert {k: rep["metrics"][k] for k in stored} == stored
     # a scene is its seed's alone: collected again, the same bytes
     again, _ = SceneCollector(SdfCollectConfig(scenes=2, scenes_per_shard=1, queries=64)).collect(1)
     first = data["scene"] == 1
     np.testing.assert_array_equal(np.stack([r["query"] for r in again]), data["query"][first])
     np.testing.assert_array_equal(np.stack([r["sdf"] for r in again]).astype(np.float32), data["sdf"][first])
 
+
+def test_sdf_eval_report_and_bad_model_files(tmp_path, capsys):
+    """``cobotguard train sdf-eval`` (cobotguard_train.sdf.evaluate) on a tiny untrained net and one held-out
+    scene of 64 queries per cluster: the report's fields and table; the card's finer rows against hand-computed
+    values; a missing, corrupt or foreign model file exits 2 naming it, before anything is rendered."""
+    from dataclasses import asdict
+
+    from cobotguard_train.cli import main
+    from cobotguard_train.sdf.collect import SdfCollectConfig
+    from cobotguard_train.sdf.evaluate import card_metrics
+
+    collect = SdfCollectConfig(scenes=2, scenes_per_shard=1, queries=64)
+    model = tmp_path / "tiny.pt"
+    save_sdf_model(model, _net(seed=4), {"val_metrics": {"clusters": 1, "mae_m": 0.5},
+                                         "train_config": {"collect": asdict(collect), "val_every": 2}})
+    args = ["--collect.scenes", "2", "--collect.queries", "64", "--val-every", "2", "--no-progress"]
+    assert main(["sdf-eval", "--model", str(model), *args, "--json", str(tmp_path / "r.json")]) == 0
+    out = capsys.readouterr().out
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert json.loads(out.strip().splitlines()[-1]) == rep and "| MAE, within 0.1 m of the surface |" in out
+    assert rep["held_out_scenes"] == 1 and rep["clusters"] >= 1 and rep["queries"] == 64 * rep["clusters"]
+    assert rep["split_as_trained"] is True and rep["collect"]["seed"] == 0
+    m = rep["metrics"]
+    for key in ("mae_m", "mae_near_m", "normal_deg_median_near", "band_mae_m", "band_p95_m", "band_mean_signed_m",
+                "inside_mae_m", "near_mae_box_m", "near_mae_cylinder_m"):
+        assert key in m and f"hull_{key}" in m
+    assert np.isfinite(m["mae_m"]) and m["mae_m"] > m["hull_mae_m"]  # untrained: centimetres off, the hull mm
+    assert rep["stored_max_abs_diff"] == pytest.approx(abs(m["mae_m"] - 0.5))
+    # the finer rows by hand: queries inside, on the surface, 5 cm and 20 cm out; boxes 0 and 2
+    d_true, d = np.array([-0.01, 0.0, 0.05, 0.2]), np.array([-0.02, 0.01, 0.03, 0.2])
+    n_true, n = np.tile([1.0, 0.0, 0.0], (4, 1)), np.tile([1.0, 0.0, 0.0], (4, 1))
+    n[0] = [0.0, 1.0, 0.0]
+    c = card_metrics(d, n, d_true, n_true, np.array([0, 1, 0, 1]), near_m=0.1, band_m=0.12)
+    assert c == pytest.approx({"band_mae_m": 0.015, "band_p95_m": 0.0195, "band_mean_signed_m": -0.005,
+                               "inside_mae_m": 0.01, "inside_normal_deg_median": 90.0, "near_mae_box_m": 0.015,
+                               "near_mae_cylinder_m": 0.01})
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    torch.save({"format": "something-else"}, tmp_path / "other.pt")
+    for name, why in (("missing.pt", "no such checkpoint file"), ("bad.pt", "not a readable torch checkpoint"),
+                      ("other.pt", "not a cobotguard sdf model file")):
+        assert main(["sdf-eval", "--model", str(tmp_path / name), *args]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("cobotguard train sdf-eval: ") and name in err and why in err
 
 MODEL = ROOT / "models" / "sdf.pt"
 # Measured with the shipped model on these obstacles (scene 0 of seed 12345: its arm and sensor noise), MAE within

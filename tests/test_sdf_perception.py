@@ -96,7 +96,17 @@ def test_eval_apf_on_the_sdf_perception(net, tmp_path, capsys):
     missing = ["--scenario", "free_space", "--controller", "apf", "--perception", "sdf", "--sdf-model",
                str(tmp_path / "none.pt")]
     assert ev.main(missing) == 2 and "train sdf" in capsys.readouterr().err
-    assert ev.main([*argv, "--realtime"]) == 2  # no service carries the fields on the bus
+    # on the live services the ik loads the model and runs the fields on sensor/depth (perception.tracked_input)
+    short = tmp_path / "short.yaml"
+    short.write_text("name: short\nduration: 1.5\nmode: protective\n"
+                     "goal_path: {waypoints: [[0.5, 0.2, 0.3]], rpy: [3.14159265, 0.0, 3.14159265]}\n"
+                     "obstacles:\n  - {shape: box, size: [0.10, 0.10, 0.30], position: [0.45, -0.35, 0.15]}\n")
+    live = ["--scenario", str(short), "--controller", "apf", "--perception", "sdf", "--trials", "1", "--sdf-model",
+            str(model), "--realtime"]
+    assert ev.main(live) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["backend"] == "live" and report["perception"] == ["sdf"] and report["collision_rate"] == 0.0
+    assert report["hull"]["counts"]["frames"] >= 10, report["hull"]  # the fields computed in the ik at 15 Hz
 
 
 @pytest.mark.slow

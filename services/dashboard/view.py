@@ -429,7 +429,7 @@ class DashboardView:
             critic = (st["critic"].get("body", 0.0), st["critic"].get("tool", 0.0))
         self._set_text("state", self.md_state, state_markdown(self.controller or st.get("controller"),
                                                               self.command_state, critic, self.sim_time_s,
-                                                              st.get("controller_name")))
+                                                              st.get("controller_name"), st.get("perception")))
 
     def _panels(self, now_ns: int) -> None:
         now = time.monotonic()

@@ -8,10 +8,14 @@ needs IK solves, which must not stall the control tick); the control loop owns t
 workers of a :class:`cobotguard.node.Node`: the command worker is restarted if it raises (the command it was
 checking is dropped, with a ``worker_crashed`` error event); the control loop ends the process (exit 70) so
 that launch / compose start a fresh ik, which re-seeds from the measured joints.
+An obstacle baseline reads its perception input here too (``--perception``): the sim's ``sim/obstacles``
+(ground truth), or ``sensor/depth`` through the tracked hull / learned-SDF perception in a third supervised worker
+(``tracked``, restarted from empty tracks if it raises), never on the control tick.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import queue
@@ -19,6 +23,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 import tyro
@@ -31,7 +36,9 @@ from cobotguard.control.pipeline import PipelineConfig, make_pipeline
 from cobotguard.interface import messages as M
 from cobotguard.interface.commands import CommandError, parse_event, parse_goal, parse_mode, parse_stop, parse_tool
 from cobotguard.interface.inbox import CommandInbox
-from cobotguard.node import Latest, Node, await_newer, triggered_ticks
+from cobotguard.node import Heartbeat, Latest, Node, await_newer, triggered_ticks
+from cobotguard.perception.frame import CameraFrame
+from cobotguard.perception.tracked_input import TRACKED_KINDS, TrackedInput, make_tracked_perception
 
 log = logging.getLogger("cobotguard.ik")
 SERVICE = "ik"
@@ -43,6 +50,12 @@ class IkServiceConfig:
 
     controller: str = "nominal"
     """Controller of the pipeline (the registry: ``cobotguard.control.registry``)."""
+    perception: str | None = None
+    """The controller's perception variant (``registry.perceptions``; None: its default). ``apf`` / ``mppi``:
+    ``ground_truth`` (the sim's ``sim/obstacles``, privileged), ``hull`` (tracked convex hulls of ``sensor/depth``,
+    computed here), ``apf``: ``sdf`` (learned fields of the same clusters, ``--sdf-model``)."""
+    sdf_model: Path = Path("models/sdf.pt")
+    """``--perception sdf``: the learned-SDF model file (``cobotguard train sdf``)."""
     pipeline: PipelineConfig = PipelineConfig()
     """Rate, nominal IK, arbiter (critic threshold) and hold settings."""
     command_state_hz: float = 2.0  # republish rate of the accepted command state (and on every change)
@@ -60,7 +73,7 @@ class IkServiceConfig:
     """The longest one command check (goal reachability: IK solves) may take before ik counts as stalled [s]."""
 
     def __post_init__(self) -> None:
-        registry.spec(self.controller)  # unknown name -> ValueError naming the known ones
+        registry.spec(self.controller, self.perception)  # unknown name or variant -> ValueError naming the known
         if not (self.loop_deadline_s > 0 and self.command_deadline_s > 0):
             raise ValueError("loop_deadline_s and command_deadline_s must be > 0")
         if not 0.0 <= self.policy_wait_s <= 0.5 / self.pipeline.rate_hz:
@@ -84,6 +97,16 @@ def _policy_target(payload: bytes) -> tuple[np.ndarray, int]:
     return M.finite_vector(pt.q_rad, 6, "PolicyTarget.q_rad"), pt.header.origin_stamp_ns
 
 
+def _obstacles(payload: bytes) -> tuple[tuple, int]:
+    """``sim/obstacles`` -> (``scenario.Obstacle``, ...) now, checked as a scenario's (``obstacles_from_message``)."""
+    return M.obstacles_from_message(M.decode_stream("sim_obstacles", payload)), 0
+
+
+def _depth(payload: bytes) -> tuple[CameraFrame, int]:
+    msg = M.decode_stream("depth", payload)
+    return CameraFrame.from_message(msg), msg.header.origin_stamp_ns
+
+
 def _critic(payload: bytes) -> tuple[tuple[float, float, bool], int]:
     """(V_body, V_tool, unknown): decode_stream checks the range and that an unknown one reads 1.0, 1.0."""
     c = M.decode_stream("critic", payload)
@@ -94,11 +117,11 @@ class IkService:
     def __init__(self, node: Node, cfg: IkServiceConfig):
         session, keys = node.session, node.keys
         self.session, self.keys, self.cfg, self.supervisor = session, keys, cfg, node.supervisor
-        self.core = make_pipeline(cfg.controller, cfg.pipeline)
+        self.core = make_pipeline(cfg.controller, cfg.pipeline, perception=cfg.perception)
         self.observe = ObservationBuilder(self.core.controller.needs)
-        if "ground_truth" in self.observe.needs:  # no key carries the sim's obstacles as a stream (docs/control.md)
-            log.warning("controller %r reads ground truth, which no bus key carries yet: it holds the arm (use "
-                        "cobotguard eval --controller %s)", cfg.controller, cfg.controller)
+        self.spec = registry.spec(cfg.controller, cfg.perception)
+        self.perception_name = cfg.perception or registry.default_perception(self.spec)
+        self.tracked = self._tracked_input(cfg)  # before the node's subscriptions feed it
         # the command worker's own nominal IK, with its own Pinocchio data (thread safety)
         self.checker = NominalIk(cfg.pipeline.nominal, cfg.pipeline.dt_s)
         self.command = CommandState()
@@ -122,19 +145,46 @@ class IkService:
         # reported, none is hidden by a newer good one, and a bad one never replaces the last valid value.
         self._joint_arrived = threading.Event()
         self._stream_lock = threading.Lock()  # shared by the three holders: one snapshot of all per tick
-        self.joint = node.latest(keys.joint_state, _joint_state, "bad_joint_state", self._joint_arrived,
+        self.joint = node.latest(keys.joint_state, self._joint_state, "bad_joint_state", self._joint_arrived,
                                  self._stream_lock)
         self._learned_arrived = threading.Event()  # a policy target or critic came (policy_wait_s)
         self.policy = node.latest(keys.policy_target, _policy_target, "bad_policy_target", self._learned_arrived,
                                   self._stream_lock)
         self.critic = node.latest(keys.critic, _critic, "bad_critic", self._learned_arrived, self._stream_lock)
+        # An obstacle baseline's perception input (docs/baselines.md): ground truth from the sim's stream, or depth
+        # frames through the tracked perception in a worker of its own (never on the control tick).
+        self.truth = self.depth = None
+        if "ground_truth" in self.observe.needs:
+            self.truth = node.latest(keys.sim_obstacles, _obstacles, "bad_sim_obstacles", lock=self._stream_lock)
+            log.info("controller %r reads ground truth on %s (privileged: only the sim publishes it; without it "
+                     "the arm holds)", cfg.controller, keys.sim_obstacles)
+        if self.tracked is not None:
+            self._depth_arrived = threading.Event()
+            self.depth = node.latest(keys.depth, _depth, "bad_depth", self._depth_arrived)
+            self._frames_seen: float | None = None
+            self._last_frame_problem = 0.0
         self.waited = self.waits_timed_out = 0
         for name in ("goal", "mode", "tool", "stop"):
             node.subscribe(getattr(keys, name), self._enqueue(name))
         node.subscribe(keys.events, self._on_event)
         node.queryable(keys.status, self._status_reply)
 
+    def _tracked_input(self, cfg: IkServiceConfig) -> TrackedInput | None:
+        kind = next((k for k in TRACKED_KINDS if k in self.observe.needs), None)
+        if kind is None:
+            return None
+        perception, info = make_tracked_perception(kind, cfg.sdf_model)
+        log.info("controller %r reads tracked %s from depth frames (%s)", cfg.controller, kind,
+                 f"model {cfg.sdf_model}, {info.get('iterations', '?')} iterations" if kind == "sdf" else "scipy")
+        return TrackedInput(perception, kind)
+
     # ---------------------------------------------------------------- callbacks (Zenoh threads: tiny)
+    def _joint_state(self, payload: bytes):
+        value, origin_ns = _joint_state(payload)
+        if self.tracked is not None:  # the arm at each depth frame's stamp (the robot's points are removed there)
+            self.tracked.add_joints(origin_ns, value[0])
+        return value, origin_ns
+
     def _enqueue(self, name: str):
         def cb(sample: zenoh.Sample) -> None:
             self._inbox.put(name, sample.payload.to_bytes())
@@ -182,6 +232,28 @@ class IkService:
             except CommandError as exc:
                 self.events.error("rejected_command", str(exc), key=getattr(self.keys, name))
 
+    # ---------------------------------------------------------------- tracked perception worker
+    def tracked_worker(self, hb: Heartbeat) -> None:
+        """Each new depth frame through the tracked perception (the newest only: a frame that came while the last
+        was processed is skipped, the tracker's filter takes the longer step). Restarted on a crash, from empty
+        tracks (a half-updated tracker is not trusted)."""
+        assert self.tracked is not None and self.depth is not None
+        self.tracked.reset()
+        while not hb.is_set():
+            if not self._depth_arrived.wait(0.1):
+                continue
+            self._depth_arrived.clear()
+            with self.depth.lock:
+                frame, origin_ns, received_s = self.depth.value, self.depth.origin_ns, self.depth.stamp_s
+            if frame is None or received_s == self._frames_seen:
+                continue
+            self._frames_seen = received_s
+            age_s = (time.time_ns() - origin_ns) * 1e-9 - (time.monotonic() - received_s)
+            problem = self.tracked.process(frame, origin_ns, age_s, received_s, self.command.tool)
+            if problem is not None and time.monotonic() - self._last_frame_problem > 5.0:  # at most one per 5 s
+                self._last_frame_problem = time.monotonic()
+                self.events.publish("warn", "tracked_frame_unused", f"{self.tracked.kind}: {problem}")
+
     # ---------------------------------------------------------------- control loop
     def _apply_accepted(self) -> None:
         while True:
@@ -208,7 +280,11 @@ class IkService:
         with self._stream_lock:  # one consistent snapshot of the three streams for this tick
             joints, origin_ns = _stamped(self.joint), self.joint.origin_ns
             policy, critic = _stamped(self.policy), _stamped(self.critic)
-        obs = self.observe.build(now, self.command, joints, policy, critic, sources={"critic": lambda: critic})
+            truth = None if self.truth is None else _stamped(self.truth)
+        sources = {"critic": lambda: critic, "ground_truth": lambda: truth}
+        if self.tracked is not None:
+            sources[self.tracked.kind] = self.tracked.get
+        obs = self.observe.build(now, self.command, joints, policy, critic, sources=sources)
         out = self.core.step(obs)
         q_meas = obs.q_rad
         for level, kind, message in out.events:
@@ -232,6 +308,8 @@ class IkService:
             tcp=None if q_meas is None else self.core.tcp(q_meas),
             controller=controller,
             controller_name=self.cfg.controller,
+            perception=self.perception_name,
+            **({"tracked": dataclasses.asdict(self.tracked.counts)} if self.tracked is not None else {}),
             critic=None if critic is None else {"body": critic[0], "tool": critic[1],
                                                 "unknown": bool(critic[2]) if len(critic) > 2 else False},
             ticks=self.ticks,
@@ -291,6 +369,8 @@ def run(cfg: IkServiceConfig, bus: BusConfig, stop: threading.Event | None = Non
         svc = IkService(node, cfg)
         node.worker("commands", svc.command_worker, on_crash="restart", deadline_s=cfg.command_deadline_s)
         node.worker("control", svc.run, on_crash="exit", deadline_s=cfg.loop_deadline_s)
+        if svc.tracked is not None:
+            node.worker("tracked", svc.tracked_worker, on_crash="restart", deadline_s=2.0)
         log.info("ik running at %.0f Hz on %s", cfg.pipeline.rate_hz, bus.keys.prefix)
         return node.run()
 

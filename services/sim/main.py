@@ -2,7 +2,8 @@
 
 A :class:`cobotguard.node.Node` with two supervised loops. ``physics`` owns the world: each tick it drains
 the inputs (latest joint command, command state, queued scenarios), advances physics in real time and
-publishes joint state; an exception there leaves the world in an unknown state, so it ends the process
+publishes joint state and the obstacles (``sim/obstacles``: privileged ground truth, which only a baseline that
+declares it reads); an exception there leaves the world in an unknown state, so it ends the process
 (exit 70) and launch / compose restart it. ``depth`` renders the camera from a snapshot of the geometry,
 so physics never waits for a frame; it is restarted if it raises (a frame is lost, nothing else). One
 lock guards the world (loop, camera snapshot, status queryable). The robot-side command guards are
@@ -173,6 +174,12 @@ class SimNode:
             msg.sim_time_s = w.time_s
         return messages.stamp(msg, seq)
 
+    def obstacles(self, seq: int):
+        """The ``sim/obstacles`` message: the obstacles now (privileged ground truth, for a baseline on it)."""
+        with self.lock:
+            obstacles, t = self.world.current_obstacles(), self.world.time_s
+        return messages.stamp(messages.obstacles_message(obstacles, t), seq)
+
     def status(self) -> dict:
         with self.lock:
             out = self.world.status()
@@ -208,10 +215,11 @@ class WorldArm:
 
 class PhysicsStep:
     """One tick of the ``physics`` loop: drain the inputs, step the world by 1/tick_hz, publish joint state
-    when it is due (never in a burst after a stall)."""
+    (``js_pub``, None behind the fake controller) and the obstacles (``obs_pub``) when they are due (never in a
+    burst after a stall)."""
 
-    def __init__(self, sim: SimNode, js_pub, inputs: list[tuple[zenoh.Subscriber, object]]):
-        self.sim, self.js_pub, self.inputs = sim, js_pub, inputs
+    def __init__(self, sim: SimNode, js_pub, inputs: list[tuple[zenoh.Subscriber, object]], obs_pub=None):
+        self.sim, self.js_pub, self.obs_pub, self.inputs = sim, js_pub, obs_pub, inputs
         self.dt, self.js_period = 1.0 / sim.cfg.tick_hz, 1.0 / sim.cfg.joint_state_hz
         self.next_js = self.t_rate = time.monotonic()
         self.seq = self.n_rate = 0
@@ -223,8 +231,11 @@ class PhysicsStep:
         with self.sim.lock:
             self.sim.world.step(self.dt)
         now = time.monotonic()
-        if self.js_pub is not None and now >= self.next_js:
-            self.js_pub.put(self.sim.joint_state(self.seq).SerializeToString())
+        if now >= self.next_js:
+            if self.js_pub is not None:
+                self.js_pub.put(self.sim.joint_state(self.seq).SerializeToString())
+            if self.obs_pub is not None:
+                self.obs_pub.put(self.sim.obstacles(self.seq).SerializeToString())
             self.seq, self.n_rate = self.seq + 1, self.n_rate + 1
             self.next_js = max(self.next_js + self.js_period, now - self.js_period)
         if now - self.t_rate >= 2.0:
@@ -278,7 +289,7 @@ def run(cfg: SimConfig, bus: BusConfig, stop: threading.Event | None = None) -> 
                            sim.on_joint_command))
             js_pub = stream_publisher(session, keys.joint_state)
         node.queryable(keys.sim_status, lambda _payload: {**sim.status(), "workers": node.supervisor.snapshot()})
-        physics = PhysicsStep(sim, js_pub, inputs)
+        physics = PhysicsStep(sim, js_pub, inputs, stream_publisher(session, keys.sim_obstacles))
         # 0.25 s behind real time (an overloaded machine): resync rather than race to catch up
         node.loop("physics", physics.dt, physics, on_crash="exit", deadline_s=cfg.loop_deadline_s, max_lag_s=0.25)
         if cfg.camera:

@@ -306,12 +306,6 @@ def _trials(args: EvalArgs, scenarios: list[Scenario], run) -> tuple[list[TrialR
 def evaluate(args: EvalArgs) -> dict:
     spec = registry.spec(args.controller, args.perception)
     uses_policy = spec.requires_policy
-    if args.realtime and spec.needs & {"ground_truth", "hull", "sdf"}:
-        # no bus key carries the sim's obstacles, no service the hulls (docs/baselines.md): the ik would hold
-        what = "ground truth" if "ground_truth" in spec.needs else f"tracked {args.perception} (--perception " \
-                                                                   f"{args.perception})"
-        raise RuntimeError(f"controller {args.controller!r} reads {what}, which the live services do not carry yet; "
-                           "run it headless (without --realtime)")
     if "sdf" in spec.needs and not Path(args.sdf_model).is_file():
         raise FileNotFoundError(f"sdf model file {args.sdf_model} not found (train one with `cobotguard train sdf`; "
                                 "set it with --sdf-model)")
@@ -332,9 +326,12 @@ def evaluate(args: EvalArgs) -> dict:
                       (("perception_model", args.perception_model), ("policy_model", args.policy_model))}
         ik_args = ("--pipeline.arbiter.critic-threshold", repr(args.critic_threshold)) if uses_policy else ()
         with LiveSystem(args.controller, models=(args.perception_model, args.policy_model) if uses_policy else None,
-                        device=args.device, ik_args=ik_args, arm=args.arm) as live:
+                        device=args.device, ik_args=ik_args, arm=args.arm, perception=args.perception,
+                        sdf_model=args.sdf_model if "sdf" in spec.needs else None) as live:
             results, per_scenario = _trials(args, scenarios,
                                             lambda sc, seed: run_live_trial(sc, live, seed, args.goal_rate_hz))
+            if spec.needs & {"hull", "sdf"}:  # what the ik's tracked perception did over the run
+                hull = {"on": "the ik service, from sensor/depth", "counts": live.ik_status().get("tracked")}
     else:
         stack = _stack(args)
         cfg = PipelineConfig(rate_hz=CONTROL_HZ, arbiter=ArbiterConfig(critic_threshold=args.critic_threshold))

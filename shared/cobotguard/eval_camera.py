@@ -11,7 +11,8 @@ first frame's is not 0, the cores' "none yet").
 
 :class:`HullSource` runs :class:`cobotguard.perception.tracking.HullPerception` on each new frame with the joint
 angles the frame was taken at and the command's tool box, and hands the latest tracked hulls to the observation
-builder stamped with the frame's time (so a baseline's age check sees the sensor's age, not the tick's).
+builder stamped with the frame's time (so a baseline's age check sees the sensor's age, not the tick's). On the bus
+the ik runs the same cores on ``sensor/depth`` (:mod:`cobotguard.perception.tracked_input`).
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ from cobotguard.interface import messages as M
 from cobotguard.interface.keys import RATE_DEPTH_HZ
 from cobotguard.node import Pacer
 from cobotguard.perception.frame import CameraFrame
-from cobotguard.perception.tracking import HullPerception, HullPerceptionConfig, HullScene
+from cobotguard.perception.tracked_input import make_tracked_perception
+from cobotguard.perception.tracking import HullPerceptionConfig, HullScene
 from cobotguard.sim.camera import DepthCamera, DepthNoise
 from cobotguard.sim.world import SimWorld
 
@@ -74,7 +76,7 @@ class HullSource:
     def __init__(self, cfg: HullSourceConfig | None = None):
         self.cfg = cfg or HullSourceConfig()
         self.feed = SimDepthFeed(self.cfg.depth_hz, self.cfg.depth_noise)
-        self.perception = HullPerception(self.cfg.perception)
+        self.perception, _ = make_tracked_perception("hull", cfg=self.cfg.perception)
         self.reset(0)
 
     def reset(self, seed: int) -> None:
@@ -107,14 +109,10 @@ class SdfSource(HullSource):
     cluster a learned field (:class:`cobotguard.perception.sdf.SdfPerception` on the model file ``model``)."""
 
     def __init__(self, model: Path, cfg: HullSourceConfig | None = None):
-        from cobotguard.learn.sdf import load_sdf_model
-        from cobotguard.perception.sdf import SdfPerception, SdfPerceptionConfig
-
         self.cfg = cfg or HullSourceConfig()
         self.feed = SimDepthFeed(self.cfg.depth_hz, self.cfg.depth_noise)
         self.model_path = Path(model)
-        net, self.model_info = load_sdf_model(self.model_path)
-        self.perception = SdfPerception(net, SdfPerceptionConfig(self.cfg.perception))
+        self.perception, self.model_info = make_tracked_perception("sdf", self.model_path, self.cfg.perception)
         self.reset(0)
 
     def reset(self, seed: int) -> None:

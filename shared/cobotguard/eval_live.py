@@ -44,20 +44,25 @@ FAKE_BRIDGE_ARGS = tuple(launch_args([by_name("fake_indy7"), by_name("indy7_brid
 
 class LiveSystem:
     """Router + sim + ik as processes on a free loopback port; a client session to drive them. ``models``:
-    (perception model, policy model) files, required by a controller that requires the policy; ``device``: theirs."""
+    (perception model, policy model) files, required by a controller that requires the policy; ``device``: theirs.
+    ``perception``: a baseline's perception variant (``registry.perceptions``), read by the ik itself (ground truth
+    from ``sim/obstacles``; hulls or learned fields from ``sensor/depth``, ``sdf_model``)."""
 
     def __init__(self, controller: str, log_dir: Path | None = None, camera: bool | None = None,
                  models: tuple[Path, Path] | None = None, device: str = "cpu", ik_args: tuple[str, ...] = (),
-                 arm: str = "sim", bridge_args: tuple[str, ...] = FAKE_BRIDGE_ARGS):
+                 arm: str = "sim", bridge_args: tuple[str, ...] = FAKE_BRIDGE_ARGS, perception: str | None = None,
+                 sdf_model: Path | None = None):
         if arm not in ARM_SERVICES:
             raise ValueError(f"arm must be one of {sorted(ARM_SERVICES)}, got {arm!r}")
         self.controller, self.ik_args, self.arm, self.bridge_args = controller, tuple(ik_args), arm, tuple(bridge_args)
-        if registry.spec(controller).requires_policy and models is None:
+        spec = registry.spec(controller, perception)
+        if spec.requires_policy and models is None:
             raise ValueError(f"controller {controller!r} moves only on the policy's targets: give the perception and "
                              "policy model files")
         self.models, self.device = models, device
-        needs = registry.spec(controller).needs
-        self.camera = bool(needs - {"ground_truth"}) if camera is None else camera
+        self.camera = bool(spec.needs - {"ground_truth"}) if camera is None else camera
+        if perception is not None:  # a baseline's variant: the ik reads sim/obstacles or runs the tracked perception
+            self.ik_args += ("--perception", perception, *(("--sdf-model", str(sdf_model)) if sdf_model else ()))
         self.log_dir = Path(log_dir or tempfile.mkdtemp(prefix="cobotguard-eval-"))
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.port = free_port()
@@ -132,6 +137,9 @@ class LiveSystem:
     def _sim_log(self) -> Path:
         return self.log_dir / f"{ARM_SERVICES[self.arm][0]}.log"
 
+    def ik_status(self, timeout_s: float = 2.0) -> dict:
+        return query_json(self.session, self.bus.keys.status, timeout_s=timeout_s) or {}
+
     def sim_status(self, timeout_s: float = 2.0) -> dict:
         return query_json(self.session, self.bus.keys.sim_status, timeout_s=timeout_s) or {}
 
@@ -159,9 +167,9 @@ class LiveSystem:
             if time.monotonic() > deadline:
                 raise RuntimeError(f"sim did not end scenario {sc.name!r} (log: {self._sim_log})")
             time.sleep(0.02)
-        ik = query_json(self.session, self.bus.keys.status, timeout_s=2.0) or {}
+        ik = self.ik_status()
         out = {**episode, "goals_sent": n_goals, "goals_late": late, "ik_missed_ticks": ik.get("missed_ticks"),
-               "wall_s": time.monotonic() - t_wall0}
+               "wall_s": time.monotonic() - t_wall0, **({"tracked": ik["tracked"]} if "tracked" in ik else {})}
         if self.arm == "fake":
             out["bridge"] = query_json(self.session, self.bus.keys.bridge_status, timeout_s=2.0) or {}
         return out

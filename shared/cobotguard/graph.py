@@ -118,12 +118,13 @@ _STATUS_QUERIES = ("status", "sim_status", "recorder_start", "recorder_stop", "r
 NODES: tuple[NodeSpec, ...] = (
     NodeSpec("router", "Zenoh router (a Python session in router mode)", reads=(), writes=(), router=True),
     NodeSpec("sim", "MuJoCo Indy7, depth camera, obstacles, scenarios",
-             reads=("joint_command", "command_state", "scenario"), writes=("joint_state", "depth", "sim_status"),
+             reads=("joint_command", "command_state", "scenario"),
+             writes=("joint_state", "depth", "sim_status", "sim_obstacles"),
              arms=("sim",)),
     NodeSpec("fake_indy7", "the MuJoCo sim with its arm behind a fake Indy7 controller (IndyDCP3 over gRPC): "
              "the real-arm path without hardware", reads=("command_state", "scenario"),
-             writes=("depth", "sim_status"), arms=("fake",), service="sim", entry="fake_indy7_main", compose=False,
-             image="bridge"),
+             writes=("depth", "sim_status", "sim_obstacles"), arms=("fake",), service="sim", entry="fake_indy7_main",
+             compose=False, image="bridge"),
     NodeSpec("indy7_bridge", "the real Indy7 over IndyDCP3 (teleop joint absolute), in place of the sim",
              reads=("joint_command", "goal", "alive"), writes=("joint_state", "bridge_status"), image="bridge",
              profile="real", arms=("real", "fake"),
@@ -149,7 +150,8 @@ NODES: tuple[NodeSpec, ...] = (
                           "non-root user (docs/real_robot.md). Other modes: COBOTGUARD_REALSENSE_BRIDGE_ARGS="
                           "'--width-px 640 --height-px 480'."),
     NodeSpec("ik", "controller pipeline, safety filter, hold: the last stage before the robot",
-             reads=("joint_state", "policy_target", "critic", "goal", "mode", "tool", "stop", "events", "alive"),
+             reads=("joint_state", "policy_target", "critic", "goal", "mode", "tool", "stop", "events", "alive",
+                    "sim_obstacles", "depth"),
              writes=("joint_command", "command_state", "status"),
              launch_args_with=((("perception", "policy"), ("--controller", "ours")),),
              compose_note="ik needs no sim to start: without joint state it holds, and picks the arm up when the "

@@ -5,6 +5,7 @@
     cobotguard train policy --privileged --out-dir runs/teacher --device cuda --budget-min 9
     cobotguard train distill --teacher runs/teacher/policy.pt --perception models/perception.pt --out-dir runs/distill
     cobotguard train sdf --out-dir runs/sdf
+    cobotguard train sdf-eval --model models/sdf.pt
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ PIPELINES = {
     "policy": ("cobotguard_train.policy.train", "P3O collision-avoidance policy, perception frozen (Section III-D-3)"),
     "distill": ("cobotguard_train.policy.distill", "the deployable policy from a privileged P3O teacher (DAgger)"),
     "sdf": ("cobotguard_train.sdf.train", "learned per-obstacle SDF (ReDSDF) on hull clusters of sim frames (CPU)"),
+    "sdf-eval": ("cobotguard_train.sdf.evaluate", "re-score an SDF model file on the held-out scenes (no training)"),
 }
 
 

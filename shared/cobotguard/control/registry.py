@@ -123,8 +123,8 @@ VARIANTS: dict[str, dict[str, ControllerSpec]] = {
 # Labels of the active-controller names the pipeline reports (JointCommand.controller, status).
 ACTIVE_LABELS: dict[str, str] = {
     "ik": "IK (nominal, or refining the policy target)",
-    "apf": "APF (potential field on ground truth)",
-    "mppi": "MPPI (sampling MPC on ground truth)",
+    "apf": "APF (potential field)",
+    "mppi": "MPPI (sampling MPC)",
     "policy": "RL policy (critic ≥ threshold)",
     "hold": "hold (stopped / no state / no goal / policy or critic stale)",
 }

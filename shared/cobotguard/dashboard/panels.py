@@ -12,6 +12,7 @@ from collections import deque
 from dataclasses import dataclass
 
 from cobotguard.control.registry import ACTIVE_LABELS, CONTROLLERS
+from cobotguard.control.registry import spec as registry_spec
 from cobotguard.graph import NODES, for_arm
 
 # Services a running system has (the process graph, planned nodes included: "not started" until they land), for
@@ -146,13 +147,18 @@ def health_html(alive: dict[str, bool]) -> str:
 
 
 def state_markdown(controller: str | None, command_state: dict | None, critic: tuple[float, float] | None,
-                   sim_time_s: float | None = None, controller_name: str | None = None) -> str:
-    """The headline: the pipeline's controller (registry name and description) and the active one, accepted
-    mode / goal / tool / stopped (``state/command``), critic."""
+                   sim_time_s: float | None = None, controller_name: str | None = None,
+                   perception: str | None = None) -> str:
+    """The headline: the pipeline's controller (registry name, perception variant and description) and the active
+    one, accepted mode / goal / tool / stopped (``state/command``), critic."""
     ctl = ACTIVE_LABELS.get(controller or "", "— (no joint command)")
     lines = [f"**Controller:** {ctl}"]
     if controller_name in CONTROLLERS:
-        lines.append(f"**Pipeline:** {_escape(controller_name)} — {_escape(CONTROLLERS[controller_name].description)}")
+        try:
+            spec = registry_spec(controller_name, perception if isinstance(perception, str) else None)
+        except ValueError:  # a variant this dashboard does not know: the controller's own entry
+            spec = CONTROLLERS[controller_name]
+        lines.append(f"**Pipeline:** {_escape(controller_name)} — {_escape(spec.description)}")
     cs = command_state or {}
     mode = cs.get("mode")
     stopped = " · **STOPPED**" if cs.get("stopped") else ""

@@ -24,7 +24,8 @@ RATE_DEPTH_HZ = 15.0
 TABLE: tuple[tuple[str, str, str, str, str, str, str], ...] = (
     ("joint_state", "state/joints", "stream", "JointState", "sim / indy7_bridge", "ik, perception, policy, dashboard",
      "measured joints, 50 Hz"),
-    ("depth", "sensor/depth", "stream", "DepthFrame", "sim / fake_indy7 / realsense_bridge", "perception, dashboard",
+    ("depth", "sensor/depth", "stream", "DepthFrame", "sim / fake_indy7 / realsense_bridge",
+     "perception, ik, dashboard",
      "depth frames, >= 15 Hz"),
     ("joint_command", "control/joint_command", "stream", "JointCommand", "ik", "sim / indy7_bridge, dashboard",
      "safe joint targets, 50 Hz"),
@@ -50,6 +51,9 @@ TABLE: tuple[tuple[str, str, str, str, str, str, str], ...] = (
     ("status", "status", "query", "json", "ik", "dashboard, any client", "system status"),
     ("sim_status", "sim/status", "query", "json", "sim / fake_indy7", "dashboard, any client",
      "sim time, obstacles, collision counts"),
+    ("sim_obstacles", "sim/obstacles", "stream", "Obstacles", "sim / fake_indy7", "ik",
+     "sim only, privileged: the obstacles now (shape, size, centre, velocity, yaw), 50 Hz; for a baseline on "
+     "ground truth"),
     ("bridge_status", "bridge/status", "query", "json", "indy7_bridge", "any client",
      "Indy7 bridge: state (idle / streaming / faulted), armed, fault, counts"),
     ("camera_status", "camera/bridge/status", "query", "json", "realsense_bridge", "any client",
@@ -98,6 +102,7 @@ PAYLOAD_MAX_BYTES: dict[str, int] = {
     "scenario": 64 * 1024,
     "status": 64 * 1024,
     "sim_status": 64 * 1024,
+    "sim_obstacles": SCENARIO_MAX_OBSTACLES * 128 + _HEADROOM,
     "bridge_status": 64 * 1024,
     "camera_status": 64 * 1024,
     "recorder_start": 64 * 1024,
@@ -112,7 +117,8 @@ COUNT_LIMITS: tuple[tuple[str, str, str], ...] = (
     ("voxel grid dims", f"== {' x '.join(map(str, VOXEL_DIMS))} (the robot table's workspace grid)",
      "`perception/voxels`, `perception/occupancy`"),
     ("latent length", f"1 .. {LATENT_MAX_VALUES} values", "`perception/latent`"),
-    ("obstacles per scenario", f"<= {SCENARIO_MAX_OBSTACLES}", "`sim/scenario` (and scenario files)"),
+    ("obstacles per scenario", f"<= {SCENARIO_MAX_OBSTACLES}", "`sim/scenario` (and scenario files), "
+     "`sim/obstacles`"),
     ("waypoints per goal path", f"<= {GOAL_PATH_MAX_WAYPOINTS}", "`sim/scenario` (and scenario files)"),
     ("event message", f"<= {EVENT_MESSAGE_MAX_CHARS} characters (longer ones are cut)", "`events`"),
 )

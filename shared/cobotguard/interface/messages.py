@@ -27,6 +27,7 @@ from cobotguard.interface.keys import (
     DEPTH_MAX_WIDTH_PX,
     LATENT_MAX_VALUES,
     PAYLOAD_MAX_BYTES,
+    SCENARIO_MAX_OBSTACLES,
     TABLE,
     VOXEL_DIMS,
 )
@@ -97,6 +98,18 @@ SCHEMAS: dict[str, list[tuple[str, str, bool]]] = {
         ("q_rad", "double", True),  # (6,) q_t + a_t, the policy's joint target
         ("residual_rad", "double", True),  # (6,) a_t
     ],
+    "ObstacleState": [
+        ("shape", "string", False),  # "box" (size: full extents x, y, z) | "cylinder" (size: radius, height)
+        ("size_m", "double", True),
+        ("position_m", "double", True),  # (3,) centre now, in the base frame
+        ("velocity_m_s", "double", True),  # (3,)
+        ("yaw_rad", "double", False),  # about z
+    ],
+    "Obstacles": [
+        ("header", "Header", False),
+        ("obstacles", "ObstacleState", True),  # at most SCENARIO_MAX_OBSTACLES
+        ("sim_time_s", "double", False),
+    ],
 }
 
 
@@ -132,6 +145,8 @@ VoxelGrid = message_class("VoxelGrid")
 Latent = message_class("Latent")
 Critic = message_class("Critic")
 PolicyTarget = message_class("PolicyTarget")
+ObstacleState = message_class("ObstacleState")
+Obstacles = message_class("Obstacles")
 
 
 def file_descriptor_set() -> bytes:
@@ -283,6 +298,50 @@ def latent_values(m) -> np.ndarray:
     return a
 
 
+def obstacles_message(obstacles, sim_time_s: float = 0.0):
+    """The sim's obstacles now (``scenario.Obstacle`` with ``position`` the current centre) -> ``Obstacles``
+    (header left to :func:`stamp`)."""
+    msg = Obstacles(sim_time_s=float(sim_time_s))
+    for ob in obstacles:
+        m = msg.obstacles.add(shape=ob.shape, yaw_rad=float(ob.yaw))
+        m.size_m.extend(float(v) for v in ob.size)
+        m.position_m.extend(float(v) for v in ob.position)
+        m.velocity_m_s.extend(float(v) for v in ob.velocity)
+    return msg
+
+
+OBSTACLE_STREAM_MAX_M = 100.0  # |centre| bound on sim/obstacles: a moving obstacle may leave the scenario bounds
+
+
+@guarded(Obstacles, DecodeError)
+def obstacles_from_message(m) -> tuple:
+    """``Obstacles`` -> tuple of ``scenario.Obstacle`` (``position``: the centre now). Shape, size and speed are
+    checked as a scenario's; the centre only for finiteness and :data:`OBSTACLE_STREAM_MAX_M`, since a moving
+    obstacle may have left the bounds a scenario starts within (``SimWorld.current_obstacles``)."""
+    from cobotguard.scenario import Obstacle, ScenarioError
+
+    if len(m.obstacles) > SCENARIO_MAX_OBSTACLES:
+        raise DecodeError(f"Obstacles: {len(m.obstacles)} obstacles, at most {SCENARIO_MAX_OBSTACLES} "
+                          "(SCENARIO_MAX_OBSTACLES)")
+    _finite_scalars("Obstacles", sim_time_s=m.sim_time_s)
+    out = []
+    for i, o in enumerate(m.obstacles):
+        where = f"Obstacles.obstacles[{i}]"
+        p = finite_vector(o.position_m, 3, f"{where}.position_m")
+        if float(np.max(np.abs(p))) > OBSTACLE_STREAM_MAX_M:
+            raise DecodeError(f"{where}.position_m: {p.tolist()} is more than {OBSTACLE_STREAM_MAX_M} m from the base")
+        v = finite_vector(o.velocity_m_s, 3, f"{where}.velocity_m_s")
+        _finite_scalars(where, yaw_rad=o.yaw_rad)
+        try:  # shape, size and speed as a scenario's, at the base; then the centre now
+            ob = Obstacle(str(o.shape), tuple(float(s) for s in o.size_m), (0.0, 0.0, 0.0), tuple(v.tolist()),
+                          float(o.yaw_rad))
+        except ScenarioError as exc:
+            raise DecodeError(f"{where}: {exc}") from None
+        object.__setattr__(ob, "position", tuple(p.tolist()))
+        out.append(ob)
+    return tuple(out)
+
+
 # stream key (Keys attribute) -> (message class, validator of the decoded message); a validator raises only
 # DecodeError (guarded), whatever the message holds.
 _STREAM_CHECKS = {
@@ -296,6 +355,7 @@ _STREAM_CHECKS = {
         ("voxels", VoxelGrid, _check_voxels),
         ("occupancy", VoxelGrid, _check_voxels),
         ("latent", Latent, latent_values),
+        ("sim_obstacles", Obstacles, obstacles_from_message),
     )
 }
 

@@ -118,11 +118,11 @@ def field_metrics(d: np.ndarray, n: np.ndarray, d_true: np.ndarray, n_true: np.n
             "normal_deg_median_near": float(np.degrees(np.median(np.arccos(cos[near])))) if near.any() else nan}
 
 
-def evaluate(net: RedSdfNet, data: dict[str, np.ndarray], idx: np.ndarray, near_m: float, chunk: int = 64) -> dict:
-    """The model's metrics on clusters ``idx`` (their stored points and all their queries), and the hull's."""
-    if len(idx) == 0:
-        return {}
-    ds, ns = [], []
+def predict(net: RedSdfNet, data: dict[str, np.ndarray], idx: np.ndarray, chunk: int = 64
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """The model's d (C * Q,) and normals (C * Q, 3) at all the queries of clusters ``idx`` (C of them, in order,
+    each from its stored points), ``chunk`` clusters per call; the net's train/eval mode is restored."""
+    ds, ns, was_training = [], [], net.training
     net.eval()
     with torch.no_grad():
         for i in range(0, len(idx), chunk):
@@ -131,9 +131,22 @@ def evaluate(net: RedSdfNet, data: dict[str, np.ndarray], idx: np.ndarray, near_
             d, n = net.distance_normal(torch.from_numpy(data["query"][j]), code)
             ds.append(d.numpy())
             ns.append(n.numpy())
-    net.train()
+    net.train(was_training)
+    return np.concatenate(ds).reshape(-1), np.concatenate(ns).reshape(-1, 3)
+
+
+def evaluate(net: RedSdfNet, data: dict[str, np.ndarray], idx: np.ndarray, near_m: float, chunk: int = 64) -> dict:
+    """The model's metrics on clusters ``idx`` (their stored points and all their queries), and the hull's."""
+    if len(idx) == 0:
+        return {}
+    return scores(*predict(net, data, idx, chunk), data, idx, near_m)
+
+
+def scores(d: np.ndarray, n: np.ndarray, data: dict[str, np.ndarray], idx: np.ndarray, near_m: float) -> dict:
+    """:func:`field_metrics` of predictions d (C * Q,), n (C * Q, 3) at the queries of clusters ``idx``, and of
+    the hull's labels there, prefixed ``hull_``."""
     d_true, n_true = data["sdf"][idx].reshape(-1), data["normal"][idx].reshape(-1, 3)
-    model = field_metrics(np.concatenate(ds).reshape(-1), np.concatenate(ns).reshape(-1, 3), d_true, n_true, near_m)
+    model = field_metrics(d, n, d_true, n_true, near_m)
     hull = field_metrics(data["hull_sdf"][idx].reshape(-1), data["hull_normal"][idx].reshape(-1, 3), d_true, n_true,
                          near_m)
     return {"clusters": int(len(idx)), **model, **{f"hull_{k}": v for k, v in hull.items()}}
