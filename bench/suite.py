@@ -9,8 +9,8 @@ Parts, each also runs alone (``--only``); every figure beside a baseline measure
   ``static_center`` / ``crossing_0.2`` / ``crossing_0.4`` scenarios (the EE target right -> left at 0.25 m/s, the
   obstacle still or moving at 0.2 / 0.4 m/s toward the target's path), seeds from ``--seed``, every row as
   ``cobotguard eval`` runs it (``cobotguard.eval.evaluate``). Rows (``ROWS``): nominal, ground truth + APF / MPPI,
-  convex hull + APF / MPPI, learned SDF + APF (``models/sdf.pt``), ours. Success and body collision with 95 % Wilson
-  intervals, the paper's figures beside. Learned SDF + MPPI is not implemented (listed as such).
+  convex hull + APF / MPPI, learned SDF + APF / MPPI (``models/sdf.pt``; MPPI on the fields baked into 3 cm grids),
+  ours. Success and body collision with 95 % Wilson intervals, the paper's figures beside.
 - ``table2-live``: the same in real time on the live services (``--realtime``: a late answer is late), every
   implemented row (the ik reads a baseline's ground truth from ``sim/obstacles`` and runs its hull / SDF perception
   on ``sensor/depth``; MPPI at 4000 samples on this CPU is far slower than a 50 Hz tick, so its rows show what that
@@ -60,7 +60,7 @@ ROWS = (
     Row("hull-apf", "convex hull + APF", "apf", "hull", live=True),
     Row("hull-mppi", "convex hull + MPPI", "mppi", "hull", live=True),
     Row("sdf-apf", "learned SDF + APF", "apf", "sdf", live=True),
-    Row("sdf-mppi", "learned SDF + MPPI", "mppi", implemented=False),
+    Row("sdf-mppi", "learned SDF + MPPI", "mppi", "sdf", live=True),
     Row("ours", "ours (occupancy grid, RL + IK)", "ours", live=True),
 )
 

@@ -19,13 +19,13 @@ def test_the_quick_suite_writes_every_part(tmp_path):
     if not (ROOT / "models" / "perception.pt").is_file():
         pytest.skip("the shipped models are not in this checkout")
     r = subprocess.run([sys.executable, "bench/suite.py", "--quick", "--only", "table2", "timing", "scalability",
-                        "--rows", "nominal", "gt-apf", "sdf-mppi", "--trials", "1", "--out", str(tmp_path)],
+                        "--rows", "nominal", "gt-apf", "--trials", "1", "--out", str(tmp_path)],
                        capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
     t2 = json.loads((tmp_path / "table2.json").read_text())
     assert t2["command"].startswith("bench/suite.py --quick")
     rows = {x["row"]: x for x in t2["results"]}
-    assert rows["sdf-mppi"]["skipped"] == "not implemented"
+    assert set(rows) == {"nominal", "gt-apf"} and not any("skipped" in x for x in rows.values())
     nominal, apf = rows["nominal"]["scenarios"], rows["gt-apf"]["scenarios"]
     assert set(nominal) == {"static_center", "crossing_0.2", "crossing_0.4"}
     assert all(c["trials"] == 1 for c in nominal.values())
@@ -36,4 +36,4 @@ def test_the_quick_suite_writes_every_part(tmp_path):
     scal = json.loads((tmp_path / "scalability.json").read_text())["results"]
     assert [s["obstacles"] for s in scal] == [1, 6] and scal[1]["hull"]["tracks_median"] >= 3
     md = (tmp_path / "suite.md").read_text()
-    assert "learned SDF + MPPI | not implemented" in md and "MPPI / ours (median)" in md
+    assert "ground truth + APF |" in md and "MPPI / ours (median)" in md

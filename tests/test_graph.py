@@ -158,3 +158,20 @@ def test_cli_commands_are_the_graph_nodes_that_exist(capsys):
         if not n.available():
             assert cli.main([n.name]) == 2
             assert f"services/{n.name}/main.py does not exist yet" in capsys.readouterr().err
+
+
+def test_launch_chooses_a_baseline_controller_and_leaves_the_learned_stack_out():
+    from cobotguard.launch import choose_controller
+
+    nodes = list(graph.NODES)
+    same, args = choose_controller(nodes, None, None)
+    assert same == nodes and args == []  # the graph's default: ours once perception and the policy start
+    kept, args = choose_controller(nodes, "apf", "hull")
+    assert args == ["--controller", "apf", "--perception", "hull"]
+    assert {"perception", "policy"}.isdisjoint(n.name for n in kept) and "ik" in [n.name for n in kept]
+    kept, _ = choose_controller(nodes, "apf", None, only=["sim", "ik", "perception"])
+    assert "perception" in [n.name for n in kept]  # named in --only: started anyway
+    assert choose_controller(nodes, "ours", None)[0] == nodes
+    for controller, perception in (("nope", None), ("nominal", "hull"), (None, "hull")):
+        with pytest.raises(ValueError):
+            choose_controller(nodes, controller, perception)

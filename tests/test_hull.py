@@ -208,7 +208,7 @@ def _tick(pipe, now, scene, stamp=None):
 
 def test_registry_variants_and_bad_frames_never_move_the_arm():
     assert registry.perceptions("apf") == ["ground_truth", "hull", "sdf"]  # sdf: tests/test_sdf_perception.py
-    assert registry.perceptions("mppi") == ["ground_truth", "hull"]
+    assert registry.perceptions("mppi") == ["ground_truth", "hull", "sdf"]
     assert registry.spec("apf", "hull").needs == {"hull"} and registry.spec("apf", "ground_truth").needs == {
         "ground_truth"}
     with pytest.raises(ValueError, match="no perception"):

@@ -117,3 +117,57 @@ def test_the_shipped_field_keeps_apf_off_the_static_box():
     report = ev.evaluate(ev.EvalArgs(scenario=("static_center",), controller="apf", perception="sdf", trials=2,
                                      seed=1000, sdf_model=model))
     assert report["collision_rate"] == 0.0, report
+
+
+def test_a_baked_field_answers_as_the_net_inside_its_cube_and_moves_with_the_obstacle(net):
+    """MPPI's learned-SDF input: each field baked on its 3 cm cube (``bake_fields``), looked up trilinearly
+    (``distance_torch.field_sdf``) within a few mm of the net, the grid carried along the tracked velocity; outside
+    the cube the border value plus the distance to it, never above the net's answer by more than the grid's error."""
+    from cobotguard.control.distance_torch import field_sdf, scene_min_sdf, scene_tensors
+    from cobotguard.perception.sdf import FIELD_GRID_CELL_M, FIELD_GRID_HALF_M, bake_fields
+
+    code = np.random.default_rng(1).normal(size=SdfConfig().code_dim).astype(np.float32) * 0.1
+    ob = SdfObstacle(np.array([0.5, 0.0, 0.15]), code, np.array([0.0, 0.2, 0.0]), 0.0, 3, net)
+    grids = bake_fields([ob])
+    n = int(round(2 * FIELD_GRID_HALF_M / FIELD_GRID_CELL_M)) + 1
+    assert grids.shape == (1, n, n, n) and grids.dtype == np.float32
+    p = np.random.default_rng(2).uniform(-0.6, 0.6, (1500, 3)) + ob.origin
+    inside = np.all(np.abs(p - ob.origin) <= FIELD_GRID_HALF_M, axis=1)
+    d_net = sdf_distances(p, [ob])[0][0]
+    d_grid = field_sdf(torch.from_numpy(p), torch.from_numpy(grids[0][None]).double(), torch.from_numpy(ob.origin),
+                       FIELD_GRID_HALF_M).numpy()
+    assert np.abs(d_grid - d_net)[inside].max() < 0.01  # trilinear on 3 cm cells
+    assert (d_grid - d_net)[~inside].max() < 0.01  # the extension outside: at most what the net says (safe side)
+    scene = scene_tensors([ob], None, "cpu", torch.float64)
+    assert scene.shapes == 1 and scene.field_grid.shape == (1, 1, n, n, n)
+    t = torch.tensor([0.0, 0.5], dtype=torch.float64)
+    d = scene_min_sdf(torch.from_numpy(p).view(1, 1, -1, 3).expand(1, 2, -1, -1).contiguous(), scene, t)[0].numpy()
+    moved = ob.moved(0.5)
+    in_moved = np.all(np.abs(p - moved.origin) <= FIELD_GRID_HALF_M, axis=1)
+    assert np.abs(d[1] - sdf_distances(p, [moved])[0][0])[in_moved].max() < 0.01  # the field 0.1 m along y at 0.5 s
+    assert np.array_equal(d[0], d_grid)
+    with pytest.raises(ValueError, match="whole number"):
+        bake_fields([ob], half_m=0.44, cell_m=0.03)
+
+
+def test_mppi_on_learned_fields_moves_on_a_fresh_scene_and_holds_on_a_stale_one(net):
+    from cobotguard.control import registry
+    from cobotguard.control.mppi import MppiConfig, MppiController
+    from cobotguard.control.observation import CommandState, ObservationBuilder, Stamped
+    from cobotguard.control.pipeline import make_pipeline
+    from cobotguard.interface.commands import Goal
+    from cobotguard.perception.sdf import SdfScene
+    from cobotguard.robot.table import INDY7
+
+    assert registry.spec("mppi", "sdf").needs == {"sdf"}
+    code = np.zeros(SdfConfig().code_dim, dtype=np.float32)
+    scene = SdfScene((SdfObstacle(np.array([0.5, 0.3, 0.15]), code, np.zeros(3), 0.0, 0, net),), 0.0)
+    home = np.asarray(INDY7.q_home_rad)
+    for stamp, moves in ((0.0, True), (-0.5, False)):
+        pipe = make_pipeline("mppi", perception="sdf")
+        pipe.controller = MppiController(pipe.nominal, MppiConfig(samples=64), perception="sdf")
+        obs = ObservationBuilder(pipe.controller.needs).build(
+            0.0, CommandState(Goal((0.5, -0.2, 0.3), (np.pi, 0.0, np.pi)), "engage"), Stamped((home, None), 0.0),
+            sources={"sdf": lambda stamp=stamp: Stamped(scene, stamp)})
+        out = pipe.step(obs)
+        assert (out.controller == "mppi") == moves and (np.abs(out.q_cmd_rad - home).max() > 1e-6) == moves, stamp

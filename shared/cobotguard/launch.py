@@ -8,8 +8,10 @@ stopped with SIGTERM on Ctrl-C. A node whose required files are missing (percept
 line that names the file, so ``make demo`` runs without a trained model; ``--arm real`` starts the Indy7 bridge
 in place of the sim, ``--arm fake`` the bridge and the sim behind a fake Indy7 controller (``NodeSpec.arms``;
 docs/real_robot.md); the ik runs ``--controller ours`` only when
-perception and policy both start (``NodeSpec.launch_args_with``), the nominal controller otherwise. Logs go to
-``--log-dir`` (default ``runs/launch``).
+perception and policy both start (``NodeSpec.launch_args_with``), the nominal controller otherwise;
+``--controller`` / ``--perception`` choose another (a baseline: ``--controller apf --perception hull``, which the ik
+runs on ``sensor/depth`` itself; perception and the policy are then not started). Logs go to ``--log-dir``
+(default ``runs/launch``).
 """
 
 from __future__ import annotations
@@ -124,6 +126,23 @@ def nodes_to_start(only: list[str] | None = None, arm: str = "sim") -> tuple[lis
     return [n for n in nodes if not n.missing()], skipped
 
 
+def choose_controller(nodes: list[NodeSpec], controller: str | None, perception: str | None,
+                      only: list[str] | None = None) -> tuple[list[NodeSpec], list[str]]:
+    """``--controller`` / ``--perception``: the nodes (a controller that needs no policy runs without perception and
+    the policy, unless ``only`` names them) and the ik's arguments (none: the graph's default, ``--controller ours``
+    once perception and the policy start). ValueError names an unknown controller or variant."""
+    from cobotguard.control import registry
+
+    if controller is None:
+        if perception is not None:
+            raise ValueError("--perception needs --controller (a baseline: apf or mppi)")
+        return nodes, []
+    spec = registry.spec(controller, perception)
+    if not spec.requires_policy:
+        nodes = [n for n in nodes if n.name not in ("perception", "policy") or (only and n.name in only)]
+    return nodes, ["--controller", controller, *(["--perception", perception] if perception else [])]
+
+
 def launch_args(nodes: list[NodeSpec]) -> dict[str, list[str]]:
     """Arguments of the nodes that start beside others (``NodeSpec.launch_args_with``): ``--controller ours`` for
     the ik once perception and policy both start."""
@@ -147,16 +166,27 @@ def main(argv: list[str]) -> int:
                          "bridge to the sim behind a fake Indy7 controller (no hardware); default $COBOTGUARD_ARM "
                          "or sim")
     ap.add_argument("--robot-ip", default=None, help="with --arm real: the robot controller's address")
+    ap.add_argument("--controller", default=None,
+                    help="the ik's controller (the registry: nominal, apf, mppi, ours); default: ours when perception "
+                         "and the policy start, else nominal")
+    ap.add_argument("--perception", default=None,
+                    help="the controller's perception variant (apf, mppi: ground_truth, hull, sdf; docs/baselines.md)")
     a = ap.parse_args(argv)
     if a.robot_ip and a.arm != "real":
         ap.error("--robot-ip needs --arm real")
     nodes, skipped = nodes_to_start(a.only, a.arm)
+    try:
+        nodes, ik_args = choose_controller(nodes, a.controller, a.perception, a.only)
+    except ValueError as exc:
+        ap.error(str(exc))
     for line in skipped:
         print(line, flush=True)
     endpoint = f"tcp/127.0.0.1:{a.port}"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     node_env = {n.name: dict(env, **environment(n, endpoint, listen="tcp/127.0.0.1:0")) for n in nodes}
     extra = launch_args(nodes)
+    if ik_args:
+        extra["ik"] = ik_args
     for name, args in extra.items():
         print(f"[launch] {name} runs with {' '.join(args)}", flush=True)
     if a.scenario:

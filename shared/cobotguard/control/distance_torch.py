@@ -17,17 +17,25 @@ and has 26 planes whatever the point cloud, so the batched cost stays bounded (t
 Its signed distance is taken as ``max_k (u_k . x - h_k)``: exact inside and in front of a face, a lower bound of
 the true distance near an edge or corner (again the safe side). A moving hull's planes move with its velocity:
 ``h_k + u_k . v t``.
+
+Learned fields (:class:`cobotguard.perception.sdf.SdfObstacle`, ReDSDF): each is baked on a cube grid about its
+origin (``perception.sdf.bake_fields``, 3 cm cells, +-0.45 m) and looked up trilinearly (``grid_sample``). Outside
+the cube, ``e`` from it, the larger of two lower bounds of a distance field: ``e`` itself (the obstacle lies in its
+cube: a cluster is at most the size the field was trained on) and the border value minus ``e`` (a distance changes
+at most 1 m per m): the safe side, continuous at the faces. The grid moves with the field's tracked velocity, as the
+hulls' planes do.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from cobotguard.perception.hull import HullObstacle
+from cobotguard.perception.sdf import FIELD_GRID_HALF_M, SdfObstacle, bake_fields
 from cobotguard.robot.table import TableTop
 from cobotguard.scenario import Obstacle
 
@@ -112,24 +120,32 @@ class SceneTensors:
     hull_u: torch.Tensor | None = None  # (Mh, 26, 3) k-DOP directions of the hulls
     hull_h: torch.Tensor | None = None  # (Mh, 26) their supports now [m]
     hull_v: torch.Tensor | None = None  # (Mh, 3) their velocities [m/s]
+    field_grid: torch.Tensor | None = None  # (Mf, 1, D, D, D) learned fields baked about their origins, [z, y, x]
+    field_c: torch.Tensor | None = None  # (Mf, 3) their origins now [m]
+    field_v: torch.Tensor | None = None  # (Mf, 3) their velocities [m/s]
+    field_half_m: float = FIELD_GRID_HALF_M
 
     @property
     def shapes(self) -> int:
         hulls = 0 if self.hull_u is None else len(self.hull_u)
-        return len(self.box_c) + len(self.cyl_c) + hulls + (self.table is not None)
+        fields = 0 if self.field_grid is None else len(self.field_grid)
+        return len(self.box_c) + len(self.cyl_c) + hulls + fields + (self.table is not None)
 
 
-def scene_tensors(obstacles: Sequence[Obstacle | HullObstacle], table: TableTop | None, device: torch.device | str,
-                  dtype: torch.dtype, predict_motion: bool = True) -> SceneTensors:
+def scene_tensors(obstacles: Sequence[Obstacle | HullObstacle | SdfObstacle], table: TableTop | None,
+                  device: torch.device | str, dtype: torch.dtype, predict_motion: bool = True,
+                  bake: Callable[[list[SdfObstacle]], np.ndarray] = bake_fields) -> SceneTensors:
     """Obstacles as they are now (``position`` = the current centre, ``velocity`` their ground-truth velocity)
     -> :class:`SceneTensors`; ``predict_motion=False`` zeroes the velocities (each obstacle stays put over the
-    horizon)."""
+    horizon). Learned fields are baked by ``bake`` (default ``bake_fields``; a caller may cache per code)."""
     def t(x, shape):
         return torch.tensor(np.asarray(x, dtype=float).reshape(shape), device=device, dtype=dtype)
 
+    fields = [ob for ob in obstacles if isinstance(ob, SdfObstacle)]
     hulls = [ob for ob in obstacles if isinstance(ob, HullObstacle)]
-    boxes = [ob for ob in obstacles if not isinstance(ob, HullObstacle) and ob.shape == "box"]
-    cyls = [ob for ob in obstacles if not isinstance(ob, HullObstacle) and ob.shape == "cylinder"]
+    shapes = [ob for ob in obstacles if not isinstance(ob, (HullObstacle, SdfObstacle))]
+    boxes = [ob for ob in shapes if ob.shape == "box"]
+    cyls = [ob for ob in shapes if ob.shape == "cylinder"]
     scale = 1.0 if predict_motion else 0.0
     kdops = [hull_kdop(h) for h in hulls]
     tab = None
@@ -142,7 +158,23 @@ def scene_tensors(obstacles: Sequence[Obstacle | HullObstacle], table: TableTop 
         cyl_c=t([ob.position for ob in cyls], (-1, 3)), cyl_v=t([ob.velocity for ob in cyls], (-1, 3)) * scale,
         cyl_r=t([ob.size[0] for ob in cyls], (-1,)), cyl_hh=t([ob.size[1] / 2.0 for ob in cyls], (-1,)),
         table=tab, hull_u=t([u for u, _ in kdops], (-1, 26, 3)), hull_h=t([h for _, h in kdops], (-1, 26)),
-        hull_v=t([ob.velocity for ob in hulls], (-1, 3)) * scale)
+        hull_v=t([ob.velocity for ob in hulls], (-1, 3)) * scale,
+        **({} if not fields else {
+            "field_grid": torch.as_tensor(bake(fields), device=device, dtype=dtype).unsqueeze(1),
+            "field_c": t([ob.origin for ob in fields], (-1, 3)),
+            "field_v": t([ob.velocity for ob in fields], (-1, 3)) * scale}))
+
+
+def field_sdf(points: torch.Tensor, grid: torch.Tensor, centre: torch.Tensor, half_m: float) -> torch.Tensor:
+    """Points (..., 3) -> the baked field ``grid`` (1, D, D, D), [z, y, x] about ``centre`` (..., 3) broadcastable:
+    trilinear inside the cube; outside, at distance ``e`` from it, ``max(e, v_border - e)`` (module docstring)."""
+    rel = points - centre
+    inside = rel.clamp(-half_m, half_m)
+    e = (rel - inside).norm(dim=-1)
+    g = (inside / half_m).reshape(1, -1, 1, 1, 3)  # grid_sample's (x, y, z) in [-1, 1]
+    v = torch.nn.functional.grid_sample(grid.unsqueeze(0), g, mode="bilinear", padding_mode="border",
+                                        align_corners=True).reshape(rel.shape[:-1])
+    return torch.where(e > 0, torch.maximum(e, v - e), v)
 
 
 def scene_min_sdf(points: torch.Tensor, scene: SceneTensors, t_s: torch.Tensor, table_mask: torch.Tensor | None = None
@@ -165,6 +197,9 @@ def scene_min_sdf(points: torch.Tensor, scene: SceneTensors, t_s: torch.Tensor, 
         U = scene.hull_u[i]  # (26, 3)
         h = scene.hull_h[i] + (U @ scene.hull_v[i]) * t_s.view(-1, 1)  # (H, 26): the planes moved to each step
         out = torch.minimum(out, (torch.matmul(points, U.T) - h[None, :, None]).amax(dim=-1))
+    for i in range(0 if scene.field_grid is None else len(scene.field_grid)):
+        c = (scene.field_c[i] + scene.field_v[i] * tt).unsqueeze(0)  # (1, H, 1, 3)
+        out = torch.minimum(out, field_sdf(points, scene.field_grid[i], c, scene.field_half_m))
     if scene.table is not None:
         d = _box(x, y, z, scene.table[0], scene.table[1], None)
         if table_mask is not None:

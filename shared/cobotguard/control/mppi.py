@@ -22,7 +22,9 @@ Per 50 Hz tick, from the state ``(q0, qd0)`` (the previous safe command and its 
 
 Perception: ground truth (``needs={"ground_truth"}``, privileged: the sim's obstacle poses, shapes and
 velocities), re-read every tick; or ``perception="hull"`` (``needs={"hull"}``): tracked convex hulls from the
-depth frames, each as its bounding 26-DOP moved along its Kalman velocity (:mod:`cobotguard.control.distance_torch`).
+depth frames, each as its bounding 26-DOP moved along its Kalman velocity (:mod:`cobotguard.control.distance_torch`);
+or ``perception="sdf"``: the learned fields of the same clusters, each baked once per code on a 3 cm grid and looked
+up trilinearly.
 No answer (the arm holds) without a ground-truth sample, with a stale one, a
 non-finite obstacle, or a goal outside the robot table's goal box. Not in STORM's list here: manipulability and
 self-collision (the sim does not score self-contact; the Indy7's joint limits keep the links apart).
@@ -43,6 +45,7 @@ from cobotguard.control.ground_truth import GroundTruthBaseline
 from cobotguard.control.observation import Observation
 from cobotguard.interface.commands import Tool
 from cobotguard.perception.hull import HullObstacle
+from cobotguard.perception.sdf import SdfObstacle, bake_fields
 from cobotguard.robot.table import INDY7, RobotTable
 from cobotguard.robot.torch_fk import TorchArm
 from cobotguard.scenario import Obstacle
@@ -212,13 +215,25 @@ class Mppi:
         self.vmax = torch.tensor(robot.vmax_rad_s * cfg.joint_speed_fraction, **kw)
         # the table counts for spheres that can move up or down: not link1's (joint0 turns about z)
         self.table_mask_body = self.arm.sphere_link > 0
+        self._grids: dict[tuple[int, bytes], np.ndarray] = {}  # baked learned fields by (track, code)
 
     def zero_mean(self) -> torch.Tensor:
         return torch.zeros(self.cfg.steps, self.robot.dof, device=self.device, dtype=self.dtype)
 
-    def scene(self, obstacles: tuple[Obstacle | HullObstacle, ...]) -> SceneTensors:
+    def scene(self, obstacles: tuple[Obstacle | HullObstacle | SdfObstacle, ...]) -> SceneTensors:
         return scene_tensors(obstacles, self.robot.table if self.cfg.table else None, self.device, self.dtype,
-                             self.cfg.predict_obstacle_motion)
+                             self.cfg.predict_obstacle_motion, self._bake)
+
+    def _bake(self, fields: list[SdfObstacle]) -> np.ndarray:
+        """The baked grids of ``fields``, each baked once per code (a field keeps its code between the frames that
+        re-encode it; moving it only moves its origin): the net runs on new codes only."""
+        keys = [(ob.track_id, ob.code.tobytes()) for ob in fields]
+        new = [ob for ob, k in zip(fields, keys) if k not in self._grids]
+        if new:
+            for k, g in zip([(ob.track_id, ob.code.tobytes()) for ob in new], bake_fields(new)):
+                self._grids[k] = g
+        self._grids = {k: self._grids[k] for k in keys}  # forget the fields no longer in the scene
+        return np.stack([self._grids[k] for k in keys])
 
     def tool(self, tool: Tool | None) -> tuple[torch.Tensor, torch.Tensor] | None:
         """The tool box's control points (26, 3) in the tcp frame and their radii (26,) (the tool margin)."""
@@ -306,7 +321,7 @@ def shift(mean: torch.Tensor) -> torch.Tensor:
 
 class MppiController(GroundTruthBaseline):
     """Registry entry ``mppi``: the MPPI baseline on ground-truth obstacles, or on tracked hulls
-    (``perception="hull"``)."""
+    (``perception="hull"``) or learned fields (``perception="sdf"``)."""
 
     name = "mppi"
     active = "mppi"  # the name reported as the active controller while this one drives the arm

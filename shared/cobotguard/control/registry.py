@@ -82,6 +82,12 @@ def _mppi_hull(nominal: NominalIk) -> Controller:
     return MppiController(nominal, perception="hull")
 
 
+def _mppi_sdf(nominal: NominalIk) -> Controller:
+    from cobotguard.control.mppi import MppiController
+
+    return MppiController(nominal, perception="sdf")
+
+
 def _apf_sdf(nominal: NominalIk) -> Controller:
     from cobotguard.control.apf import ApfController
 
@@ -117,7 +123,9 @@ VARIANTS: dict[str, dict[str, ControllerSpec]] = {
             "sdf": ControllerSpec("apf", f"artificial potential field (Khatib 1986) on {_SDF}", frozenset({"sdf"}),
                                   _apf_sdf)},
     "mppi": {"hull": ControllerSpec("mppi", f"sampling MPC in the style of STORM on {_HULL}", frozenset({"hull"}),
-                                    _mppi_hull)},
+                                    _mppi_hull),
+             "sdf": ControllerSpec("mppi", f"sampling MPC in the style of STORM on {_SDF}, each baked on a 3 cm grid",
+                                   frozenset({"sdf"}), _mppi_sdf)},
 }
 
 # Labels of the active-controller names the pipeline reports (JointCommand.controller, status).

@@ -79,6 +79,37 @@ def sdf_distances(points: np.ndarray, obstacles: list[SdfObstacle]) -> tuple[np.
     return d.double().numpy(), n.double().numpy()
 
 
+FIELD_GRID_HALF_M = 0.45  # half the side of the cube a field is baked on, about its origin x_c
+FIELD_GRID_CELL_M = 0.03  # its spacing: 31 samples a side, 29 791 queries a field
+
+
+def bake_fields(obstacles: list[SdfObstacle], half_m: float = FIELD_GRID_HALF_M, cell_m: float = FIELD_GRID_CELL_M
+                ) -> np.ndarray:
+    """The fields of ``obstacles`` sampled on a cube grid about each origin, for a sampling controller whose
+    rollouts query millions of points a tick (MPPI; STORM precomputes its world SDF the same way): (M, D, D, D)
+    float32 with D = 2 half / cell + 1, indexed [z, y, x] from ``origin - half`` (torch's ``grid_sample`` order),
+    in one call of the shared model. The grid moves with the origin (:meth:`SdfObstacle.moved`); what lies
+    outside it is left to the caller (``control.distance_torch``: the border value plus the distance to the
+    cube)."""
+    n = int(round(2.0 * half_m / cell_m)) + 1
+    if n < 2 or abs((n - 1) * cell_m - 2.0 * half_m) > 1e-9:
+        raise ValueError(f"half_m {half_m} must be a whole number of cells {cell_m} from the origin")
+    if not obstacles:
+        return np.zeros((0, n, n, n), dtype=np.float32)
+    net = obstacles[0].net
+    if any(ob.net is not net for ob in obstacles):
+        raise ValueError("bake_fields: the obstacles come from different models")
+    import torch
+
+    axis = np.linspace(-half_m, half_m, n, dtype=np.float32)
+    z, y, x = np.meshgrid(axis, axis, axis, indexing="ij")
+    rel = torch.from_numpy(np.stack([x, y, z], axis=-1).reshape(1, -1, 3)).expand(len(obstacles), -1, -1)
+    code = torch.from_numpy(np.stack([ob.code for ob in obstacles]).astype(np.float32))
+    with torch.inference_mode():
+        d = net(rel.contiguous(), code)
+    return d.reshape(len(obstacles), n, n, n).numpy()
+
+
 @dataclass(frozen=True)
 class SdfPerceptionConfig:
     """The hull pipeline's steps and tracker (the same clusters, the same tracks) plus the encoder's sampling."""
