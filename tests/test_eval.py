@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -47,7 +48,8 @@ def test_an_unknown_controller_is_refused():
 @pytest.mark.slow
 def test_realtime_eval_on_live_services():
     """--realtime launches router + sim + ik, plays the scenario over Zenoh and scores it with the same rule."""
-    r = subprocess.run([sys.executable, "-m", "cobotguard.cli", "eval", "--realtime", "--scenario", "free_space",
+    short = Path(__file__).parent / "data" / "free_space_short.yaml"  # 2.5 s: the launch is what is tested
+    r = subprocess.run([sys.executable, "-m", "cobotguard.cli", "eval", "--realtime", "--scenario", str(short),
                         "--trials", "1", "--detail"], capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, r.stderr[-2000:]
     report = json.loads(r.stdout)

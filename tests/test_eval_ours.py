@@ -24,6 +24,7 @@ from cobotguard.scenario import load_scenario  # noqa: E402
 from cobotguard.sim.world import SimWorld  # noqa: E402
 
 DT = 1.0 / ev.CONTROL_HZ
+SHORT = Path(__file__).parent / "data" / "free_space_short.yaml"
 
 
 @pytest.fixture(scope="module")
@@ -141,8 +142,10 @@ def test_ours_needs_the_stack():
 @pytest.mark.slow
 def test_realtime_eval_of_ours_on_live_services(models):
     """--realtime launches perception and policy on the model files beside router, sim and ik --controller ours."""
-    r = subprocess.run([sys.executable, "-m", "cobotguard.cli", "eval", "--realtime", *_argv(models),
-                        "--critic-threshold", "0.7"], capture_output=True, text=True, timeout=300)
+    argv = _argv(models, "--critic-threshold", "0.7")
+    argv[argv.index("free_space")] = str(SHORT)  # 2 s of free space: the launch is what is tested
+    r = subprocess.run([sys.executable, "-m", "cobotguard.cli", "eval", "--realtime", *argv], capture_output=True,
+                       text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     report = json.loads(r.stdout)
     assert report["backend"] == "live" and report["trials"] == 1 and report["critic_threshold"] == 0.7

@@ -110,9 +110,10 @@ def test_30s_sim_recording_replays_to_the_same_trajectory(bus, session, tmp_path
             session.declare_subscriber(replay_keys.joint_command, lambda s: cmds.append(1))]
     bus.start("ik", env={"COBOTGUARD_ROBOT": "replay"})
     wait_alive(session, replay_keys, ["ik"])
+    rate = 2.0  # twice as fast: the timing is held to half the recorded offsets (15 s of the suite's time spared)
     out = subprocess.run([sys.executable, "-m", "cobotguard.cli", "replay", str(path), "--remap",
-                          "cobotguard/indy7/=cobotguard/replay/"], env=bus.env, capture_output=True, text=True,
-                         timeout=90)
+                          "cobotguard/indy7/=cobotguard/replay/", "--rate", str(rate)], env=bus.env,
+                         capture_output=True, text=True, timeout=90)
     assert out.returncode == 0, out.stderr
     time.sleep(0.3)
     for s in subs:
@@ -125,15 +126,15 @@ def test_30s_sim_recording_replays_to_the_same_trajectory(bus, session, tmp_path
     assert seqs == sorted(seqs)
     for _, seq, q in got:
         np.testing.assert_array_equal(q, rec_seq[seq][1])
-    # ... at the recorded times: arrival offsets vs recorded log_time offsets.
+    # ... at the recorded times (over the rate): arrival offsets vs recorded log_time offsets.
     t0_rep, seq0 = got[0][0], got[0][1]
     t0_rec = rec_seq[seq0][0]
-    err_ms = np.array([abs((t - t0_rep) - (rec_seq[s][0] - t0_rec)) / 1e6 for t, s, _ in got])
+    err_ms = np.array([abs((t - t0_rep) - (rec_seq[s][0] - t0_rec) / rate) / 1e6 for t, s, _ in got])
     print(f"replay timing error: median {np.median(err_ms):.2f} ms, p95 {np.percentile(err_ms, 95):.2f} ms, "
           f"max {err_ms.max():.2f} ms over {len(got)} samples")
     assert np.median(err_ms) < 10 and np.percentile(err_ms, 95) < 40
     # q(t) of the replay vs the recording on a common clock: within what 40 ms of timing error allows.
-    t_rec = np.array([rec_seq[s][0] - t0_rec for _, s, _ in got]) / 1e9
+    t_rec = np.array([rec_seq[s][0] - t0_rec for _, s, _ in got]) / 1e9 / rate
     t_rep = np.array([t - t0_rep for t, _, _ in got]) / 1e9
     q_rep = np.stack([q for _, _, q in got])
     q_rec_at = np.stack([np.interp(t_rep, t_rec, q_rep[:, j]) for j in range(6)], axis=1)
