@@ -171,3 +171,17 @@ def test_mppi_on_learned_fields_moves_on_a_fresh_scene_and_holds_on_a_stale_one(
             sources={"sdf": lambda stamp=stamp: Stamped(scene, stamp)})
         out = pipe.step(obs)
         assert (out.controller == "mppi") == moves and (np.abs(out.q_cmd_rad - home).max() > 1e-6) == moves, stamp
+
+
+def test_the_ik_refuses_to_start_on_a_missing_or_corrupt_field_model(tmp_path, caplog):
+    """Before its node opens (so it never announces itself alive): exit 2 with the reason."""
+    from cobotguard.bus import BusConfig
+    from cobotguard_services.ik.main import EXIT_START_FAILED, IkServiceConfig, run
+
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    for path, reason in ((tmp_path / "none.pt", "not found"), (bad, "not a readable torch checkpoint")):
+        cfg = IkServiceConfig(controller="apf", perception="sdf", sdf_model=path)
+        caplog.clear()
+        assert run(cfg, BusConfig(connect=("tcp/127.0.0.1:1",))) == EXIT_START_FAILED == 2
+        assert "ik cannot start" in caplog.text and reason in caplog.text, caplog.text

@@ -42,6 +42,7 @@ from cobotguard.perception.tracked_input import TRACKED_KINDS, TrackedInput, mak
 
 log = logging.getLogger("cobotguard.ik")
 SERVICE = "ik"
+EXIT_START_FAILED = 2
 
 
 @dataclass(frozen=True)
@@ -113,15 +114,27 @@ def _critic(payload: bytes) -> tuple[tuple[float, float, bool], int]:
     return (float(c.body), float(c.tool), bool(c.unknown)), c.header.origin_stamp_ns
 
 
+def tracked_input(cfg: IkServiceConfig) -> TrackedInput | None:
+    """The tracked hull / learned-SDF input of a baseline that reads one (else None), built before the node: a
+    missing or corrupt model file raises (FileNotFoundError, CheckpointError) and the ik never announces itself."""
+    kind = next((k for k in TRACKED_KINDS if k in registry.spec(cfg.controller, cfg.perception).needs), None)
+    if kind is None:
+        return None
+    perception, info = make_tracked_perception(kind, cfg.sdf_model)
+    log.info("controller %r reads tracked %s from depth frames (%s)", cfg.controller, kind,
+             f"model {cfg.sdf_model}, {info.get('iterations', '?')} iterations" if kind == "sdf" else "scipy")
+    return TrackedInput(perception, kind)
+
+
 class IkService:
-    def __init__(self, node: Node, cfg: IkServiceConfig):
+    def __init__(self, node: Node, cfg: IkServiceConfig, tracked: TrackedInput | None = None):
         session, keys = node.session, node.keys
         self.session, self.keys, self.cfg, self.supervisor = session, keys, cfg, node.supervisor
         self.core = make_pipeline(cfg.controller, cfg.pipeline, perception=cfg.perception)
         self.observe = ObservationBuilder(self.core.controller.needs)
         self.spec = registry.spec(cfg.controller, cfg.perception)
         self.perception_name = cfg.perception or registry.default_perception(self.spec)
-        self.tracked = self._tracked_input(cfg)  # before the node's subscriptions feed it
+        self.tracked = tracked  # the hull / sdf input of a baseline (``tracked_input``), before the subscriptions
         # the command worker's own nominal IK, with its own Pinocchio data (thread safety)
         self.checker = NominalIk(cfg.pipeline.nominal, cfg.pipeline.dt_s)
         self.command = CommandState()
@@ -168,15 +181,6 @@ class IkService:
             node.subscribe(getattr(keys, name), self._enqueue(name))
         node.subscribe(keys.events, self._on_event)
         node.queryable(keys.status, self._status_reply)
-
-    def _tracked_input(self, cfg: IkServiceConfig) -> TrackedInput | None:
-        kind = next((k for k in TRACKED_KINDS if k in self.observe.needs), None)
-        if kind is None:
-            return None
-        perception, info = make_tracked_perception(kind, cfg.sdf_model)
-        log.info("controller %r reads tracked %s from depth frames (%s)", cfg.controller, kind,
-                 f"model {cfg.sdf_model}, {info.get('iterations', '?')} iterations" if kind == "sdf" else "scipy")
-        return TrackedInput(perception, kind)
 
     # ---------------------------------------------------------------- callbacks (Zenoh threads: tiny)
     def _joint_state(self, payload: bytes):
@@ -365,8 +369,15 @@ class IkService:
 def run(cfg: IkServiceConfig, bus: BusConfig, stop: threading.Event | None = None) -> int:
     # The command worker's IK solves hold the GIL; switch threads often so the 50 Hz tick never waits.
     sys.setswitchinterval(0.0005)
+    try:
+        tracked = tracked_input(cfg)
+    # a missing model file, a corrupt one (learn.checkpoint.CheckpointError, a RuntimeError: imported only with
+    # torch, which the ik loads only for --perception sdf), a bad config: not alive, the node is not even opened
+    except (OSError, ValueError, RuntimeError) as exc:
+        log.error("ik cannot start: %s", exc)
+        return EXIT_START_FAILED
     with Node(SERVICE, bus, stop=stop) as node:
-        svc = IkService(node, cfg)
+        svc = IkService(node, cfg, tracked)
         node.worker("commands", svc.command_worker, on_crash="restart", deadline_s=cfg.command_deadline_s)
         node.worker("control", svc.run, on_crash="exit", deadline_s=cfg.loop_deadline_s)
         if svc.tracked is not None:
