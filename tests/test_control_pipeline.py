@@ -215,6 +215,27 @@ def test_arbiter_eq3_tool_counts_only_in_protective_mode():
     assert arb.decide(_obs(1.0, "engage", target, (0.7999, 0.0)))[0] is Decision.REFINE
 
 
+def test_the_release_keeps_the_policy_until_v_stays_under_the_threshold():
+    """``release_ticks``: the policy, once given the arm, keeps it until V has been under the threshold that many
+    ticks in a row; V back over the threshold restarts the count; a stale input forgets it; 0 is memoryless."""
+    target = HOME + 0.01
+    vs = [0.7, 0.6, 0.6, 0.7, 0.6, 0.6, 0.6, 0.6, 0.6]
+    want = {0: "PRRPRRRRR", 2: "PPPPPPRRR"}
+    for ticks, expected in want.items():
+        arb = Arbiter(ArbiterConfig(critic_threshold=0.65, release_ticks=ticks), DT)
+        got = "".join(arb.decide(_obs(1.0, "engage", target, (v, 0.0)))[0].value[0].upper() for v in vs)
+        assert got == expected, (ticks, got)
+    arb = Arbiter(ArbiterConfig(critic_threshold=0.65, release_ticks=5), DT)
+    assert arb.decide(_obs(1.0, "engage", target, (0.7, 0.0)))[0] is Decision.POLICY
+    assert arb.decide(_obs(1.0, "engage", None, (0.6, 0.0)))[0] is Decision.CONTROLLER  # no policy target
+    assert arb.decide(_obs(1.0, "engage", target, (0.6, 0.0)))[0] is Decision.REFINE  # forgotten
+    arb.decide(_obs(1.0, "engage", target, (0.7, 0.0)))
+    arb.reset()
+    assert arb.decide(_obs(1.0, "engage", target, (0.6, 0.0)))[0] is Decision.REFINE
+    with pytest.raises(ValueError, match="release_ticks"):
+        ArbiterConfig(release_ticks=-1)
+
+
 def test_arbiter_needs_both_policy_and_critic_fresh():
     arb = Arbiter(ArbiterConfig(policy_stale_ticks=3), DT)
     target = HOME + 0.01

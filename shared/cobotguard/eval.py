@@ -242,9 +242,15 @@ class EvalArgs:
     """ours: the arbiter's switch (the policy passes through at critic >= this, else the IK refines it;
     the ik's default, ``ArbiterConfig``; the paper's 0.8). 1e-6 scores the policy alone (RL only), 0.999999 the
     IK refinement alone."""
+    release_ticks: int = ArbiterConfig().release_ticks
+    """ours: the policy keeps the arm until V has stayed below the threshold this many ticks in a row (the ik's
+    default, ``ArbiterConfig.release_ticks``; 0: the paper's memoryless switch)"""
     stack_delay_ticks: int = 0
     """ours, headless: deliver the latent, critic and policy target this many control ticks late, a probe of the
     live system's latency (on 2 cores a depth frame reaches the joint command ~3 ticks after it is taken)"""
+
+    def arbiter(self) -> ArbiterConfig:
+        return ArbiterConfig(critic_threshold=self.critic_threshold, release_ticks=self.release_ticks)
 
     def __post_init__(self) -> None:
         registry.spec(self.controller, self.perception)  # unknown -> ValueError naming the known ones
@@ -254,7 +260,7 @@ class EvalArgs:
             raise ValueError("goal_rate_hz must be > 0")
         if self.stack_delay_ticks < 0:
             raise ValueError("stack_delay_ticks must be >= 0")
-        ArbiterConfig(critic_threshold=self.critic_threshold)  # its own check: (0, 1), else ValueError
+        self.arbiter()  # its own checks: threshold in (0, 1), release_ticks in range, else ValueError
         if self.realtime and self.stack_delay_ticks:
             raise ValueError("--stack-delay-ticks is a headless option: live, the latency is the system's own")
         if self.arm not in ("sim", "fake"):
@@ -324,7 +330,8 @@ def evaluate(args: EvalArgs) -> dict:
         if uses_policy:
             models = {name: {"path": str(path), "sha256": file_sha256(path)} for name, path in
                       (("perception_model", args.perception_model), ("policy_model", args.policy_model))}
-        ik_args = ("--pipeline.arbiter.critic-threshold", repr(args.critic_threshold)) if uses_policy else ()
+        ik_args = ("--pipeline.arbiter.critic-threshold", repr(args.critic_threshold),
+                   "--pipeline.arbiter.release-ticks", str(args.release_ticks)) if uses_policy else ()
         with LiveSystem(args.controller, models=(args.perception_model, args.policy_model) if uses_policy else None,
                         device=args.device, ik_args=ik_args, arm=args.arm, perception=args.perception,
                         sdf_model=args.sdf_model if "sdf" in spec.needs else None) as live:
@@ -334,7 +341,7 @@ def evaluate(args: EvalArgs) -> dict:
                 hull = {"on": "the ik service, from sensor/depth", "counts": live.ik_status().get("tracked")}
     else:
         stack = _stack(args)
-        cfg = PipelineConfig(rate_hz=CONTROL_HZ, arbiter=ArbiterConfig(critic_threshold=args.critic_threshold))
+        cfg = PipelineConfig(rate_hz=CONTROL_HZ, arbiter=args.arbiter())
         runner = EvalRunner(args.controller, cfg, stack=stack, perception=args.perception,
                             stack_delay_ticks=args.stack_delay_ticks, sdf_model=args.sdf_model)
         if runner.hull is not None:
@@ -349,8 +356,8 @@ def evaluate(args: EvalArgs) -> dict:
     wall = time.perf_counter() - t0
     sim_s = sum(sc.duration_s for sc in scenarios) * args.trials
     out = {"controller": args.controller, "perception": sorted(spec.needs),
-           **({"critic_threshold": args.critic_threshold, "stack_delay_ticks": args.stack_delay_ticks}
-              if uses_policy else {}),
+           **({"critic_threshold": args.critic_threshold, "release_ticks": args.release_ticks,
+               "stack_delay_ticks": args.stack_delay_ticks} if uses_policy else {}),
            **({"models": models} if models else {}), **({"hull": hull} if hull else {}),
            "backend": "live" if args.realtime else "headless", **({"arm": args.arm} if args.realtime else {}),
            "seed": args.seed, **summarize(results),

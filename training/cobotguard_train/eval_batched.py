@@ -60,7 +60,8 @@ class BatchedOurs:
     the arm carried out, whoever drove), or ``own``, the policy's last output."""
 
     def __init__(self, sim: BatchedSim, perception, actor, nominal: BatchedNominal, threshold: float,
-                 privileged: bool = False, oracle_switch_m: float = 0.0, previous_action: str = "measured"):
+                 privileged: bool = False, oracle_switch_m: float = 0.0, previous_action: str = "measured",
+                 release_ticks: int = 0):
         from cobotguard.learn.policy import DOF
 
         E = sim.num_envs
@@ -72,6 +73,11 @@ class BatchedOurs:
         self.prev_u = torch.zeros(E, DOF, device=sim.device)
         self.policy_ticks = torch.zeros((), device=sim.device)
         self.ticks = 0
+        # the switch's release (ArbiterConfig.release_ticks): per env, whether the policy has the arm and for how
+        # many ticks in a row V has been under the threshold since
+        self.release_ticks = int(release_ticks)
+        self.on = torch.zeros(E, dtype=torch.bool, device=sim.device)
+        self.below = torch.zeros(E, dtype=torch.long, device=sim.device)
 
     @torch.no_grad()
     def __call__(self, sim: BatchedSim, st) -> torch.Tensor:
@@ -94,7 +100,11 @@ class BatchedOurs:
         self.prev_u = u.clamp(-cfg.action_clip, cfg.action_clip)
         q_pol = st.q + self.actor.residual(u)
         V = torch.maximum(v[:, 0], torch.where(st.protective, v[:, 1], torch.zeros_like(v[:, 1])))
-        through = V >= self.threshold
+        raw = V >= self.threshold
+        keep = self.on & ~raw & (self.below < self.release_ticks)  # as the ik's Arbiter.decide
+        through = raw | keep
+        self.below = torch.where(keep, self.below + 1, torch.zeros_like(self.below))
+        self.on = through
         if bool(through.all()):
             q = q_pol
         else:
@@ -119,6 +129,7 @@ class BatchedEvalArgs:
     perception: str = "models/perception.pt"  # ours: the perception model (its camera stride and period apply)
     policy: str = "models/policy.pt"  # ours: the policy model
     critic_threshold: float = ArbiterConfig().critic_threshold
+    release_ticks: int = ArbiterConfig().release_ticks  # ours: the switch's release, as the ik's (ArbiterConfig)
     """ours: Eq. 3's switch (the ik's default; the paper's 0.8); 0 = the policy alone (RL only)"""
     oracle_switch_m: float = 0.0  # ours, diagnostic: switch on the true clearance < this [m] instead of the critic
     previous_action: str = "measured"
@@ -209,7 +220,7 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
         if args.controller == "ours":
             controller = BatchedOurs(sim, models["perception"], models["policy"], nominal, args.critic_threshold,
                                      privileged=models["privileged"], oracle_switch_m=args.oracle_switch_m,
-                                     previous_action=args.previous_action)
+                                     previous_action=args.previous_action, release_ticks=args.release_ticks)
         else:
             def controller(s, st, nominal=nominal):
                 return nominal_action(s, st, nominal)
@@ -228,7 +239,8 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
     n = args.episodes
     extra = {}
     if args.controller == "ours":
-        extra = {"critic_threshold": args.critic_threshold, "previous_action": args.previous_action,
+        extra = {"critic_threshold": args.critic_threshold, "release_ticks": args.release_ticks,
+                 "previous_action": args.previous_action,
                  "privileged_teacher": models["privileged"], "oracle_switch_m": args.oracle_switch_m,
                  "perception_model": args.perception if models["perception"] is not None else None,
                  "policy_model": args.policy, "policy_tick_share": round(float(res["policy_share"].mean()), 4)}

@@ -35,6 +35,11 @@ class ArbiterConfig:
     by 0.99 per 50 Hz tick (training/perception), so V = 0.65 flags a violation ~0.86 s ahead where 0.8 flags it
     0.44 s ahead. 0.65 was chosen for the shipped critic on MuJoCo validation seeds that no reported figure uses
     (docs/benchmarks.md, "Choosing the switch threshold"); 0.8 is one option away."""
+    release_ticks: int = 0
+    """Once V >= threshold hands the arm to the policy, it keeps it until V has stayed below the threshold this many
+    ticks in a row (0: the paper's memoryless switch). Near the threshold the policy's own dodge lowers V, and a
+    memoryless switch then hands the arm back to the IK, which drives toward the goal, into the obstacle, before V
+    rises again (docs/benchmarks.md, "The switch's release")."""
     policy_stale_ticks: int = 3  # policy target / critic older than this many periods are ignored
     unknown_critic: Literal["hold", "controller"] = "hold"
     """A fresh unknown critic and no policy: ``hold`` the arm, or let the ``controller`` drive."""
@@ -44,6 +49,8 @@ class ArbiterConfig:
             raise ValueError(f"critic_threshold must be in (0, 1), got {self.critic_threshold}")
         if self.policy_stale_ticks < 1:
             raise ValueError("policy_stale_ticks must be >= 1")
+        if not 0 <= self.release_ticks <= 250:
+            raise ValueError(f"release_ticks must be in [0, 250] (5 s at 50 Hz), got {self.release_ticks}")
         if self.unknown_critic not in ("hold", "controller"):
             raise ValueError(f"unknown_critic must be 'hold' or 'controller', got {self.unknown_critic!r}")
 
@@ -74,6 +81,11 @@ class Arbiter:
 
     def __init__(self, cfg: ArbiterConfig, dt_s: float, requires_policy: bool = False):
         self.cfg, self.dt_s, self.requires_policy = cfg, dt_s, requires_policy
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the switch's state (``release_ticks``): the next tick decides on its V alone."""
+        self._policy_on, self._below = False, 0
 
     @property
     def max_age_s(self) -> float:
@@ -92,6 +104,17 @@ class Arbiter:
 
     def decide(self, obs: Observation) -> tuple[Decision, np.ndarray | None, float | None]:
         """(decision, (6,) policy target or None, V or None)."""
+        decision, q, v = self._decide(obs)
+        if decision is Decision.POLICY:
+            self._policy_on, self._below = True, 0
+        elif decision is Decision.REFINE and self._policy_on and self._below < self.cfg.release_ticks:
+            self._below += 1  # V under the threshold, not yet for release_ticks in a row: the policy keeps the arm
+            decision = Decision.POLICY
+        else:
+            self._policy_on, self._below = False, 0
+        return decision, q, v
+
+    def _decide(self, obs: Observation) -> tuple[Decision, np.ndarray | None, float | None]:
         max_age = self.max_age_s
         pt, cr = obs.policy_target, obs.critic
         policy_fresh = pt is not None and pt.age_s(obs.now_s) <= max_age

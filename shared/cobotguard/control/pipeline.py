@@ -78,6 +78,7 @@ class ControlPipeline:
 
     def reset(self) -> None:
         self.controller.reset()
+        self.arbiter.reset()
         self.hold = Hold(self.cfg.hold, self.cfg.dt_s)
         self.q_cmd, self.active, self.blind, self.waiting = None, HOLD, False, False
 
