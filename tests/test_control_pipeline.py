@@ -165,7 +165,8 @@ def test_resync_after_large_tracking_error():
 
 
 def test_policy_switching_on_critic_threshold(kin):
-    core = Core()
+    core = Core(PipelineConfig(arbiter=ArbiterConfig(release_ticks=0)))  # the paper's memoryless switch (the
+    # release: test_the_release_keeps_the_policy_until_v_stays_under_the_threshold)
     goal = Goal((0.5, 0.2, 0.3), (np.pi, 0.0, 0.0))
     core.set_goal(goal)
     q, _ = run_ideal(core, HOME, 3)
@@ -204,7 +205,7 @@ def _obs(now, mode="engage", policy=None, critic=None, stamp=None):
 def test_arbiter_eq3_tool_counts_only_in_protective_mode():
     assert critic_value((0.3, 0.95), "engage") == 0.3
     assert critic_value((0.3, 0.95), "protective") == 0.95
-    arb = Arbiter(ArbiterConfig(critic_threshold=0.8), DT)
+    arb = Arbiter(ArbiterConfig(critic_threshold=0.8, release_ticks=0), DT)  # memoryless: each tick on its own
     target = HOME + 0.01
     # the same critic: refine in Engage (the tool may touch), pass the policy through in Protective
     assert arb.decide(_obs(1.0, "engage", target, (0.3, 0.95)))[0] is Decision.REFINE
@@ -368,8 +369,8 @@ def test_switching_every_tick_between_refine_and_policy_keeps_the_limits(kin):
     """The critic crossing 0.8 every tick, the policy pulling elsewhere (0.1 rad residuals, of random sign): the
     commands alternate between the IK refinement and the raw policy target, and the safety filter (the last
     stage) still bounds joint speed by 0.8 x the limit and TCP speed by 0.5 m/s at every tick."""
-    core = Core(controller="ours")
-    core.set_goal(Goal((0.35, -0.4, 0.15), (np.pi, 0.0, 0.0)))
+    core = Core(PipelineConfig(arbiter=ArbiterConfig(release_ticks=0)), controller="ours")  # memoryless: a switch
+    core.set_goal(Goal((0.35, -0.4, 0.15), (np.pi, 0.0, 0.0)))  # every tick (with the release it stays policy)
     rng = np.random.default_rng(3)
     q, qs, active = HOME.copy(), [HOME.copy()], []
     for k in range(150):

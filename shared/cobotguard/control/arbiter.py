@@ -4,7 +4,8 @@ V = max(V_body, V_tool), where V_tool counts only in Protective mode (in Engage 
 environment). With a fresh policy target and a fresh critic:
 - V < threshold (0.65; the paper's 0.8, see ``ArbiterConfig``): the state is safe, the policy's target *seeds*
   the iterative IK (precision);
-- V >= threshold: the policy's target is used directly (reactive avoidance).
+- V >= threshold: the policy's target is used directly (reactive avoidance), and stays so until V has been under
+  the threshold for ``release_ticks`` ticks in a row (5; the paper's switch is memoryless, 0).
 Without both (no policy running, or either stream stale), the pipeline's own controller drives the arm.
 
 An *unknown* critic (perception has no fresh depth: ``Critic.unknown``, a reading (V_body, V_tool, True)) counts
@@ -35,11 +36,11 @@ class ArbiterConfig:
     by 0.99 per 50 Hz tick (training/perception), so V = 0.65 flags a violation ~0.86 s ahead where 0.8 flags it
     0.44 s ahead. 0.65 was chosen for the shipped critic on MuJoCo validation seeds that no reported figure uses
     (docs/benchmarks.md, "Choosing the switch threshold"); 0.8 is one option away."""
-    release_ticks: int = 0
+    release_ticks: int = 5
     """Once V >= threshold hands the arm to the policy, it keeps it until V has stayed below the threshold this many
     ticks in a row (0: the paper's memoryless switch). Near the threshold the policy's own dodge lowers V, and a
     memoryless switch then hands the arm back to the IK, which drives toward the goal, into the obstacle, before V
-    rises again (docs/benchmarks.md, "The switch's release")."""
+    rises again. 5 (0.1 s) was chosen on MuJoCo validation seeds (docs/benchmarks.md, "The switch's release")."""
     policy_stale_ticks: int = 3  # policy target / critic older than this many periods are ignored
     unknown_critic: Literal["hold", "controller"] = "hold"
     """A fresh unknown critic and no policy: ``hold`` the arm, or let the ``controller`` drive."""
