@@ -144,8 +144,8 @@ def test_four_streams_at_the_control_rate_tracing_back_to_depth_frames(bus, sess
 
 def test_malformed_frames_are_rejected_by_the_shell_decoder():
     """Undecodable, truncated or with no rotation: a DecodeError in the subscriber callback (``bad_depth``)."""
+    from cobotguard.perception.frame import decode_depth as _depth  # the perception service's depth decoder
     from cobotguard.sim.camera import DepthCamera
-    from cobotguard_services.perception.main import _depth
 
     cam = DepthCamera.with_resolution(64, 48)
     msg = cam.to_message(np.full((48, 64), 1.0, np.float32), 0, time.time_ns())

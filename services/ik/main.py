@@ -37,7 +37,7 @@ from cobotguard.interface import messages as M
 from cobotguard.interface.commands import CommandError, parse_event, parse_goal, parse_mode, parse_stop, parse_tool
 from cobotguard.interface.inbox import CommandInbox
 from cobotguard.node import Heartbeat, Latest, Node, await_newer, triggered_ticks
-from cobotguard.perception.frame import CameraFrame
+from cobotguard.perception.frame import decode_depth
 from cobotguard.perception.tracked_input import TRACKED_KINDS, TrackedInput, make_tracked_perception
 
 log = logging.getLogger("cobotguard.ik")
@@ -101,11 +101,6 @@ def _policy_target(payload: bytes) -> tuple[np.ndarray, int]:
 def _obstacles(payload: bytes) -> tuple[tuple, int]:
     """``sim/obstacles`` -> (``scenario.Obstacle``, ...) now, checked as a scenario's (``obstacles_from_message``)."""
     return M.obstacles_from_message(M.decode_stream("sim_obstacles", payload)), 0
-
-
-def _depth(payload: bytes) -> tuple[CameraFrame, int]:
-    msg = M.decode_stream("depth", payload)
-    return CameraFrame.from_message(msg), msg.header.origin_stamp_ns
 
 
 def _critic(payload: bytes) -> tuple[tuple[float, float, bool], int]:
@@ -173,7 +168,7 @@ class IkService:
                      "the arm holds)", cfg.controller, keys.sim_obstacles)
         if self.tracked is not None:
             self._depth_arrived = threading.Event()
-            self.depth = node.latest(keys.depth, _depth, "bad_depth", self._depth_arrived)
+            self.depth = node.latest(keys.depth, decode_depth, "bad_depth", self._depth_arrived)
             self._frames_seen: float | None = None
             self._last_frame_problem = 0.0
         self.waited = self.waits_timed_out = 0

@@ -36,7 +36,7 @@ from cobotguard.perception.core import (
     PerceptionInputs,
     PerceptionOutput,
 )
-from cobotguard.perception.frame import CameraFrame
+from cobotguard.perception.frame import decode_depth
 from cobotguard.robot.table import INDY7
 
 log = logging.getLogger("cobotguard.perception")
@@ -87,11 +87,6 @@ def build_core(cfg: PerceptionServiceConfig) -> PerceptionCore:
     return core
 
 
-def _depth(payload: bytes) -> tuple[CameraFrame, int]:
-    msg = M.decode_stream("depth", payload)
-    return CameraFrame.from_message(msg), msg.header.origin_stamp_ns
-
-
 def _joint_state(payload: bytes) -> tuple[np.ndarray, int]:
     js = M.decode_stream("joint_state", payload)
     return M.finite_vector(js.q_rad, 6, "JointState.q_rad"), js.header.origin_stamp_ns
@@ -111,7 +106,7 @@ class PerceptionService:
         self.cfg, self.core, self.events = cfg, core, node.events
         self.joint_arrived = threading.Event()
         self._lock = threading.Lock()  # shared by the three holders: one snapshot of all per tick
-        self.depth = node.latest(keys.depth, _depth, "bad_depth", lock=self._lock)
+        self.depth = node.latest(keys.depth, decode_depth, "bad_depth", lock=self._lock)
         self.joint = node.latest(keys.joint_state, _joint_state, "bad_joint_state", self.joint_arrived, self._lock)
         self.command = node.latest(keys.command_state, _command_state, "bad_command_state", lock=self._lock)
         self.pubs = {name: stream_publisher(session, getattr(keys, name))

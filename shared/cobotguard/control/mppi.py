@@ -225,13 +225,13 @@ class Mppi:
                              self.cfg.predict_obstacle_motion, self._bake)
 
     def _bake(self, fields: list[SdfObstacle]) -> np.ndarray:
-        """The baked grids of ``fields``, each baked once per code (a field keeps its code between the frames that
-        re-encode it; moving it only moves its origin): the net runs on new codes only."""
+        """The baked grids of ``fields``, each baked once per (track, code): a field's code changes only on a frame
+        that re-encodes its cluster (15 Hz), and between frames moving it only moves its origin, so the net runs
+        once per new code, not once per tick."""
         keys = [(ob.track_id, ob.code.tobytes()) for ob in fields]
-        new = [ob for ob, k in zip(fields, keys) if k not in self._grids]
+        new = {k: ob for k, ob in zip(keys, fields) if k not in self._grids}
         if new:
-            for k, g in zip([(ob.track_id, ob.code.tobytes()) for ob in new], bake_fields(new)):
-                self._grids[k] = g
+            self._grids.update(zip(new, bake_fields(list(new.values()))))
         self._grids = {k: self._grids[k] for k in keys}  # forget the fields no longer in the scene
         return np.stack([self._grids[k] for k in keys])
 

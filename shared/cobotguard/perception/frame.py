@@ -108,3 +108,10 @@ class CameraFrame:
         return dict(fx=f(self.fx), fy=f(self.fy), cx=f(self.cx), cy=f(self.cy), scale=f(self.depth_scale_m),
                     min_range=f(self.min_range_m), max_range=f(self.max_range_m),
                     R=np.asarray(self.R_base_cam, dtype=np.float32), o=np.asarray(self.p_base_cam_m, np.float32))
+
+
+def decode_depth(payload: bytes) -> tuple[CameraFrame, int]:
+    """A ``sensor/depth`` payload -> (frame, its origin stamp [ns]), through the one decoding path
+    (``messages.decode_stream``); the services' depth subscribers (``node.Latest``) take this as their decoder."""
+    msg = M.decode_stream("depth", payload)
+    return CameraFrame.from_message(msg), msg.header.origin_stamp_ns
