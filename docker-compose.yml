@@ -33,6 +33,7 @@ x-build: &build
 x-env: &env
   COBOTGUARD_ROBOT: ${COBOTGUARD_ROBOT:-indy7}
   COBOTGUARD_LOG: ${COBOTGUARD_LOG:-INFO}
+  COBOTGUARD_PRIORITY: ${COBOTGUARD_PRIORITY:-on}
   COBOTGUARD_ZENOH_CONNECT: tcp/router:7447
   COBOTGUARD_ZENOH_LISTEN: tcp/0.0.0.0:0
 
@@ -81,12 +82,16 @@ services:
       COBOTGUARD_ZENOH_CONNECT: tcp/127.0.0.1:7447  # only its own health check connects
     ports:
       - "127.0.0.1:${COBOTGUARD_ROUTER_PORT:-7447}:7447"
+    cpu_shares: 9537
+    ulimits: { nice: 30 }
     healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "router", "--quiet"] }
 
   sim:
     <<: *service
     command: sim ${COBOTGUARD_SIM_ARGS:-}
     depends_on: *needs-router
+    cpu_shares: 9537
+    ulimits: { nice: 30 }
     healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "sim", "--quiet"] }
 
   # indy7_bridge (image bridge: core + the bridge extra, neuromeka without its pins) runs in the real profile
@@ -100,6 +105,8 @@ services:
     profiles: ["real"]
     command: indy7_bridge ${COBOTGUARD_INDY7_BRIDGE_ARGS:-}
     depends_on: *needs-router
+    cpu_shares: 9537
+    ulimits: { nice: 30 }
     healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "indy7_bridge", "--quiet"] }
 
   # realsense_bridge (image bridge: core + the bridge extra, pyrealsense2 and libusb) runs in the real profile
@@ -128,6 +135,8 @@ services:
     <<: *service
     command: ik ${COBOTGUARD_IK_ARGS:-}
     depends_on: *needs-router
+    cpu_shares: 9537
+    ulimits: { nice: 30 }
     healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "ik", "--quiet"] }
 
   # perception (torch, image learn) runs in the gpu profile only, on the GPU; the default profile stays
@@ -168,6 +177,7 @@ services:
     ports:
       - "127.0.0.1:${COBOTGUARD_DASHBOARD_PORT:-8080}:8080"
     depends_on: *needs-router
+    cpu_shares: 336
     healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "dashboard", "--quiet"] }
 
   # The recorder waits for `recorder/start` (or `--autostart` in COBOTGUARD_RECORDER_ARGS); MCAP files go to the

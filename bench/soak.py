@@ -41,10 +41,12 @@ from collections import Counter, deque
 from pathlib import Path
 
 import numpy as np
+from cobotguard import priority
 from cobotguard.bench.fuzz import rss_kb
 from cobotguard.bench.latency import StreamStats
 from cobotguard.bus import BusConfig, open_session, query_json
 from cobotguard.control.kinematics import ArmKinematics
+from cobotguard.graph import by_name
 from cobotguard.interface import messages as M
 from cobotguard.launch import free_port
 from cobotguard.robot.table import INDY7
@@ -151,6 +153,8 @@ def main() -> int:
                                str(a.log_dir)], env=env, stdout=open(a.log_dir / "launch.log", "wb"),
                               stderr=subprocess.STDOUT, start_new_session=True, cwd=cwd)
     os.environ["COBOTGUARD_ZENOH_CONNECT"] = env["COBOTGUARD_ZENOH_CONNECT"]
+    # the watcher stands where the robot does: at the arm side's priority (after the launch: not inherited by it)
+    priority.apply("soak watcher", by_name("sim").nice)
     cfg = BusConfig.from_env()
     keys = cfg.keys
     js_stats, cmd_stats = StreamStats(0.02), StreamStats(0.02)
@@ -255,6 +259,7 @@ def main() -> int:
             "collisions": sim.get("collisions"), "collision_log": collision_log, "controllers": controllers,
             "ik_status": {k: status.get(k) for k in ("controller", "missed_ticks", "active") if k in status},
             "launch_exit": launch.poll(), "machine": {"cpus": os.cpu_count()},
+            "priority": priority.enabled(),
             "models": None if cwd is None else {"perception": str(a.perception_model),
                                                  "policy": str(a.policy_model)},
         }

@@ -303,6 +303,21 @@ def test_up_healthy_and_goal_from_host_reached(stack, client, watch):
     assert http_status(stack.dashboard_url) == 200, f"dashboard does not answer on {stack.dashboard_url}"
 
 
+def test_containers_run_at_their_priority(stack):
+    """cobotguard.priority in compose: as the unprivileged user, every thread of each service at the graph's nice
+    value (the sim's renderer at the camera's), and the container's CPU weight to match."""
+    from cobotguard.graph import by_name, cpu_shares
+
+    script = "for f in /proc/1/task/*/stat; do sed 's/.*) //' $f | cut -d' ' -f17; done"
+    for s in SERVICES:
+        nice = by_name(s).nice
+        got = _run(["docker", "exec", stack.container(s), "sh", "-c", script]).stdout.split()
+        want = {nice, by_name("realsense_bridge").nice} if s == "sim" else {nice}
+        assert got and set(map(int, got)) == want, (s, got)
+        assert int(stack.inspect(s, "{{.HostConfig.CpuShares}}") or 0) in ((0, 1024) if nice == 0
+                                                                             else (cpu_shares(nice),)), s
+
+
 def test_recorder_records_into_its_volume(stack, client, watch):
     session, keys = client
 

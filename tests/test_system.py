@@ -250,6 +250,7 @@ class ReactivePolicy:
         self.states: dict[int, np.ndarray] = {}
         self.cmds: list[tuple[int, np.ndarray]] = []
         self._lock = threading.Lock()
+        self._pub_lock, self._closed = threading.Lock(), False  # no put while close undeclares (docs/libraries.md)
         self._pub_c = session.declare_publisher(keys.critic)
         self._pub_p = session.declare_publisher(keys.policy_target)
         self._seq = 0
@@ -266,10 +267,13 @@ class ReactivePolicy:
             self.states[origin] = q
         time.sleep(self.delay_s)  # (Zenoh delivers the next state after this callback returns)
         self._seq += 1
-        self._pub_c.put(M.stamp(M.Critic(body=0.95, tool=0.1), self._seq, origin).SerializeToString())
         pt = M.PolicyTarget()
         pt.q_rad.extend((q + np.array([self.sign(origin) * self.delta, 0, 0, 0, 0, 0])).tolist())
-        self._pub_p.put(M.stamp(pt, self._seq, origin).SerializeToString())
+        with self._pub_lock:
+            if self._closed:
+                return
+            self._pub_c.put(M.stamp(M.Critic(body=0.95, tool=0.1), self._seq, origin).SerializeToString())
+            self._pub_p.put(M.stamp(pt, self._seq, origin).SerializeToString())
 
     def _on_cmd(self, s):
         c = M.decode(M.JointCommand, s.payload.to_bytes())
@@ -286,8 +290,12 @@ class ReactivePolicy:
         return own, len(cmds)
 
     def close(self):
-        for x in (*self.subs, self._pub_c, self._pub_p):
+        for x in self.subs:
             x.undeclare()
+        with self._pub_lock:
+            self._closed = True
+            self._pub_c.undeclare()
+            self._pub_p.undeclare()
 
 
 def _carried(react, n=40):

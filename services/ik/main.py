@@ -28,11 +28,13 @@ from pathlib import Path
 import numpy as np
 import tyro
 import zenoh
+from cobotguard import priority
 from cobotguard.bus import BusConfig, Health, stream_publisher
 from cobotguard.control import registry
 from cobotguard.control.nominal import NominalIk
 from cobotguard.control.observation import CommandState, ObservationBuilder, Stamped
 from cobotguard.control.pipeline import PipelineConfig, make_pipeline
+from cobotguard.graph import by_name
 from cobotguard.interface import messages as M
 from cobotguard.interface.commands import CommandError, parse_event, parse_goal, parse_mode, parse_stop, parse_tool
 from cobotguard.interface.inbox import CommandInbox
@@ -237,6 +239,7 @@ class IkService:
         was processed is skipped, the tracker's filter takes the longer step). Restarted on a crash, from empty
         tracks (a half-updated tracker is not trusted)."""
         assert self.tracked is not None and self.depth is not None
+        priority.thread("ik tracked", by_name("perception").nice)  # perception's work at perception's priority
         self.tracked.reset()
         while not hb.is_set():
             if not self._depth_arrived.wait(0.1):

@@ -26,7 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 import tyro
 import zenoh
+from cobotguard import priority
 from cobotguard.bus import BusConfig, stream_publisher
+from cobotguard.graph import by_name
 from cobotguard.interface import messages
 from cobotguard.interface.commands import parse_command_state
 from cobotguard.interface.keys import RATE_DEPTH_HZ, RATE_JOINT_STATE_HZ
@@ -252,9 +254,13 @@ class DepthStep:
                                                cull=cfg.camera_cull)
         self.rng = np.random.default_rng([cfg.seed, 1])
         self.seq = self.n_rate = 0
+        self._thread: int | None = None
         self.t_rate = time.monotonic()
 
     def __call__(self, now: float) -> None:
+        if self._thread != threading.get_ident():  # this loop thread's first frame (also after a restart): the
+            self._thread = threading.get_ident()  # renderer stands in for a camera, so the camera's priority
+            priority.thread("sim depth", by_name("realsense_bridge").nice)
         with self.sim.lock:
             model, data = self.sim.world.snapshot()
         stamp_ns, t0 = time.time_ns(), time.perf_counter()

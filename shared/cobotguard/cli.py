@@ -142,6 +142,14 @@ def _run(args: list[str]) -> int:
         return 2
     module, func = COMMANDS[name][0].split(":")
     setup_logging()
+    if node is not None:  # before the import: every thread the service starts inherits it
+        from cobotguard import priority
+
+        try:
+            priority.apply(name, node.nice)
+        except ValueError as e:
+            print(f"cobotguard {name}: {e}", file=sys.stderr)
+            return 2
     try:
         entry = getattr(importlib.import_module(module), func)
     except ModuleNotFoundError as e:  # an optional dependency (torch, viser, ...) that this install left out

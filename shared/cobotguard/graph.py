@@ -75,6 +75,11 @@ class NodeSpec:
     """Comment above its compose block (why it is configured the way it is)."""
     entry: str = "main"
     """Function of its module that ``cobotguard <name>`` runs."""
+    nice: int = 0
+    """CPU scheduling priority (nice value, -20..19) that ``cobotguard <name>`` sets before it starts
+    (:mod:`cobotguard.priority`): -10 for the nodes the 50 Hz command stream passes through, 0 for the learned
+    stack and the camera, 5 for the dashboard. In compose (containers run as an unprivileged user) a negative value
+    comes with the ``nice`` rlimit that allows it, and every value with the matching ``cpu_shares``."""
 
     @property
     def module(self) -> str:
@@ -116,18 +121,19 @@ class NodeSpec:
 _STATUS_QUERIES = ("status", "sim_status", "recorder_start", "recorder_stop", "recorder_status")
 
 NODES: tuple[NodeSpec, ...] = (
-    NodeSpec("router", "Zenoh router (a Python session in router mode)", reads=(), writes=(), router=True),
+    NodeSpec("router", "Zenoh router (a Python session in router mode)", reads=(), writes=(), router=True,
+             nice=-10),
     NodeSpec("sim", "MuJoCo Indy7, depth camera, obstacles, scenarios",
              reads=("joint_command", "command_state", "scenario"),
              writes=("joint_state", "depth", "sim_status", "sim_obstacles"),
-             arms=("sim",)),
+             arms=("sim",), nice=-10),
     NodeSpec("fake_indy7", "the MuJoCo sim with its arm behind a fake Indy7 controller (IndyDCP3 over gRPC): "
              "the real-arm path without hardware", reads=("command_state", "scenario"),
              writes=("depth", "sim_status", "sim_obstacles"), arms=("fake",), service="sim", entry="fake_indy7_main",
-             compose=False, image="bridge"),
+             compose=False, image="bridge", nice=-10),
     NodeSpec("indy7_bridge", "the real Indy7 over IndyDCP3 (teleop joint absolute), in place of the sim",
              reads=("joint_command", "goal", "alive"), writes=("joint_state", "bridge_status"), image="bridge",
-             profile="real", arms=("real", "fake"),
+             profile="real", arms=("real", "fake"), nice=-10,
              # on one machine beside the sim and the whole stack, the joint state is late by load alone (p99
              # 40-60 ms on 2 cores, docs/real_robot.md): the fake arm gets the shell tests' slack
              launch_args_with=((("fake_indy7",), ("--rpc-timeout-s", "0.25", "--max-gap-ticks", "10")),),
@@ -153,7 +159,7 @@ NODES: tuple[NodeSpec, ...] = (
              reads=("joint_state", "policy_target", "critic", "goal", "mode", "tool", "stop", "events", "alive",
                     "sim_obstacles", "depth"),
              writes=("joint_command", "command_state", "status"),
-             launch_args_with=((("perception", "policy"), ("--controller", "ours")),),
+             launch_args_with=((("perception", "policy"), ("--controller", "ours")),), nice=-10,
              compose_note="ik needs no sim to start: without joint state it holds, and picks the arm up when the "
                           "state appears. It runs the nominal controller; with the gpu profile (perception and "
                           "policy) set COBOTGUARD_IK_ARGS='--controller ours' (`cobotguard launch` does so itself "
@@ -175,7 +181,7 @@ NODES: tuple[NodeSpec, ...] = (
     NodeSpec("dashboard", "viser web UI: controls and live views",
              reads=("joint_state", "joint_command", "command_state", "depth", "voxels", "occupancy", "critic",
                     "policy_target", "events", "alive", *_STATUS_QUERIES),
-             writes=("goal", "mode", "tool", "stop", "scenario"), image="ui",
+             writes=("goal", "mode", "tool", "stop", "scenario"), image="ui", nice=5,
              compose_args=("--host", "0.0.0.0", "--port", "8080"),
              ports=("127.0.0.1:${COBOTGUARD_DASHBOARD_PORT:-8080}:8080",),
              compose_note="The dashboard (viser) listens on all interfaces inside its container; the host sees it "
@@ -239,13 +245,13 @@ def readers(attr: str) -> list[str]:
 # ---------------------------------------------------------------------------------------------- docs
 def markdown() -> str:
     """The graph section of docs/interface.md: one row per node."""
-    rows = ["| node | what | reads | writes | image (profile) | |", "|---|---|---|---|---|---|"]
+    rows = ["| node | what | reads | writes | image (profile) | nice | |", "|---|---|---|---|---|---|---|"]
     for n in NODES:
         reads = "every key (`**`)" if EVERYTHING in n.reads else ", ".join(f"`{a}`" for a in n.reads) or "-"
         writes = ", ".join(f"`{a}`" for a in n.writes) or "-"
         image = f"{n.image} ({n.profile})" if n.profile else n.image
         landed = "runs" if n.available() else f"planned: `services/{n.name}/main.py`"
-        rows.append(f"| `{n.name}` | {n.what} | {reads} | {writes} | {image} | {landed} |")
+        rows.append(f"| `{n.name}` | {n.what} | {reads} | {writes} | {image} | {n.nice} | {landed} |")
     return "\n".join(rows) + "\n"
 
 
@@ -301,6 +307,7 @@ x-build: &build
 x-env: &env
   COBOTGUARD_ROBOT: ${COBOTGUARD_ROBOT:-indy7}
   COBOTGUARD_LOG: ${COBOTGUARD_LOG:-INFO}
+  COBOTGUARD_PRIORITY: ${COBOTGUARD_PRIORITY:-on}
   COBOTGUARD_ZENOH_CONNECT: tcp/router:7447
   COBOTGUARD_ZENOH_LISTEN: tcp/0.0.0.0:0
 
@@ -346,6 +353,13 @@ def _flow(items) -> str:
     return "[" + ", ".join(f'"{i}"' for i in items) + "]"
 
 
+def cpu_shares(nice: int) -> int:
+    """Compose ``cpu_shares`` with the kernel's weight for ``nice`` relative to nice 0's 1024 (about 1.25x per
+    step, ``sched_prio_to_weight``): between containers, each its own cgroup, the scheduler weighs the groups,
+    not the threads' nice values."""
+    return max(2, round(1024 / 1.25 ** nice))
+
+
 def _compose_block(n: NodeSpec, exists: bool) -> list[str]:
     out = [f"  # {line}" for line in _wrap(n.compose_note)] if n.compose_note else []
     if not exists:
@@ -374,6 +388,10 @@ def _compose_block(n: NodeSpec, exists: bool) -> list[str]:
         if n.device_cgroup_rules:
             out.append(f"    device_cgroup_rules: {_flow(n.device_cgroup_rules)}")
         out.append("    depends_on: *needs-router")
+    if n.nice:  # cobotguard.priority: nice orders threads within a container, cpu_shares the containers
+        out.append(f"    cpu_shares: {cpu_shares(n.nice)}")
+    if n.nice < 0:  # an unprivileged user may lower its nice value to 20 - RLIMIT_NICE
+        out.append(f"    ulimits: {{ nice: {20 - n.nice} }}")
     out.append(f"    healthcheck: {{ <<: *health, test: {_flow(['CMD', *n.health_check])} }}")
     return out
 
