@@ -83,7 +83,6 @@ services:
     ports:
       - "127.0.0.1:${COBOTGUARD_ROUTER_PORT:-7447}:7447"
     cpu_shares: 9537
-    ulimits: { nice: 30 }
     healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "router", "--quiet"] }
 
   sim:
@@ -91,7 +90,6 @@ services:
     command: sim ${COBOTGUARD_SIM_ARGS:-}
     depends_on: *needs-router
     cpu_shares: 9537
-    ulimits: { nice: 30 }
     healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "sim", "--quiet"] }
 
   # indy7_bridge (image bridge: core + the bridge extra, neuromeka without its pins) runs in the real profile
@@ -106,7 +104,6 @@ services:
     command: indy7_bridge ${COBOTGUARD_INDY7_BRIDGE_ARGS:-}
     depends_on: *needs-router
     cpu_shares: 9537
-    ulimits: { nice: 30 }
     healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "indy7_bridge", "--quiet"] }
 
   # realsense_bridge (image bridge: core + the bridge extra, pyrealsense2 and libusb) runs in the real profile
@@ -136,7 +133,6 @@ services:
     command: ik ${COBOTGUARD_IK_ARGS:-}
     depends_on: *needs-router
     cpu_shares: 9537
-    ulimits: { nice: 30 }
     healthcheck: { <<: *health, test: ["CMD", "cobotguard", "health", "ik", "--quiet"] }
 
   # perception (torch, image learn) runs in the gpu profile only, on the GPU; the default profile stays

@@ -304,18 +304,20 @@ def test_up_healthy_and_goal_from_host_reached(stack, client, watch):
 
 
 def test_containers_run_at_their_priority(stack):
-    """cobotguard.priority in compose: as the unprivileged user, every thread of each service at the graph's nice
-    value (the sim's renderer at the camera's), and the container's CPU weight to match."""
+    """cobotguard.priority in compose: each container's CPU weight at the graph's value; inside, the unprivileged
+    user cannot lower its nice value, so every thread of the chain's containers stays at 0 (and says so in its
+    log), and the dashboard's at 5."""
     from cobotguard.graph import by_name, cpu_shares
 
-    script = "for f in /proc/1/task/*/stat; do sed 's/.*) //' $f | cut -d' ' -f17; done"
+    # PID 1 is compose's init; the service is its child (a health check's exec is not)
+    script = ("pid=$(cut -d' ' -f1 /proc/1/task/1/children); test -n \"$pid\" || exit 3; "
+              "for f in /proc/$pid/task/*/stat; do sed 's/.*) //' $f | cut -d' ' -f17; done")
     for s in SERVICES:
         nice = by_name(s).nice
         got = _run(["docker", "exec", stack.container(s), "sh", "-c", script]).stdout.split()
-        want = {nice, by_name("realsense_bridge").nice} if s == "sim" else {nice}
-        assert got and set(map(int, got)) == want, (s, got)
-        assert int(stack.inspect(s, "{{.HostConfig.CpuShares}}") or 0) in ((0, 1024) if nice == 0
-                                                                             else (cpu_shares(nice),)), s
+        assert got and set(map(int, got)) == {max(nice, 0)}, (s, got)
+        shares = int(stack.inspect(s, "{{.HostConfig.CpuShares}}") or 0)
+        assert shares == cpu_shares(nice) or (nice == 0 and shares in (0, 1024)), (s, shares)
 
 
 def test_recorder_records_into_its_volume(stack, client, watch):

@@ -1,7 +1,7 @@
 """Scheduling priority (cobotguard.priority): ``cobotguard <node>`` runs at its graph nice value, every thread of
 it included (Zenoh's), but the sim's depth renderer, which stands in for a camera, at the camera's; off with
 ``COBOTGUARD_PRIORITY=off``; a process that may not lower its value runs on and says so; compose grants the
-rlimit and the cgroup weight to match."""
+cgroup weight to match."""
 
 from __future__ import annotations
 
@@ -40,15 +40,14 @@ def test_the_graph_orders_the_chain_before_the_learned_stack_and_the_ui():
     assert all(-20 <= v <= 19 for v in nice.values())
 
 
-def test_compose_weighs_the_containers_and_lets_the_chain_lower_its_value():
-    """Containers run as an unprivileged user, each in its own cgroup: the ``nice`` rlimit that allows the
-    node's value, and ``cpu_shares`` at the kernel's weight for it (nice 0: 1024, -10: about 9.3 times that)."""
+def test_compose_weighs_the_containers_by_the_same_values():
+    """Each container is its own cgroup, which the scheduler weighs by ``cpu_shares``: the kernel's weight for the
+    node's value (nice 0: 1024, -10: about 9.3 times that); no rlimit that an engine might refuse to set."""
     services = yaml.safe_load((ROOT / "docker-compose.yml").read_text())["services"]
     assert services, "no services in docker-compose.yml"
     for name, block in services.items():
-        nice = by_name(name).nice
-        assert block.get("ulimits") == ({"nice": 20 - nice} if nice < 0 else None), (name, block.get("ulimits"))
-        assert block.get("cpu_shares", 1024) == cpu_shares(nice), (name, block.get("cpu_shares"))
+        assert "ulimits" not in block and "cap_add" not in block, name
+        assert block.get("cpu_shares", 1024) == cpu_shares(by_name(name).nice), (name, block.get("cpu_shares"))
     assert cpu_shares(0) == 1024 and 9000 < cpu_shares(-10) < 9600 and 320 < cpu_shares(5) < 340
 
 

@@ -78,8 +78,8 @@ class NodeSpec:
     nice: int = 0
     """CPU scheduling priority (nice value, -20..19) that ``cobotguard <name>`` sets before it starts
     (:mod:`cobotguard.priority`): -10 for the nodes the 50 Hz command stream passes through, 0 for the learned
-    stack and the camera, 5 for the dashboard. In compose (containers run as an unprivileged user) a negative value
-    comes with the ``nice`` rlimit that allows it, and every value with the matching ``cpu_shares``."""
+    stack and the camera, 5 for the dashboard. In compose every container gets the matching ``cpu_shares``; its
+    unprivileged user cannot lower its nice value there, so a negative value stays 0 inside the container."""
 
     @property
     def module(self) -> str:
@@ -388,10 +388,8 @@ def _compose_block(n: NodeSpec, exists: bool) -> list[str]:
         if n.device_cgroup_rules:
             out.append(f"    device_cgroup_rules: {_flow(n.device_cgroup_rules)}")
         out.append("    depends_on: *needs-router")
-    if n.nice:  # cobotguard.priority: nice orders threads within a container, cpu_shares the containers
+    if n.nice:  # cobotguard.priority: between containers the scheduler weighs cgroups, not nice values
         out.append(f"    cpu_shares: {cpu_shares(n.nice)}")
-    if n.nice < 0:  # an unprivileged user may lower its nice value to 20 - RLIMIT_NICE
-        out.append(f"    ulimits: {{ nice: {20 - n.nice} }}")
     out.append(f"    healthcheck: {{ <<: *health, test: {_flow(['CMD', *n.health_check])} }}")
     return out
 

@@ -5,17 +5,19 @@ the kernel's fair scheduler gives each runnable thread the same share, so a burs
 perception network or the dashboard can delay a joint state or a joint command past its 20 ms tick. The nodes
 that the 50 Hz command stream passes through (the arm's side: the sim or the Indy7 bridge; the router, which
 forwards every message; the ik, the last stage before the robot) run at a lower nice value than the learned
-stack, and the dashboard and the recorder at a higher one (:attr:`cobotguard.graph.NodeSpec.nice`). Nice, not a
+stack, and the dashboard at a higher one (:attr:`cobotguard.graph.NodeSpec.nice`). Nice, not a
 real-time class: a SCHED_FIFO thread that spins (an IK solve, a render) would starve the others outright;
 nice weights shares (-10 against 0 is about 9 : 1) and starves nobody.
 
 Applied by ``cobotguard <node>`` (:mod:`cobotguard.cli`) before the service module is imported, so every thread
 the process starts later (Zenoh's, torch's) inherits it: on Linux the nice value is per thread. Lowering it needs
-root, ``CAP_SYS_NICE`` or an ``RLIMIT_NICE`` that allows it (compose's containers run as an unprivileged user and
-get the rlimit, plus ``cpu_shares`` with the same weight, since between containers the scheduler weighs cgroups,
-not nice values: :func:`cobotguard.graph.cpu_shares`); without it the process runs at its inherited value and
-logs a warning, never fails. ``COBOTGUARD_PRIORITY=off`` leaves every process at
-its inherited value (to measure the difference: docs/benchmarks.md, "Scheduling priority").
+root, ``CAP_SYS_NICE`` or an ``RLIMIT_NICE`` that allows it; without it the process runs at its inherited value
+and logs a warning, never fails. In compose the containers run as an unprivileged user and get the weight as
+``cpu_shares`` instead (between containers the scheduler weighs cgroups, not nice values:
+:func:`cobotguard.graph.cpu_shares`). An ``RLIMIT_NICE`` there would need an engine that may raise hard limits,
+and not every one may (this project's development machine's may not: compose then fails to start the container).
+``COBOTGUARD_PRIORITY=off`` leaves every process at its inherited value (to measure the difference:
+docs/benchmarks.md, "Scheduling priority").
 """
 
 from __future__ import annotations

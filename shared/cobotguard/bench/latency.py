@@ -36,7 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
+from cobotguard import priority
 from cobotguard.bus import BusConfig, Health, open_session, query_json, stream_publisher
+from cobotguard.graph import by_name
 from cobotguard.interface import messages as M
 from cobotguard.launch import free_port, start_service, stop_services
 
@@ -258,6 +260,8 @@ def main(argv: list[str]) -> int:
         if learned:  # torch, Warp's kernels and the models load: wait for every token, then a moment more
             wait_alive(BusConfig.from_env(), ("sim", "ik", "perception", "policy"), 60.0)
         time.sleep(4.0 if not learned else 1.0)
+        # the watcher stands where the robot does: at the arm side's priority (after the launch: not inherited)
+        priority.apply("bench-latency watcher", by_name("sim").nice)
     cfg = BusConfig.from_env()
     try:
         report = measure(cfg, a.seconds, GOALS)
@@ -267,6 +271,7 @@ def main(argv: list[str]) -> int:
         if base.get("n") and e2e.get("n"):
             report["ratio_end_to_end_vs_two_bus_hops_p50"] = round(e2e["p50"] / (2 * base["p50"]), 2)
         report["machine"] = {"cpus": os.cpu_count(), "python": sys.version.split()[0]}
+        report["priority"] = priority.enabled()
         if learned:
             report["models"] = {"perception": str(a.perception_model), "policy": str(a.policy_model)}
         if a.ik_arg:
