@@ -16,7 +16,9 @@ What it reports (one JSON object):
   body or tool collision as the sim's status showed it (polled at ``--status-hz``): when, the obstacle set and how
   long it had run, the goal, the contact pairs, the obstacle and TCP positions, the latest critic and the active
   controllers over the second before;
-- ``controllers``: commands per active controller (which shows whether the learned stack ran).
+- ``controllers``: commands per active controller (which shows whether the learned stack ran);
+- ``cpu_share``: each service's CPU time over the run, in cores (1.0 = one core all the time; all its threads),
+  and ``machine_busy_share``: the share of the machine's CPU time that was busy (``/proc/stat``).
 The player sends a goal every ``--goal-period`` seconds (a fixed reachable cycle) and every
 ``--obstacle-period`` seconds a new obstacle set, in turn: a static box beside the goal cycle, a cylinder
 crossing the workspace at 0.1 m/s at x = 0.65 (it sweeps into the wrist at the third goal: docs/benchmarks.md,
@@ -62,6 +64,19 @@ OBSTACLE_SETS = [
 FILTER_SPEED_FRACTION = 0.8  # the safety filter's joint-speed cap (docs/control.md)
 EE_SPEED_MAX_M_S = 0.5
 TOLERANCE = 1.01
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process, all its threads [s] (``/proc/<pid>/stat``)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def machine_busy() -> tuple[float, float]:
+    """(busy, total) CPU time of the machine since boot [jiffies] (``/proc/stat``; idle and iowait not busy)."""
+    v = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    total = sum(v[:8])
+    return total - v[3] - v[4], total
 
 
 def service_processes(root_pid: int) -> dict[str, tuple[int, float]]:
@@ -197,6 +212,7 @@ def main() -> int:
         next_status = time.monotonic()
         start = service_processes(launch.pid)
         pids = {k: v[0] for k, v in start.items()}
+        cpu0, busy0, t_cpu0 = {k: cpu_seconds(p) for k, p in pids.items()}, machine_busy(), time.monotonic()
         restarts: set[str] = set()
         last = dict(start)
         t0 = time.monotonic()
@@ -242,6 +258,15 @@ def main() -> int:
                 last.update(cur)
                 next_mem += a.memory_period
             time.sleep(0.05)
+        wall = time.monotonic() - t_cpu0
+        cpu_share = {}  # a restarted service's share counts from its restart, over the whole run (a lower bound)
+        for k, p in pids.items():
+            try:
+                cpu_share[k] = round((cpu_seconds(p) - cpu0.get(k, 0.0) * (p == start[k][0])) / wall, 3)
+            except (OSError, KeyError):
+                cpu_share[k] = None
+        busy1 = machine_busy()
+        machine_share = round((busy1[0] - busy0[0]) / max(busy1[1] - busy0[1], 1), 3)
         sim = query_json(session, keys.sim_status) or {}
         status = query_json(session, keys.status) or {}
         for s in subs:
@@ -254,6 +279,7 @@ def main() -> int:
             "memory_mb": {k: {"start": start[k][1], "end": last.get(k, (0, float("nan")))[1],
                               "growth": round(last.get(k, (0, float("nan")))[1] - start[k][1], 1)} for k in start},
             "restarts": sorted(restarts), "joint_state": js, "joint_command": cmd,
+            "cpu_share": cpu_share, "machine_busy_share": machine_share,
             "missed_tick_share": round(missed / max(cmd.get("n", 0), 1), 6),
             "limit_violations": checker.counts, "worst": checker.worst,
             "collisions": sim.get("collisions"), "collision_log": collision_log, "controllers": controllers,

@@ -275,6 +275,7 @@ def test_eval_apf_on_hulls_moves_and_reports_its_perception(tmp_path, capsys):
     counts = live["hull"]["counts"]
     assert counts["frames"] >= 10 and counts["too_old"] == 0, counts  # 15 Hz for 1.5 s
     assert counts["no_joints"] <= 2, counts  # a first frame may come before the first joint state
+    assert counts["world_replaced"] >= 1, counts  # the trial's scenario load: tracks from before it forgotten
     assert live["detail"][0]["final_error_m"] < 0.65
 
 

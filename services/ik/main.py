@@ -111,6 +111,12 @@ def _critic(payload: bytes) -> tuple[tuple[float, float, bool], int]:
     return (float(c.body), float(c.tool), bool(c.unknown)), c.header.origin_stamp_ns
 
 
+def _replaces_world(ev: dict) -> bool:
+    """The sim's (or the fake arm's) event that it loaded a scenario or an obstacle set (``services/sim``)."""
+    return (ev.get("level") == "info" and ev.get("kind") == "scenario" and ev.get("service") in ("sim", "fake_indy7")
+            and ev.get("message", "").startswith("loaded "))
+
+
 def tracked_input(cfg: IkServiceConfig) -> TrackedInput | None:
     """The tracked hull / learned-SDF input of a baseline that reads one (else None), built before the node: a
     missing or corrupt model file raises (FileNotFoundError, CheckpointError) and the ik never announces itself."""
@@ -169,7 +175,7 @@ class IkService:
             log.info("controller %r reads ground truth on %s (privileged: only the sim publishes it; without it "
                      "the arm holds)", cfg.controller, keys.sim_obstacles)
         if self.tracked is not None:
-            self._depth_arrived = threading.Event()
+            self._depth_arrived, self._world_replaced = threading.Event(), threading.Event()
             self.depth = node.latest(keys.depth, decode_depth, "bad_depth", self._depth_arrived)
             self._frames_seen: float | None = None
             self._last_frame_problem = 0.0
@@ -199,6 +205,8 @@ class IkService:
             return
         if isinstance(ev, dict) and ev.get("level") == "error":
             self.last_error = f"{ev.get('service', '?')}: {ev.get('message', '')}"
+        elif self.tracked is not None and _replaces_world(ev):
+            self._world_replaced.set()  # the tracked worker forgets its tracks before its next frame
 
     def _status_reply(self, _payload: bytes | None) -> dict:
         with self._lock:
@@ -242,6 +250,9 @@ class IkService:
         priority.thread("ik tracked", by_name("perception").nice)  # perception's work at perception's priority
         self.tracked.reset()
         while not hb.is_set():
+            if self._world_replaced.is_set():
+                self._world_replaced.clear()
+                self.tracked.world_replaced()
             if not self._depth_arrived.wait(0.1):
                 continue
             self._depth_arrived.clear()

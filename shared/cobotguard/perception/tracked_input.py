@@ -63,6 +63,7 @@ class TrackedCounts:
     unusable: int = 0  # processed, but the pipeline could not use the frame (the tracks kept)
     no_joints: int = 0  # no joint state near the frame's stamp
     too_old: int = 0  # older than max_frame_age_s at arrival, or from the future
+    world_replaced: int = 0  # tracks forgotten because the sim replaced its world (a scenario or obstacle set)
     last_ms: float = 0.0  # the last frame's processing time
 
 
@@ -86,6 +87,12 @@ class TrackedInput:
         self.perception.reset()
         with self._lock:
             self.latest = None
+
+    def world_replaced(self) -> None:
+        """The sim loaded a scenario or an obstacle set: its obstacles jumped, so tracks and velocities from
+        before describe nothing there now. Forget them, as headless eval starts each trial from empty tracks."""
+        self.reset()
+        self.counts.world_replaced += 1
 
     def add_joints(self, origin_ns: int, q_rad: np.ndarray) -> None:
         """A joint state (its origin stamp, wall clock [ns]); called from the joint-state callback."""
