@@ -150,6 +150,33 @@ def test_a_worker_that_raises_is_restarted_with_an_error_event():
     assert sup.exit_code == 0 and sup.snapshot()["flaky"]["state"] == "done"
 
 
+def test_setup_runs_in_the_worker_thread_before_each_start():
+    """``setup`` (per-thread settings: a nice value, torch's thread count) runs in the worker's own thread, before
+    its target, and again before a restart; a crash in it is the worker's crash."""
+    stop, rep = threading.Event(), Reports()
+    sup = Supervisor(stop, rep, backoff_s=(0.01, 0.05), service="t")
+    log = []
+
+    def setup():
+        log.append(("setup", threading.get_ident()))
+        if len(log) == 1:
+            raise RuntimeError("setup boom")
+
+    def target(hb):
+        log.append(("target", threading.get_ident()))
+        while not hb.wait(0.01):
+            pass
+
+    sup.add("w", target, setup=setup)
+    sup.start()
+    wait_until(lambda: len(log) == 3, 5, what="setup, crash, setup again, target")
+    assert [k for k, _ in log] == ["setup", "setup", "target"]
+    assert {t for _, t in log} == {sup.workers["w"].thread.ident} != {threading.get_ident()}
+    assert "'w' crashed: RuntimeError: setup boom" in rep.items[0][2]
+    stop.set()
+    sup.join()
+
+
 def test_an_exit_worker_ends_the_node_with_a_nonzero_code():
     stop, rep = threading.Event(), Reports()
     sup = Supervisor(stop, rep, service="t")

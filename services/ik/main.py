@@ -247,7 +247,6 @@ class IkService:
         was processed is skipped, the tracker's filter takes the longer step). Restarted on a crash, from empty
         tracks (a half-updated tracker is not trusted)."""
         assert self.tracked is not None and self.depth is not None
-        priority.thread("ik tracked", by_name("perception").nice)  # perception's work at perception's priority
         self.tracked.reset()
         while not hb.is_set():
             if self._world_replaced.is_set():
@@ -390,7 +389,8 @@ def run(cfg: IkServiceConfig, bus: BusConfig, stop: threading.Event | None = Non
         node.worker("commands", svc.command_worker, on_crash="restart", deadline_s=cfg.command_deadline_s)
         node.worker("control", svc.run, on_crash="exit", deadline_s=cfg.loop_deadline_s)
         if svc.tracked is not None:
-            node.worker("tracked", svc.tracked_worker, on_crash="restart", deadline_s=2.0)
+            node.worker("tracked", svc.tracked_worker, on_crash="restart", deadline_s=2.0,  # perception's work
+                        setup=lambda: priority.thread("ik tracked", by_name("perception").nice))  # at its priority
         log.info("ik running at %.0f Hz on %s", cfg.pipeline.rate_hz, bus.keys.prefix)
         return node.run()
 

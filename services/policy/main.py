@@ -166,13 +166,10 @@ def run(cfg: PolicyServiceConfig, bus: BusConfig, stop: threading.Event | None =
         return EXIT_START_FAILED
     with Node(SERVICE, bus, stop=stop) as node:
         svc = PolicyService(node, cfg, core)
-        def control(hb) -> None:
-            # OpenMP's thread count is a per-thread setting, which a new thread takes from the environment, not
-            # from the main thread's torch.set_num_threads: set it where the model runs (docs/libraries.md)
-            torch.set_num_threads(cfg.torch_threads)
-            triggered_ticks(hb, svc.latent_arrived, 1.0 / cfg.rate_hz, svc.tick)
-
-        node.worker("control", control, on_crash="exit", deadline_s=cfg.loop_deadline_s)
+        # torch's thread count again in the thread that runs the model: OpenMP's is per thread (docs/libraries.md)
+        node.worker("control", lambda hb: triggered_ticks(hb, svc.latent_arrived, 1.0 / cfg.rate_hz, svc.tick),
+                    on_crash="exit", deadline_s=cfg.loop_deadline_s,
+                    setup=lambda: torch.set_num_threads(cfg.torch_threads))
         log.info("policy running at %.0f Hz (one step per new latent) on %s", cfg.rate_hz, bus.keys.prefix)
         return node.run()
 

@@ -254,13 +254,9 @@ class DepthStep:
                                                cull=cfg.camera_cull)
         self.rng = np.random.default_rng([cfg.seed, 1])
         self.seq = self.n_rate = 0
-        self._thread: int | None = None
         self.t_rate = time.monotonic()
 
     def __call__(self, now: float) -> None:
-        if self._thread != threading.get_ident():  # this loop thread's first frame (also after a restart): the
-            self._thread = threading.get_ident()  # renderer stands in for a camera, so the camera's priority
-            priority.thread("sim depth", by_name("realsense_bridge").nice)
         with self.sim.lock:
             model, data = self.sim.world.snapshot()
         stamp_ns, t0 = time.time_ns(), time.perf_counter()
@@ -300,7 +296,9 @@ def run(cfg: SimConfig, bus: BusConfig, stop: threading.Event | None = None) -> 
         node.loop("physics", physics.dt, physics, on_crash="exit", deadline_s=cfg.loop_deadline_s, max_lag_s=0.25)
         if cfg.camera:
             depth = DepthStep(sim, stream_publisher(session, keys.depth))
-            node.loop("depth", 1.0 / cfg.depth_hz, depth, on_crash="restart", deadline_s=2.0 + 3.0 / cfg.depth_hz)
+            # the renderer stands in for a camera: the camera's priority, not the physics' (cobotguard.priority)
+            node.loop("depth", 1.0 / cfg.depth_hz, depth, on_crash="restart", deadline_s=2.0 + 3.0 / cfg.depth_hz,
+                      setup=lambda: priority.thread("sim depth", by_name("realsense_bridge").nice))
         log.info("sim up: scenario %s, physics %.0f Hz, arm %s, camera %s", cfg.scenario, cfg.physics_hz,
                  f"served over IndyDCP3 on {cfg.indy7_host} (port set {cfg.indy7_port_index})" if cfg.serve_indy7
                  else f"on the bus, joint state {cfg.joint_state_hz:.0f} Hz",

@@ -214,6 +214,7 @@ class _Worker:
     on_crash: OnCrash
     deadline_s: float | None
     heartbeat: Heartbeat
+    setup: Callable[[], None] | None = None
     thread: threading.Thread | None = None
     crashes: list[float] = field(default_factory=list)  # monotonic times of its crashes
     restarts: int = 0
@@ -238,15 +239,17 @@ class Supervisor:
         self._lock = threading.Lock()
 
     def add(self, name: str, target: Callable[[Heartbeat], None], on_crash: OnCrash = "restart",
-            deadline_s: float | None = None) -> Heartbeat:
-        """Register ``target(heartbeat)``; it runs from :meth:`start` (or at once if already started)."""
+            deadline_s: float | None = None, setup: Callable[[], None] | None = None) -> Heartbeat:
+        """Register ``target(heartbeat)``; it runs from :meth:`start` (or at once if already started).
+        ``setup()`` runs in the worker's own thread before ``target``, and again before each restart (a crash in it
+        is the worker's crash): per-thread settings, such as a nice value or torch's thread count."""
         if name in self.workers:
             raise ValueError(f"worker {name!r} is already registered")
         if on_crash not in ("restart", "exit"):
             raise ValueError(f"on_crash must be 'restart' or 'exit', got {on_crash!r}")
         if deadline_s is not None and deadline_s <= 0:
             raise ValueError(f"deadline_s must be > 0, got {deadline_s}")
-        w = _Worker(name, target, on_crash, deadline_s, Heartbeat(self.stop, self.clock))
+        w = _Worker(name, target, on_crash, deadline_s, Heartbeat(self.stop, self.clock), setup)
         self.workers[name] = w
         return w.heartbeat
 
@@ -262,6 +265,8 @@ class Supervisor:
     def _run(self, w: _Worker) -> None:
         while not self.stop.is_set():
             try:
+                if w.setup is not None:
+                    w.setup()
                 w.target(w.heartbeat)
             except Exception as exc:
                 log.exception("%s: worker %s crashed", self.service, w.name)
@@ -447,15 +452,17 @@ class Node:
 
     # ---------------------------------------------------------------- workers
     def worker(self, name: str, target: Callable[[Heartbeat], None], *, on_crash: OnCrash = "restart",
-               deadline_s: float | None = None) -> Heartbeat:
+               deadline_s: float | None = None, setup: Callable[[], None] | None = None) -> Heartbeat:
         """Run ``target(heartbeat)`` in a supervised thread (from :meth:`run`). ``heartbeat`` stands in for
-        the stop event; ``deadline_s``: the longest it may go without a beat before the node is stalled."""
-        return self.supervisor.add(name, target, on_crash, deadline_s)
+        the stop event; ``deadline_s``: the longest it may go without a beat before the node is stalled;
+        ``setup()``: per-thread settings, in that thread before ``target`` (:meth:`Supervisor.add`)."""
+        return self.supervisor.add(name, target, on_crash, deadline_s, setup)
 
     def loop(self, name: str, period_s: float, step: Callable[[float], None], *, on_crash: OnCrash = "restart",
-             deadline_s: float | None = None, max_lag_s: float = 0.0) -> Heartbeat:
+             deadline_s: float | None = None, max_lag_s: float = 0.0,
+             setup: Callable[[], None] | None = None) -> Heartbeat:
         """A deadline-paced worker: ``step(now_s)`` every ``period_s`` (:class:`Pacer` with ``max_lag_s``),
-        one beat per tick; ``deadline_s`` defaults to 10 periods, at least 0.5 s."""
+        one beat per tick; ``deadline_s`` defaults to 10 periods, at least 0.5 s; ``setup`` as in :meth:`worker`."""
         deadline = max(10 * period_s, 0.5) if deadline_s is None else deadline_s
 
         def run(hb: Heartbeat) -> None:
@@ -470,7 +477,7 @@ class Node:
                                 "so far)", self.name, name, 1e3 * max_lag_s, pacer.skipped)
                 hb.wait(wait)
 
-        return self.supervisor.add(name, run, on_crash, deadline)
+        return self.supervisor.add(name, run, on_crash, deadline, setup)
 
     # ---------------------------------------------------------------- running
     def _set_token(self, up: bool) -> None:
