@@ -47,6 +47,15 @@ def test_toy_run_writes_curves_and_resumes(tmp_path):
     rows = [json.loads(line) for line in (tmp_path / "curves.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in rows] == [1, 2, 3]
     assert (tmp_path / "perception.pt").exists()
+    # a checkpoint written on CUDA (whose generator state is 16 bytes) resumes on the CPU with a fresh stream
+    from cobotguard.learn.checkpoint import load_checkpoint, save_checkpoint
+
+    meta_file = tmp_path / "checkpoint" / "meta.pt"
+    meta = load_checkpoint(meta_file, weights_only=False)
+    save_checkpoint(meta_file, {**meta, "gen": torch.zeros(16, dtype=torch.uint8)})
+    train(PerceptionTrainConfig(**{**cfg.__dict__, "iterations": 4}), progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "curves.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [1, 2, 3, 4]
 
 
 def test_train_cli_lists_and_dispatches():
