@@ -376,3 +376,37 @@ def test_toasts_for_a_repeated_error_are_throttled_and_counted():
     assert body == "depth frame rejected (3 more like it in the last 12 s)"
     assert t.admit(ev, 13.0) is None
     assert t.admit(ev, 22.5)[1] == "depth frame rejected (1 more like it in the last 10 s)"
+
+
+def test_render_loop_slows_down_while_no_browser_is_connected():
+    """At render_hz with a browser connected, at idle_render_hz without one, and back to the full rate as soon
+    as one connects (the loop looks every 0.2 s)."""
+    import threading
+    import time
+    from types import SimpleNamespace
+
+    from cobotguard_services.dashboard.main import DashboardConfig
+    from cobotguard_services.dashboard.view import DashboardView
+
+    clients: dict = {}
+    frames: list[float] = []
+    me = SimpleNamespace(cfg=DashboardConfig(render_hz=10.0, idle_render_hz=1.0),
+                         server=SimpleNamespace(get_clients=lambda: dict(clients)),
+                         render_once=lambda now_ns: frames.append(time.monotonic()))
+    stop = threading.Event()
+    worker = threading.Thread(target=DashboardView.render_loop, args=(me, stop), daemon=True)
+    worker.start()
+    time.sleep(2.05)
+    idle = len(frames)
+    clients[1] = object()  # a browser connects
+    t_join = time.monotonic()
+    time.sleep(1.5)
+    stop.set()
+    worker.join(timeout=2)
+    assert not worker.is_alive()
+    assert 2 <= idle <= 4  # ~1 Hz (a frame at once, then at 1 s and 2 s)
+    watched = [t for t in frames if t > t_join]
+    assert watched and watched[0] - t_join <= 0.3  # the full rate within 0.2 s of the connection
+    assert 12 <= len(watched) <= 17  # ~10 Hz for 1.5 s
+    with pytest.raises(ValueError, match="idle_render_hz"):
+        DashboardConfig(render_hz=5.0, idle_render_hz=6.0)

@@ -46,6 +46,10 @@ class DashboardConfig:
     """HTTP port of the dashboard: open http://<host>:<port>."""
     render_hz: float = 10.0
     """Scene and panel update rate [Hz], at most 15 (the browser view, not the robot)."""
+    idle_render_hz: float = 1.0
+    """Update rate while no browser is connected [Hz], at most ``render_hz``: the scene stays current at a
+    fraction of the CPU (on 2 cores the dashboard at full rate took a fifth of a core with nobody watching);
+    a browser that connects gets the full rate within 0.2 s."""
     depth_stride: int = 4
     """Depth point cloud: every n-th pixel in both directions."""
     max_points: int = 6000
@@ -68,6 +72,8 @@ class DashboardConfig:
             raise ValueError(f"port must be in 1..65535, got {self.port}")
         if not 0 < self.render_hz <= MAX_RENDER_HZ:
             raise ValueError(f"render_hz must be in (0, {MAX_RENDER_HZ:g}], got {self.render_hz}")
+        if not 0 < self.idle_render_hz <= self.render_hz:
+            raise ValueError(f"idle_render_hz must be in (0, render_hz={self.render_hz:g}], got {self.idle_render_hz}")
         for name in ("depth_stride", "max_points", "max_voxels", "critic_window_s", "latency_window_s", "status_hz"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")

@@ -226,7 +226,8 @@ class DashboardView:
 
     # ================================================================== render thread
     def render_loop(self, stop: threading.Event) -> None:
-        period = 1.0 / self.cfg.render_hz
+        """``render_once`` at ``render_hz`` while a browser is connected, at ``idle_render_hz`` while none is
+        (waking every 0.2 s to look, so a browser that connects gets the full rate at once)."""
         next_t, last_error_t = time.monotonic(), -1e9
         while not stop.is_set():
             try:
@@ -235,8 +236,15 @@ class DashboardView:
                 if time.monotonic() - last_error_t > 5.0:  # log it, but not 15 times a second
                     last_error_t = time.monotonic()
                     log.exception("dashboard render step failed")
-            next_t = max(next_t + period, time.monotonic())
-            stop.wait(next_t - time.monotonic())
+            last_t = next_t
+            while not stop.is_set():
+                watched = bool(self.server.get_clients())
+                next_t = last_t + 1.0 / (self.cfg.render_hz if watched else self.cfg.idle_render_hz)
+                wait = next_t - time.monotonic()
+                if wait <= 0:
+                    next_t = max(next_t, time.monotonic())  # late: render now, no catch-up burst after
+                    break
+                stop.wait(wait if watched else min(wait, 0.2))
 
     def render_once(self, now_ns: int) -> None:
         with self.server.atomic():
