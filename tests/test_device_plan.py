@@ -1,0 +1,102 @@
+"""Several device chunks side by side in one call, at toy scale on the CPU: minutes fitted to the budget, the
+folders packed into few files and restored, a job past the budget killed before the packing, bad plans refused."""
+
+import json
+import sys
+
+import pytest
+from cobotguard_train import device_plan as dp
+
+TEACHER = "models/candidates/policy-teacher-it616.pt"
+PERCEPTION = "models/candidates/perception-s3-it288.pt"
+
+
+def test_minutes_follow_the_budget_and_bad_plans_are_refused(tmp_path):
+    train = dp.Job("t", ("policy",), reserve_s=60)
+    assert dp.minutes_for(train, budget_s=570, margin_s=30) == 8.0
+    assert dp.minutes_for(train, budget_s=110, margin_s=30) is None  # 20 s of training: skipped
+    assert dp.minutes_for(dp.Job("e", ("eval",), reserve_s=400), budget_s=100, margin_s=30) == 0.0
+    for bad in ({"jobs": [{"name": "a/b", "args": ["policy"]}]},
+                {"jobs": [{"name": "logs", "args": ["policy"]}]},
+                {"jobs": [{"name": "a", "args": ["train"]}]},
+                {"jobs": [{"name": "a", "args": ["policy", "--minutes", "3"]}]},
+                {"jobs": [{"name": "a", "args": ["policy"]}, {"name": "a", "args": ["eval"]}]},
+                {"jobs": [{"name": f"j{i}", "args": ["eval"]} for i in range(8)]}):  # 8 jobs + logs > 8 files
+        (tmp_path / "p.json").write_text(json.dumps(bad))
+        with pytest.raises(ValueError):
+            dp.load_plan(tmp_path / "p.json")
+    (tmp_path / "p.json").write_text("{not json")
+    assert dp.main(["run", str(tmp_path / "p.json"), "--budget-s", "60", "--out", str(tmp_path / "o")]) == 2
+
+
+def test_pack_refuses_more_files_than_a_call_brings_back(tmp_path):
+    for i in range(5):
+        (tmp_path / f"j{i}").mkdir()
+        (tmp_path / f"j{i}" / "big.pt").write_bytes(b"x" * 2048)
+    with pytest.raises(RuntimeError, match="more than 8"):
+        dp.pack(tmp_path, [f"j{i}" for i in range(5)], split_mib=1 / 1024)  # 5 tars + 5 split files > 8
+    assert all((tmp_path / f"j{i}" / "big.pt").exists() for i in range(5))  # nothing moved before the refusal
+    # a perception chunk: two weight files that fit one by one but not together -> one comes beside the tar
+    perc = tmp_path / "perc" / "checkpoint"
+    perc.mkdir(parents=True)
+    for name in ("model.pt", "target.pt"):
+        (perc / name).write_bytes(b"w" * 600_000)
+    (perc / "meta.pt").write_bytes(b"m" * 1000)
+    assert dp.pack(tmp_path, ["perc"], split_mib=1) == ["perc.tar", "perc@checkpoint@model.pt"]
+    back = tmp_path / "back"
+    dp.unpack(tmp_path, back)
+    assert sorted(f.name for f in (back / "perc" / "checkpoint").iterdir()) == ["meta.pt", "model.pt", "target.pt"]
+    assert (back / "perc" / "checkpoint" / "model.pt").read_bytes() == b"w" * 600_000
+
+
+@pytest.mark.slow
+def test_a_plan_runs_side_by_side_packs_and_unpacks(tmp_path):
+    tiny = {"num_envs": 8, "steps_per_env": 2}
+    plan = {"jobs": [
+        {"name": "teacher", "reserve_s": 25, "min_minutes": 0.1,
+         "args": ["policy", "--device", "cpu", "--resume", "models/candidates/resume/teacher",
+                  "--set", json.dumps(tiny)]},
+        {"name": "dclear", "reserve_s": 30, "min_minutes": 0.1,
+         "args": ["distill", "--device", "cpu", "--teacher", TEACHER, "--perception", PERCEPTION,
+                  "--set", json.dumps({**tiny, "student_input": "clearance", "beta_iterations": 1}),
+                  "--eval-episodes", "2", "--eval-episode-s", "0.1", "--eval-tasks", "static",
+                  "--eval-thresholds", "0.65"]},
+        {"name": "later", "reserve_s": 500, "args": ["policy", "--device", "cpu"]},  # does not fit: skipped
+    ]}
+    (tmp_path / "plan.json").write_text(json.dumps(plan))
+    out, back = tmp_path / "out", tmp_path / "back"
+    # split at 2 MiB: the teacher's checkpoint (2.6 MB) comes back beside its tar, the student's (1.1 MB) inside
+    assert dp.main(["run", str(tmp_path / "plan.json"), "--budget-s", "50", "--margin-s", "8", "--out", str(out),
+                    "--split-mib", "2"]) == 0
+    files = sorted(p.name for p in out.iterdir())
+    assert files == ["dclear.tar", "logs.tar", "teacher.tar", "teacher@checkpoint.pt"]
+    dp.unpack(out, back)
+    assert (back / "teacher" / "checkpoint.pt").stat().st_size > 2**20
+    assert (back / "teacher" / "policy.pt").exists() and (back / "dclear" / "policy.pt").exists()
+    rows = [json.loads(x) for x in (back / "dclear" / "table3.jsonl").read_text().splitlines()]
+    assert [(r["task"], r["mode"], r["critic_threshold"]) for r in rows] == [
+        ("static", "protective", 0.65), ("static", "engage", 0.65)]
+    summary = json.loads((back / "logs" / "plan_summary.json").read_text())
+    assert summary["jobs"]["later"]["skipped"] and summary["jobs"]["teacher"]["rc"] == 0
+    assert summary["jobs"]["teacher"]["minutes"] == round((50 - 8 - 25) / 60, 2)
+    # the teacher resumed: its curves go on from the shipped run's iterations
+    curves = [json.loads(x) for x in (back / "teacher" / "curves.jsonl").read_text().splitlines()]
+    assert curves[-1]["iteration"] > 616
+
+
+@pytest.mark.slow
+def test_a_job_past_the_budget_is_killed_and_the_rest_still_comes_back(tmp_path):
+    plan = {"jobs": [
+        # an eval of many episodes cannot finish in 15 s on the CPU
+        {"name": "slow", "args": ["eval", "--device", "cpu", "--policy", "models/policy.pt", "--perception",
+                                  "models/perception.pt", "--eval-episodes", "4096", "--eval-tasks", "static"]},
+    ]}
+    (tmp_path / "plan.json").write_text(json.dumps(plan))
+    out = tmp_path / "out"
+    rc = dp.main(["run", str(tmp_path / "plan.json"), "--budget-s", "15", "--margin-s", "3", "--out", str(out)])
+    assert rc == 1  # a killed job is a failure of the call's command
+    assert "logs.tar" in {p.name for p in out.iterdir()} <= {"logs.tar", "slow.tar"}  # slow/: if made in time
+    dp.unpack(out, tmp_path / "back")
+    summary = json.loads((tmp_path / "back" / "logs" / "plan_summary.json").read_text())
+    assert summary["jobs"]["slow"]["killed_at_s"] < 15 and summary["jobs"]["slow"]["rc"] != 0
+    assert sys.executable in (tmp_path / "back" / "logs" / "slow.log").read_text().splitlines()[0]

@@ -1,0 +1,240 @@
+"""Several chunks side by side on one GPU machine in one call, fitted to the call's time and brought back packed.
+
+    PYTHONPATH=shared:training python -m cobotguard_train.device_plan run PLAN.json --budget-s 570 --out $OUT
+    PYTHONPATH=shared:training python -m cobotguard_train.device_plan unpack /work/.device/<call>/ --into runs/s10
+
+A device call is started at a cost of minutes, may be cut short by the session's time left, and brings back at
+most 8 files of < 16 MiB each. One chunk (``device_chunk``) at a time leaves most of an H100 idle: the teacher's
+rollouts and the batched evaluator are launch-bound. So a plan names several ``device_chunk`` commands, each with
+the seconds it needs after its training budget (``reserve_s``: start-up, compilation, export, evaluation rows),
+and this runs them at once:
+- every job's training minutes are the call's budget less its reserve, so the whole plan ends inside the call
+  whatever budget is left when the machine comes (``--budget-s``); a job whose reserve does not fit is skipped;
+- every job is killed ``margin_s`` before the budget ends, so the packing always runs;
+- each job's folder comes back as one tar under ``--split-mib``, its largest files beside it until the rest
+  fits (a perception checkpoint's two weight files), its log in ``logs.tar``; more than 8 files is an error
+  before anything is lost to the limit.
+
+A plan (JSON)::
+
+    {"jobs": [
+      {"name": "perc", "reserve_s": 120,
+       "args": ["perception", "--resume", "models/candidates/resume/perception-s3",
+                "--set", "{\\"camera_stride\\": 1.5}"]},
+      {"name": "shipped", "reserve_s": 0, "args": ["eval", "--policy", "models/policy.pt", ...]}
+    ]}
+
+``eval`` jobs take no minutes; every other job gets ``--minutes`` and ``--out`` added (``--out`` for eval too).
+How the tree travels and the calls are made: docs/gpu_training.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tarfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+MAX_FILES = 8
+"""what one device call brings back"""
+MAX_FILE_MIB = 16
+"""the largest file it brings back"""
+NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._-")
+
+
+@dataclass(frozen=True)
+class Job:
+    name: str
+    args: tuple[str, ...]
+    reserve_s: float = 0.0
+    """seconds the job needs besides its training minutes (start-up, compilation, export, evaluation)"""
+    min_minutes: float = 0.5
+    """below this training budget the job is skipped (an eval job: never)"""
+
+    @property
+    def trains(self) -> bool:
+        return self.args[0] != "eval"
+
+
+def load_plan(path: Path) -> list[Job]:
+    """The plan's jobs, checked: names that survive the trip back, unique, and device_chunk's own commands."""
+    raw = json.loads(Path(path).read_text())
+    jobs = [Job(name=j["name"], args=tuple(j["args"]), reserve_s=float(j.get("reserve_s", 0.0)),
+                min_minutes=float(j.get("min_minutes", 0.5))) for j in raw["jobs"]]
+    names = [j.name for j in jobs]
+    for j in jobs:
+        if not j.name or set(j.name) - NAME_CHARS or j.name == "logs":
+            raise ValueError(f"job name {j.name!r}: letters, digits, '.', '_' and '-' only, and not 'logs'")
+        if j.args[0] not in ("perception", "policy", "distill", "eval"):
+            raise ValueError(f"job {j.name}: the first argument must be a device_chunk command, got {j.args[0]!r}")
+        if any(a in ("--minutes", "--out") for a in j.args):
+            raise ValueError(f"job {j.name}: --minutes and --out are set by the plan")
+    if len(set(names)) != len(names):
+        raise ValueError(f"job names repeat: {names}")
+    if len(jobs) + 1 > MAX_FILES:
+        raise ValueError(f"{len(jobs)} jobs and their logs make more than {MAX_FILES} files")
+    return jobs
+
+
+def minutes_for(job: Job, budget_s: float, margin_s: float) -> float | None:
+    """A training job's minutes in this budget (None: its reserve does not fit; skip it); 0 for eval."""
+    if not job.trains:
+        return 0.0
+    m = (budget_s - margin_s - job.reserve_s) / 60.0
+    return round(m, 2) if m >= job.min_minutes else None
+
+
+def run(jobs: list[Job], budget_s: float, out: Path, margin_s: float = 25.0, split_mib: float = 15.0,
+        python: str = sys.executable) -> dict:
+    """Start every job at once, wait (each killed ``margin_s`` before the budget ends), pack. The summary row."""
+    t0 = time.monotonic()
+    out.mkdir(parents=True, exist_ok=True)
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
+    procs, summary = {}, {"budget_s": budget_s, "jobs": {}}
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    smi = _gpu_monitor(logs)
+    for job in jobs:
+        minutes = minutes_for(job, budget_s, margin_s)
+        if minutes is None:
+            summary["jobs"][job.name] = {"skipped": f"reserve {job.reserve_s:g} s leaves under "
+                                                    f"{job.min_minutes:g} min of {budget_s:g} s"}
+            continue
+        cmd = [python, "-m", "cobotguard_train.device_chunk", *job.args, "--out", str(out / job.name)]
+        if job.trains:
+            cmd += ["--minutes", str(minutes)]
+        log = open(logs / f"{job.name}.log", "w")
+        log.write(" ".join(cmd) + "\n")
+        log.flush()
+        procs[job.name] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log)
+        summary["jobs"][job.name] = {"minutes": minutes}
+    deadline = t0 + budget_s - margin_s
+    for name, (p, log) in procs.items():
+        try:
+            rc = p.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            rc = p.wait()
+            summary["jobs"][name]["killed_at_s"] = round(time.monotonic() - t0, 1)
+        log.close()
+        summary["jobs"][name].update(rc=rc, wall_s=round(time.monotonic() - t0, 1))
+    if smi is not None:
+        smi.terminate()
+    summary["run_wall_s"] = round(time.monotonic() - t0, 1)
+    for name in procs:  # the end of each log, for the call's own output (the logs travel packed)
+        lines = (logs / f"{name}.log").read_text(errors="replace").splitlines()
+        summary["jobs"][name]["tail"] = [x[:400] for x in lines[-4:]]
+    (logs / "plan_summary.json").write_text(json.dumps(summary, indent=1))
+    try:
+        summary["files"] = pack(out, [j.name for j in jobs], split_mib=split_mib)
+    except RuntimeError as exc:  # nothing was moved: the folders stay as they are, and say why
+        summary["pack_error"] = str(exc)
+    return summary
+
+
+def _gpu_monitor(logs: Path) -> subprocess.Popen | None:
+    if shutil.which("nvidia-smi") is None:
+        return None
+    f = open(logs / "gpu.csv", "w")
+    return subprocess.Popen(["nvidia-smi", "--query-gpu=name,utilization.gpu,memory.used", "--format=csv",
+                             "-l", "20"], stdout=f, stderr=subprocess.STDOUT)
+
+
+def pack(out: Path, names: list[str], split_mib: float = 15.0) -> list[str]:
+    """Each job folder (and ``logs``) -> ``<name>.tar`` in ``out``, under ``split_mib``: its largest files come
+    beside it as ``<name>@<path with / as @>`` until the rest fits. Raises before packing anything if the result
+    would exceed :data:`MAX_FILES` or a single file is over the limit."""
+    limit = split_mib * 2**20
+    folders = [out / n for n in [*names, "logs"] if (out / n).is_dir()]
+    large = {d: _split_out(d, limit) for d in folders}
+    count = len(folders) + sum(len(v) for v in large.values())
+    if count > MAX_FILES:
+        raise RuntimeError(f"{count} files to bring back, more than {MAX_FILES}: "
+                           f"{[str(f.relative_to(out)) for v in large.values() for f in v]} come beside their tars")
+    too_big = [str(f.relative_to(out)) for v in large.values() for f in v if f.stat().st_size > MAX_FILE_MIB * 2**20]
+    if too_big:
+        raise RuntimeError(f"{too_big}: over {MAX_FILE_MIB} MiB, cannot come back")
+    made = []
+    for d in folders:
+        for f in large[d]:
+            dst = out / f"{d.name}@{str(f.relative_to(d)).replace('/', '@')}"
+            f.rename(dst)
+            made.append(dst.name)
+        with tarfile.open(out / f"{d.name}.tar", "w") as tar:
+            tar.add(d, arcname=d.name)
+        shutil.rmtree(d)
+        made.append(f"{d.name}.tar")
+    return sorted(made)
+
+
+def _split_out(folder: Path, limit: float) -> list[Path]:
+    """The largest files of ``folder``, as few as leave the rest (its tar) under ``limit`` bytes."""
+    files = sorted((f for f in folder.rglob("*") if f.is_file()), key=lambda f: f.stat().st_size, reverse=True)
+    total, out = sum(f.stat().st_size for f in files) + 10240 * (len(files) + 1), []  # + tar headers
+    for f in files:
+        if total <= limit:
+            break
+        out.append(f)
+        total -= f.stat().st_size
+    return out
+
+
+def unpack(src: Path, into: Path) -> list[str]:
+    """What :func:`pack` made (the call's files, in ``src``) -> the job folders again, under ``into``."""
+    into.mkdir(parents=True, exist_ok=True)
+    restored = []
+    for t in sorted(src.glob("*.tar")):
+        with tarfile.open(t) as tar:
+            tar.extractall(into, filter="data")
+        restored.append(t.stem)
+    for f in sorted(src.iterdir()):
+        if "@" in f.name and f.is_file():
+            name, rel = f.name.split("@", 1)
+            dst = into / name / rel.replace("@", "/")
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(f, dst)
+    return restored
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = ap.add_subparsers(dest="what", required=True)
+    r = sub.add_parser("run", help="run a plan's jobs side by side and pack their folders")
+    r.add_argument("plan", type=Path)
+    r.add_argument("--budget-s", type=float, required=True, help="seconds this call may run (all jobs included)")
+    r.add_argument("--out", type=Path, required=True)
+    r.add_argument("--margin-s", type=float, default=25.0, help="kill the jobs this long before the budget ends")
+    r.add_argument("--split-mib", type=float, default=15.0,
+                   help="the size of a tar [MiB]; a folder's largest files come beside it until the rest fits")
+    u = sub.add_parser("unpack", help="restore the job folders from a call's files")
+    u.add_argument("src", type=Path)
+    u.add_argument("--into", type=Path, required=True)
+    a = ap.parse_args(argv)
+    if a.what == "unpack":
+        print("restored", unpack(a.src, a.into))
+        return 0
+    try:
+        jobs = load_plan(a.plan)
+    except (ValueError, KeyError, json.JSONDecodeError) as exc:
+        print(f"device_plan: bad plan {a.plan}: {exc}", file=sys.stderr)
+        return 2
+    summary = run(jobs, a.budget_s, a.out, margin_s=a.margin_s, split_mib=a.split_mib)
+    for name, row in summary["jobs"].items():
+        tail = row.pop("tail", [])
+        print(f"== {name}: {row}")
+        print("\n".join(tail))
+    print(json.dumps({k: v for k, v in summary.items() if k != "jobs"}))
+    if "pack_error" in summary:
+        print(f"device_plan: not packed: {summary['pack_error']}", file=sys.stderr)
+        return 1
+    return 0 if all(j.get("rc", 0) == 0 for j in summary["jobs"].values()) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
