@@ -5,13 +5,32 @@ are limited to minutes: a run is a series of chunks, each resuming from the last
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import time
 from collections.abc import Callable
 from pathlib import Path
 
+import torch
 from tqdm import tqdm
+
+log = logging.getLogger(__name__)
+
+
+def resume_stream(gen: torch.Generator, state: torch.Tensor | None, fallback_seed: int) -> bool:
+    """Go on with a checkpoint's random stream on ``gen`` (True). A state from another device kind (a CUDA run
+    resumed on the CPU: the sizes differ and it cannot be set) is logged and, like no state, gives a fresh
+    stream at ``fallback_seed`` (False)."""
+    if state is not None:
+        try:
+            gen.set_state(state.cpu())
+            return True
+        except RuntimeError:
+            log.warning("the checkpoint's random state is from another device kind; a fresh stream at seed %d",
+                        fallback_seed)
+    gen.manual_seed(fallback_seed)
+    return False
 
 
 def run_chunk(step: Callable[[], dict], iteration: Callable[[], int], save: Callable[[], None], *, total: int,

@@ -141,9 +141,9 @@ def run(jobs: list[Job], budget_s: float, out: Path, margin_s: float = 25.0, spl
 def _gpu_monitor(logs: Path) -> subprocess.Popen | None:
     if shutil.which("nvidia-smi") is None:
         return None
-    f = open(logs / "gpu.csv", "w")
-    return subprocess.Popen(["nvidia-smi", "--query-gpu=name,utilization.gpu,memory.used", "--format=csv",
-                             "-l", "20"], stdout=f, stderr=subprocess.STDOUT)
+    with open(logs / "gpu.csv", "w") as f:  # the child keeps its own handle
+        return subprocess.Popen(["nvidia-smi", "--query-gpu=name,utilization.gpu,memory.used", "--format=csv",
+                                 "-l", "20"], stdout=f, stderr=subprocess.STDOUT)
 
 
 def pack(out: Path, names: list[str], split_mib: float = 15.0) -> list[str]:

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import logging
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -35,14 +34,12 @@ from cobotguard.learn.perception import (
     save_model,
 )
 
-from ..chunks import run_chunk
+from ..chunks import resume_stream, run_chunk
 from ..sim import camera as cam
 from ..sim.clearance import entity_columns, feature_scale, privileged_feature_dim, privileged_features
 from ..sim.config import TASKS
 from ..sim.env import BatchedSim
 from ..sim.nominal import BatchedNominal, nominal_action
-
-log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -241,12 +238,7 @@ class PerceptionTrainer:
                          "exp_avg_sq": m["exp_avg_sq"][k]} for k in meta["adam_steps"]}
             self.opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
         self.iteration, self.frames = meta["iteration"], meta["frames"]
-        try:
-            self.gen.set_state(meta["gen"])
-        except RuntimeError:  # saved on another device kind (a CUDA run resumed on the CPU): a fresh stream
-            log.warning("the checkpoint's random state is from another device kind; reseeding with seed + "
-                        "iteration (%d)", self.cfg.seed + self.iteration)
-            self.gen.manual_seed(self.cfg.seed + self.iteration)
+        resume_stream(self.gen, meta["gen"], self.cfg.seed + self.iteration)
 
     # --------------------------------------------------------------------------------------- rollouts
     @torch.no_grad()

@@ -30,7 +30,7 @@ from cobotguard.learn.checkpoint import file_sha256, load_checkpoint, save_check
 from cobotguard.learn.perception import load_model
 from cobotguard.learn.policy import Actor, PolicyConfig, RunningNorm, mlp, save_policy
 
-from ..chunks import run_chunk
+from ..chunks import resume_stream, run_chunk
 from ..distributed import setup, world_size, wrap
 from ..sim import camera as cam
 from ..sim.config import TASKS
@@ -196,12 +196,8 @@ class PolicyTrainer:
         self.opt_critic.load_state_dict(ck["opt_critic"])
         self.lr, self.kappa = ck["lr"], ck["kappa"]
         self.iteration, self.env_steps = ck["iteration"], ck["env_steps"]
-        try:
-            if not self.dist.main:  # the checkpoint holds rank 0's stream
-                raise RuntimeError("another rank's random stream")
-            self.gen.set_state(ck["gen"].cpu())
-        except RuntimeError:  # a checkpoint from another device type: its random stream cannot go on here
-            self.gen.manual_seed(self._rank_seed(self.cfg.seed + self.iteration))
+        # the checkpoint holds rank 0's stream: the other ranks (and another device kind) start fresh ones
+        resume_stream(self.gen, ck["gen"] if self.dist.main else None, self._rank_seed(self.cfg.seed + self.iteration))
 
     # --------------------------------------------------------------------------------------- rollout
     @torch.no_grad()
