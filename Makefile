@@ -36,10 +36,20 @@ system-deps:
 demo: setup
 	$(BIN)/cobotguard launch
 
-# The 15 slowest tests close the report: where the time of `make test` goes.
+# Two passes. First every test not marked `serial`, $(TEST_WORKERS) at a time (pytest-xdist), one torch thread
+# each: most are single-threaded Python or small tensors, so two workers nearly halve them on 2 cores. Then the
+# `serial` ones one at a time: services over the bus in real time, the browser, docker and wall-clock budgets,
+# which two at a time would slow each other past their deadlines (measured: docs/testing.md). Both passes run
+# whatever the first gives; the slowest tests of each close its report.
+TEST_WORKERS ?= 2
 test: test-setup
 	$(BIN)/ruff check shared services tests training bench
-	$(BIN)/python -m pytest -q --durations=15
+	@rc=0; \
+	echo "== tests, $(TEST_WORKERS) at a time (not serial)"; \
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(TEST_WORKERS) -m "not serial" --durations=10 || rc=1; \
+	echo "== tests one at a time (serial)"; \
+	$(BIN)/python -m pytest -q -m serial --durations=10 || rc=1; \
+	exit $$rc
 
 # `setup`, with the docker e2e's images (tests/test_docker_e2e.py) built in the background while the virtualenv
 # installs, where a Docker engine answers: from nothing each takes 4-5 minutes on a 2-core machine, mostly
@@ -62,7 +72,7 @@ test-setup: system-deps
 	exit $$rc
 
 test-fast: setup
-	$(BIN)/python -m pytest -q -m "not slow and not docker and not browser"
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(TEST_WORKERS) -m "not slow and not docker and not browser"
 
 # The benchmark suite (bench/suite.py: Table II headless and live, per-tick timing, scalability) into docs/bench/suite/.
 # The full run takes hours on the 2-core CPU (the MPPI rows: 4000 samples, ~0.3 s a tick); bench-quick, minutes.

@@ -99,6 +99,7 @@ def _child_pid(parent: int, service: str, missing_ok: bool = False) -> int | Non
 
 
 @pytest.mark.slow
+@pytest.mark.serial
 def test_launch_send_status_and_clean_shutdown(tmp_path):
     port = free_port()
     env = dict(os.environ, COBOTGUARD_ZENOH_CONNECT=f"tcp/127.0.0.1:{port}", PYTHONUNBUFFERED="1")
@@ -150,6 +151,7 @@ def test_launch_send_status_and_clean_shutdown(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.serial
 def test_bench_latency_with_the_learned_stack(tmp_path):
     """``cobotguard bench-latency --launch`` with both model files starts perception and the policy beside router,
     sim and ik (``--controller ours``) and reports the chain from each depth frame to the joint command; the two

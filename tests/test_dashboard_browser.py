@@ -23,7 +23,7 @@ import pytest
 from cobotguard.bus import query_json
 from conftest import free_port, put_json, wait_alive, wait_until
 
-pytestmark = pytest.mark.browser
+pytestmark = [pytest.mark.browser, pytest.mark.serial]
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 CHROMIUM_ARGS = [  # docs/libraries.md: software WebGL in headless Chromium, running as root
@@ -62,7 +62,9 @@ class Commands:
 @pytest.fixture(scope="module")
 def dashboard_url(bus, session):
     port = free_port()
-    bus.start("sim")
+    # The docs' picture shows the depth points; the tests spare the shared CPUs the camera (about a core) for
+    # Chromium's software WebGL, where one canvas shot takes 3-20 s, and far longer behind a busy renderer.
+    bus.start("sim", *(() if os.environ.get("COBOTGUARD_DASHBOARD_SCREENSHOT") else ("--no-camera",)))
     bus.start("ik")
     bus.start("dashboard", "--port", str(port))
     url = f"http://127.0.0.1:{port}"

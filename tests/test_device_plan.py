@@ -50,6 +50,7 @@ def test_pack_refuses_more_files_than_a_call_brings_back(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.serial
 def test_a_plan_runs_side_by_side_packs_and_unpacks(tmp_path):
     tiny = {"num_envs": 8, "steps_per_env": 2}
     plan = {"jobs": [
@@ -85,6 +86,7 @@ def test_a_plan_runs_side_by_side_packs_and_unpacks(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.serial
 def test_a_job_past_the_budget_is_killed_and_the_rest_still_comes_back(tmp_path):
     plan = {"jobs": [
         # an eval of many episodes cannot finish in 15 s on the CPU

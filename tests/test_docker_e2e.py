@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 from conftest import ROOT, free_port, put_json, wait_until
 
-pytestmark = pytest.mark.docker
+pytestmark = [pytest.mark.docker, pytest.mark.serial]
 
 SERVICES = ("router", "sim", "ik", "dashboard", "recorder")
 GOAL_A = (0.5, 0.2, 0.3)

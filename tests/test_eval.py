@@ -46,6 +46,7 @@ def test_an_unknown_controller_is_refused():
 
 
 @pytest.mark.slow
+@pytest.mark.serial
 def test_realtime_eval_on_live_services():
     """--realtime launches router + sim + ik, plays the scenario over Zenoh and scores it with the same rule."""
     short = Path(__file__).parent / "data" / "free_space_short.yaml"  # 2.5 s: the launch is what is tested

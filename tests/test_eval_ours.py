@@ -140,6 +140,7 @@ def test_ours_needs_the_stack():
 
 
 @pytest.mark.slow
+@pytest.mark.serial
 def test_realtime_eval_of_ours_on_live_services(models):
     """--realtime launches perception and policy on the model files beside router, sim and ik --controller ours."""
     argv = _argv(models, "--critic-threshold", "0.7")

@@ -101,6 +101,7 @@ def test_the_sim_serves_its_arm_over_indydcp3_only_with_the_bridge_extra():
 
 
 @pytest.mark.slow
+@pytest.mark.serial
 def test_the_learned_stack_avoids_a_crossing_obstacle_through_the_bridge():
     """Router, the sim behind the fake controller, the Indy7 bridge, perception, policy and ik --controller ours
     on the shipped models, as `cobotguard launch --arm fake` runs them; one Table II crossing trial in real time."""

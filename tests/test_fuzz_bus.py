@@ -22,7 +22,7 @@ from cobotguard.bench.fuzz import (
 )
 from conftest import wait_alive
 
-pytestmark = [pytest.mark.slow, pytest.mark.fuzz]
+pytestmark = [pytest.mark.slow, pytest.mark.fuzz, pytest.mark.serial]
 DEEP = b"[" * 10000 + b"]" * 10000
 HOME_GOAL = (0.45, 0.0, 0.35)
 N = 30  # payloads drawn per key and batch (bench/fuzz_bus.py: thousands)

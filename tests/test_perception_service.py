@@ -26,7 +26,7 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("warp")
 from cobotguard.learn.perception import PerceptionNet, save_model  # noqa: E402
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.serial]
 STREAMS = ("critic", "latent", "occupancy", "voxels")
 GOAL = {"position": [0.5, 0.25, 0.3]}
 

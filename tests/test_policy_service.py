@@ -29,7 +29,7 @@ from conftest import put_json, wait_alive, wait_until
 torch = pytest.importorskip("torch")
 from cobotguard.learn.policy import Actor, PolicyConfig, save_policy  # noqa: E402
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.serial]
 CFG = PolicyConfig()  # the deployed shape: a 128-value latent, as perception publishes
 BOUND = CFG.action_scale_rad * CFG.action_clip
 HOME = np.array(INDY7.q_home_rad)
@@ -247,7 +247,7 @@ def test_ours_moves_with_policy_and_critic_and_holds_when_either_goes(bus, sessi
     """sim + ik --controller ours + policy, the test standing in for perception: moving with both fresh; the critic
     stopped, the ik holds; back, it moves; the policy killed mid-motion, it holds again. Limits hold throughout."""
     keys = bus.keys
-    bus.start("sim")
+    bus.start("sim", "--no-camera")  # the test stands in for perception: no depth is read
     bus.start("ik", "--controller", "ours")
     bus.start("policy", "--model", str(model_file))  # replaces the fed one
     watch = Watch(session, keys)

@@ -69,6 +69,7 @@ def test_replay_cli_rate_and_remap(bus, session, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.serial
 def test_30s_sim_recording_replays_to_the_same_trajectory(bus, session, tmp_path):
     out_dir = tmp_path / "sim30"
     bus.start("sim", "--no-camera")  # the camera is not needed here: spare the shared CPUs

@@ -15,7 +15,7 @@ from cobotguard.control.kinematics import ArmKinematics
 from cobotguard.interface import messages as M
 from conftest import put_json, wait_alive, wait_until
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.serial]
 KIN = ArmKinematics()
 
 
@@ -64,7 +64,7 @@ class Watch:
 
 @pytest.fixture(scope="module")
 def system(bus, session):
-    bus.start("sim")
+    bus.start("sim", "--no-camera")  # nothing here reads depth: spare the shared CPUs the renderer (about a core)
     bus.start("ik")
     wait_alive(session, bus.keys, ["router", "sim", "ik"])
     w = Watch(session, bus.keys)
@@ -388,13 +388,13 @@ def test_stale_joint_state_hold_and_restart_in_any_order(system, session, bus):
     bus.kill("ik")
     bus.start("ik")
     wait_alive(session, keys, ["ik"])
-    bus.start("sim")
+    bus.start("sim", "--no-camera")
     wait_alive(session, keys, ["sim"])
     wait_until(lambda: system.q_stamp > time.monotonic() - 0.5, 20, what="joint state again")
     reach(system, session, keys, (0.45, -0.2, 0.35), timeout_s=20)
     # sim restarted alone while ik runs: commands resume without a jump
     bus.kill("sim")
-    bus.start("sim")
+    bus.start("sim", "--no-camera")
     wait_alive(session, keys, ["sim"])
     reach(system, session, keys, (0.5, 0.2, 0.3), timeout_s=20)
 
