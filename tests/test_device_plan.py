@@ -85,8 +85,7 @@ def test_a_plan_runs_side_by_side_packs_and_unpacks(tmp_path):
     assert curves[-1]["iteration"] > 616
 
 
-@pytest.mark.slow
-@pytest.mark.serial
+@pytest.mark.slow  # not serial: it only asks that the job be killed at the budget, which load cannot change
 def test_a_job_past_the_budget_is_killed_and_the_rest_still_comes_back(tmp_path):
     plan = {"jobs": [
         # an eval of many episodes cannot finish in 15 s on the CPU
