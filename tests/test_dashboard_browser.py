@@ -36,6 +36,8 @@ if not Path(CHROMIUM).exists():
                 allow_module_level=True)
 sync_playwright = pytest.importorskip("playwright.sync_api", reason="playwright (Python) not installed").sync_playwright
 PIL_Image = pytest.importorskip("PIL.Image", reason="Pillow needed to check screenshot pixels")
+SCREENSHOT = os.environ.get("COBOTGUARD_DASHBOARD_SCREENSHOT")
+"""where to write the docs' picture (set: refresh it, at 1600 x 1000 with the sim's camera on)"""
 
 
 class Commands:
@@ -63,8 +65,8 @@ class Commands:
 def dashboard_url(bus, session):
     port = free_port()
     # The docs' picture shows the depth points; the tests spare the shared CPUs the camera (about a core) for
-    # Chromium's software WebGL, where one canvas shot takes 3-20 s, and far longer behind a busy renderer.
-    bus.start("sim", *(() if os.environ.get("COBOTGUARD_DASHBOARD_SCREENSHOT") else ("--no-camera",)))
+    # Chromium's software WebGL, whose canvas shots take seconds, and far longer behind a busy renderer.
+    bus.start("sim", *(() if SCREENSHOT else ("--no-camera",)))
     bus.start("ik")
     bus.start("dashboard", "--port", str(port))
     url = f"http://127.0.0.1:{port}"
@@ -93,7 +95,7 @@ def page(dashboard_url):
         browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
         try:
             # The docs' picture at 1600 x 1000; the tests at 1280 x 800, 0.6 of the pixels to draw in software
-            w, h = (1600, 1000) if os.environ.get("COBOTGUARD_DASHBOARD_SCREENSHOT") else (1280, 800)
+            w, h = (1600, 1000) if SCREENSHOT else (1280, 800)
             pg = browser.new_page(viewport={"width": w, "height": h})
             pg.set_default_timeout(120_000)  # software WebGL on a shared 2-core machine can take its time
             pg.goto(dashboard_url)
@@ -329,15 +331,14 @@ def test_perception_views_scenario_and_screenshot(page, commands, session, bus, 
         with _scene_shown(page):
             _poll_canvas(page, _red_pixels, lambda red: red > red_before + 500, 60,
                          f"predicted occupancy drawn (red px, {red_before} before)")
-            out = os.environ.get("COBOTGUARD_DASHBOARD_SCREENSHOT")
-            if out:
+            if SCREENSHOT:
                 time.sleep(4.0)  # the picture in the docs: let the critic plot scroll
             # Hide the software-WebGL and rejection toasts for the picture, then keep it. By a style sheet of
             # our own: toasts taken out of the DOM behind React's back made it unmount the whole page when they
             # timed out (no canvas, no panel for the next tests).
             toasts = page.add_style_tag(content=".mantine-Notification-root { display: none !important; }")
             page.evaluate("document.querySelectorAll('*').forEach(e => { if (e.scrollTop) e.scrollTop = 0; })")
-            out = out or str(tmp_path / "dashboard.png")
+            out = SCREENSHOT or str(tmp_path / "dashboard.png")
             page.screenshot(path=out)
             toasts.evaluate("e => e.remove()")
         assert _non_background_fraction(_pixels(Path(out).read_bytes())) > 0.10
