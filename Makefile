@@ -8,14 +8,22 @@ EXTRAS ?= all
 
 .PHONY: setup demo test test-fast bench bench-quick bench-latency bench-accuracy lint gen-robot clean system-deps device-snapshot
 
+# The virtualenv's own pip installs the pinned installer (uv, pyproject.toml [tool.cobotguard] installer), and uv
+# installs the rest: from its cache a fresh virtualenv takes seconds (pip: ~4 minutes, docs/testing.md). Where uv
+# cannot be installed or fails, pip does the same install.
 $(STAMP): pyproject.toml setup.py
 	@echo "== setting up $(VENV) with $(PYTHON)"
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[$(EXTRAS)]'
-	@nodeps=$$($(PYTHON) docker/requirements.py pyproject.toml $(EXTRAS) --no-deps); if [ -n "$$nodeps" ]; then \
-	  echo "== without their dependencies (pyproject.toml [tool.cobotguard.no-deps]): $$nodeps"; \
-	  $(BIN)/pip install -q --no-deps $$nodeps; fi
+	@nodeps=$$($(PYTHON) docker/requirements.py pyproject.toml $(EXTRAS) --no-deps); \
+	if $(BIN)/pip install -q $$($(PYTHON) docker/requirements.py pyproject.toml --installer) && \
+	   $(BIN)/uv pip install -q --python $(BIN)/python -e '.[$(EXTRAS)]' && \
+	   { [ -z "$$nodeps" ] || $(BIN)/uv pip install -q --python $(BIN)/python --no-deps $$nodeps; }; then \
+	  echo "== installed with uv$${nodeps:+ (without their dependencies, [tool.cobotguard.no-deps]: $$nodeps)}"; \
+	else \
+	  echo "!! uv failed: installing with pip"; \
+	  $(BIN)/pip install -q -e '.[$(EXTRAS)]' && \
+	  { [ -z "$$nodeps" ] || $(BIN)/pip install -q --no-deps $$nodeps; } || exit 1; \
+	fi
 	@touch $(STAMP)
 
 setup: $(STAMP) system-deps

@@ -3,10 +3,11 @@
 pyproject.toml stays the only place where versions are pinned: the image build installs from this list, and
 `make docker-wheels` fills the host wheelhouse from the same list.
 
-usage: python3 docker/requirements.py [PYPROJECT] [EXTRA ...] [--exclude NAME ...] [--no-deps]
+usage: python3 docker/requirements.py [PYPROJECT] [EXTRA ...] [--exclude NAME ...] [--no-deps | --installer]
 
 ``--no-deps``: instead, the packages of those extras that are installed with ``pip install --no-deps``
 (``[tool.cobotguard.no-deps]``: a client whose own pins would downgrade the stack; none for the base).
+``--installer``: the pinned installer ``make setup`` uses (``[tool.cobotguard] installer``).
 """
 
 from __future__ import annotations
@@ -58,9 +59,21 @@ def no_deps(pyproject: Path, extras: list[str]) -> list[str]:
     return list(dict.fromkeys(r for e in seen for r in table.get(e, ())))
 
 
+def installer(pyproject: Path) -> str:
+    """The pinned installer of ``make setup`` (``[tool.cobotguard] installer``, e.g. ``uv==0.13.8``)."""
+    data = tomllib.loads(pyproject.read_text())
+    try:
+        return data["tool"]["cobotguard"]["installer"]
+    except KeyError:
+        raise SystemExit(f"requirements.py: no [tool.cobotguard] installer in {pyproject}") from None
+
+
 if __name__ == "__main__":
     args = sys.argv[1:]
     path = Path(args.pop(0)) if args and args[0].endswith(".toml") else Path("pyproject.toml")
+    if "--installer" in args:
+        print(installer(path))
+        raise SystemExit(0)
     exclude: list[str] = []
     while "--exclude" in args:
         i = args.index("--exclude")

@@ -2,6 +2,7 @@
 folders packed into few files and restored, a job past the budget killed before the packing, bad plans refused."""
 
 import json
+import re
 import sys
 
 import pytest
@@ -17,6 +18,7 @@ def test_minutes_follow_the_budget_and_bad_plans_are_refused(tmp_path):
     assert dp.minutes_for(train, budget_s=110, margin_s=30) is None  # 20 s of training: skipped
     assert dp.minutes_for(dp.Job("e", ("eval",), reserve_s=400), budget_s=100, margin_s=30) == 0.0
     for bad in ({"jobs": [{"name": "a/b", "args": ["policy"]}]},
+                {"jobs": [{"name": "a.b", "args": ["policy"]}]},  # "." separates <name>.<k>.tar
                 {"jobs": [{"name": "logs", "args": ["policy"]}]},
                 {"jobs": [{"name": "a", "args": ["train"]}]},
                 {"jobs": [{"name": "a", "args": ["policy", "--minutes", "3"]}]},
@@ -42,7 +44,11 @@ def test_pack_refuses_more_files_than_a_call_brings_back(tmp_path):
     for name in ("model.pt", "target.pt"):
         (perc / name).write_bytes(b"w" * 600_000)
     (perc / "meta.pt").write_bytes(b"m" * 1000)
-    assert dp.pack(tmp_path, ["perc"], split_mib=1) == ["perc.tar", "perc@checkpoint@model.pt"]
+    made = dp.pack(tmp_path, ["perc"], split_mib=1)
+    assert made == ["perc.1.tar", "perc.tar"]
+    # every name is one a device call brings back (letters, digits, '.', '_', '-': docs/gpu_training.md); the
+    # '@' names of the first version were left out by the call of 2026-12-17 (a perception checkpoint lost)
+    assert all(re.fullmatch(r"[A-Za-z0-9._-]+", n) for n in made), made
     back = tmp_path / "back"
     dp.unpack(tmp_path, back)
     assert sorted(f.name for f in (back / "perc" / "checkpoint").iterdir()) == ["meta.pt", "model.pt", "target.pt"]
@@ -70,7 +76,7 @@ def test_a_plan_runs_side_by_side_packs_and_unpacks(tmp_path):
     assert dp.main(["run", str(tmp_path / "plan.json"), "--budget-s", "50", "--margin-s", "8", "--out", str(out),
                     "--split-mib", "2"]) == 0
     files = sorted(p.name for p in out.iterdir())
-    assert files == ["dclear.tar", "logs.tar", "teacher.tar", "teacher@checkpoint.pt"]
+    assert files == ["dclear.tar", "logs.tar", "teacher.1.tar", "teacher.tar"]
     dp.unpack(out, back)
     assert (back / "teacher" / "checkpoint.pt").stat().st_size > 2**20
     assert (back / "teacher" / "policy.pt").exists() and (back / "dclear" / "policy.pt").exists()

@@ -11,9 +11,10 @@ and this runs them at once:
 - every job's training minutes are the call's budget less its reserve, so the whole plan ends inside the call
   whatever budget is left when the machine comes (``--budget-s``); a job whose reserve does not fit is skipped;
 - every job is killed ``margin_s`` before the budget ends, so the packing always runs;
-- each job's folder comes back as one tar under ``--split-mib``, its largest files beside it until the rest
-  fits (a perception checkpoint's two weight files), its log in ``logs.tar``; more than 8 files is an error
-  before anything is lost to the limit.
+- each job's folder comes back as one tar under ``--split-mib``, its largest files beside it, one tar each
+  (``<name>.1.tar``, ...), until the rest fits (a perception checkpoint's two weight files), its log in
+  ``logs.tar``; more than 8 files is an error before anything is lost to the limit. Every name is made of
+  letters, digits, ``.``, ``_`` and ``-``, the only ones a call brings back.
 
 A plan (JSON)::
 
@@ -45,7 +46,8 @@ MAX_FILES = 8
 """what one device call brings back"""
 MAX_FILE_MIB = 16
 """the largest file it brings back"""
-NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._-")
+NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-")
+"""a job's name: what a call brings back (it also takes '.', which here separates ``<name>.<k>.tar``)"""
 
 
 @dataclass(frozen=True)
@@ -70,7 +72,7 @@ def load_plan(path: Path) -> list[Job]:
     names = [j.name for j in jobs]
     for j in jobs:
         if not j.name or set(j.name) - NAME_CHARS or j.name == "logs":
-            raise ValueError(f"job name {j.name!r}: letters, digits, '.', '_' and '-' only, and not 'logs'")
+            raise ValueError(f"job name {j.name!r}: letters, digits, '_' and '-' only, and not 'logs'")
         if j.args[0] not in ("perception", "policy", "distill", "eval"):
             raise ValueError(f"job {j.name}: the first argument must be a device_chunk command, got {j.args[0]!r}")
         if any(a in ("--minutes", "--out") for a in j.args):
@@ -148,10 +150,14 @@ def _gpu_monitor(logs: Path) -> subprocess.Popen | None:
 
 def pack(out: Path, names: list[str], split_mib: float = 15.0) -> list[str]:
     """Each job folder (and ``logs``) -> ``<name>.tar`` in ``out``, under ``split_mib``: its largest files come
-    beside it as ``<name>@<path with / as @>`` until the rest fits. Raises before packing anything if the result
-    would exceed :data:`MAX_FILES` or a single file is over the limit."""
+    beside it, one tar each (``<name>.1.tar``, ``<name>.2.tar``, ... holding ``<name>/<path>``), until the rest
+    fits. Raises before packing anything if the result would exceed :data:`MAX_FILES`, a single file is over the
+    limit, or a name is one a call cannot bring back."""
     limit = split_mib * 2**20
     folders = [out / n for n in [*names, "logs"] if (out / n).is_dir()]
+    bad = [d.name for d in folders if set(d.name) - NAME_CHARS]
+    if bad:
+        raise RuntimeError(f"job names {bad}: letters, digits, '_' and '-' only (a call brings back no other)")
     large = {d: _split_out(d, limit) for d in folders}
     count = len(folders) + sum(len(v) for v in large.values())
     if count > MAX_FILES:
@@ -162,10 +168,11 @@ def pack(out: Path, names: list[str], split_mib: float = 15.0) -> list[str]:
         raise RuntimeError(f"{too_big}: over {MAX_FILE_MIB} MiB, cannot come back")
     made = []
     for d in folders:
-        for f in large[d]:
-            dst = out / f"{d.name}@{str(f.relative_to(d)).replace('/', '@')}"
-            f.rename(dst)
-            made.append(dst.name)
+        for k, f in enumerate(large[d], start=1):
+            with tarfile.open(out / f"{d.name}.{k}.tar", "w") as tar:
+                tar.add(f, arcname=f"{d.name}/{f.relative_to(d)}")
+            f.unlink()
+            made.append(f"{d.name}.{k}.tar")
         with tarfile.open(out / f"{d.name}.tar", "w") as tar:
             tar.add(d, arcname=d.name)
         shutil.rmtree(d)
@@ -186,20 +193,21 @@ def _split_out(folder: Path, limit: float) -> list[Path]:
 
 
 def unpack(src: Path, into: Path) -> list[str]:
-    """What :func:`pack` made (the call's files, in ``src``) -> the job folders again, under ``into``."""
+    """What :func:`pack` made (the call's files, in ``src``) -> the job folders again, under ``into``. Also reads
+    the ``<name>@<path with / as @>`` files of calls packed before 2026-12-17 (which a call did not bring back)."""
     into.mkdir(parents=True, exist_ok=True)
     restored = []
     for t in sorted(src.glob("*.tar")):
         with tarfile.open(t) as tar:
             tar.extractall(into, filter="data")
-        restored.append(t.stem)
+        restored.append(t.name[: -len(".tar")].split(".", 1)[0])
     for f in sorted(src.iterdir()):
         if "@" in f.name and f.is_file():
             name, rel = f.name.split("@", 1)
             dst = into / name / rel.replace("@", "/")
             dst.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(f, dst)
-    return restored
+    return sorted(set(restored))
 
 
 def main(argv: list[str] | None = None) -> int:
