@@ -9,15 +9,17 @@ EXTRAS ?= all
 .PHONY: setup demo test test-fast bench bench-quick bench-latency bench-accuracy lint gen-robot clean system-deps device-snapshot
 
 # The virtualenv's own pip installs the pinned installer (uv, pyproject.toml [tool.cobotguard] installer), and uv
-# installs the rest: from its cache a fresh virtualenv takes seconds (pip: ~4 minutes, docs/testing.md). Where uv
-# cannot be installed or fails, pip does the same install.
+# installs the rest: from its cache a fresh virtualenv takes under a minute (pip: ~4, docs/testing.md). Where uv
+# cannot be installed or fails, pip does the same install. --compile-bytecode: pip writes the .pyc files at install
+# and uv does not; where PYTHONDONTWRITEBYTECODE is set (our machines set it), every process would compile every
+# module it imports from source again (measured: 13 s of each full pytest collection).
 $(STAMP): pyproject.toml setup.py
 	@echo "== setting up $(VENV) with $(PYTHON)"
 	$(PYTHON) -m venv $(VENV)
 	@nodeps=$$($(PYTHON) docker/requirements.py pyproject.toml $(EXTRAS) --no-deps); \
 	if $(BIN)/pip install -q $$($(PYTHON) docker/requirements.py pyproject.toml --installer) && \
-	   $(BIN)/uv pip install -q --python $(BIN)/python -e '.[$(EXTRAS)]' && \
-	   { [ -z "$$nodeps" ] || $(BIN)/uv pip install -q --python $(BIN)/python --no-deps $$nodeps; }; then \
+	   $(BIN)/uv pip install -q --compile-bytecode --python $(BIN)/python -e '.[$(EXTRAS)]' && \
+	   { [ -z "$$nodeps" ] || $(BIN)/uv pip install -q --compile-bytecode --python $(BIN)/python --no-deps $$nodeps; }; then \
 	  echo "== installed with uv$${nodeps:+ (without their dependencies, [tool.cobotguard.no-deps]: $$nodeps)}"; \
 	else \
 	  echo "!! uv failed: installing with pip"; \
@@ -49,10 +51,13 @@ demo: setup
 # `serial` ones one at a time: services over the bus in real time, the browser, docker and wall-clock budgets,
 # which two at a time would slow each other past their deadlines (measured: docs/testing.md). Both passes run
 # whatever the first gives; the slowest tests of each close its report.
+# The tests (and the services they start) write their .pyc files even where PYTHONDONTWRITEBYTECODE is set: each
+# pytest run collects every test module, and without them pytest rewrites and compiles all of them again, and
+# each service compiles the project's modules again (__pycache__ is git- and docker-ignored).
 TEST_WORKERS ?= 2
 test: test-setup
 	$(BIN)/ruff check shared services tests training bench
-	@rc=0; \
+	@rc=0; unset PYTHONDONTWRITEBYTECODE; \
 	echo "== tests, $(TEST_WORKERS) at a time (not serial)"; \
 	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(TEST_WORKERS) -m "not serial" --durations=10 || rc=1; \
 	echo "== tests one at a time (serial)"; \
@@ -80,7 +85,7 @@ test-setup: system-deps
 	exit $$rc
 
 test-fast: setup
-	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(TEST_WORKERS) -m "not slow and not docker and not browser"
+	unset PYTHONDONTWRITEBYTECODE; OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(TEST_WORKERS) -m "not slow and not docker and not browser"
 
 # The benchmark suite (bench/suite.py: Table II headless and live, per-tick timing, scalability) into docs/bench/suite/.
 # The full run takes hours on the 2-core CPU (the MPPI rows: 4000 samples, ~0.3 s a tick); bench-quick, minutes.
