@@ -193,20 +193,14 @@ def _split_out(folder: Path, limit: float) -> list[Path]:
 
 
 def unpack(src: Path, into: Path) -> list[str]:
-    """What :func:`pack` made (the call's files, in ``src``) -> the job folders again, under ``into``. Also reads
-    the ``<name>@<path with / as @>`` files of calls packed before 2026-12-17 (which a call did not bring back)."""
+    """What :func:`pack` made (the call's files, in ``src``) -> the job folders again, under ``into``: every tar
+    (``<name>.tar`` and its split-out ``<name>.<k>.tar``) extracted there; the job names restored."""
     into.mkdir(parents=True, exist_ok=True)
     restored = []
     for t in sorted(src.glob("*.tar")):
         with tarfile.open(t) as tar:
             tar.extractall(into, filter="data")
         restored.append(t.name[: -len(".tar")].split(".", 1)[0])
-    for f in sorted(src.iterdir()):
-        if "@" in f.name and f.is_file():
-            name, rel = f.name.split("@", 1)
-            dst = into / name / rel.replace("@", "/")
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(f, dst)
     return sorted(set(restored))
 
 
