@@ -18,9 +18,8 @@ import time
 from dataclasses import dataclass
 
 import torch
-from cobotguard_train.sim import camera as cam
 from cobotguard_train.sim.config import TASKS
-from cobotguard_train.sim.env import BatchedSim, State
+from cobotguard_train.sim.env import BatchedSim, State, use_compiled
 from cobotguard_train.sim.safety import BatchedSafetyFilter
 
 
@@ -36,6 +35,7 @@ class BenchConfig:
     stride: float = 0.0  # camera ray stride (a float); 0 keeps the task's
     camera_period: int = 0  # render every n-th step (3 = the deployed 15 Hz camera); 0 keeps the task's
     compile: bool = False  # torch.compile the ray tests
+    compile_arm: bool = False  # and the tick's fixed-shape part (safety filter .. rewards; sim.env.use_compiled)
     no_labels: bool = False  # skip the grid labels (what policy rollouts and the evaluator do)
     safety_levels: int = 0  # TCP-speed bisection halvings per kinematics pass (sim/safety.py); 0 = the device's default
     baseline_envs: int = 4  # envs stepped one by one for the baseline (0 skips it)
@@ -78,8 +78,8 @@ def main(cfg: BenchConfig) -> dict:
     cc = dataclasses.replace(cc, env_chunk=cfg.env_chunk or cc.env_chunk, stride=cfg.stride or cc.stride,
                              period_steps=cfg.camera_period or cc.period_steps)
     task = dataclasses.replace(task, camera=cc)
-    if cfg.compile:
-        cam.use_compiled(True)
+    if cfg.compile or cfg.compile_arm:
+        use_compiled(camera=cfg.compile, arm=cfg.compile_arm)
     if cfg.device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
     sim = BatchedSim(task, cfg.num_envs, cfg.device, labels=not cfg.no_labels)
@@ -89,7 +89,8 @@ def main(cfg: BenchConfig) -> dict:
     res = {
         "num_envs": cfg.num_envs, "device": cfg.device, "task": cfg.task, "stride": cc.stride,
         "rays_per_env": sim.rays.height * sim.rays.width, "rays_cast_per_env": int(sim.rays.cast_index.numel()),
-        "env_chunk": cc.env_chunk, "compile": cfg.compile, "safety_levels": sim.safety.levels,
+        "env_chunk": cc.env_chunk, "compile": cfg.compile, "compile_arm": cfg.compile_arm,
+        "safety_levels": sim.safety.levels,
         "labels": sim.labels,
         "threads": cfg.threads, "step_ms": 1e3 * sec, "env_steps_per_s": cfg.num_envs / sec,
         "state_bytes_per_env": state_bytes(s) / cfg.num_envs,

@@ -25,3 +25,37 @@ def test_compiled_cast_matches_eager():
     assert hit.float().mean() > 0.2  # the scene is actually seen
     assert torch.equal(hit, torch.isfinite(compiled) & (compiled > 0))
     assert (eager[hit] - compiled[hit]).abs().max() < 1e-5
+
+
+def test_compiled_arm_tick_is_one_graph_and_matches_eager():
+    """The tick's fixed-shape part (``BatchedSim._arm_tick``) traces as one graph that stays valid from step to
+    step (no graph break, no recompilation: a reset's aliased tensors or a data-dependent shape would cause
+    either), and computes what the eager tick does. ``aot_eager`` checks the capture without inductor's code
+    generation, which takes minutes on two cores; inductor's numerics were compared by hand (docs/training_sim.md)."""
+    from cobotguard_train.sim import env as sim_env
+    from cobotguard_train.sim.config import TASKS
+    from torch._dynamo.utils import counters
+
+    def run(compiled: bool):
+        sim_env.use_compiled(camera=False, arm=compiled, backend="aot_eager", fullgraph=True)
+        try:
+            sim = sim_env.BatchedSim(TASKS["default"], 16, "cpu", render=False, labels=False)
+        finally:
+            sim_env.use_compiled(camera=False, arm=False)
+        g = torch.Generator().manual_seed(0)
+        st = sim.reset(g)
+        action = 0.05 * torch.randn(16, 6, generator=torch.Generator().manual_seed(1))
+        for _ in range(60):  # episodes end and restart in some envs (the first reset spreads their clocks)
+            st = sim.step(st, action, g)
+        return st
+
+    torch._dynamo.reset()
+    counters.clear()
+    compiled = run(True)
+    assert counters["stats"]["unique_graphs"] == 1  # traced once, reused for all 60 steps
+    eager = run(False)
+    for name in ("q", "qdot", "q_des_1", "tcp_pos", "tool_corners", "target_pos"):
+        assert torch.allclose(getattr(compiled, name), getattr(eager, name), atol=1e-5), name
+    for k in eager.costs:
+        assert torch.equal(compiled.costs[k], eager.costs[k]), k
+    assert bool(eager.done.any() | (eager.t < 60).any())  # some env restarted its episode on the way

@@ -135,6 +135,7 @@ class BatchedEvalArgs:
     previous_action: str = "measured"
     """ours: the policy's previous-action input, as deployed (``PolicyCoreConfig.previous_action``): measured or own"""
     compile_sim: bool = True  # on CUDA, the camera's ray tests through torch.compile (ignored on the CPU)
+    compile_arm: bool = False  # on CUDA, also the tick's fixed-shape part (sim.env.use_compiled)
 
     def __post_init__(self) -> None:
         registry.spec(self.controller)
@@ -184,9 +185,9 @@ def run_batch(sim: BatchedSim, controller, gen: torch.Generator, position_tol_m:
 def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
     device = select_device(args.device)
     if args.compile_sim and device.type == "cuda":
-        from .sim import camera as cam
+        from .sim.env import use_compiled
 
-        cam.use_compiled(True)
+        use_compiled(camera=True, arm=args.compile_arm)
     base = TASKS[args.task]
     models: dict = {}
     if args.controller == "ours":

@@ -35,10 +35,9 @@ from cobotguard.learn.perception import (
 )
 
 from ..chunks import resume_stream, run_chunk
-from ..sim import camera as cam
 from ..sim.clearance import entity_columns, feature_scale, privileged_feature_dim, privileged_features
 from ..sim.config import TASKS
-from ..sim.env import BatchedSim
+from ..sim.env import BatchedSim, use_compiled
 from ..sim.nominal import BatchedNominal, nominal_action
 
 
@@ -94,6 +93,8 @@ class PerceptionTrainConfig:
     compile_sim: bool = True
     """on CUDA, route the camera's ray tests through torch.compile (2.7x the simulator's speed at 4096 envs,
     docs/training_sim.md); ignored on the CPU"""
+    compile_arm: bool = False
+    """on CUDA, also compile the tick's fixed-shape part (``sim.env.use_compiled``; docs/training_sim.md)"""
     checkpoint_every: int = 100
     budget_min: float = 0.0
     """stop (after a checkpoint) once this many wall-clock minutes have passed; 0 = no limit"""
@@ -177,7 +178,7 @@ class PerceptionTrainer:
             cam_cfg = dataclasses.replace(cam_cfg, stride=cfg.camera_stride)
         task = dataclasses.replace(task, camera=cam_cfg)
         if cfg.compile_sim and self.device.type == "cuda":
-            cam.use_compiled(True)
+            use_compiled(camera=True, arm=cfg.compile_arm)
         self.sim = BatchedSim(task, cfg.num_envs, self.device)
         self.nominal = BatchedNominal(self.sim.kin, dt_s=self.sim.cfg.control_dt_s)
         model_cfg = cfg.model

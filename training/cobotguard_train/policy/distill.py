@@ -33,9 +33,9 @@ from cobotguard.learn.perception import load_model
 from cobotguard.learn.policy import Actor, PolicyConfig, load_policy, save_policy
 
 from ..chunks import run_chunk
-from ..sim import camera as cam
 from ..sim.clearance import feature_scale
 from ..sim.config import TASKS
+from ..sim.env import use_compiled
 from .task import EpisodeTally, PolicyTask, check_run_sizes, task_for
 
 
@@ -74,6 +74,8 @@ class DistillConfig:
     seed: int = 0
     device: str = "auto"
     compile_sim: bool = True
+    compile_arm: bool = False
+    """on CUDA, also compile the tick's fixed-shape part (``sim.env.use_compiled``; docs/training_sim.md)"""
     checkpoint_every: int = 25
     budget_min: float = 0.0
 
@@ -136,7 +138,7 @@ class Distiller:
         self.opt = torch.optim.Adam([p for p in self.student.parameters() if p.requires_grad], lr=cfg.lr)
         task = task_for(TASKS[cfg.task], info)
         if cfg.compile_sim and self.device.type == "cuda":
-            cam.use_compiled(True)
+            use_compiled(camera=True, arm=cfg.compile_arm)
         self.env = PolicyTask(task, cfg.num_envs, self.device, self.policy_cfg, perception, self.gen,
                               teacher_obs=True, previous_action=cfg.previous_action)
         self.perception_sha = file_sha256(cfg.perception)

@@ -32,8 +32,8 @@ from cobotguard.learn.policy import Actor, PolicyConfig, RunningNorm, mlp, save_
 
 from ..chunks import resume_stream, run_chunk
 from ..distributed import setup, world_size, wrap
-from ..sim import camera as cam
 from ..sim.config import TASKS
+from ..sim.env import use_compiled
 from .algorithm import adapt_lr, gae, gaussian_kl, p3o_loss
 from .task import COSTS, EpisodeTally, PolicyTask, check_run_sizes, privileged_feature_dim, task_for
 
@@ -93,6 +93,8 @@ class PolicyTrainConfig:
     device: str = "auto"
     compile_sim: bool = True
     """on CUDA, route the camera's ray tests through torch.compile (docs/training_sim.md); ignored on the CPU"""
+    compile_arm: bool = False
+    """on CUDA, also compile the tick's fixed-shape part (``sim.env.use_compiled``; docs/training_sim.md)"""
     checkpoint_every: int = 50
     budget_min: float = 0.0
     """stop (after a checkpoint) once this many wall-clock minutes have passed; 0 = no limit"""
@@ -160,7 +162,7 @@ class PolicyTrainer:
         task = task_for(TASKS[cfg.task], info)
         task = replace(task, rewards=replace(task.rewards, position_tracking=cfg.position_reward))
         if cfg.compile_sim and self.device.type == "cuda":
-            cam.use_compiled(True)
+            use_compiled(camera=True, arm=cfg.compile_arm)
         self.env = PolicyTask(task, self.local_envs, self.device, policy_cfg, perception, self.gen,
                               actor_input="privileged" if cfg.privileged else "latent",
                               previous_action=cfg.previous_action)

@@ -24,9 +24,9 @@ from .scene import Scene, scene_sdf
 def box_surface_points(centre: torch.Tensor, half: torch.Tensor, n: int = 3) -> torch.Tensor:
     """Boxes (G, 3) centre and half extents in one frame -> points (G * P, 3) of an n x n x n lattice on each
     box's surface (n = 3: the 8 corners, 12 edge midpoints and 6 face centres, P = 26)."""
-    s = torch.linspace(-1.0, 1.0, n, device=centre.device, dtype=centre.dtype)
-    g = torch.stack(torch.meshgrid(s, s, s, indexing="ij"), -1).reshape(-1, 3)
-    g = g[(g.abs() == 1).any(-1)]  # the surface nodes
+    ticks = range(n)  # lattice index k -> -1 + 2 k / (n - 1); on the surface: some index at 0 or n - 1
+    nodes = [(i, j, k) for i in ticks for j in ticks for k in ticks if {0, n - 1} & {i, j, k}]
+    g = torch.tensor(nodes, device=centre.device, dtype=centre.dtype) * (2.0 / (n - 1)) - 1.0
     return (centre[:, None] + g[None] * half[:, None]).reshape(-1, 3)
 
 

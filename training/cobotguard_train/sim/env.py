@@ -91,6 +91,18 @@ class State:
         return dataclasses.replace(self, **kw)
 
 
+_COMPILE: dict = {"arm": False, "backend": "inductor", "fullgraph": False}
+
+
+def use_compiled(camera: bool = True, arm: bool = True, backend: str = "inductor", fullgraph: bool = False) -> None:
+    """Hand the simulator's hot paths to ``torch.compile`` (for GPUs, where the step is launch-bound: it fuses
+    thousands of small kernels): the camera's ray tests (``camera.use_compiled``) and, in every
+    :class:`BatchedSim` built after this call, the tick's fixed-shape part (:meth:`BatchedSim._arm_tick`).
+    The compiled paths compute what the eager ones do (``tests/test_train_compile.py``)."""
+    cam.use_compiled(camera)
+    _COMPILE.update(arm=arm, backend=backend, fullgraph=fullgraph)
+
+
 def _where(mask: torch.Tensor, a, b):
     """Per-env select over tensors, NamedTuples and dicts: ``a`` where mask (E,) else ``b``."""
     if isinstance(a, torch.Tensor):
@@ -143,6 +155,8 @@ class BatchedSim:
         self._tool_lower = torch.tensor(lower, device=self.device, dtype=torch.float32)  # (3, 2): per axis min, max
         self._tool_upper = torch.tensor(upper, device=self.device, dtype=torch.float32)
         self._build_render_constants()
+        self._arm = (torch.compile(self._arm_tick, dynamic=False, backend=_COMPILE["backend"],
+                                   fullgraph=_COMPILE["fullgraph"]) if _COMPILE["arm"] else self._arm_tick)
 
     # ------------------------------------------------------------------------------------------ constants
     def _build_render_constants(self) -> None:
@@ -236,10 +250,10 @@ class BatchedSim:
         zeros = torch.zeros(n, device=self.device)
         hist = self.cfg.dynamics.max_delay_ticks + 2
         state = State(
-            q=q, qdot=torch.zeros_like(q), q_des_1=q, q_des_2=q,
+            q=q, qdot=torch.zeros_like(q), q_des_1=q.clone(), q_des_2=q.clone(),  # no aliases: compile guards on them
             q_hist=q.unsqueeze(1).repeat(1, 3, 1), cmd_hist=q.unsqueeze(1).repeat(1, hist, 1),
             dyn=self.dynamics.sample_params(n, gen),
-            tcp_pos=T[:, -1, :3, 3], tcp_R=T[:, -1, :3, :3],
+            tcp_pos=T[:, -1, :3, 3].contiguous(), tcp_R=T[:, -1, :3, :3].contiguous(),  # as a tick returns them
             tool_size=tool_size, tool_offset=tool_offset,
             tool_fill=self._uniform((n,), *cfg.tool_fill, gen), tool_corners=corners,
             protective=torch.rand(n, generator=gen, device=self.device) < cfg.protective_prob,
@@ -264,29 +278,12 @@ class BatchedSim:
         With ``auto_reset=False`` the returned state shows the last frame of ended episodes (``done``) and the
         caller calls :meth:`reset_done` itself (the data collector does, to record terminal frames).
         """
-        cfg, kin = self.cfg, self.kin
-        dt = cfg.control_dt_s
+        cfg = self.cfg
         E = state.q.shape[0]
-        # The deployed chain: safety filter against the previous safe command, action delay, joint physics.
-        q_des, _ = self.safety(state.q_des_1, state.q + action)
-        cmd_hist = torch.cat([q_des.unsqueeze(1), state.cmd_hist[:, :-1]], 1)
-        ar = torch.arange(E, device=self.device)
-        applied, applied_prev = cmd_hist[ar, state.dyn.delay], cmd_hist[ar, state.dyn.delay + 1]
-        q, qdot = self.dynamics.step(state.q, state.qdot, applied, applied_prev, state.dyn, dt)
-        scene = move(state.scene, cfg)
-        T = kin.link_transforms(q)
-        tcp_pos, tcp_R = T[:, -1, :3, 3], T[:, -1, :3, :3]
-        corners = tool_corners(T[:, -1], state.tool_size, state.tool_offset)
-        centres, radii = kin.spheres(T)
-        costs = cost_fns.cost_indicators(
-            scene_sdf(scene, centres) - radii, scene_sdf(scene, corners),
-            cost_fns.gripper_clearance(scene, T[:, -1], self._grip_centre, self._grip_half), state.protective,
-            (tcp_pos - state.tcp_pos).norm(dim=-1) / dt, qdot, kin.vmax, self.robot)
-        rewards = cost_fns.reward_terms(tcp_pos, state.target_pos, tcp_R, state.target_R,
-                                        q_des, state.q_des_1, state.q_des_2)
+        (q_des, cmd_hist, q, qdot, scene, T, tcp_pos, tcp_R, corners, costs, rewards, target_pos,
+         target_vel) = self._arm(state, action)
         t = state.t + 1
         done = t >= cfg.episode_steps
-        target_pos, target_vel = self._move_target(state.target_pos, state.target_vel)
         new = state.replace(q=q, qdot=qdot, q_des_1=q_des, q_des_2=state.q_des_1,
                             q_hist=torch.cat([q.unsqueeze(1), state.q_hist[:, :-1]], 1), cmd_hist=cmd_hist,
                             tcp_pos=tcp_pos, tcp_R=tcp_R, tool_corners=corners, scene=scene, t=t, costs=costs,
@@ -305,6 +302,34 @@ class BatchedSim:
         if cc.latency_steps and phase == cc.latency_steps and new.voxels_next.numel():
             new = new.replace(voxels=new.voxels_next)  # the frame rendered latency_steps ago arrives
         return self.reset_done(new, gen) if auto_reset else new
+
+    def _arm_tick(self, state: State, action: torch.Tensor):
+        """The tick's fixed-shape part, a pure function of the state and the action (what :func:`use_compiled`
+        hands to ``torch.compile``): the deployed chain (safety filter against the previous safe command, the
+        episode's action delay, the joint physics), the obstacles' and the target's motion, the new link frames,
+        the Table I costs and reward terms."""
+        cfg, kin = self.cfg, self.kin
+        dt = cfg.control_dt_s
+        E = state.q.shape[0]
+        q_des, _ = self.safety(state.q_des_1, state.q + action)
+        cmd_hist = torch.cat([q_des.unsqueeze(1), state.cmd_hist[:, :-1]], 1)
+        ar = torch.arange(E, device=self.device)
+        applied, applied_prev = cmd_hist[ar, state.dyn.delay], cmd_hist[ar, state.dyn.delay + 1]
+        q, qdot = self.dynamics.step(state.q, state.qdot, applied, applied_prev, state.dyn, dt)
+        scene = move(state.scene, cfg)
+        T = kin.link_transforms(q)
+        tcp_pos, tcp_R = T[:, -1, :3, 3].contiguous(), T[:, -1, :3, :3].contiguous()  # the strides of a reset's
+        corners = tool_corners(T[:, -1], state.tool_size, state.tool_offset)
+        centres, radii = kin.spheres(T)
+        costs = cost_fns.cost_indicators(
+            scene_sdf(scene, centres) - radii, scene_sdf(scene, corners),
+            cost_fns.gripper_clearance(scene, T[:, -1], self._grip_centre, self._grip_half), state.protective,
+            (tcp_pos - state.tcp_pos).norm(dim=-1) / dt, qdot, kin.vmax, self.robot)
+        rewards = cost_fns.reward_terms(tcp_pos, state.target_pos, tcp_R, state.target_R,
+                                        q_des, state.q_des_1, state.q_des_2)
+        target_pos, target_vel = self._move_target(state.target_pos, state.target_vel)
+        return (q_des, cmd_hist, q, qdot, scene, T, tcp_pos, tcp_R, corners, costs, rewards, target_pos,
+                target_vel)
 
     def _move_target(self, pos: torch.Tensor, vel: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Moving targets advance one step and bounce off the target box."""
