@@ -28,7 +28,7 @@ from pathlib import Path
 import torch
 from cobotguard.learn.checkpoint import file_sha256, load_checkpoint, save_checkpoint
 from cobotguard.learn.perception import load_model
-from cobotguard.learn.policy import Actor, PolicyConfig, RunningNorm, mlp, save_policy
+from cobotguard.learn.policy import Actor, PolicyConfig, RunningNorm, load_policy, mlp, save_policy
 
 from ..chunks import resume_stream, run_chunk
 from ..distributed import setup, world_size, wrap
@@ -89,6 +89,14 @@ class PolicyTrainConfig:
     bc_iterations: int = 50
     bc_coef: float = 1.0
     policy: PolicyConfig = field(default_factory=PolicyConfig)
+    init_from: Path | None = None
+    """fine-tune this deployable policy file (a distilled student, ``cobotguard train distill``) by P3O instead of
+    training one from scratch: its actor (architecture, normalizer, weights, log std) replaces ``policy``, the
+    critics start fresh; the perception model must be the one it reads. With ``critic_warmup_iterations``,
+    ``bc_iterations`` 0 and ``constraint_delay`` 0 (docs/policy.md, "P3O on the student")"""
+    critic_warmup_iterations: int = 0
+    """the actor is not updated during the first this many iterations: the fresh critics first learn the
+    initial policy's values, so that their early errors do not undo what it learnt (for ``init_from``)"""
     seed: int = 0
     device: str = "auto"
     compile_sim: bool = True
@@ -157,6 +165,19 @@ class PolicyTrainer:
                 policy_cfg = PolicyConfig(**{**policy_cfg.to_dict(), "latent_dim": perception.cfg.latent_dim})
         else:
             policy_cfg = PolicyConfig(**{**policy_cfg.to_dict(), "latent_dim": 0})
+        init = None
+        if cfg.init_from is not None:
+            if cfg.privileged:
+                raise ValueError("init_from fine-tunes a deployable policy; a privileged teacher resumes instead")
+            init, init_info = load_policy(cfg.init_from, self.device)
+            if init.cfg.latent_dim != policy_cfg.latent_dim:
+                raise ValueError(f"{cfg.init_from} reads a latent of {init.cfg.latent_dim}; the perception model "
+                                 f"gives {policy_cfg.latent_dim}")
+            want = init_info.get("perception_sha256")
+            if want and cfg.perception is not None and file_sha256(cfg.perception) != want:
+                raise ValueError(f"{cfg.init_from} was trained on another perception model than {cfg.perception} "
+                                 f"(sha256 {want[:12]}...): fine-tune it on the model it reads")
+            policy_cfg = init.cfg
         self.perception_info = info
         self.perception_sha = file_sha256(cfg.perception) if cfg.perception is not None else None
         task = task_for(TASKS[cfg.task], info)
@@ -167,6 +188,8 @@ class PolicyTrainer:
                               actor_input="privileged" if cfg.privileged else "latent",
                               previous_action=cfg.previous_action)
         self.ac = ActorCritic(policy_cfg, self.env.critic_obs_dim).to(self.device)
+        if init is not None:
+            self.ac.actor.load_state_dict(init.state_dict())
         self.net = wrap(self.ac, self.dist)
         self.opt_actor = torch.optim.Adam(self.ac.actor.parameters(), lr=cfg.lr)
         critic_params = list(self.ac.value.parameters()) + list(self.ac.cost_value.parameters())
@@ -277,6 +300,7 @@ class PolicyTrainer:
             cadv = cadv / (cadv_std + 1e-8)
         J_c = dd.mean(flat["cost_returns"].mean(0))
         penalize = self.iteration >= cfg.constraint_delay
+        train_actor = self.iteration >= cfg.critic_warmup_iterations
         bc_w = self.bc_weight()
         sums: dict[str, float] = {}
         n_up = 0
@@ -302,15 +326,17 @@ class PolicyTrainer:
                                              std.expand_as(mu)))
                 self.opt_actor.zero_grad(set_to_none=True)
                 self.opt_critic.zero_grad(set_to_none=True)
-                (loss_actor + cfg.value_coef * (loss_v + loss_cv)).backward()
+                loss_critics = cfg.value_coef * (loss_v + loss_cv)
+                (loss_actor + loss_critics if train_actor else loss_critics).backward()
                 torch.nn.utils.clip_grad_norm_(ac.actor.parameters(), cfg.grad_clip)
                 torch.nn.utils.clip_grad_norm_(list(ac.value.parameters()) + list(ac.cost_value.parameters()),
                                                cfg.grad_clip)
                 # While cloning, the KL is the point: the step size stays fixed until the warm start ends.
-                self.lr = cfg.lr if bc_w > 0 else adapt_lr(self.lr, kl.item(), cfg.desired_kl)
-                for g in self.opt_actor.param_groups:
-                    g["lr"] = self.lr
-                self.opt_actor.step()
+                if train_actor:
+                    self.lr = cfg.lr if bc_w > 0 else adapt_lr(self.lr, kl.item(), cfg.desired_kl)
+                    for g in self.opt_actor.param_groups:
+                        g["lr"] = self.lr
+                    self.opt_actor.step()
                 self.opt_critic.step()
                 n_up += 1
                 for k, val in (("surrogate", terms.surrogate.item()), ("penalty", terms.penalty.item()),
@@ -351,6 +377,8 @@ class PolicyTrainer:
                 "privileged": cfg.privileged, "previous_action": cfg.previous_action,
                 "cost_adv_scale": cfg.cost_adv_scale,
                 "position_reward": cfg.position_reward,
+                "init_from": str(cfg.init_from) if cfg.init_from else None,
+                "critic_warmup_iterations": cfg.critic_warmup_iterations,
                 "device": str(self.device), "processes": self.dist.world, **(extra or {})}
         save_policy(path, self.ac.actor.cpu(), info)
         self.ac.actor.to(self.device)
