@@ -125,6 +125,39 @@ def test_toy_run_with_frozen_perception_resumes_and_exports(tmp_path):
     assert info["iterations"] == 3 and info["perception_sha256"] and actor.cfg.latent_dim == 128
 
 
+@pytest.mark.slow
+def test_init_from_fine_tunes_a_student_after_the_critic_warmup(tmp_path):
+    """``init_from``: the run starts as the given student (same actions), its actor stays put during the critic
+    warm-up while the critics learn, then moves; a student of another perception model is refused."""
+    from cobotguard.learn.checkpoint import file_sha256
+    from cobotguard.learn.perception import PerceptionNet, save_model
+    from cobotguard_train.policy.train import PolicyTrainConfig, PolicyTrainer
+
+    torch.manual_seed(0)
+    save_model(tmp_path / "perc.pt", PerceptionNet(), {"camera_stride": 8.0, "camera_period_steps": 3})
+    student = Actor(PolicyConfig(hidden=(32, 32))).eval()
+    student.norm.update(torch.randn(64, obs_dim(128)))
+    save_policy(tmp_path / "student.pt", student, {"perception_sha256": file_sha256(tmp_path / "perc.pt")})
+    cfg = PolicyTrainConfig(out_dir=tmp_path / "run", perception=tmp_path / "perc.pt", num_envs=4, steps_per_env=4,
+                            iterations=3, device="cpu", bc_iterations=0, constraint_delay=0,
+                            init_from=tmp_path / "student.pt", critic_warmup_iterations=1)
+    tr = PolicyTrainer(cfg)
+    assert tr.ac.actor.cfg.hidden == (32, 32)  # the student's architecture, not cfg.policy's
+    x = torch.randn(5, obs_dim(128))
+    with torch.no_grad():
+        assert torch.allclose(tr.ac.actor(x), student(x))
+    before = [p.detach().clone() for p in tr.ac.actor.net.parameters()]
+    critic = [p.detach().clone() for p in tr.ac.value.parameters()]
+    tr.train_iteration()  # warm-up: critics only
+    assert all(torch.equal(a, b) for a, b in zip(before, tr.ac.actor.net.parameters()))
+    assert not all(torch.equal(a, b) for a, b in zip(critic, tr.ac.value.parameters()))
+    tr.train_iteration()
+    assert not all(torch.equal(a, b) for a, b in zip(before, tr.ac.actor.net.parameters()))
+    save_policy(tmp_path / "other.pt", student, {"perception_sha256": "0" * 64})
+    with pytest.raises(ValueError, match="another perception model"):
+        PolicyTrainer(PolicyTrainConfig(**{**cfg.__dict__, "init_from": tmp_path / "other.pt"}))
+
+
 def test_bc_warm_start_fits_the_nominal_action(tmp_path):
     """No perception (latent_dim 0), empty scenes: repeated updates on one rollout pull the actor's mean toward
     the nominal controller's action at the visited states (a broken sign or a detached term would not)."""
