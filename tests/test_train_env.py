@@ -76,6 +76,45 @@ def test_episodes_end_and_reset_per_env_not_in_lockstep():
     assert torch.equal(D.float().argmax(0), sim.cfg.episode_steps - 1 - t0)
 
 
+def test_reset_pool_hands_out_episodes_drawn_ahead_in_order():
+    """With ``reset_pool`` the envs that end take the next rows of a batch of fresh episodes drawn (and
+    rendered) together: each row is what ``_fresh`` drew for it, handed out once, in order, and the pool is
+    drawn again when it runs out; more ends at once than the pool holds are drawn on the spot."""
+    n, P = 6, 4
+    sim = BatchedSim(TaskConfig(episode_s=0.1), n, reset_pool=P)  # 5 steps per episode, camera on
+    assert BatchedSim(TaskConfig(), n).reset_pool == 0  # CPU default: no pool
+    g = torch.Generator().manual_seed(0)
+    s = sim.reset(g)
+    drawn = []
+    take = sim._fresh
+
+    def spy(k, gen):
+        out = take(k, gen)
+        drawn.append(out)
+        return out
+
+    sim._fresh = spy
+    handed, seen = [], 0
+    for _ in range(3 * sim.cfg.episode_steps):
+        s = sim.step(s, 0.02 * torch.ones(n, 6), g)
+        for i in s.done.nonzero().squeeze(-1).tolist():
+            handed.append((s.tool_size[i].clone(), s.depth[i].clone(), int(s.t[i])))
+        seen += int(s.done.sum())
+    pooled = [(p.tool_size[j], p.depth[j]) for p in drawn if p.q.shape[0] == P for j in range(P)]
+    assert seen >= 2 * P and len(drawn) >= 2
+    matched = 0
+    for size, depth, t in handed:
+        assert t == 0
+        hit = [k for k, (ps, pd) in enumerate(pooled) if torch.equal(ps, size)]
+        if hit:
+            assert torch.equal(pooled[hit[0]][1], depth)  # the rendered frame travels with its episode
+            matched += 1
+    assert matched >= seen - sum(1 for p in drawn if p.q.shape[0] != P) * n  # all but the drawn-on-the-spot ones
+    order = [next(k for k, (ps, _) in enumerate(pooled) if torch.equal(ps, size)) for size, _, _ in handed
+             if any(torch.equal(ps, size) for ps, _ in pooled)]
+    assert order == sorted(order) and len(set(order)) == len(order)  # in order, each once
+
+
 def test_moving_obstacles_move_and_stay_near_workspace():
     cfg = TaskConfig(obstacles=ObstacleConfig(box_count=(2, 2), cylinder_count=(1, 1), moving_prob=1.0,
                                               speed_m_s=(0.4, 0.4)), crossing_prob=0.0)

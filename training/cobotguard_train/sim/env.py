@@ -129,14 +129,32 @@ def _put(full, idx: torch.Tensor, sub, E: int):
     return type(full)(*(_put(x, idx, y, E) for x, y in zip(full, sub)))
 
 
+def _rows(full, start: int, stop: int, E: int):
+    """Envs ``start:stop`` of ``full`` (E envs), over the State's tree (scalars and placeholders kept)."""
+    if isinstance(full, torch.Tensor):
+        return full if full.dim() == 0 or full.shape[0] != E else full[start:stop]
+    if isinstance(full, dict):
+        return {k: _rows(v, start, stop, E) for k, v in full.items()}
+    if isinstance(full, State):
+        return State(*(_rows(getattr(full, f.name), start, stop, E) for f in dataclasses.fields(State)))
+    return type(full)(*(_rows(x, start, stop, E) for x in full))
+
+
 class BatchedSim:
     """Constants of E parallel envs of one :class:`TaskConfig` on one device."""
 
     def __init__(self, cfg: TaskConfig, num_envs: int, device: str | torch.device = "cpu",
-                 robot: RobotTable = INDY7, render: bool = True, labels: bool = True):
+                 robot: RobotTable = INDY7, render: bool = True, labels: bool = True, reset_pool: int | None = None):
         """``render=False``: no camera (depth, voxels stay empty); ``labels=False``: no grid labels (esdf,
         occupancy, occluded stay empty; the costs never read them): a policy's rollouts and the evaluator need
-        neither, only the perception trainer and the data collector do."""
+        neither, only the perception trainer and the data collector do.
+
+        ``reset_pool``: :meth:`reset_done` takes its new episodes from a pool of this many, drawn (and rendered)
+        together ahead of time, instead of drawing the few that end each tick on their own: a fresh episode does
+        not depend on when it is drawn (nothing has moved yet), and one draw of a few hundred costs about what
+        one of a few costs in kernel launches (~1 300 operators). The pool is the one thing a sim holds that
+        changes. None: on CUDA ``32 num_envs / episode_steps`` (16 .. num_envs), ticks' worth of resets; on the
+        CPU 0 (no pool), where the work, not the launches, costs."""
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.cfg, self.num_envs, self.robot, self.render = cfg, num_envs, robot, render
@@ -155,6 +173,14 @@ class BatchedSim:
         self._tool_lower = torch.tensor(lower, device=self.device, dtype=torch.float32)  # (3, 2): per axis min, max
         self._tool_upper = torch.tensor(upper, device=self.device, dtype=torch.float32)
         self._build_render_constants()
+        if reset_pool is None:
+            auto = min(num_envs, max(16, -(-32 * num_envs // cfg.episode_steps)))
+            reset_pool = auto if self.device.type == "cuda" else 0
+        if reset_pool < 0:
+            raise ValueError(f"reset_pool must be >= 0, got {reset_pool}")
+        self.reset_pool = reset_pool
+        self._pool: State | None = None
+        self._pool_next = 0
         self._arm = (torch.compile(self._arm_tick, dynamic=False, backend=_COMPILE["backend"],
                                    fullgraph=_COMPILE["fullgraph"]) if _COMPILE["arm"] else self._arm_tick)
 
@@ -345,9 +371,20 @@ class BatchedSim:
         if not bool(state.done.any()):
             return state
         idx = state.done.nonzero().squeeze(-1)
-        fresh = self._fresh(idx.shape[0], gen)
+        fresh = self._take_fresh(idx.shape[0], gen)
         merged = _put(state, idx, fresh, state.q.shape[0])
         return merged.replace(costs=state.costs, rewards=state.rewards, done=state.done, clock=state.clock)
+
+    def _take_fresh(self, n: int, gen: torch.Generator | None) -> State:
+        """n new episodes: the pool's next n (refilled when it runs out), or drawn now without a pool."""
+        P = self.reset_pool
+        if n > P:
+            return self._fresh(n, gen)
+        if self._pool is None or self._pool_next + n > P:
+            self._pool, self._pool_next = self._fresh(P, gen), 0
+        i = self._pool_next
+        self._pool_next += n
+        return _rows(self._pool, i, i + n, P)
 
     # ------------------------------------------------------------------------------------------ observing
     def render_prims(self, state: State, T: torch.Tensor) -> cam.RenderPrims:
@@ -394,10 +431,11 @@ class BatchedSim:
         if not self.render or not camera:
             return state.replace(**grid)
         prims = self.render_prims(state, T)
+        subset = state.q.shape[0] != self.num_envs  # resetting envs or a reset pool: sizes vary, cast eagerly,
+        chunk = min(cc.env_chunk, 64) if subset else cc.env_chunk  # in chunks whose temporaries stay small
         clean = torch.cat([
-            cam.cast(state.cam_pos[sl], state.cam_R[sl], self.rays, prims.chunk(sl), gen,
-                     eager=state.q.shape[0] != self.num_envs)  # a subset (resetting envs): sizes vary
-            for sl in (slice(i, i + cc.env_chunk) for i in range(0, state.q.shape[0], cc.env_chunk))
+            cam.cast(state.cam_pos[sl], state.cam_R[sl], self.rays, prims.chunk(sl), gen, eager=subset)
+            for sl in (slice(i, i + chunk) for i in range(0, state.q.shape[0], chunk))
         ])
         depth = cam.sensor_effects(clean, self.camera, state.cam_noise, cc.depth_quantum_m, gen)
         E = state.q.shape[0]
