@@ -36,6 +36,7 @@ class BenchConfig:
     camera_period: int = 0  # render every n-th step (3 = the deployed 15 Hz camera); 0 keeps the task's
     compile: bool = False  # torch.compile the ray tests
     compile_arm: bool = False  # and the tick's fixed-shape part (safety filter .. rewards; sim.env.use_compiled)
+    reset_pool: int = -1  # episodes drawn ahead for resets (BatchedSim); -1 keeps the device's default, 0 none
     no_labels: bool = False  # skip the grid labels (what policy rollouts and the evaluator do)
     safety_levels: int = 0  # TCP-speed bisection halvings per kinematics pass (sim/safety.py); 0 = the device's default
     baseline_envs: int = 4  # envs stepped one by one for the baseline (0 skips it)
@@ -82,7 +83,8 @@ def main(cfg: BenchConfig) -> dict:
         use_compiled(camera=cfg.compile, arm=cfg.compile_arm)
     if cfg.device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
-    sim = BatchedSim(task, cfg.num_envs, cfg.device, labels=not cfg.no_labels)
+    sim = BatchedSim(task, cfg.num_envs, cfg.device, labels=not cfg.no_labels,
+                     reset_pool=None if cfg.reset_pool < 0 else cfg.reset_pool)
     if cfg.safety_levels:
         sim.safety = BatchedSafetyFilter(sim.kin, task.control_dt_s, levels_per_pass=cfg.safety_levels)
     sec, s = time_steps(sim, cfg.steps, cfg.warmup, cfg.device)
@@ -90,7 +92,7 @@ def main(cfg: BenchConfig) -> dict:
         "num_envs": cfg.num_envs, "device": cfg.device, "task": cfg.task, "stride": cc.stride,
         "rays_per_env": sim.rays.height * sim.rays.width, "rays_cast_per_env": int(sim.rays.cast_index.numel()),
         "env_chunk": cc.env_chunk, "compile": cfg.compile, "compile_arm": cfg.compile_arm,
-        "safety_levels": sim.safety.levels,
+        "safety_levels": sim.safety.levels, "reset_pool": sim.reset_pool,
         "labels": sim.labels,
         "threads": cfg.threads, "step_ms": 1e3 * sec, "env_steps_per_s": cfg.num_envs / sec,
         "state_bytes_per_env": state_bytes(s) / cfg.num_envs,
