@@ -27,7 +27,7 @@ from cobotguard.interface.commands import command_state_json
 from cobotguard.interface.keys import RATE_CONTROL_HZ
 from cobotguard.learn.checkpoint import CheckpointError
 from cobotguard.learn.device import select_device
-from cobotguard.learn.perception import load_model
+from cobotguard.learn.perception import check_deployable, load_model
 from cobotguard.node import Latest, Node, triggered_ticks
 from cobotguard.perception import grid
 from cobotguard.perception.core import (
@@ -72,6 +72,7 @@ def build_core(cfg: PerceptionServiceConfig) -> PerceptionCore:
 
     device = select_device(cfg.device)
     model, info = load_model(cfg.model, device)
+    check_deployable(model, cfg.model)
     vox = Voxelizer(VoxelizerConfig(device=str(device) if device.type == "cuda" else "cpu"))
     core = PerceptionCore(model, vox.voxelize, cfg.core, info, device)
     t0 = time.perf_counter()

@@ -98,7 +98,7 @@ class DeployedStack:
     def __init__(self, cfg: StackConfig, control_dt_s: float):
         from cobotguard.control.kinematics import ArmKinematics
         from cobotguard.learn.device import select_device
-        from cobotguard.learn.perception import load_model
+        from cobotguard.learn.perception import check_deployable, load_model
         from cobotguard.learn.policy import load_policy
         from cobotguard.perception.voxelize import Voxelizer, VoxelizerConfig
 
@@ -110,6 +110,10 @@ class DeployedStack:
         except ValueError as exc:  # no such device here: said as the services say it
             raise StackError(str(exc)) from None
         self.model, self.perception_info = load_model(cfg.perception_model, self.device)
+        try:
+            check_deployable(self.model, cfg.perception_model)
+        except ValueError as exc:
+            raise StackError(str(exc)) from None
         self.actor, self.policy_info = load_policy(cfg.policy_model, self.device)
         if self.actor.cfg.latent_dim != self.model.cfg.latent_dim:
             raise StackError(f"policy {cfg.policy_model} takes a latent of {self.actor.cfg.latent_dim}, perception "

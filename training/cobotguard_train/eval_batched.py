@@ -69,6 +69,11 @@ class BatchedOurs:
         self.privileged, self.oracle_switch_m = privileged, oracle_switch_m
         self.previous_action = check_previous_action(previous_action)
         self.prev_occ = torch.zeros(E, *sim.dims, device=sim.device) if perception is not None else None
+        self.scene_input = None
+        if perception is not None:
+            from .perception.representation import SceneInput
+
+            self.scene_input = SceneInput(perception.cfg.representation, sim)
         self.prev_clearance = None
         self.prev_u = torch.zeros(E, DOF, device=sim.device)
         self.policy_ticks = torch.zeros((), device=sim.device)
@@ -84,7 +89,8 @@ class BatchedOurs:
         from .policy.task import actor_observation, perceive, previous_input, privileged_features, split_clearance
 
         if self.perception is not None:
-            latent, self.prev_occ, v = perceive(self.perception, st, self.prev_occ)
+            latent, self.prev_occ, v = perceive(self.perception, st, self.prev_occ, self.scene_input,
+                                                fresh=st.t == 0)
         else:
             v = torch.ones(sim.num_envs, 2, device=sim.device)  # RL only: the policy always passes through
         if self.privileged or self.oracle_switch_m > 0:

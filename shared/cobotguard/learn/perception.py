@@ -27,6 +27,10 @@ JOINT_HISTORY = 3  # frames of joint positions in the proprioception (t, t-1, t-
 PROPRIO_DIM = 6 * JOINT_HISTORY + 3 + 6 + 1 + 6  # joints, goal position, goal rotation (6-D), protective, tool
 
 
+REPRESENTATIONS = ("collidable", "input", "map")
+"""Scene representations of a perception model (Table III's rows): ours, the AE, Mapping + AE."""
+
+
 @dataclass(frozen=True)
 class PerceptionConfig:
     grid_dims: tuple[int, int, int] = INDY7.workspace.dims
@@ -38,8 +42,13 @@ class PerceptionConfig:
     """outputs of the auxiliary clearance head (0: none). Training fits it to the ground-truth clearances of
     the robot's links and tool corners, so that the latent the policy reads carries them; the services never
     run it. Model files from before the head load with 0."""
+    representation: str = "collidable"
+    """what the model reads and reconstructs (``REPRESENTATIONS``): ``collidable`` (ours, the only kind the
+    services run), ``input`` (the AE ablation) or ``map`` (Mapping + AE); docs/perception.md, "Ablations" """
 
     def __post_init__(self) -> None:
+        if self.representation not in REPRESENTATIONS:
+            raise ValueError(f"representation must be one of {REPRESENTATIONS}, got {self.representation!r}")
         if any(d % 4 for d in self.grid_dims):
             raise ValueError(f"grid dims must be multiples of 4 (two stride-2 stages), got {self.grid_dims}")
         if self.clearance_dim < 0:
@@ -151,3 +160,12 @@ def load_model(path, device="cpu") -> tuple[PerceptionNet, dict]:
 
     model, info = load_model_file(path, MODEL_FORMAT, "perception", build)
     return model.to(device).eval(), info
+
+
+def check_deployable(model: PerceptionNet, path) -> None:
+    """Refuse (ValueError naming the file) a model the services cannot run: an ablation of Table III reads a
+    representation (the raw grid, a filtered map) that only the training simulator builds."""
+    kind = model.cfg.representation
+    if kind != "collidable":
+        raise ValueError(f"{path}: a {kind!r} perception model (a Table III ablation, training and evaluation "
+                         f"only); the services run 'collidable' models")

@@ -39,6 +39,7 @@ from ..sim.clearance import entity_columns, feature_scale, privileged_feature_di
 from ..sim.config import TASKS
 from ..sim.env import BatchedSim, use_compiled
 from ..sim.nominal import BatchedNominal, nominal_action
+from .representation import SceneInput
 
 
 @dataclass(frozen=True)
@@ -205,6 +206,9 @@ class PerceptionTrainer:
         self.frames = 0
         self.state = self.sim.reset(self.gen)
         self.prev_occ = torch.zeros(cfg.num_envs, *self.sim.dims, device=self.device)
+        self.scene_input = SceneInput(model_cfg.representation, self.sim)
+        self.recurrent = model_cfg.representation == "collidable"  # the ablations read no prediction of their own
+        self.map = self.scene_input.initial(cfg.num_envs)  # the Mapping + AE ablation's map, carried like the sim
         self.prev_clearance: torch.Tensor | None = None
         self.step_fn = self.model
         if cfg.compile:
@@ -256,10 +260,14 @@ class PerceptionTrainer:
                                        auto_reset=False)
             st = self.state
             vox, prop = observation(st)
+            if self.scene_input.kind == "map":
+                vox, _, self.map = self.scene_input.inputs(st, self.scene_input.forget(self.map, prev_done),
+                                                           fresh=prev_done)
+            label = self.scene_input.target(st, vox)
             c_body = st.costs["collision"]
             c_tool = st.costs["tool_violation"] * st.protective.float()
             near = near_robot(self.sim.kin, st.q, self.sim.centres, self.sim.dims, cfg.near_m) & st.occupancy
-            for k, v in (("voxels", vox), ("proprio", prop), ("occupancy", st.occupancy),
+            for k, v in (("voxels", vox), ("proprio", prop), ("occupancy", label),
                          ("occluded", st.occluded), ("near", near), ("cost", torch.stack([c_body, c_tool], -1)),
                          ("start", prev_done), ("end", st.done)):
                 buf[k].append(v)
@@ -311,7 +319,7 @@ class PerceptionTrainer:
             with torch.no_grad():
                 _, _, v = self.target(d["voxels"][t], prev.detach(), d["proprio"][t])
                 v_tgt.append(v)
-            if t < T:
+            if t < T and self.recurrent:
                 prev = torch.sigmoid(logits)
         logits = torch.stack(logits_all)
         critic = torch.stack(critic_all)
@@ -384,7 +392,7 @@ def train(cfg: PerceptionTrainConfig, progress: bool = True) -> dict:
             "camera_latency_steps": cfg.camera_latency,
             "gamma": cfg.gamma, "lam": cfg.lam, "num_envs": cfg.num_envs, "unroll": cfg.unroll, "lr": cfg.lr,
             "epochs": cfg.epochs, "minibatches": cfg.minibatches, "near_weight": cfg.near_weight,
-            "clearance_weight": cfg.clearance_weight,
+            "clearance_weight": cfg.clearance_weight, "representation": trainer.model.cfg.representation,
             "init_from": str(cfg.init_from) if cfg.init_from else None,
             "device": str(trainer.device)}
     save_model(cfg.out_dir / "perception.pt", trainer.model, info)

@@ -43,6 +43,7 @@ from cobotguard.learn.policy import (
     residual,
 )
 
+from ..perception.representation import SceneInput
 from ..sim import costs as cost_fns
 from ..sim.clearance import (  # noqa: F401  (re-exported: the teacher's features are this task's)
     CLEARANCE_CLIP_M,
@@ -58,13 +59,20 @@ from ..sim.scene import scene_sdf
 
 COSTS = ("collision", "tool_violation", "ee_speed", "joint_speed")
 PRIVILEGED_DIM = 4
-def perceive(perception: PerceptionNet, st: State, prev_occ: torch.Tensor):
-    """One tick of the frozen perception model as the service runs it: (latent (E, L), the new recurrent
-    occupancy (E, X, Y, Z) in [0, 1], critic (E, 2))."""
+def perceive(perception: PerceptionNet, st: State, prev_occ: torch.Tensor, scene_input: SceneInput | None = None,
+             fresh: torch.Tensor | None = None):
+    """One tick of the frozen perception model as the service runs it: (latent (E, L), the memory carried to the
+    next tick (E, X, Y, Z): the recurrent occupancy in [0, 1] of a ``collidable`` model, critic (E, 2)).
+    ``scene_input`` (for a model of another representation, ``perception.representation``) builds what it reads
+    from ``st`` and its memory; ``fresh`` (E,) bool: envs whose episode just started."""
     prop = proprio_vector(st.q_hist[:, :PERCEPTION_HISTORY], st.target_pos, st.target_R, st.protective,
                           st.tool_size, st.tool_offset)
-    latent, logits, v = perception(st.voxels, prev_occ, prop)
-    return latent, torch.sigmoid(logits), v
+    if scene_input is None:
+        latent, logits, v = perception(st.voxels, prev_occ, prop)
+        return latent, torch.sigmoid(logits), v
+    grid, second, memory = scene_input.inputs(st, prev_occ, fresh)
+    latent, logits, v = perception(grid, second, prop)
+    return latent, scene_input.after(memory, logits), v
 
 
 def actor_observation(st: State, prev_u: torch.Tensor, latent: torch.Tensor) -> torch.Tensor:
@@ -106,6 +114,7 @@ class PolicyTask:
         self.nominal = BatchedNominal(self.sim.kin, dt_s=task.control_dt_s)
         self.state: State = self.sim.reset(gen)
         self.prev_occ = torch.zeros(num_envs, *self.sim.dims, device=device) if perception is not None else None
+        self.scene_input = SceneInput(perception.cfg.representation, self.sim) if perception is not None else None
         self.prev_u = torch.zeros(num_envs, DOF, device=device)
         self.v_perception = torch.zeros(num_envs, 2, device=device)
         self._ep = {k: torch.zeros(num_envs, dtype=torch.bool, device=device) for k in ("collision", "tool")}
@@ -126,7 +135,8 @@ class PolicyTask:
         if self.actor_input == "privileged":
             latent = priv
         elif self.perception is not None:
-            latent, self.prev_occ, self.v_perception = perceive(self.perception, st, self.prev_occ)
+            latent, self.prev_occ, self.v_perception = perceive(self.perception, st, self.prev_occ, self.scene_input,
+                                                                self._fresh)
         else:
             latent = st.q.new_zeros(self.E, 0)
         obs = actor_observation(st, previous_input(self.previous_action, self.policy_cfg, st, self.prev_u), latent)
