@@ -43,3 +43,19 @@ def test_perception_then_policy_chunks_resume(tmp_path):
         (m, c, t) for m in ("protective", "engage") for c, t in (("nominal", None), ("ours", 0.65), ("ours", 0.0))]
     with pytest.raises(SystemExit):
         device_chunk.main(["distill", "--out", str(e)])  # training needs --minutes
+
+
+def test_an_ablation_chunk_resumes_as_the_same_representation(tmp_path):
+    """``--set '{"model": {"representation": "map"}}'`` trains a Mapping + AE model, and a chunk resumed from
+    its folder without saying so again builds (and exports) the same kind, not ours."""
+    from cobotguard.learn.perception import load_model
+
+    tiny = {"num_envs": 2, "unroll": 2, "camera_stride": 8.0, "epochs": 1, "minibatches": 1, "task": "static",
+            "clearance_weight": 0.0, "model": {"representation": "map"}}
+    a, b = tmp_path / "m1", tmp_path / "m2"
+    assert device_chunk.main(["perception", "--minutes", "1e-6", "--out", str(a), "--device", "cpu",
+                              "--set", json.dumps(tiny)]) == 0
+    assert device_chunk.main(["perception", "--minutes", "1e-6", "--resume", str(a), "--out", str(b),
+                              "--device", "cpu"]) == 0
+    model, info = load_model(b / "perception.pt")
+    assert model.cfg.representation == "map" and info["iterations"] == 2

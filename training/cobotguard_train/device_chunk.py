@@ -59,16 +59,23 @@ def _jsonable(cfg) -> dict:
 
 
 def run_perception(args) -> dict:
+    from cobotguard.learn.checkpoint import config_from_dict
+    from cobotguard.learn.perception import PerceptionConfig
+
     from .perception.train import PerceptionTrainConfig, train
 
     out = Path(args.out)
     saved = _restore(args.resume, out)
     over = {"out_dir": out, "budget_min": args.minutes, "device": args.device, "iterations": 10**9,
             "checkpoint_every": 10**9, **json.loads(args.set or "{}")}
-    saved.pop("model", None)
+    # the model's config (e.g. an ablation's representation, ``--set '{"model": {"representation": "map"}}'``)
+    # travels in chunk.json, so a resumed chunk builds the model it resumes
+    model = {**(saved.pop("model", None) or {}), **(over.pop("model", None) or {})}
+    if model:
+        over["model"] = config_from_dict(PerceptionConfig, model)
     cfg = _merge(PerceptionTrainConfig, saved, over)
     row = train(cfg, progress=False)
-    (out / "chunk.json").write_text(json.dumps({k: v for k, v in _jsonable(cfg).items() if k != "model"}))
+    (out / "chunk.json").write_text(json.dumps(_jsonable(cfg)))
     for name in ("adam_exp_avg.pt", "adam_exp_avg_sq.pt"):  # bring back only what fits: the moments restart
         (out / "checkpoint" / name).unlink(missing_ok=True)
     return row
