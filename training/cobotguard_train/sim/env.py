@@ -91,6 +91,9 @@ class State:
         return dataclasses.replace(self, **kw)
 
 
+_MOVED = ("box_centre", "box_vel", "cyl_centre", "cyl_vel")  # the scene fields a tick changes (scene.move)
+_COST_KEYS = ("collision", "tool_violation", "ee_speed", "joint_speed")
+_REWARD_KEYS = ("position_tracking", "orientation_tracking", "smoothness_1", "smoothness_2")
 _COMPILE: dict = {"arm": False, "backend": "inductor", "fullgraph": False}
 
 
@@ -306,8 +309,10 @@ class BatchedSim:
         """
         cfg = self.cfg
         E = state.q.shape[0]
-        (q_des, cmd_hist, q, qdot, scene, T, tcp_pos, tcp_R, corners, costs, rewards, target_pos,
+        (q_des, cmd_hist, q, qdot, moved, T, tcp_pos, tcp_R, corners, costs, rewards, target_pos,
          target_vel) = self._arm(state, action)
+        scene = state.scene._replace(**dict(zip(_MOVED, moved)))
+        costs, rewards = dict(zip(_COST_KEYS, costs)), dict(zip(_REWARD_KEYS, rewards))
         t = state.t + 1
         done = t >= cfg.episode_steps
         new = state.replace(q=q, qdot=qdot, q_des_1=q_des, q_des_2=state.q_des_1,
@@ -354,7 +359,9 @@ class BatchedSim:
         rewards = cost_fns.reward_terms(tcp_pos, state.target_pos, tcp_R, state.target_R,
                                         q_des, state.q_des_1, state.q_des_2)
         target_pos, target_vel = self._move_target(state.target_pos, state.target_vel)
-        return (q_des, cmd_hist, q, qdot, scene, T, tcp_pos, tcp_R, corners, costs, rewards, target_pos,
+        # plain tensors out (no NamedTuple, no dict): what every torch.compile version hands back faithfully
+        return (q_des, cmd_hist, q, qdot, tuple(getattr(scene, k) for k in _MOVED), T, tcp_pos, tcp_R, corners,
+                tuple(costs[k] for k in _COST_KEYS), tuple(rewards[k] for k in _REWARD_KEYS), target_pos,
                 target_vel)
 
     def _move_target(self, pos: torch.Tensor, vel: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
