@@ -153,6 +153,8 @@ def test_init_from_fine_tunes_a_student_after_the_critic_warmup(tmp_path):
     assert not all(torch.equal(a, b) for a, b in zip(critic, tr.ac.value.parameters()))
     tr.train_iteration()
     assert not all(torch.equal(a, b) for a, b in zip(before, tr.ac.actor.net.parameters()))
+    small = PolicyTrainer(PolicyTrainConfig(**{**cfg.__dict__, "out_dir": tmp_path / "run2", "init_std": 0.3}))
+    assert torch.allclose(small.ac.std(cfg.min_std, cfg.max_std), torch.full((6,), 0.3))
     save_policy(tmp_path / "other.pt", student, {"perception_sha256": "0" * 64})
     with pytest.raises(ValueError, match="another perception model"):
         PolicyTrainer(PolicyTrainConfig(**{**cfg.__dict__, "init_from": tmp_path / "other.pt"}))

@@ -94,6 +94,10 @@ class PolicyTrainConfig:
     training one from scratch: its actor (architecture, normalizer, weights, log std) replaces ``policy``, the
     critics start fresh; the perception model must be the one it reads. With ``critic_warmup_iterations``,
     ``bc_iterations`` 0 and ``constraint_delay`` 0 (docs/policy.md, "P3O on the student")"""
+    init_std: float = 0.0
+    """with ``init_from``: restart the actor's exploration std at this value (actor units; 0 keeps the file's).
+    A distilled student inherits its teacher's, 0.8 for the shipped one: large beside what the deterministic
+    Table III rows score"""
     critic_warmup_iterations: int = 0
     """the actor is not updated during the first this many iterations: the fresh critics first learn the
     initial policy's values, so that their early errors do not undo what it learnt (for ``init_from``)"""
@@ -115,6 +119,8 @@ class PolicyTrainConfig:
             raise ValueError(f"cost_limits: {len(COSTS)} values >= 0 ({', '.join(COSTS)})")
         if not 0 < self.min_std <= self.max_std:
             raise ValueError("0 < min_std <= max_std")
+        if self.init_std < 0 or (self.init_std and self.init_from is None):
+            raise ValueError("init_std >= 0, and only with init_from")
 
 
 class ActorCritic(torch.nn.Module):
@@ -190,6 +196,9 @@ class PolicyTrainer:
         self.ac = ActorCritic(policy_cfg, self.env.critic_obs_dim).to(self.device)
         if init is not None:
             self.ac.actor.load_state_dict(init.state_dict())
+            if cfg.init_std > 0:
+                with torch.no_grad():
+                    self.ac.actor.log_std.fill_(float(torch.log(torch.tensor(cfg.init_std))))
         self.net = wrap(self.ac, self.dist)
         self.opt_actor = torch.optim.Adam(self.ac.actor.parameters(), lr=cfg.lr)
         critic_params = list(self.ac.value.parameters()) + list(self.ac.cost_value.parameters())
