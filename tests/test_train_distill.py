@@ -245,3 +245,37 @@ def test_clearance_student_distils_without_touching_its_front(tmp_path):
     assert not torch.equal(two.net[0].weight, teacher.net[0].weight)  # the MLP learnt
     for a, b in zip(two.front.state_dict().values(), zero.front.state_dict().values()):
         assert torch.equal(a, b)  # the front did not
+
+
+@pytest.mark.slow
+def test_end_to_end_student_learns_its_own_network_and_exports_the_pair(tmp_path):
+    """``student_input="e2e"`` (Table III's End-to-End row): an untrained network of the perception model's
+    architecture learns from the student's loss alone, resumes from its checkpoint, and is exported beside the
+    policy (its sha256 in the policy file), a pair the batched evaluator scores RL only."""
+    from cobotguard.learn.checkpoint import file_sha256
+    from cobotguard.learn.perception import load_model
+    from cobotguard_train.eval_batched import BatchedEvalArgs, evaluate
+    from cobotguard_train.policy.distill import DistillConfig, Distiller, distill
+    from cobotguard_train.policy.train import PolicyTrainConfig, train
+
+    torch.manual_seed(0)
+    train(PolicyTrainConfig(out_dir=tmp_path / "teacher", privileged=True, num_envs=4, steps_per_env=4,
+                            iterations=1, device="cpu", bc_iterations=1, constraint_delay=1), progress=False)
+    cfg = DistillConfig(teacher=tmp_path / "teacher" / "policy.pt", perception=tmp_path / "none.pt",
+                        out_dir=tmp_path / "e2e", task="static", num_envs=2, steps_per_env=4, iterations=1,
+                        beta_iterations=1, device="cpu", student_input="e2e")
+    d = Distiller(cfg)
+    before = [p.detach().clone() for p in d.perception.encoder.parameters()]
+    d.train_iteration()
+    assert not all(torch.equal(a, b) for a, b in zip(before, d.perception.encoder.parameters()))  # it learnt
+    distill(cfg, progress=False)
+    distill(DistillConfig(**{**cfg.__dict__, "iterations": 2}), progress=False)  # resumes network and all
+    net, ninfo = load_model(tmp_path / "e2e" / "perception.pt")
+    actor, info = load_policy(tmp_path / "e2e" / "policy.pt")
+    assert net.cfg.representation == "input" and ninfo["method"] == "e2e" and ninfo["iterations"] == 2
+    assert info["perception_sha256"] == file_sha256(tmp_path / "e2e" / "perception.pt")
+    r = evaluate(BatchedEvalArgs(controller="ours", mode="engage", episodes=2, batch=2, seed=0, device="cpu",
+                                 task="static", perception=str(tmp_path / "e2e" / "perception.pt"),
+                                 policy=str(tmp_path / "e2e" / "policy.pt"), critic_threshold=0.0, episode_s=0.2),
+                 progress=False)
+    assert r["episodes"] == 2

@@ -110,8 +110,8 @@ def run_distill(args) -> dict:
     cfg = _merge(DistillConfig, saved, over)
     row = distill(cfg, progress=False)
     (out / "chunk.json").write_text(json.dumps(_jsonable(cfg)))
-    if args.eval_episodes:
-        _table3(out, cfg.perception, row, args)
+    if args.eval_episodes:  # an End-to-End student's network is the one it exported beside itself
+        _table3(out, out / "perception.pt" if cfg.student_input == "e2e" else cfg.perception, row, args)
     return row
 
 

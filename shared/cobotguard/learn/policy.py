@@ -94,6 +94,12 @@ def policy_observation(q_hist: torch.Tensor, prev_action: torch.Tensor, latent: 
                       protective.to(dt)[:, None], tool_size.to(dt), tool_offset.to(dt)], -1)
 
 
+def with_latent(obs: torch.Tensor, latent: torch.Tensor) -> torch.Tensor:
+    """An observation (B, obs_dim(L)) with its latent slot replaced by ``latent`` (B, L) (differentiably)."""
+    a = DOF * JOINT_HISTORY + DOF
+    return torch.cat([obs[:, :a], latent.to(obs.dtype), obs[:, a + latent.shape[1]:]], -1)
+
+
 class RunningNorm(nn.Module):
     """Running mean and variance of the observation (parallel-batch update); frozen when not training."""
 

@@ -29,8 +29,9 @@ from pathlib import Path
 import torch
 from cobotguard.learn.checkpoint import file_sha256, load_checkpoint, save_checkpoint
 from cobotguard.learn.device import select_device
-from cobotguard.learn.perception import load_model
-from cobotguard.learn.policy import Actor, PolicyConfig, load_policy, save_policy
+from cobotguard.learn.perception import JOINT_HISTORY as PERCEPTION_HISTORY
+from cobotguard.learn.perception import PerceptionConfig, PerceptionNet, load_model, proprio_vector, save_model
+from cobotguard.learn.policy import Actor, PolicyConfig, load_policy, save_policy, with_latent
 
 from ..chunks import run_chunk
 from ..sim.clearance import feature_scale
@@ -64,7 +65,11 @@ class DistillConfig:
     """std of the exploration noise on the executed action [actor units] (the P3O policy's init std)"""
     student_input: str = "latent"
     """latent: an MLP over the latent; clearance: the teacher's MLP over the perception model's predicted
-    clearances (:func:`clearance_student`; needs a model with a clearance head of the teacher's input size)"""
+    clearances (:func:`clearance_student`; needs a model with a clearance head of the teacher's input size);
+    e2e: Table III's End-to-End row, an MLP over the latent of a perception network of the same architecture,
+    randomly initialised and trained by the student's own loss alone (no pretraining; it reads the raw voxels,
+    no memory; ``perception`` is ignored, the network is exported beside the policy, its decoder and critic
+    heads untrained: score the pair RL only, threshold 0)"""
     previous_action: str = "measured"
     """the student's previous-action input (``task.PolicyTask``): measured, the last joint step, as the policy
     service feeds it; own, the executed action (the shipped student, policy-dagger-it188, trained on it)"""
@@ -83,8 +88,14 @@ class DistillConfig:
         check_run_sizes(self, min_iterations=0)  # 0: export the student as built (a clearance student: the teacher)
         if self.beta_iterations < 0 or self.action_noise < 0 or self.lr <= 0:
             raise ValueError("beta_iterations >= 0, action_noise >= 0, lr > 0")
-        if self.student_input not in ("latent", "clearance"):
-            raise ValueError(f"student_input must be 'latent' or 'clearance', got {self.student_input!r}")
+        if self.student_input not in ("latent", "clearance", "e2e"):
+            raise ValueError(f"student_input must be 'latent', 'clearance' or 'e2e', got {self.student_input!r}")
+
+
+def perception_proprio(st) -> torch.Tensor:
+    """The proprioception a perception network reads (as ``task.perceive`` builds it)."""
+    return proprio_vector(st.q_hist[:, :PERCEPTION_HISTORY], st.target_pos, st.target_R, st.protective,
+                          st.tool_size, st.tool_offset)
 
 
 def clearance_student(teacher: Actor, perception) -> Actor:
@@ -119,8 +130,15 @@ class Distiller:
         if not self.teacher_info.get("privileged"):
             raise ValueError(f"{cfg.teacher}: not a privileged teacher (train it with --privileged)")
         self.teacher.requires_grad_(False)
-        perception, info = load_model(cfg.perception, self.device)
-        perception.requires_grad_(False)
+        self.e2e = cfg.student_input == "e2e"
+        if self.e2e:  # the End-to-End row: an untrained network of the same architecture, learnt by this loss
+            perception = PerceptionNet(PerceptionConfig(representation="input")).to(self.device)
+            info = {"camera_stride": TASKS[cfg.task].camera.stride,
+                    "camera_period_steps": TASKS[cfg.task].camera.period_steps}
+        else:
+            perception, info = load_model(cfg.perception, self.device)
+            perception.requires_grad_(False)
+        self.perception, self.perception_info = perception, info
         tcfg = self.teacher.cfg
         if cfg.student_input == "clearance":
             self.student = clearance_student(self.teacher, perception)
@@ -135,26 +153,32 @@ class Distiller:
             if init.cfg != self.policy_cfg:
                 raise ValueError(f"{cfg.init_from}: policy config {init.cfg} != the student's {self.policy_cfg}")
             self.student.load_state_dict(init.state_dict())
-        self.opt = torch.optim.Adam([p for p in self.student.parameters() if p.requires_grad], lr=cfg.lr)
+        params = [p for p in self.student.parameters() if p.requires_grad]
+        if self.e2e:
+            params += list(perception.parameters())
+        self.opt = torch.optim.Adam(params, lr=cfg.lr)
         task = task_for(TASKS[cfg.task], info)
         if cfg.compile_sim and self.device.type == "cuda":
             use_compiled(camera=True, arm=cfg.compile_arm)
         self.env = PolicyTask(task, cfg.num_envs, self.device, self.policy_cfg, perception, self.gen,
                               teacher_obs=True, previous_action=cfg.previous_action)
-        self.perception_sha = file_sha256(cfg.perception)
+        self.perception_sha = None if self.e2e else file_sha256(cfg.perception)
         self.teacher_sha = file_sha256(cfg.teacher)
         self.iteration = 0
         self.env_steps = 0
 
     # --------------------------------------------------------------------------------------- checkpoints
     def save(self, path: Path) -> None:
-        save_checkpoint(path, {"student": self.student.state_dict(), "opt": self.opt.state_dict(),
+        extra = {"perception": self.perception.state_dict()} if self.e2e else {}
+        save_checkpoint(path, {"student": self.student.state_dict(), "opt": self.opt.state_dict(), **extra,
                                "iteration": self.iteration, "env_steps": self.env_steps,
                                "config": json.loads(json.dumps(asdict(self.cfg), default=str))})
 
     def load(self, path: Path) -> None:
         ck = load_checkpoint(path, map_location=self.device, weights_only=False)
         self.student.load_state_dict(ck["student"])
+        if self.e2e:
+            self.perception.load_state_dict(ck["perception"])
         self.opt.load_state_dict(ck["opt"])
         self.iteration, self.env_steps = ck["iteration"], ck["env_steps"]
         self.gen.manual_seed(self.cfg.seed + self.iteration)
@@ -169,7 +193,7 @@ class Distiller:
         cfg, env = self.cfg, self.env
         clip = self.policy_cfg.action_clip
         beta = self.beta()
-        obs_buf, label_buf = [], []
+        obs_buf, label_buf, vox_buf, prop_buf = [], [], [], []
         tally = EpisodeTally()
         t_sim = 0.0
         for _ in range(cfg.steps_per_env):
@@ -183,6 +207,9 @@ class Distiller:
                 u = u + cfg.action_noise * torch.randn(u.shape, device=self.device, generator=self.gen)
             obs_buf.append(obs)
             label_buf.append(u_teacher)
+            if self.e2e:  # what the network read, to learn it again with gradients in the update
+                vox_buf.append(env.state.voxels)
+                prop_buf.append(perception_proprio(env.state))
             t0 = time.perf_counter()
             tr = env.step(u)
             if self.device.type == "cuda":
@@ -190,6 +217,7 @@ class Distiller:
             t_sim += time.perf_counter() - t0
             tally.add(tr)
         self.env_steps += cfg.steps_per_env * cfg.num_envs
+        self._e2e_inputs = (torch.cat(vox_buf), torch.cat(prop_buf)) if self.e2e else None
         return torch.cat(obs_buf), torch.cat(label_buf), {**tally.rates(), "sim_s": t_sim, "beta": beta}
 
     def update(self, obs: torch.Tensor, labels: torch.Tensor) -> float:
@@ -199,10 +227,17 @@ class Distiller:
         for _ in range(cfg.epochs):
             perm = torch.randperm(obs.shape[0], device=self.device, generator=self.gen)
             for idx in perm.chunk(cfg.minibatches):
-                loss = ((self.student(obs[idx]).clamp(-clip, clip) - labels[idx]) ** 2).sum(-1).mean()
+                x = obs[idx]
+                if self.e2e:  # the latent again, now with gradients into the network
+                    vox, prop = (t[idx] for t in self._e2e_inputs)
+                    latent = self.perception(vox, torch.zeros_like(vox, dtype=prop.dtype), prop)[0]
+                    x = with_latent(x, latent)
+                loss = ((self.student(x).clamp(-clip, clip) - labels[idx]) ** 2).sum(-1).mean()
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(self.student.parameters(), cfg.grad_clip)
+                if self.e2e:
+                    torch.nn.utils.clip_grad_norm_(self.perception.parameters(), cfg.grad_clip)
                 self.opt.step()
                 total, n = total + loss.item(), n + 1
         return total / n
@@ -227,6 +262,13 @@ class Distiller:
                 "beta_iterations": cfg.beta_iterations, "action_noise": cfg.action_noise,
                 "student_input": cfg.student_input, "previous_action": cfg.previous_action,
                 "device": str(self.device), **(extra or {})}
+        if self.e2e:  # the pair is the row: the network beside the policy, its sha256 in the policy file
+            net = path.parent / "perception.pt"
+            save_model(net, self.perception, {"method": "e2e", "iterations": self.iteration,
+                                              "camera_stride": self.perception_info["camera_stride"],
+                                              "camera_period_steps": self.perception_info["camera_period_steps"],
+                                              "note": "End-to-End row: decoder and critic heads untrained"})
+            info = {**info, "perception": str(net), "perception_sha256": file_sha256(net)}
         save_policy(path, self.student.cpu(), info)
         self.student.to(self.device)
 
