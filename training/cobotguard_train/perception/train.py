@@ -6,7 +6,9 @@ controller (the critic estimates *its* future violations, Eq. 1), then trains th
 window, its own occupancy prediction fed back step to step (BPTT within the window, carried detached across
 windows, zeroed when an episode starts):
 - occupancy: binary cross-entropy on the collidable-occupancy label (obstacles and table; robot and tool
-  never; occluded obstacles kept), the rare occupied cells weighted by ``occ_pos_weight``;
+  never; occluded obstacles kept), the rare occupied cells weighted by ``occ_pos_weight``; a Table III
+  ablation (``model.representation`` ``input`` or ``map``, ``representation.py``) reconstructs what it reads
+  instead, without memory of its own;
 - critics: value iteration on Eq. 2, V(s) = c(s) + (1 - c(s)) gamma V(s'), for the body (collision) and the tool
   (tool-region violation: 0 in Engage, where the tool may touch), with lambda-returns over the window and a
   Polyak-averaged target network; at an episode's end the target bootstraps from the final state itself.
