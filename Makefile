@@ -60,29 +60,35 @@ test: test-setup
 	@rc=0; unset PYTHONDONTWRITEBYTECODE; \
 	echo "== tests, $(TEST_WORKERS) at a time (not serial)"; \
 	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(TEST_WORKERS) -m "not serial" --durations=10 || rc=1; \
+	if [ -e $(DOCKER_BUILD_RC).pending ]; then echo "== waiting for the docker e2e's images"; fi; \
+	n=0; while [ -e $(DOCKER_BUILD_RC).pending ] && [ $$n -lt 900 ]; do sleep 2; n=$$((n + 1)); done; \
+	if [ -e $(DOCKER_BUILD_RC) ]; then \
+	  if [ "$$(cat $(DOCKER_BUILD_RC))" = 0 ]; then echo "== docker e2e images ready"; \
+	  else echo "!! background docker build failed (see $(DOCKER_BUILD_LOG)); the docker e2e builds again"; fi; \
+	  rm -f $(DOCKER_BUILD_RC); \
+	fi; \
 	echo "== tests one at a time (serial)"; \
 	$(BIN)/python -m pytest -q -m serial --durations=10 || rc=1; \
 	exit $$rc
 
-# `setup`, with the docker e2e's images (tests/test_docker_e2e.py) built in the background while the virtualenv
-# installs, where a Docker engine answers: from nothing each takes 4-5 minutes on a 2-core machine, mostly
-# waiting on downloads and the image builder, so side by side `make test` is ~4 minutes shorter. The build
-# uses $(PYTHON)'s pip for the wheelhouse (the virtualenv's is being replaced meanwhile); where that pip is
-# missing or the build fails, the e2e's own `make docker-build` builds them and says why.
+# `setup`, with the docker e2e's images (tests/test_docker_e2e.py) built in the background, where a Docker engine
+# answers: from nothing they take ~6 minutes on a 2-core machine, mostly waiting on downloads and the image
+# builder, so they build while the virtualenv installs and the first pass runs (none of its tests needs them);
+# `test` waits for them (the `.pending` file) only before the serial pass. The build uses $(PYTHON)'s pip for the
+# wheelhouse (the virtualenv's is being replaced meanwhile); where that pip is missing or the build fails, the
+# e2e's own `make docker-build` builds them and says why.
 DOCKER_BUILD_LOG ?= out/docker-build.log
+DOCKER_BUILD_RC ?= out/docker-build.rc
 .PHONY: test-setup
 test-setup: system-deps
-	@bg=; if docker info >/dev/null 2>&1 && $(PYTHON) -m pip --version >/dev/null 2>&1; then \
-	  mkdir -p $(dir $(DOCKER_BUILD_LOG)); \
+	@rm -f $(DOCKER_BUILD_RC) $(DOCKER_BUILD_RC).pending; \
+	if docker info >/dev/null 2>&1 && $(PYTHON) -m pip --version >/dev/null 2>&1; then \
+	  mkdir -p $(dir $(DOCKER_BUILD_LOG)) $(dir $(DOCKER_BUILD_RC)); touch $(DOCKER_BUILD_RC).pending; \
 	  echo "== building the docker e2e's images meanwhile (log: $(DOCKER_BUILD_LOG))"; \
-	  $(MAKE) --no-print-directory docker-build HOST_PIP="$(PYTHON) -m pip" >$(DOCKER_BUILD_LOG) 2>&1 & bg=$$!; \
+	  ( $(MAKE) --no-print-directory docker-build HOST_PIP="$(PYTHON) -m pip" >$(DOCKER_BUILD_LOG) 2>&1; \
+	    echo $$? >$(DOCKER_BUILD_RC); rm -f $(DOCKER_BUILD_RC).pending ) & \
 	fi; \
-	$(MAKE) --no-print-directory $(STAMP); rc=$$?; \
-	if [ -n "$$bg" ]; then \
-	  if wait $$bg; then echo "== docker e2e images ready"; \
-	  else echo "!! background docker build failed (see $(DOCKER_BUILD_LOG)); the docker e2e builds again"; fi; \
-	fi; \
-	exit $$rc
+	$(MAKE) --no-print-directory $(STAMP)
 
 test-fast: setup
 	unset PYTHONDONTWRITEBYTECODE; OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(TEST_WORKERS) -m "not slow and not docker and not browser"

@@ -34,6 +34,7 @@ def test_compiled_arm_tick_is_one_graph_and_matches_eager():
     generation, which takes minutes on two cores; inductor's numerics were compared by hand (docs/training_sim.md)."""
     from cobotguard_train.sim import env as sim_env
     from cobotguard_train.sim.config import TASKS
+    from cobotguard_train.sim.safety import BatchedSafetyFilter
     from torch._dynamo.utils import counters
 
     def run(compiled: bool):
@@ -42,6 +43,8 @@ def test_compiled_arm_tick_is_one_graph_and_matches_eager():
             sim = sim_env.BatchedSim(TASKS["default"], 16, "cpu", render=False, labels=False)
         finally:
             sim_env.use_compiled(camera=False, arm=False)
+        # the filter as on CUDA, where the compiled tick runs (5 halvings a pass: a quarter of the CPU's graph)
+        sim.safety = BatchedSafetyFilter(sim.kin, sim.cfg.control_dt_s, levels_per_pass=5)
         g = torch.Generator().manual_seed(0)
         st = sim.reset(g)
         action = 0.05 * torch.randn(16, 6, generator=torch.Generator().manual_seed(1))
