@@ -104,17 +104,25 @@ def test_the_sim_serves_its_arm_over_indydcp3_only_with_the_bridge_extra():
 @pytest.mark.serial
 def test_the_learned_stack_avoids_a_crossing_obstacle_through_the_bridge():
     """Router, the sim behind the fake controller, the Indy7 bridge, perception, policy and ik --controller ours
-    on the shipped models, as `cobotguard launch --arm fake` runs them; one Table II crossing trial in real time."""
+    on the shipped models, as `cobotguard launch --arm fake` runs them; a Table II crossing trial in real time.
+    Through the bridge the pair succeeds in 9 of 10 such trials (docs/benchmarks.md), and real time on two cores
+    is not repeatable: a second trial runs only when the first fails, and one of the two must succeed (a 1 %
+    chance of failing by that rate alone, against 10 % for one trial)."""
     for f in ("models/perception.pt", "models/policy.pt"):
         if not (ROOT / f).is_file():
             pytest.skip(f"{f} is not shipped in this checkout")
-    t0 = time.monotonic()
-    r = subprocess.run([sys.executable, "-m", "cobotguard.cli", "eval", "--realtime", "--arm", "fake",
-                        "--controller", "ours", "--scenario", "crossing_0.2", "--trials", "1", "--seed", "1000",
-                        "--detail"], capture_output=True, text=True, timeout=400, cwd=ROOT)
-    assert r.returncode == 0, r.stderr[-3000:]
-    report = json.loads(r.stdout)
-    assert report["backend"] == "live" and report["arm"] == "fake"
-    trial = report["detail"][0]
-    assert trial["success"] and not trial["body_collision"] and not trial["tool_collision"], trial
-    print(f"fake-arm trial: {json.dumps(trial)}; {time.monotonic() - t0:.0f} s with start-up")
+    trials = []
+    for seed in (1000, 1001):
+        t0 = time.monotonic()
+        r = subprocess.run([sys.executable, "-m", "cobotguard.cli", "eval", "--realtime", "--arm", "fake",
+                            "--controller", "ours", "--scenario", "crossing_0.2", "--trials", "1", "--seed",
+                            str(seed), "--detail"], capture_output=True, text=True, timeout=400, cwd=ROOT)
+        assert r.returncode == 0, r.stderr[-3000:]
+        report = json.loads(r.stdout)
+        assert report["backend"] == "live" and report["arm"] == "fake"
+        trial = report["detail"][0]
+        trials.append(trial)
+        print(f"fake-arm trial: {json.dumps(trial)}; {time.monotonic() - t0:.0f} s with start-up")
+        if trial["success"] and not trial["body_collision"] and not trial["tool_collision"]:
+            return
+    pytest.fail(f"both trials failed: {trials}")
