@@ -96,7 +96,7 @@ def policy_observation(q_hist: torch.Tensor, prev_action: torch.Tensor, latent: 
 
 def with_latent(obs: torch.Tensor, latent: torch.Tensor) -> torch.Tensor:
     """An observation (B, obs_dim(L)) with its latent slot replaced by ``latent`` (B, L) (differentiably)."""
-    a = DOF * JOINT_HISTORY + DOF
+    a = _LATENT_AT
     return torch.cat([obs[:, :a], latent.to(obs.dtype), obs[:, a + latent.shape[1]:]], -1)
 
 

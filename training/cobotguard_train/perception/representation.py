@@ -21,11 +21,31 @@ same way. The services run ``collidable`` models only (``cobotguard.learn.percep
 from __future__ import annotations
 
 import torch
-from cobotguard.learn.perception import REPRESENTATIONS
+from cobotguard.learn.perception import JOINT_HISTORY, REPRESENTATIONS, proprio_vector
 
 from ..sim import camera as cam
 from ..sim.env import BatchedSim, State
-from ..sim.kinematics import TorchKinematics, tool_box_pose
+from ..sim.kinematics import TorchKinematics
+
+
+def perception_proprio(st: State) -> torch.Tensor:
+    """The proprioception a perception model reads (E, PROPRIO_DIM): the sim's joint history (newest first),
+    goal, mode and tool box."""
+    return proprio_vector(st.q_hist[:, :JOINT_HISTORY], st.target_pos, st.target_R, st.protective, st.tool_size,
+                          st.tool_offset)
+
+
+def near_robot(kin, q: torch.Tensor, centres: torch.Tensor, dims: tuple[int, int, int], within_m: float,
+               chunk: int = 256) -> torch.Tensor:
+    """Cells (E, X, Y, Z) bool whose centre lies within ``within_m`` of a collision sphere's surface at joints
+    q (E, dof); ``centres`` (X * Y * Z, 3) voxel centres. Computed in env chunks to bound memory."""
+    c_spheres, radii = kin.spheres(kin.link_transforms(q))
+    flat = centres
+    out = []
+    for i in range(0, q.shape[0], chunk):
+        d = torch.cdist(flat.expand(c_spheres[i:i + chunk].shape[0], -1, -1), c_spheres[i:i + chunk]) - radii
+        out.append((d.min(-1).values < within_m).reshape(-1, *dims))
+    return torch.cat(out)
 
 
 class SceneInput:
@@ -81,17 +101,12 @@ class SceneInput:
 
     def robot_cells(self, st: State) -> torch.Tensor:
         """(E, X, Y, Z) bool: cells the robot's collision spheres or the tool box fill, inflated by the margin."""
-        sim = self.sim
-        T = self.kin.link_transforms(st.q)
-        centres, radii = self.kin.spheres(T)  # (E, S, 3), (S,)
-        c = sim.centres  # (P, 3)
-        robot = torch.cat([  # in env chunks: (E, P, S) distances would not fit at 4096 envs
-            (torch.cdist(c.expand(part.shape[0], -1, -1), part) - radii).min(-1).values < self.margin
-            for part in centres.split(256)])
-        tc, tR = tool_box_pose(T[:, -1], st.tool_offset)
-        local = torch.einsum("eji,epj->epi", tR, c.unsqueeze(0) - tc.unsqueeze(1))  # cell centres in the tool frame
-        tool = (local.abs() <= st.tool_size.unsqueeze(1) / 2 + self.margin).all(-1)
-        return (robot | tool).view(-1, *sim.dims)
+        sim, c = self.sim, self.sim.centres  # (P, 3)
+        robot = near_robot(self.kin, st.q, c, sim.dims, self.margin)
+        tc = st.tcp_pos + (st.tcp_R @ st.tool_offset.unsqueeze(-1)).squeeze(-1)  # the tool box, as tool_box_pose
+        local = torch.einsum("eji,epj->epi", st.tcp_R, c.unsqueeze(0) - tc.unsqueeze(1))  # cells in the tool frame
+        tool = (local.abs() <= st.tool_size.unsqueeze(1) / 2 + self.margin).all(-1).view(-1, *sim.dims)
+        return robot | tool
 
     def integrate(self, st: State, memory: torch.Tensor) -> torch.Tensor:
         """The map after this tick's frame: its occupied cells less the robot's written in, the cells it sees

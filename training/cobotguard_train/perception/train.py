@@ -28,11 +28,9 @@ import torch.nn.functional as F
 from cobotguard.learn.checkpoint import load_checkpoint, save_checkpoint
 from cobotguard.learn.device import select_device
 from cobotguard.learn.perception import (
-    JOINT_HISTORY,
     PerceptionConfig,
     PerceptionNet,
     load_model,
-    proprio_vector,
     save_model,
 )
 
@@ -41,7 +39,7 @@ from ..sim.clearance import entity_columns, feature_scale, privileged_feature_di
 from ..sim.config import TASKS
 from ..sim.env import BatchedSim, use_compiled
 from ..sim.nominal import BatchedNominal, nominal_action
-from .representation import SceneInput
+from .representation import SceneInput, near_robot, perception_proprio
 
 
 @dataclass(frozen=True)
@@ -125,9 +123,7 @@ class PerceptionTrainConfig:
 
 def observation(state) -> tuple[torch.Tensor, torch.Tensor]:
     """State -> (voxels (E, X, Y, Z) uint8, proprio (E, P)); the joint history is the sim's (newest first)."""
-    prop = proprio_vector(state.q_hist[:, :JOINT_HISTORY], state.target_pos, state.target_R, state.protective,
-                          state.tool_size, state.tool_offset)
-    return state.voxels, prop
+    return state.voxels, perception_proprio(state)
 
 
 def lambda_targets(c: torch.Tensor, v_next: torch.Tensor, end: torch.Tensor, v_self: torch.Tensor,
@@ -146,19 +142,6 @@ def lambda_targets(c: torch.Tensor, v_next: torch.Tensor, end: torch.Tensor, v_s
         y[t] = c[t] + (1.0 - c[t]) * gamma * boot
         nxt = y[t]
     return y
-
-
-def near_robot(kin, q: torch.Tensor, centres: torch.Tensor, dims: tuple[int, int, int], within_m: float,
-               chunk: int = 256) -> torch.Tensor:
-    """Cells (E, X, Y, Z) bool whose centre lies within ``within_m`` of a collision sphere's surface at joints
-    q (E, dof); ``centres`` (X * Y * Z, 3) voxel centres. Computed in env chunks to bound memory."""
-    c_spheres, radii = kin.spheres(kin.link_transforms(q))
-    flat = centres
-    out = []
-    for i in range(0, q.shape[0], chunk):
-        d = torch.cdist(flat.expand(c_spheres[i:i + chunk].shape[0], -1, -1), c_spheres[i:i + chunk]) - radii
-        out.append((d.min(-1).values < within_m).reshape(-1, *dims))
-    return torch.cat(out)
 
 
 def iou(pred: torch.Tensor, label: torch.Tensor, mask: torch.Tensor | None = None) -> float:

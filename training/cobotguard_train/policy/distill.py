@@ -29,11 +29,11 @@ from pathlib import Path
 import torch
 from cobotguard.learn.checkpoint import file_sha256, load_checkpoint, save_checkpoint
 from cobotguard.learn.device import select_device
-from cobotguard.learn.perception import JOINT_HISTORY as PERCEPTION_HISTORY
-from cobotguard.learn.perception import PerceptionConfig, PerceptionNet, load_model, proprio_vector, save_model
+from cobotguard.learn.perception import PerceptionConfig, PerceptionNet, load_model, save_model
 from cobotguard.learn.policy import Actor, PolicyConfig, load_policy, save_policy, with_latent
 
 from ..chunks import run_chunk
+from ..perception.representation import perception_proprio
 from ..sim.clearance import feature_scale
 from ..sim.config import TASKS
 from ..sim.env import use_compiled
@@ -90,12 +90,6 @@ class DistillConfig:
             raise ValueError("beta_iterations >= 0, action_noise >= 0, lr > 0")
         if self.student_input not in ("latent", "clearance", "e2e"):
             raise ValueError(f"student_input must be 'latent', 'clearance' or 'e2e', got {self.student_input!r}")
-
-
-def perception_proprio(st) -> torch.Tensor:
-    """The proprioception a perception network reads (as ``task.perceive`` builds it)."""
-    return proprio_vector(st.q_hist[:, :PERCEPTION_HISTORY], st.target_pos, st.target_R, st.protective,
-                          st.tool_size, st.tool_offset)
 
 
 def clearance_student(teacher: Actor, perception) -> Actor:

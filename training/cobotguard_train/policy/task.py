@@ -32,8 +32,7 @@ from __future__ import annotations
 import dataclasses
 
 import torch
-from cobotguard.learn.perception import JOINT_HISTORY as PERCEPTION_HISTORY
-from cobotguard.learn.perception import PerceptionNet, proprio_vector
+from cobotguard.learn.perception import PerceptionNet
 from cobotguard.learn.policy import (
     DOF,
     PolicyConfig,
@@ -43,7 +42,7 @@ from cobotguard.learn.policy import (
     residual,
 )
 
-from ..perception.representation import SceneInput
+from ..perception.representation import SceneInput, perception_proprio
 from ..sim import costs as cost_fns
 from ..sim.clearance import (  # noqa: F401  (re-exported: the teacher's features are this task's)
     CLEARANCE_CLIP_M,
@@ -65,8 +64,7 @@ def perceive(perception: PerceptionNet, st: State, prev_occ: torch.Tensor, scene
     next tick (E, X, Y, Z): the recurrent occupancy in [0, 1] of a ``collidable`` model, critic (E, 2)).
     ``scene_input`` (for a model of another representation, ``perception.representation``) builds what it reads
     from ``st`` and its memory; ``fresh`` (E,) bool: envs whose episode just started."""
-    prop = proprio_vector(st.q_hist[:, :PERCEPTION_HISTORY], st.target_pos, st.target_R, st.protective,
-                          st.tool_size, st.tool_offset)
+    prop = perception_proprio(st)
     if scene_input is None:
         latent, logits, v = perception(st.voxels, prev_occ, prop)
         return latent, torch.sigmoid(logits), v

@@ -171,6 +171,7 @@ class PolicyTrainer:
                 policy_cfg = PolicyConfig(**{**policy_cfg.to_dict(), "latent_dim": perception.cfg.latent_dim})
         else:
             policy_cfg = PolicyConfig(**{**policy_cfg.to_dict(), "latent_dim": 0})
+        self.perception_sha = file_sha256(cfg.perception) if cfg.perception is not None else None
         init = None
         if cfg.init_from is not None:
             if cfg.privileged:
@@ -180,12 +181,11 @@ class PolicyTrainer:
                 raise ValueError(f"{cfg.init_from} reads a latent of {init.cfg.latent_dim}; the perception model "
                                  f"gives {policy_cfg.latent_dim}")
             want = init_info.get("perception_sha256")
-            if want and cfg.perception is not None and file_sha256(cfg.perception) != want:
+            if want and self.perception_sha is not None and self.perception_sha != want:
                 raise ValueError(f"{cfg.init_from} was trained on another perception model than {cfg.perception} "
                                  f"(sha256 {want[:12]}...): fine-tune it on the model it reads")
             policy_cfg = init.cfg
         self.perception_info = info
-        self.perception_sha = file_sha256(cfg.perception) if cfg.perception is not None else None
         task = task_for(TASKS[cfg.task], info)
         task = replace(task, rewards=replace(task.rewards, position_tracking=cfg.position_reward))
         if cfg.compile_sim and self.device.type == "cuda":
