@@ -31,7 +31,7 @@ def test_compiled_arm_tick_is_one_graph_and_matches_eager():
     """The tick's fixed-shape part (``BatchedSim._arm_tick``) traces as one graph that stays valid from step to
     step (no graph break, no recompilation: a reset's aliased tensors or a data-dependent shape would cause
     either), and computes what the eager tick does. ``aot_eager`` checks the capture without inductor's code
-    generation, which takes minutes on two cores; inductor's numerics were compared by hand (docs/training_sim.md)."""
+    generation, which takes minutes on two cores (docs/training_sim.md)."""
     from cobotguard_train.sim import env as sim_env
     from cobotguard_train.sim.config import TASKS
     from cobotguard_train.sim.safety import BatchedSafetyFilter
