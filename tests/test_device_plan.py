@@ -55,6 +55,29 @@ def test_pack_refuses_more_files_than_a_call_brings_back(tmp_path):
     assert (back / "perc" / "checkpoint" / "model.pt").read_bytes() == b"w" * 600_000
 
 
+def test_pack_leaves_resume_checkpoints_behind_before_any_model(tmp_path):
+    """A call brings back 64 MiB in all; past it the call of 2026-12-22 lost one job's tar (its model with it).
+    Now whole checkpoints go first, the largest first, and the exported models always come back."""
+    for name, ckpt in (("a", 500_000), ("b", 300_000)):
+        (tmp_path / name / "checkpoint").mkdir(parents=True)
+        (tmp_path / name / "checkpoint" / "model.pt").write_bytes(b"c" * ckpt)
+        (tmp_path / name / "perception.pt").write_bytes(name.encode() * 200_000)
+    made = dp.pack(tmp_path, ["a", "b"], split_mib=1, total_mib=1.0)  # 1.2 MB of files, 1.05 MB allowed
+    back = tmp_path / "back"
+    dp.unpack(tmp_path, back)
+    assert not (back / "a" / "checkpoint").exists() and (back / "b" / "checkpoint" / "model.pt").exists()
+    assert (back / "a" / "perception.pt").read_bytes() == b"a" * 200_000
+    assert json.loads((back / "logs" / "dropped.json").read_text())["dropped"] == ["a/checkpoint"]
+    assert "logs.tar" in made
+    for name in ("c", "d"):  # models alone over the total: refused before anything is removed
+        (tmp_path / name / "checkpoint").mkdir(parents=True)
+        (tmp_path / name / "checkpoint" / "x.pt").write_bytes(b"x" * 1000)
+        (tmp_path / name / "policy.pt").write_bytes(b"p" * 800_000)
+    with pytest.raises(RuntimeError, match="even without"):
+        dp.pack(tmp_path, ["c", "d"], split_mib=1, total_mib=1.0)
+    assert (tmp_path / "c" / "checkpoint" / "x.pt").exists()
+
+
 @pytest.mark.slow
 @pytest.mark.serial
 def test_a_plan_runs_side_by_side_packs_and_unpacks(tmp_path):

@@ -46,6 +46,8 @@ MAX_FILES = 8
 """what one device call brings back"""
 MAX_FILE_MIB = 16
 """the largest file it brings back"""
+MAX_TOTAL_MIB = 64
+"""what it brings back in all (the call of 2026-12-22 lost a job's whole tar, its model with it, past this)"""
 NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-")
 """a job's name: what a call brings back (it also takes '.', which here separates ``<name>.<k>.tar``)"""
 
@@ -148,16 +150,21 @@ def _gpu_monitor(logs: Path) -> subprocess.Popen | None:
                                  "-l", "20"], stdout=f, stderr=subprocess.STDOUT)
 
 
-def pack(out: Path, names: list[str], split_mib: float = 15.0) -> list[str]:
+def pack(out: Path, names: list[str], split_mib: float = 15.0, total_mib: float = MAX_TOTAL_MIB - 2) -> list[str]:
     """Each job folder (and ``logs``) -> ``<name>.tar`` in ``out``, under ``split_mib``: its largest files come
     beside it, one tar each (``<name>.1.tar``, ``<name>.2.tar``, ... holding ``<name>/<path>``), until the rest
-    fits. Raises before packing anything if the result would exceed :data:`MAX_FILES`, a single file is over the
-    limit, or a name is one a call cannot bring back."""
+    fits. Where all of it would pass ``total_mib``, whole resume checkpoints (``<name>/checkpoint/``, the largest
+    first) are left behind until it fits, named in ``logs/dropped.json``: the exported models, curves and records
+    always come back. Raises before packing anything if the result would exceed :data:`MAX_FILES` or the total
+    without any checkpoint, a single file is over the limit, or a name is one a call cannot bring back."""
     limit = split_mib * 2**20
     folders = [out / n for n in [*names, "logs"] if (out / n).is_dir()]
     bad = [d.name for d in folders if set(d.name) - NAME_CHARS]
     if bad:
         raise RuntimeError(f"job names {bad}: letters, digits, '_' and '-' only (a call brings back no other)")
+    dropped = _fit_total(out, folders, total_mib * 2**20)
+    if dropped:
+        print(f"device_plan: left behind (over the call's total): {dropped}", file=sys.stderr)
     large = {d: _split_out(d, limit) for d in folders}
     count = len(folders) + sum(len(v) for v in large.values())
     if count > MAX_FILES:
@@ -178,6 +185,35 @@ def pack(out: Path, names: list[str], split_mib: float = 15.0) -> list[str]:
         shutil.rmtree(d)
         made.append(f"{d.name}.tar")
     return sorted(made)
+
+
+def _size(folder: Path) -> int:
+    return sum(f.stat().st_size + 1024 for f in folder.rglob("*") if f.is_file()) + 10240  # + tar headers
+
+
+def _fit_total(out: Path, folders: list[Path], limit: float) -> list[str]:
+    """Remove whole ``checkpoint/`` folders, the largest first, until every folder together fits ``limit``
+    bytes; the names removed, also written to ``out/logs/dropped.json``. Raises (nothing removed) if even
+    without any checkpoint it would not fit."""
+    total = sum(_size(d) for d in folders)
+    ckpts = sorted((d / "checkpoint" for d in folders if (d / "checkpoint").is_dir()), key=_size, reverse=True)
+    if total - sum(_size(c) for c in ckpts) > limit:
+        raise RuntimeError(f"{total / 2**20:.1f} MiB to bring back, over {limit / 2**20:.0f} MiB even without "
+                           f"the resume checkpoints")
+    dropped = []
+    for c in ckpts:
+        if total <= limit:
+            break
+        total -= _size(c)
+        shutil.rmtree(c)
+        dropped.append(str(c.relative_to(out)))
+    if dropped:
+        (out / "logs").mkdir(exist_ok=True)
+        (out / "logs" / "dropped.json").write_text(json.dumps(
+            {"dropped": dropped, "why": f"the call brings back {MAX_TOTAL_MIB} MiB in all"}, indent=1))
+        if out / "logs" not in folders:
+            folders.append(out / "logs")
+    return dropped
 
 
 def _split_out(folder: Path, limit: float) -> list[Path]:
