@@ -55,7 +55,7 @@ def test_pack_refuses_more_files_than_a_call_brings_back(tmp_path):
     assert (back / "perc" / "checkpoint" / "model.pt").read_bytes() == b"w" * 600_000
 
 
-def test_pack_leaves_resume_checkpoints_behind_before_any_model(tmp_path):
+def test_pack_leaves_resume_checkpoints_behind_before_any_model(tmp_path, monkeypatch):
     """A call brings back 64 MiB in all; past it the call of 2026-12-22 lost one job's tar (its model with it).
     Now whole checkpoints go first, the largest first, and the exported models always come back."""
     for name, ckpt in (("a", 500_000), ("b", 300_000)):
@@ -76,6 +76,36 @@ def test_pack_leaves_resume_checkpoints_behind_before_any_model(tmp_path):
     with pytest.raises(RuntimeError, match="even without"):
         dp.pack(tmp_path, ["c", "d"], split_mib=1, total_mib=1.0)
     assert (tmp_path / "c" / "checkpoint" / "x.pt").exists()
+    # a policy chunk's one-file checkpoint over the file limit (an End-to-End student's, of 2026-12-22, stopped
+    # the whole packing): left behind, the rest packed
+    (tmp_path / "e").mkdir()
+    (tmp_path / "e" / "checkpoint.pt").write_bytes(b"k" * 300_000)
+    (tmp_path / "e" / "policy.pt").write_bytes(b"p" * 1000)
+    monkeypatch.setattr(dp, "MAX_FILE_MIB", 0.25)
+    assert "e.tar" in dp.pack(tmp_path, ["e"], split_mib=1, total_mib=10)
+    assert not (tmp_path / "e.1.tar").exists()
+
+
+def test_jobs_wait_for_gpu_memory_and_get_the_minutes_left(tmp_path):
+    """Two 50 GB jobs on an 80 GB card run one after the other (a 10 GB one, next in the plan, beside the first;
+    jobs start in plan order), the second with
+    the minutes left when it starts; a stand-in interpreter plays device_chunk (sleeps, writes its folder)."""
+    fake = tmp_path / "fake-python"
+    fake.write_text("#!/bin/sh\nout=''; prev=''; for a in \"$@\"; do [ \"$prev\" = --out ] && out=$a; prev=$a; done\n"
+                    "mkdir -p \"$out\"; echo \"$@\" > \"$out/args\"; sleep 2\n")
+    fake.chmod(0o755)
+    plan = [dp.Job("a", ("policy",), reserve_s=5, min_minutes=0.01, gpu_gb=50),
+            dp.Job("c", ("eval",), gpu_gb=10),
+            dp.Job("b", ("policy",), reserve_s=5, min_minutes=0.01, gpu_gb=50)]
+    summary = dp.run(plan, budget_s=60, out=tmp_path / "out", margin_s=5, python=str(fake), gpu_gb=80)
+    jobs = summary["jobs"]
+    assert summary["gpu_gb"] == 80 and all(jobs[n]["rc"] == 0 for n in "abc"), summary
+    assert jobs["a"]["started_at_s"] < 1 and jobs["c"]["started_at_s"] < 1  # c fits beside a
+    assert jobs["b"]["started_at_s"] >= 2  # only after a ended
+    assert jobs["b"]["minutes"] < jobs["a"]["minutes"] == round((60 - 5 - 5) / 60, 2)
+    back = tmp_path / "back"
+    dp.unpack(tmp_path / "out", back)
+    assert "--minutes" in (back / "b" / "args").read_text() and "--minutes" not in (back / "c" / "args").read_text()
 
 
 @pytest.mark.slow

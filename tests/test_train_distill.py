@@ -269,6 +269,15 @@ def test_end_to_end_student_learns_its_own_network_and_exports_the_pair(tmp_path
     d.train_iteration()
     assert not all(torch.equal(a, b) for a, b in zip(before, d.perception.encoder.parameters()))  # it learnt
     distill(cfg, progress=False)
+    # the checkpoint in four files, each under what one device call brings back (in one, 23 MB: 2026-12-22)
+    parts = [tmp_path / "e2e" / f"checkpoint{n}.pt" for n in ("", "-e2e", "-e2e-exp_avg", "-e2e-exp_avg_sq")]
+    assert all(p.stat().st_size < 12 * 2**20 for p in parts), [p.stat().st_size for p in parts]
+    saved = Distiller(cfg)
+    saved.load(parts[0])  # every parameter's Adam moments come back, the network's from the second file
+    ck, part = (torch.load(p, weights_only=False) for p in parts[:2])
+    assert part["steps"] and len(saved.opt.state) == len(ck["opt"]["state"]) + len(part["steps"])
+    assert not all(torch.equal(a, b) for a, b in zip(saved.perception.state_dict().values(),
+                                                     Distiller(cfg).perception.state_dict().values()))
     distill(DistillConfig(**{**cfg.__dict__, "iterations": 2}), progress=False)  # resumes network and all
     net, ninfo = load_model(tmp_path / "e2e" / "perception.pt")
     actor, info = load_policy(tmp_path / "e2e" / "policy.pt")

@@ -7,9 +7,12 @@ A device call is started at a cost of minutes, may be cut short by the session's
 most 8 files of < 16 MiB each. One chunk (``device_chunk``) at a time leaves most of an H100 idle: the teacher's
 rollouts and the batched evaluator are launch-bound. So a plan names several ``device_chunk`` commands, each with
 the seconds it needs after its training budget (``reserve_s``: start-up, compilation, export, evaluation rows),
-and this runs them at once:
+and this runs them at once, as many as the card's memory holds:
 - every job's training minutes are the call's budget less its reserve, so the whole plan ends inside the call
   whatever budget is left when the machine comes (``--budget-s``); a job whose reserve does not fit is skipped;
+- a job may name its peak GPU memory (``gpu_gb``): jobs start in plan order while the running ones' sum fits the
+  card (an H100's 80 GB held three 22 GB students and a 12 GB one of 2026-12-22 only until the fourth ran out of
+  memory); one that does not fit waits for a running job to end and gets the minutes then left;
 - every job is killed ``margin_s`` before the budget ends, so the packing always runs;
 - each job's folder comes back as one tar under ``--split-mib``, its largest files beside it, one tar each
   (``<name>.1.tar``, ...), until the rest fits (a perception checkpoint's two weight files), its log in
@@ -19,7 +22,7 @@ and this runs them at once:
 A plan (JSON)::
 
     {"jobs": [
-      {"name": "perc", "reserve_s": 120,
+      {"name": "perc", "reserve_s": 120, "gpu_gb": 20,
        "args": ["perception", "--resume", "models/candidates/resume/perception-s3",
                 "--set", "{\\"camera_stride\\": 1.5}"]},
       {"name": "shipped", "reserve_s": 0, "args": ["eval", "--policy", "models/policy.pt", ...]}
@@ -60,6 +63,8 @@ class Job:
     """seconds the job needs besides its training minutes (start-up, compilation, export, evaluation)"""
     min_minutes: float = 0.5
     """below this training budget the job is skipped (an eval job: never)"""
+    gpu_gb: float = 0.0
+    """its peak GPU memory [GB] (the logs' ``peak_gpu_GB``): jobs run at once only while their sum fits the card"""
 
     @property
     def trains(self) -> bool:
@@ -70,7 +75,8 @@ def load_plan(path: Path) -> list[Job]:
     """The plan's jobs, checked: names that survive the trip back, unique, and device_chunk's own commands."""
     raw = json.loads(Path(path).read_text())
     jobs = [Job(name=j["name"], args=tuple(j["args"]), reserve_s=float(j.get("reserve_s", 0.0)),
-                min_minutes=float(j.get("min_minutes", 0.5))) for j in raw["jobs"]]
+                min_minutes=float(j.get("min_minutes", 0.5)), gpu_gb=float(j.get("gpu_gb", 0.0)))
+            for j in raw["jobs"]]
     names = [j.name for j in jobs]
     for j in jobs:
         if not j.name or set(j.name) - NAME_CHARS or j.name == "logs":
@@ -94,46 +100,81 @@ def minutes_for(job: Job, budget_s: float, margin_s: float) -> float | None:
     return round(m, 2) if m >= job.min_minutes else None
 
 
+def gpu_memory_gb() -> float:
+    """The first GPU's memory [GB] by nvidia-smi; infinite where there is none (the CPU: no limit to keep)."""
+    if shutil.which("nvidia-smi") is None:
+        return float("inf")
+    try:
+        mib = subprocess.run(["nvidia-smi", "--query-gpu=memory.total", "--format=csv,noheader,nounits"],
+                             capture_output=True, text=True, timeout=30, check=True).stdout.split()[0]
+        return float(mib) / 1024
+    except (subprocess.SubprocessError, OSError, IndexError, ValueError):
+        return float("inf")
+
+
 def run(jobs: list[Job], budget_s: float, out: Path, margin_s: float = 25.0, split_mib: float = 15.0,
-        python: str = sys.executable) -> dict:
-    """Start every job at once, wait (each killed ``margin_s`` before the budget ends), pack. The summary row."""
+        python: str = sys.executable, gpu_gb: float | None = None) -> dict:
+    """Start the jobs, in plan order, as many at once as the GPU's memory holds by their ``gpu_gb`` (a job that
+    would pass it waits for running ones to end, then gets the minutes left); wait (each killed ``margin_s``
+    before the budget ends); pack. The summary row."""
     t0 = time.monotonic()
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
-    procs, summary = {}, {"budget_s": budget_s, "jobs": {}}
+    capacity = gpu_memory_gb() if gpu_gb is None else gpu_gb
+    summary = {"budget_s": budget_s, "gpu_gb": None if capacity == float("inf") else round(capacity, 1),
+               "jobs": {}}
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     smi = _gpu_monitor(logs)
-    for job in jobs:
-        minutes = minutes_for(job, budget_s, margin_s)
+    deadline = t0 + budget_s - margin_s
+    pending, running = list(jobs), {}
+
+    def start(job: Job) -> None:
+        now = time.monotonic() - t0
+        minutes = minutes_for(job, budget_s - now, margin_s)
         if minutes is None:
             summary["jobs"][job.name] = {"skipped": f"reserve {job.reserve_s:g} s leaves under "
-                                                    f"{job.min_minutes:g} min of {budget_s:g} s"}
-            continue
+                                                    f"{job.min_minutes:g} min of the {budget_s - now:.0f} s left"}
+            return
         cmd = [python, "-m", "cobotguard_train.device_chunk", *job.args, "--out", str(out / job.name)]
         if job.trains:
             cmd += ["--minutes", str(minutes)]
         log = open(logs / f"{job.name}.log", "w")
         log.write(" ".join(cmd) + "\n")
         log.flush()
-        procs[job.name] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log)
-        summary["jobs"][job.name] = {"minutes": minutes}
-    deadline = t0 + budget_s - margin_s
-    for name, (p, log) in procs.items():
-        try:
-            rc = p.wait(timeout=max(0.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            p.kill()
-            rc = p.wait()
-            summary["jobs"][name]["killed_at_s"] = round(time.monotonic() - t0, 1)
-        log.close()
-        summary["jobs"][name].update(rc=rc, wall_s=round(time.monotonic() - t0, 1))
+        running[job.name] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log, job)
+        summary["jobs"][job.name] = {"minutes": minutes, "started_at_s": round(now, 1)}
+
+    while pending or running:
+        while pending:  # in plan order: a job never waits behind a later one
+            used = sum(j.gpu_gb for _, _, j in running.values())
+            if running and used + pending[0].gpu_gb > capacity:
+                break
+            start(pending.pop(0))
+        late = time.monotonic() >= deadline
+        for name, (p, log, _) in list(running.items()):
+            rc = p.poll()
+            if rc is None and late:
+                p.kill()
+                rc = p.wait()
+                summary["jobs"][name]["killed_at_s"] = round(time.monotonic() - t0, 1)
+            if rc is not None:
+                log.close()
+                summary["jobs"][name].update(rc=rc, wall_s=round(time.monotonic() - t0, 1))
+                del running[name]
+        if late:
+            for job in pending:
+                summary["jobs"][job.name] = {"skipped": "the budget ended before the GPU had room for it"}
+            pending = []
+        if running:
+            time.sleep(0.5)
     if smi is not None:
         smi.terminate()
     summary["run_wall_s"] = round(time.monotonic() - t0, 1)
-    for name in procs:  # the end of each log, for the call's own output (the logs travel packed)
-        lines = (logs / f"{name}.log").read_text(errors="replace").splitlines()
-        summary["jobs"][name]["tail"] = [x[:400] for x in lines[-4:]]
+    for name, row in summary["jobs"].items():  # the end of each log, for the call's own output
+        if "rc" in row:
+            lines = (logs / f"{name}.log").read_text(errors="replace").splitlines()
+            row["tail"] = [x[:400] for x in lines[-4:]]
     (logs / "plan_summary.json").write_text(json.dumps(summary, indent=1))
     try:
         summary["files"] = pack(out, [j.name for j in jobs], split_mib=split_mib)
@@ -187,30 +228,34 @@ def pack(out: Path, names: list[str], split_mib: float = 15.0, total_mib: float 
     return sorted(made)
 
 
-def _size(folder: Path) -> int:
-    return sum(f.stat().st_size + 1024 for f in folder.rglob("*") if f.is_file()) + 10240  # + tar headers
+def _size(path: Path) -> int:
+    files = [path] if path.is_file() else [f for f in path.rglob("*") if f.is_file()]
+    return sum(f.stat().st_size + 1024 for f in files) + 10240  # + tar headers
 
 
 def _fit_total(out: Path, folders: list[Path], limit: float) -> list[str]:
-    """Remove whole ``checkpoint/`` folders, the largest first, until every folder together fits ``limit``
-    bytes; the names removed, also written to ``out/logs/dropped.json``. Raises (nothing removed) if even
-    without any checkpoint it would not fit."""
+    """Remove whole resume checkpoints (a ``checkpoint/`` folder, a ``checkpoint*.pt``): every one over the file
+    limit (it cannot come back), then the largest first until every folder together fits ``limit`` bytes.
+    The names removed, also written to ``out/logs/dropped.json``. Raises (nothing removed) if even without any
+    checkpoint it would not fit."""
     total = sum(_size(d) for d in folders)
-    ckpts = sorted((d / "checkpoint" for d in folders if (d / "checkpoint").is_dir()), key=_size, reverse=True)
+    ckpts = [c for d in folders for c in [d / "checkpoint", *d.glob("checkpoint*.pt")] if c.exists()]
     if total - sum(_size(c) for c in ckpts) > limit:
         raise RuntimeError(f"{total / 2**20:.1f} MiB to bring back, over {limit / 2**20:.0f} MiB even without "
                            f"the resume checkpoints")
+    too_big = [c for c in ckpts if c.is_file() and c.stat().st_size > MAX_FILE_MIB * 2**20]
     dropped = []
-    for c in ckpts:
-        if total <= limit:
+    for c in too_big + sorted(set(ckpts) - set(too_big), key=_size, reverse=True):
+        if total <= limit and c not in too_big:
             break
         total -= _size(c)
-        shutil.rmtree(c)
+        shutil.rmtree(c) if c.is_dir() else c.unlink()
         dropped.append(str(c.relative_to(out)))
     if dropped:
         (out / "logs").mkdir(exist_ok=True)
         (out / "logs" / "dropped.json").write_text(json.dumps(
-            {"dropped": dropped, "why": f"the call brings back {MAX_TOTAL_MIB} MiB in all"}, indent=1))
+            {"dropped": dropped, "why": f"a call brings back {MAX_FILE_MIB} MiB a file, {MAX_TOTAL_MIB} MiB in all"},
+            indent=1))
         if out / "logs" not in folders:
             folders.append(out / "logs")
     return dropped
@@ -248,6 +293,8 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--budget-s", type=float, required=True, help="seconds this call may run (all jobs included)")
     r.add_argument("--out", type=Path, required=True)
     r.add_argument("--margin-s", type=float, default=25.0, help="kill the jobs this long before the budget ends")
+    r.add_argument("--gpu-gb", type=float, default=None,
+                   help="the GPU memory the jobs' gpu_gb must fit [GB] (default: the card's, by nvidia-smi)")
     r.add_argument("--split-mib", type=float, default=15.0,
                    help="the size of a tar [MiB]; a folder's largest files come beside it until the rest fits")
     u = sub.add_parser("unpack", help="restore the job folders from a call's files")
@@ -262,7 +309,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, KeyError, json.JSONDecodeError) as exc:
         print(f"device_plan: bad plan {a.plan}: {exc}", file=sys.stderr)
         return 2
-    summary = run(jobs, a.budget_s, a.out, margin_s=a.margin_s, split_mib=a.split_mib)
+    summary = run(jobs, a.budget_s, a.out, margin_s=a.margin_s, split_mib=a.split_mib, gpu_gb=a.gpu_gb)
     for name, row in summary["jobs"].items():
         tail = row.pop("tail", [])
         print(f"== {name}: {row}")

@@ -94,7 +94,7 @@ class PerceptionTrainConfig:
     compile_sim: bool = True
     """on CUDA, route the camera's ray tests through torch.compile (2.7x the simulator's speed at 4096 envs,
     docs/training_sim.md); ignored on the CPU"""
-    compile_arm: bool = False
+    compile_arm: bool = True
     """on CUDA, also compile the tick's fixed-shape part (``sim.env.use_compiled``; docs/training_sim.md)"""
     checkpoint_every: int = 100
     budget_min: float = 0.0

@@ -79,7 +79,7 @@ class DistillConfig:
     seed: int = 0
     device: str = "auto"
     compile_sim: bool = True
-    compile_arm: bool = False
+    compile_arm: bool = True
     """on CUDA, also compile the tick's fixed-shape part (``sim.env.use_compiled``; docs/training_sim.md)"""
     checkpoint_every: int = 25
     budget_min: float = 0.0
@@ -163,17 +163,38 @@ class Distiller:
 
     # --------------------------------------------------------------------------------------- checkpoints
     def save(self, path: Path) -> None:
-        extra = {"perception": self.perception.state_dict()} if self.e2e else {}
-        save_checkpoint(path, {"student": self.student.state_dict(), "opt": self.opt.state_dict(), **extra,
+        """``path`` (the student, its optimizer, the counters); an End-to-End student's network in
+        ``checkpoint-e2e.pt`` beside it and its two Adam moments in one file each, so that every file stays under
+        the 16 MiB one device call brings back (in one file they were 23 MB, which the call of 2026-12-22 could
+        not bring back)."""
+        opt = self.opt.state_dict()
+        n_student = len(opt["param_groups"][0]["params"]) - (len(list(self.perception.parameters())) if self.e2e
+                                                              else 0)
+        mine = {k: v for k, v in opt["state"].items() if k < n_student}
+        save_checkpoint(path, {"student": self.student.state_dict(), "opt": {**opt, "state": mine},
                                "iteration": self.iteration, "env_steps": self.env_steps,
                                "config": json.loads(json.dumps(asdict(self.cfg), default=str))})
+        if self.e2e:
+            theirs = {k: v for k, v in opt["state"].items() if k >= n_student}
+            save_checkpoint(_e2e_part(path), {"perception": self.perception.state_dict(),
+                                              "iteration": self.iteration,
+                                              "steps": {k: v["step"] for k, v in theirs.items()}})
+            for m in _MOMENTS:
+                save_checkpoint(_e2e_part(path, m), {k: v[m] for k, v in theirs.items()})
 
     def load(self, path: Path) -> None:
         ck = load_checkpoint(path, map_location=self.device, weights_only=False)
         self.student.load_state_dict(ck["student"])
+        opt = ck["opt"]
         if self.e2e:
-            self.perception.load_state_dict(ck["perception"])
-        self.opt.load_state_dict(ck["opt"])
+            part = load_checkpoint(_e2e_part(path), map_location=self.device, weights_only=False)
+            if part["iteration"] != ck["iteration"]:
+                raise ValueError(f"{_e2e_part(path)}: iteration {part['iteration']}, {path}: {ck['iteration']}")
+            self.perception.load_state_dict(part["perception"])
+            moments = {m: load_checkpoint(_e2e_part(path, m), map_location=self.device) for m in _MOMENTS}
+            theirs = {k: {"step": step, **{m: moments[m][k] for m in _MOMENTS}} for k, step in part["steps"].items()}
+            opt = {**opt, "state": {**opt["state"], **theirs}}
+        self.opt.load_state_dict(opt)
         self.iteration, self.env_steps = ck["iteration"], ck["env_steps"]
         self.gen.manual_seed(self.cfg.seed + self.iteration)
 
@@ -265,6 +286,14 @@ class Distiller:
             info = {**info, "perception": str(net), "perception_sha256": file_sha256(net)}
         save_policy(path, self.student.cpu(), info)
         self.student.to(self.device)
+
+
+_MOMENTS = ("exp_avg", "exp_avg_sq")
+
+
+def _e2e_part(path: Path, moment: str = "") -> Path:
+    """An End-to-End checkpoint's other files: ``checkpoint-e2e.pt``, ``checkpoint-e2e-exp_avg.pt``, ..."""
+    return path.with_name(f"{path.stem}-e2e{'-' + moment if moment else ''}{path.suffix}")
 
 
 def distill(cfg: DistillConfig, progress: bool = True) -> dict:

@@ -105,7 +105,7 @@ class PolicyTrainConfig:
     device: str = "auto"
     compile_sim: bool = True
     """on CUDA, route the camera's ray tests through torch.compile (docs/training_sim.md); ignored on the CPU"""
-    compile_arm: bool = False
+    compile_arm: bool = True
     """on CUDA, also compile the tick's fixed-shape part (``sim.env.use_compiled``; docs/training_sim.md)"""
     checkpoint_every: int = 50
     budget_min: float = 0.0
