@@ -160,3 +160,18 @@ def test_a_job_past_the_budget_is_killed_and_the_rest_still_comes_back(tmp_path)
     summary = json.loads((tmp_path / "back" / "logs" / "plan_summary.json").read_text())
     assert summary["jobs"]["slow"]["killed_at_s"] < 15 and summary["jobs"]["slow"]["rc"] != 0
     assert sys.executable in (tmp_path / "back" / "logs" / "slow.log").read_text().splitlines()[0]
+
+
+def test_the_queued_plans_load_and_name_files_that_are_in_the_tree():
+    """Every plan in training/device_plans is one load_plan accepts; those still to run (no "ran") name only model
+    files and folders the tree holds, so that a device call does not start for a job that cannot."""
+    from pathlib import Path
+
+    plans = sorted(Path("training/device_plans").glob("*.json"))
+    assert plans
+    for path in plans:
+        jobs = dp.load_plan(path)
+        if "ran" in json.loads(path.read_text()):
+            continue
+        missing = [a for j in jobs for a in j.args if a.startswith(("models/", "runs/")) and not Path(a).exists()]
+        assert not missing, f"{path.name}: {missing}"

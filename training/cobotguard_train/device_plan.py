@@ -22,9 +22,9 @@ and this runs them at once, as many as the card's memory holds:
 A plan (JSON)::
 
     {"jobs": [
-      {"name": "perc", "reserve_s": 120, "gpu_gb": 20,
-       "args": ["perception", "--resume", "models/candidates/resume/perception-s3",
-                "--set", "{\\"camera_stride\\": 1.5}"]},
+      {"name": "teacher", "reserve_s": 60, "gpu_gb": 4,
+       "args": ["policy", "--resume", "models/candidates/resume/teacher",
+                "--set", "{\\"num_envs\\": 4096}"]},
       {"name": "shipped", "reserve_s": 0, "args": ["eval", "--policy", "models/policy.pt", ...]}
     ]}
 
