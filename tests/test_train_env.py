@@ -281,3 +281,43 @@ def test_the_policy_trains_with_the_camera_of_its_perception_model():
     assert task_for(TASKS["default"], {}).camera.latency_steps == 0  # model files from before the option
     with pytest.raises(ValueError, match="camera_latency"):
         PerceptionTrainConfig(camera_period=3, camera_latency=3)
+
+
+def test_a_tick_reads_back_from_the_device_only_where_it_must():
+    """On a GPU every value a tick reads back to Python (``.item()``, ``bool(t.any())``, ``nonzero``) stalls the
+    launch queue until the device catches up. A tick without resets reads back only whether a target is due, the
+    camera's phase from the clock (a CPU tensor: no device round trip) and whether an env ended; the sensor model
+    reads none (its per-env noise is applied whatever its values, a zero std or rate changing nothing)."""
+    from cobotguard_train.sim import camera as cam
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class Reads(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.calls: list[tuple[str, torch.device]] = []
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            name = str(func)
+            if name in ("aten._local_scalar_dense.default", "aten.nonzero.default", "aten.is_nonzero.default"):
+                self.calls.append((name, args[0].dtype))
+            return func(*args, **(kwargs or {}))
+
+    sim = BatchedSim(TASKS["default"], 8, "cpu", reset_pool=8)
+    g = torch.Generator().manual_seed(0)
+    s = sim.reset(g)
+    assert s.clock.device.type == "cpu"
+    a = torch.zeros(8, sim.kin.dof)
+    s = sim.step(s, a, g)
+    steps = 6  # two camera frames at period 3, no episode ends
+    with Reads() as r:
+        for _ in range(steps):
+            s = sim.step(s, a, g)
+    assert not bool(s.done.any()) and s.clock.device.type == "cpu"
+    bools = [c for c in r.calls if c[1] == torch.bool]
+    clock = [c for c in r.calls if c[1] == torch.long]
+    assert len(bools) == 2 * steps and len(clock) == steps and len(r.calls) == 3 * steps, r.calls
+    depth = torch.full((8, 4, 5), 1.0)
+    with Reads() as r:
+        out = cam.sensor_effects(depth, sim.camera, s.cam_noise, 0.001, g)
+        zero = cam.sensor_effects(depth, sim.camera, cam.SensorNoise(*(torch.zeros(8),) * 3), 0.001, g)
+    assert not r.calls and out.shape == depth.shape and torch.equal(zero, depth)

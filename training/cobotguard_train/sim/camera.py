@@ -223,15 +223,18 @@ def sensor_effects(depth: torch.Tensor, camera: Camera, noise: SensorNoise, quan
     def per_env(x) -> torch.Tensor:
         return torch.as_tensor(x, device=depth.device, dtype=depth.dtype).reshape(-1, 1, 1)
 
+    def on(*xs) -> bool:  # per-env tensors: always applied (a zero std or rate changes nothing), no device sync
+        return any(isinstance(x, torch.Tensor) or x > 0 for x in xs)
+
     base, quad, dropout = (per_env(x) for x in noise)
     z = depth
-    if bool((base > 0).any() or (quad > 0).any()):
+    if on(noise[0], noise[1]):
         sigma = base + quad * z.clamp_max(camera.max_range_m) ** 2
         z = z + sigma * torch.randn(z.shape, generator=gen, device=z.device)
     if quantum_m > 0:
         z = torch.round(z / quantum_m) * quantum_m
     valid = (depth >= camera.min_range_m) & (z <= camera.max_range_m) & (z > 0)
-    if bool((dropout > 0).any()):
+    if on(noise[2]):
         valid &= torch.rand(z.shape, generator=gen, device=z.device) >= dropout
     return torch.where(valid, z, torch.zeros_like(z))
 

@@ -41,7 +41,7 @@ class State:
     q, qdot (E, dof) [rad, rad/s]; q_des_1, q_des_2 (E, dof): the safe joint commands of the last two steps;
     q_hist (E, 3, dof): measured joints of the last 3 steps, newest first; cmd_hist (E, D + 2, dof): safe commands,
     newest first (the arm acts on ``cmd_hist[delay]``); dyn: the episode's physics (mass scale, gains, delay);
-    target_vel (E, 3) [m/s]: the moving target's velocity (0 when static); clock (): control steps since reset;
+    target_vel (E, 3) [m/s]: the moving target's velocity (0 when static); clock (), a CPU tensor: steps since reset;
     tcp_pos (E, 3), tcp_R (E, 3, 3): T_base_tcp; tool_size, tool_offset (E, 3) [m, TCP frame]; tool_fill (E,);
     tool_corners (E, 8, 3) [base]; protective (E,) bool (else Engage); target_pos (E, 3), target_R (E, 3, 3);
     scene: obstacles; cam_pos (E, 3), cam_R (E, 3, 3): the true (jittered) camera pose; cam_noise: the episode's
@@ -293,7 +293,7 @@ class BatchedSim:
             occupancy=torch.empty(0), occluded=torch.empty(0),
             costs={k: zeros for k in _COST_KEYS}, rewards={k: zeros for k in _REWARD_KEYS},
             done=torch.zeros(n, device=self.device, dtype=torch.bool),
-            clock=torch.zeros((), device=self.device, dtype=torch.long),
+            clock=torch.zeros((), dtype=torch.long),  # on the CPU: read every tick, never a device sync
             cam_noise=cam.sample_noise(cfg.camera, n, gen, self.device),
         )
         return self.observe(state, T, gen)
