@@ -313,9 +313,26 @@ def test_a_tick_reads_back_from_the_device_only_where_it_must():
         for _ in range(steps):
             s = sim.step(s, a, g)
     assert not bool(s.done.any()) and s.clock.device.type == "cpu"
-    bools = [c for c in r.calls if c[1] == torch.bool]
-    clock = [c for c in r.calls if c[1] == torch.long]
-    assert len(bools) == 2 * steps and len(clock) == steps and len(r.calls) == 3 * steps, r.calls
+    due = [c for c in r.calls if c[0] == "aten._local_scalar_dense.default" and c[1] == torch.bool]
+    clock = [c for c in r.calls if c[0] == "aten._local_scalar_dense.default" and c[1] == torch.long]
+    ended = [c for c in r.calls if c[0] == "aten.nonzero.default"]
+    assert len(due) == len(clock) == len(ended) == steps and len(r.calls) == 3 * steps, r.calls
+    # as on CUDA: the targets drawn every tick and kept only where due; then the clock and the ended envs alone
+    for every in (False, True):
+        sim = BatchedSim(TASKS["default"], 8, "cpu", reset_pool=8)
+        sim.sample_targets_every_tick = every
+        g = torch.Generator().manual_seed(0)
+        hold, ticks = sim.cfg.target_hold_steps, 24
+        s = sim.reset(g).replace(t=hold - 1 - 3 * torch.arange(8))  # each env due once, at a tick of its own
+        before = s.target_pos.clone()
+        moved = []
+        with Reads() as r:
+            for _ in range(ticks):
+                prev, s = s.target_pos, sim.step(s, a, g, auto_reset=False)
+                moved.append((s.target_pos - prev).norm(dim=-1) > 0.01)  # a new target, not the moving one's step
+        assert len(r.calls) == (1 if every else 2) * ticks  # auto_reset off: no ended-envs read-back here
+        assert torch.equal(torch.stack(moved).sum(0), torch.ones(8, dtype=torch.long)), torch.stack(moved).sum(0)
+        assert ((s.target_pos - before).norm(dim=-1) > 0.01).all()
     depth = torch.full((8, 4, 5), 1.0)
     with Reads() as r:
         out = cam.sensor_effects(depth, sim.camera, s.cam_noise, 0.001, g)

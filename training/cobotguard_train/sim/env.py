@@ -182,6 +182,10 @@ class BatchedSim:
         if reset_pool < 0:
             raise ValueError(f"reset_pool must be >= 0, got {reset_pool}")
         self.reset_pool = reset_pool
+        self.sample_targets_every_tick = self.device.type == "cuda"
+        """draw the next targets of every env each tick, kept where one is due, instead of asking the device
+        whether one is due (a read-back that stalls a GPU's queue; at thousands of envs some env is due on
+        nearly every tick anyway, and the draw is for all envs either way)"""
         self._pool: State | None = None
         self._pool_next = 0
         self._arm = (torch.compile(self._arm_tick, dynamic=False, backend=_COMPILE["backend"],
@@ -320,7 +324,7 @@ class BatchedSim:
                             rewards=rewards, done=done, target_pos=target_pos, target_vel=target_vel,
                             clock=state.clock + 1)
         resample = (t % cfg.target_hold_steps == 0) & ~done
-        if bool(resample.any()):
+        if self.sample_targets_every_tick or bool(resample.any()):
             pos, R = self._sample_targets(scene, state.tool_size, state.tool_offset, gen)
             vel = self._sample_target_vel(E, gen)
             new = new.replace(target_pos=_where(resample, pos, new.target_pos),
@@ -374,9 +378,9 @@ class BatchedSim:
     def reset_done(self, state: State, gen: torch.Generator | None = None) -> State:
         """New episodes in the envs where ``state.done`` (only they are sampled and rendered); ``costs``,
         ``rewards`` and ``done`` of the ended transition are kept."""
-        if not bool(state.done.any()):
+        idx = state.done.nonzero().squeeze(-1)  # the one read-back of a tick that resets must make: how many
+        if idx.numel() == 0:
             return state
-        idx = state.done.nonzero().squeeze(-1)
         fresh = self._take_fresh(idx.shape[0], gen)
         merged = _put(state, idx, fresh, state.q.shape[0])
         return merged.replace(costs=state.costs, rewards=state.rewards, done=state.done, clock=state.clock)
