@@ -3,6 +3,7 @@ against the scene SDF, a toy teacher run, its refusal by the deployed loader, a 
 deployable student, the batched evaluator's teacher row, and the chunk driver resuming a distillation."""
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -288,3 +289,21 @@ def test_end_to_end_student_learns_its_own_network_and_exports_the_pair(tmp_path
                                  policy=str(tmp_path / "e2e" / "policy.pt"), critic_threshold=0.0, episode_s=0.2),
                  progress=False)
     assert r["episodes"] == 2
+
+
+def test_a_rollout_reads_back_only_the_ended_envs(read_backs):
+    """On a GPU a value read back to Python each step stalls the launch queue. A DAgger rollout (sim + camera +
+    perception + teacher + student; the policy trainer's loop shares its tally and step timer) reads back per
+    step only which envs ended (the resets' ``nonzero``) and the clock, a CPU tensor; the episode tally stays
+    on the device until the rollout's end. The targets are drawn as on CUDA (every tick, kept where due)."""
+    from cobotguard_train.policy.distill import DistillConfig, Distiller
+
+    cfg = DistillConfig(teacher=Path("models/candidates/policy-teacher-it616.pt"),
+                        perception=Path("models/perception.pt"), out_dir=Path("unused"), num_envs=4, steps_per_env=5,
+                        iterations=1, beta_iterations=2, device="cpu")
+    d = Distiller(cfg)
+    d.env.sim.sample_targets_every_tick = True
+    with read_backs() as r:
+        d.rollout()
+    assert sorted(r.calls) == sorted([("aten.nonzero.default", torch.bool),
+                                      ("aten._local_scalar_dense.default", torch.long)] * cfg.steps_per_env), r.calls

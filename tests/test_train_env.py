@@ -283,25 +283,14 @@ def test_the_policy_trains_with_the_camera_of_its_perception_model():
         PerceptionTrainConfig(camera_period=3, camera_latency=3)
 
 
-def test_a_tick_reads_back_from_the_device_only_where_it_must():
+def test_a_tick_reads_back_from_the_device_only_where_it_must(read_backs):
     """On a GPU every value a tick reads back to Python (``.item()``, ``bool(t.any())``, ``nonzero``) stalls the
     launch queue until the device catches up. A tick without resets reads back only whether a target is due, the
     camera's phase from the clock (a CPU tensor: no device round trip) and whether an env ended; the sensor model
     reads none (its per-env noise is applied whatever its values, a zero std or rate changing nothing)."""
     from cobotguard_train.sim import camera as cam
-    from torch.utils._python_dispatch import TorchDispatchMode
 
-    class Reads(TorchDispatchMode):
-        def __init__(self):
-            super().__init__()
-            self.calls: list[tuple[str, torch.device]] = []
-
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            name = str(func)
-            if name in ("aten._local_scalar_dense.default", "aten.nonzero.default", "aten.is_nonzero.default"):
-                self.calls.append((name, args[0].dtype))
-            return func(*args, **(kwargs or {}))
-
+    Reads = read_backs
     sim = BatchedSim(TASKS["default"], 8, "cpu", reset_pool=8)
     g = torch.Generator().manual_seed(0)
     s = sim.reset(g)

@@ -111,7 +111,10 @@ class BatchedOurs:
         through = raw | keep
         self.below = torch.where(keep, self.below + 1, torch.zeros_like(self.below))
         self.on = through
-        if bool(through.all()):
+        # RL only (threshold 0: V >= 0 always passes) needs no IK; otherwise, on CUDA, the IK runs for every env
+        # and is kept where the policy does not drive (asking whether any env needs it would stall the GPU's
+        # queue every tick); on the CPU, where asking costs nothing, it is skipped when no env needs it
+        if self.threshold <= 0 or (sim.device.type != "cuda" and bool(through.all())):
             q = q_pol
         else:
             p_step, R_step = self.nominal.intermediate_target(st.q_des_1, st.target_pos, st.target_R)

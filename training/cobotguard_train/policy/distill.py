@@ -37,7 +37,7 @@ from ..perception.representation import perception_proprio
 from ..sim.clearance import feature_scale
 from ..sim.config import TASKS
 from ..sim.env import use_compiled
-from .task import EpisodeTally, PolicyTask, check_run_sizes, task_for
+from .task import EpisodeTally, PolicyTask, StepTimer, check_run_sizes, task_for
 
 
 @dataclass(frozen=True)
@@ -210,7 +210,7 @@ class Distiller:
         beta = self.beta()
         obs_buf, label_buf, vox_buf, prop_buf = [], [], [], []
         tally = EpisodeTally()
-        t_sim = 0.0
+        timer = StepTimer(self.device)
         for _ in range(cfg.steps_per_env):
             obs = env.obs
             self.student.update_norm(obs)
@@ -225,15 +225,12 @@ class Distiller:
             if self.e2e:  # what the network read, to learn it again with gradients in the update
                 vox_buf.append(env.state.voxels)
                 prop_buf.append(perception_proprio(env.state))
-            t0 = time.perf_counter()
-            tr = env.step(u)
-            if self.device.type == "cuda":
-                torch.cuda.synchronize()
-            t_sim += time.perf_counter() - t0
+            with timer:  # the sim's share of the loop, on CUDA by events: no sync each step
+                tr = env.step(u)
             tally.add(tr)
         self.env_steps += cfg.steps_per_env * cfg.num_envs
         self._e2e_inputs = (torch.cat(vox_buf), torch.cat(prop_buf)) if self.e2e else None
-        return torch.cat(obs_buf), torch.cat(label_buf), {**tally.rates(), "sim_s": t_sim, "beta": beta}
+        return torch.cat(obs_buf), torch.cat(label_buf), {**tally.rates(), "sim_s": timer.total_s(), "beta": beta}
 
     def update(self, obs: torch.Tensor, labels: torch.Tensor) -> float:
         cfg = self.cfg

@@ -30,6 +30,7 @@ the executed action, which it was trained on.
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import torch
 from cobotguard.learn.perception import PerceptionNet
@@ -197,32 +198,59 @@ class PolicyTask:
 
 
 class EpisodeTally:
-    """The finished episodes of a rollout, from :meth:`PolicyTask.step`'s outcome masks: counts, then the curve
-    rows' rates (NaN when no episode ended)."""
+    """The finished episodes of a rollout, from :meth:`PolicyTask.step`'s outcome masks, summed on the device
+    (``sums``: episodes, successes, collisions, tool violations, return, final error): adding one step reads
+    nothing back, which on a GPU would stall the launch queue every tick; :meth:`rates` reads the sums once (the
+    curve rows' rates, NaN when no episode ended)."""
+
+    FIELDS = ("ended", "ep_success", "ep_collision", "ep_tool", "ep_return", "ep_final_error")
 
     def __init__(self) -> None:
-        self.episodes = self.success = self.collision = self.tool = 0
-        self.ret = self.final_error = 0.0
+        self.sums: torch.Tensor | None = None
 
     def add(self, tr: dict[str, torch.Tensor]) -> None:
-        n = int(tr["ended"].sum())
-        if n:
-            self.episodes += n
-            self.success += int(tr["ep_success"].sum())
-            self.collision += int(tr["ep_collision"].sum())
-            self.tool += int(tr["ep_tool"].sum())
-            self.ret += float(tr["ep_return"].sum())
-            self.final_error += float(tr["ep_final_error"].sum())
+        step = torch.stack([tr[k].sum(dtype=torch.float64) for k in self.FIELDS])
+        self.sums = step if self.sums is None else self.sums + step
 
     def rates(self) -> dict[str, float]:
-        n = self.episodes
+        n, success, collision, tool, ret, err = [0.0] * 6 if self.sums is None else self.sums.tolist()
 
         def rate(x: float) -> float:
             return x / n if n else float("nan")
 
-        return {"episodes": n, "success_rate": rate(self.success), "collision_episode_rate": rate(self.collision),
-                "tool_episode_rate": rate(self.tool), "episode_return": rate(self.ret),
-                "final_error_m": rate(self.final_error)}
+        return {"episodes": int(n), "success_rate": rate(success), "collision_episode_rate": rate(collision),
+                "tool_episode_rate": rate(tool), "episode_return": rate(ret), "final_error_m": rate(err)}
+
+
+class StepTimer:
+    """Seconds spent in a repeated section (the simulator's step in a rollout) without a device sync each time:
+    on CUDA a pair of events around each section, read once by :meth:`total_s` (stream time between them); on the
+    CPU the wall clock."""
+
+    def __init__(self, device: torch.device) -> None:
+        self.cuda = device.type == "cuda"
+        self.pairs: list = []
+        self.wall = 0.0
+
+    def __enter__(self) -> StepTimer:
+        if self.cuda:
+            self.pairs.append((torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)))
+            self.pairs[-1][0].record()
+        else:
+            self._t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.cuda:
+            self.pairs[-1][1].record()
+        else:
+            self.wall += time.perf_counter() - self._t0
+
+    def total_s(self) -> float:
+        if not self.cuda:
+            return self.wall
+        torch.cuda.synchronize()
+        return sum(a.elapsed_time(b) for a, b in self.pairs) / 1e3
 
 
 def check_run_sizes(cfg, min_iterations: int = 1) -> None:

@@ -35,7 +35,7 @@ from ..distributed import setup, world_size, wrap
 from ..sim.config import TASKS
 from ..sim.env import use_compiled
 from .algorithm import adapt_lr, gae, gaussian_kl, p3o_loss
-from .task import COSTS, EpisodeTally, PolicyTask, check_run_sizes, privileged_feature_dim, task_for
+from .task import COSTS, EpisodeTally, PolicyTask, StepTimer, check_run_sizes, privileged_feature_dim, task_for
 
 
 @dataclass(frozen=True)
@@ -242,7 +242,7 @@ class PolicyTrainer:
         keys = ("obs", "critic_obs", "u", "log_prob", "mu", "value", "cost_value", "reward", "costs", "done")
         buf: dict[str, list] = {k: [] for k in keys + (("u_nominal",) if bc else ())}
         tally = EpisodeTally()
-        t_sim = 0.0
+        timer = StepTimer(self.device)
         cost_sum = torch.zeros(len(COSTS), device=self.device)
         std = ac.std(cfg.min_std, cfg.max_std)
         for _ in range(T):
@@ -255,11 +255,8 @@ class PolicyTrainer:
             value, cost_value = ac.values(cobs)
             if bc:
                 buf["u_nominal"].append(env.nominal_u())
-            t0 = time.perf_counter()
-            tr = env.step(u)
-            if self.device.type == "cuda":
-                torch.cuda.synchronize()
-            t_sim += time.perf_counter() - t0
+            with timer:  # the sim's share of the loop, on CUDA by events: no sync each step
+                tr = env.step(u)
             # Episodes end by time-out only: bootstrap them with the value of the last state (rsl_rl's rule).
             cost_sum += tr["costs"].mean(0)
             to = tr["done"].float()
@@ -277,13 +274,10 @@ class PolicyTrainer:
         self.env_steps += T * cfg.num_envs
         self._rollout_std = std
         if self.dist.enabled:  # the curves count every rank's episodes
-            totals = self.dist.sum(torch.tensor([tally.episodes, tally.success, tally.collision, tally.tool,
-                                                 tally.ret, tally.final_error], dtype=torch.float64,
-                                                device=self.device)).tolist()
-            tally.episodes, tally.success, tally.collision, tally.tool = (int(v) for v in totals[:4])
-            tally.ret, tally.final_error = totals[4:]
+            if tally.sums is not None:
+                tally.sums = self.dist.sum(tally.sums)
             cost_sum = self.dist.mean(cost_sum)
-        stats = {**tally.rates(), "sim_s": t_sim}
+        stats = {**tally.rates(), "sim_s": timer.total_s()}
         for i, name in enumerate(COSTS):
             stats[f"rate_{name}"] = cost_sum[i].item() / T
         return d, stats
