@@ -144,7 +144,7 @@ class BatchedEvalArgs:
     previous_action: str = "measured"
     """ours: the policy's previous-action input, as deployed (``PolicyCoreConfig.previous_action``): measured or own"""
     compile_sim: bool = True  # on CUDA, the camera's ray tests through torch.compile (ignored on the CPU)
-    compile_arm: bool = True  # on CUDA, also the tick's fixed-shape part (sim.env.use_compiled)
+    compile_arm: bool = False  # on CUDA, also the tick's fixed part: ~35 s to compile, ~10 ms a tick back
 
     def __post_init__(self) -> None:
         registry.spec(self.controller)
