@@ -102,3 +102,21 @@ def test_log3_matches_the_library(angle):
 def _rot(axis, a):
     K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
     return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
+
+
+def test_the_compiled_iteration_is_one_graph_and_solves_as_eager(cases):
+    """``BatchedNominal(compiled=True)``: one DLS iteration through torch.compile (``aot_eager`` here: it checks
+    the capture, as one graph, without inductor's minutes of code generation on two cores) gives the eager
+    solve's joints, as the law and as the refiner, over the random cases."""
+    import torch._dynamo
+
+    kin_t = TorchKinematics(dtype=torch.float64)
+    q_ref, p, R = _batched(kin_t, cases[1])
+    torch._dynamo.reset()
+    eager = BatchedNominal(kin_t, NominalConfig(), DT)
+    fused = BatchedNominal(kin_t, NominalConfig(), DT, compiled=True, backend="aot_eager")
+    fused._step = torch.compile(fused._iteration, dynamic=False, backend="aot_eager", fullgraph=True)  # one graph
+    for seed in (None, q_ref + 0.05):
+        a, b = eager(q_ref, p, R, seed=seed), fused(q_ref, p, R, seed=seed)
+        assert torch.allclose(a, b, atol=1e-9), (a - b).abs().max()
+        assert (a - q_ref).abs().max() > 1e-2  # it moved

@@ -145,6 +145,7 @@ class BatchedEvalArgs:
     """ours: the policy's previous-action input, as deployed (``PolicyCoreConfig.previous_action``): measured or own"""
     compile_sim: bool = True  # on CUDA, the camera's ray tests through torch.compile (ignored on the CPU)
     compile_arm: bool = False  # on CUDA, also the tick's fixed part: ~35 s to compile, ~10 ms a tick back
+    compile_nominal: bool = False  # on CUDA, the IK's DLS iteration compiled (bench/nominal_solve.py measures it)
 
     def __post_init__(self) -> None:
         registry.spec(self.controller)
@@ -225,7 +226,8 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
         # A controller without perception inputs needs no camera: the sim then skips rendering.
         render = bool(registry.spec(args.controller).needs) and models.get("perception", True) is not None
         sim = BatchedSim(task, n, device, render=render, labels=False)
-        nominal = BatchedNominal(sim.kin, dt_s=task.control_dt_s)
+        nominal = BatchedNominal(sim.kin, dt_s=task.control_dt_s,
+                                 compiled=args.compile_nominal and device.type == "cuda")
 
         if args.controller == "ours":
             controller = BatchedOurs(sim, models["perception"], models["policy"], nominal, args.critic_threshold,

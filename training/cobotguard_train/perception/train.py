@@ -96,6 +96,9 @@ class PerceptionTrainConfig:
     docs/training_sim.md); ignored on the CPU"""
     compile_arm: bool = True
     """on CUDA, also compile the tick's fixed-shape part (``sim.env.use_compiled``; docs/training_sim.md)"""
+    compile_nominal: bool = False
+    """on CUDA, the nominal law's DLS iteration through torch.compile (``BatchedNominal(compiled=True)``; it drives
+    every rollout tick here): off until ``bench/nominal_solve.py`` has measured it on a GPU"""
     checkpoint_every: int = 100
     budget_min: float = 0.0
     """stop (after a checkpoint) once this many wall-clock minutes have passed; 0 = no limit"""
@@ -166,7 +169,8 @@ class PerceptionTrainer:
         if cfg.compile_sim and self.device.type == "cuda":
             use_compiled(camera=True, arm=cfg.compile_arm)
         self.sim = BatchedSim(task, cfg.num_envs, self.device)
-        self.nominal = BatchedNominal(self.sim.kin, dt_s=self.sim.cfg.control_dt_s)
+        self.nominal = BatchedNominal(self.sim.kin, dt_s=self.sim.cfg.control_dt_s,
+                                      compiled=cfg.compile_nominal and self.device.type == "cuda")
         model_cfg = cfg.model
         if cfg.clearance_weight > 0:
             n_feat = privileged_feature_dim(self.sim.kin)

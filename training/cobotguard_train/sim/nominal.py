@@ -44,11 +44,16 @@ def log3(R: torch.Tensor) -> torch.Tensor:
 class BatchedNominal:
     """The nominal law on E envs at once (constant tensors only; no state)."""
 
-    def __init__(self, kin: TorchKinematics, cfg: NominalConfig | None = None, dt_s: float = 0.02):
+    def __init__(self, kin: TorchKinematics, cfg: NominalConfig | None = None, dt_s: float = 0.02,
+                 compiled: bool = False, backend: str = "inductor"):
+        """``compiled``: one DLS iteration (:meth:`_iteration`, about 150 small operators) through
+        ``torch.compile``, fused into a few kernels: a tick is up to ``solve_iters`` of them, launch-bound on a
+        GPU (``bench/nominal_solve.py`` measures it; off by default until it has)."""
         self.kin, self.cfg, self.dt_s = kin, cfg or NominalConfig(), dt_s
         margin = kin.robot.joint_limit_margin_rad
         self.lower = kin.q_lower + margin
         self.upper = kin.q_upper - margin
+        self._step = torch.compile(self._iteration, dynamic=False, backend=backend) if compiled else self._iteration
 
     def intermediate_target(self, q_ref: torch.Tensor, p_goal: torch.Tensor, R_goal: torch.Tensor):
         """(E, dof) previous command, goal (E, 3) and (E, 3, 3) -> this tick's pose: (E, 3), (E, 3, 3)."""
@@ -69,22 +74,25 @@ class BatchedNominal:
               iters: int | None = None) -> torch.Tensor:
         """Iterative DLS from ``seed`` (E, dof) to the poses (E, 3), (E, 3, 3) -> joints (E, dof)."""
         c = self.cfg
-        kin = self.kin
         q = seed.clamp(self.lower, self.upper)
-        eye = torch.eye(6, dtype=q.dtype, device=q.device)
         for _ in range(c.solve_iters if iters is None else iters):
-            T = kin.link_transforms(q)
-            T_tcp = T[:, -1]
-            e = torch.cat([p_step - T_tcp[:, :3, 3], log3(R_step @ T_tcp[:, :3, :3].transpose(-1, -2))], -1)
-            active = (e[:, :3].norm(dim=-1) > c.solve_tol_m) | (e[:, 3:].norm(dim=-1) > c.solve_tol_rad)
-            J = kin.jacobian(T)
-            lam2 = c.dls_damping + 1e-2 * (e * e).sum(-1)
-            A = J @ J.transpose(1, 2) + lam2[:, None, None] * eye
-            dq = (J.transpose(1, 2) @ torch.linalg.solve(A, e.unsqueeze(-1))).squeeze(-1)
-            big = dq.abs().amax(-1, keepdim=True)
-            dq = dq * torch.where(big > c.dls_max_step_rad, c.dls_max_step_rad / big.clamp_min(1e-12), 1.0)
-            q = torch.where(active.unsqueeze(-1), (q + dq).clamp(self.lower, self.upper), q)
+            q = self._step(q, p_step, R_step)
         return q
+
+    def _iteration(self, q: torch.Tensor, p_step: torch.Tensor, R_step: torch.Tensor) -> torch.Tensor:
+        """One DLS step toward the poses, only in the envs not yet within the tolerances."""
+        c, kin = self.cfg, self.kin
+        T = kin.link_transforms(q)
+        T_tcp = T[:, -1]
+        e = torch.cat([p_step - T_tcp[:, :3, 3], log3(R_step @ T_tcp[:, :3, :3].transpose(-1, -2))], -1)
+        active = (e[:, :3].norm(dim=-1) > c.solve_tol_m) | (e[:, 3:].norm(dim=-1) > c.solve_tol_rad)
+        J = kin.jacobian(T)
+        lam2 = c.dls_damping + 1e-2 * (e * e).sum(-1)
+        A = J @ J.transpose(1, 2) + lam2[:, None, None] * torch.eye(6, dtype=q.dtype, device=q.device)
+        dq = (J.transpose(1, 2) @ torch.linalg.solve(A, e.unsqueeze(-1))).squeeze(-1)
+        big = dq.abs().amax(-1, keepdim=True)
+        dq = dq * torch.where(big > c.dls_max_step_rad, c.dls_max_step_rad / big.clamp_min(1e-12), 1.0)
+        return torch.where(active.unsqueeze(-1), (q + dq).clamp(self.lower, self.upper), q)
 
     def __call__(self, q_ref: torch.Tensor, p_goal: torch.Tensor, R_goal: torch.Tensor,
                  seed: torch.Tensor | None = None, iters: int | None = None) -> torch.Tensor:
