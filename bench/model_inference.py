@@ -6,9 +6,10 @@ policy's, on one device, with the device synchronised around each call:
 
 Prints one JSON line: median / p99 / max in ms of ``perception_forward`` (``PerceptionNet(voxels, prev, proprio)``),
 ``perception_head_only`` (the split path the perception service runs, ``head(encode(...))``, both parts timed
-together) and ``policy_forward`` (the actor). Run it beside ``bench/mppi_timing.py`` in one command for MPPI's
-per-tick cost as a ratio to ours on the same card (docs/benchmarks.md, "Timing on a GPU"). The point cloud's
-voxelization (Warp) and the IK (Pinocchio) are not in it: neither travels to the GPU machine.
+together) and ``policy_forward`` (the actor); on CUDA also the peak GPU memory allocated. Run it beside
+``bench/mppi_timing.py`` in one command for MPPI's per-tick cost as a ratio to ours on the same card
+(docs/benchmarks.md, "Timing on a GPU"). The point cloud's voxelization (Warp) and the IK (Pinocchio) are not in
+it: neither travels to the GPU machine.
 """
 
 import json
@@ -49,6 +50,8 @@ def main(dev: str) -> dict:
          "perception_forward": timed(lambda: net(vox, prev, prop), dev),
          "perception_head_only": timed(lambda: net.head(net.encode(vox, prev), prop), dev),
          "policy_forward": timed(lambda: actor(obs), dev)}
+    if dev == "cuda":  # the issue's GPU memory column: what the two models need at batch 1
+        r["peak_gpu_mb"] = round(torch.cuda.max_memory_allocated() / 2**20, 1)
     print(json.dumps(r))
     return r
 
