@@ -16,37 +16,21 @@ from __future__ import annotations
 import argparse
 import collections
 import json
-import traceback
 from pathlib import Path
 
 import torch
-from torch.utils._python_dispatch import TorchDispatchMode
-
-READ_BACKS = ("aten._local_scalar_dense.default", "aten.nonzero.default", "aten.is_nonzero.default")
-ROOT = str(Path(__file__).resolve().parents[1]) + "/"
+from cobotguard_train.readbacks import ReadBacks
 
 
-class Sites(TorchDispatchMode):
-    """Read-back operators by the repository's innermost call site, and by the tensor's dtype."""
-
-    def __init__(self):
-        super().__init__()
-        self.hits: collections.Counter = collections.Counter()
-
-    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        if str(func) in READ_BACKS:
-            ours = [f for f in traceback.extract_stack() if f.filename.startswith(ROOT)
-                    and "/.venv/" not in f.filename and not f.filename.endswith(__file__)]
-            site = f"{ours[-1].filename[len(ROOT):]}:{ours[-1].lineno}" if ours else "?"
-            cpu = args[0].dim() == 0 and args[0].dtype == torch.long  # the sim's clock (a CPU tensor by design)
-            self.hits[(str(func).split(".")[1], site, cpu)] += 1
-        return func(*args, **(kwargs or {}))
+def _on_cpu(dtype: torch.dtype) -> bool:
+    """The sim's clock, the one long 0-d tensor read each tick, lives on the CPU by design: no device round trip."""
+    return dtype == torch.long
 
 
 def report(loop: str, hits: collections.Counter, ticks: int, **extra) -> dict:
-    sites = {f"{op} {site}" + (" (cpu_tensor)" if cpu else ""): round(n / ticks, 3)
-             for (op, site, cpu), n in hits.most_common()}
-    device = sum(n for (_, _, cpu), n in hits.items() if not cpu) / ticks
+    sites = {f"{op} {site}" + (" (cpu_tensor)" if _on_cpu(dtype) else ""): round(n / ticks, 3)
+             for (op, site, dtype), n in hits.most_common()}
+    device = sum(n for (_, _, dtype), n in hits.items() if not _on_cpu(dtype)) / ticks
     row = {"loop": loop, "ticks": ticks, "device_read_backs_per_tick": round(device, 3), **extra, "sites": sites}
     print(json.dumps(row))
     return row
@@ -62,10 +46,10 @@ def sim_tick(envs: int, ticks: int, every: bool) -> dict:
     s = sim.reset(g)
     a = torch.zeros(envs, sim.kin.dof)
     s = sim.step(s, a, g)
-    with Sites() as m:
+    with ReadBacks(sites=True) as m:
         for _ in range(ticks):
             s = sim.step(s, a, g)
-    return report("sim", m.hits, ticks, sample_targets_every_tick=every)
+    return report("sim", m.sites, ticks, sample_targets_every_tick=every)
 
 
 def distill_rollout(envs: int, ticks: int) -> dict:
@@ -76,9 +60,9 @@ def distill_rollout(envs: int, ticks: int) -> dict:
                         steps_per_env=ticks, iterations=1, beta_iterations=2, device="cpu")
     d = Distiller(cfg)
     d.env.sim.sample_targets_every_tick = True
-    with Sites() as m:
+    with ReadBacks(sites=True) as m:
         d.rollout()
-    return report("distill rollout", m.hits, ticks, sample_targets_every_tick=True)
+    return report("distill rollout", m.sites, ticks, sample_targets_every_tick=True)
 
 
 def eval_row(envs: int, ticks: int, threshold: float) -> dict:
@@ -95,13 +79,13 @@ def eval_row(envs: int, ticks: int, threshold: float) -> dict:
 
     env_mod.BatchedSim.__init__ = every_tick
     try:
-        with Sites() as m:
+        with ReadBacks(sites=True) as m:
             eb.evaluate(eb.BatchedEvalArgs(controller="ours", mode="protective", episodes=envs, batch=envs, seed=0,
                                            device="cpu", task="static", critic_threshold=threshold,
                                            episode_s=ticks * 0.02), progress=False)
     finally:
         env_mod.BatchedSim.__init__ = init
-    per_tick = collections.Counter({k: n for k, n in m.hits.items() if n >= ticks})  # set-up and summary left out
+    per_tick = collections.Counter({k: n for k, n in m.sites.items() if n >= ticks})  # set-up and summary left out
     return report("eval row", per_tick, ticks, critic_threshold=threshold,
                   note="the IK check is skipped only on the CPU; on CUDA the IK runs for every env without asking")
 

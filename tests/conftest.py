@@ -137,24 +137,10 @@ def put_json(session, key: str, obj) -> None:
     session.put(key, obj if isinstance(obj, (bytes, str)) else json.dumps(obj))
 
 
-READ_BACKS = ("aten._local_scalar_dense.default", "aten.nonzero.default", "aten.is_nonzero.default")
-
-
 @pytest.fixture
 def read_backs():
     """A context that records every operator that reads a tensor's value back to Python (``.item()``,
     ``bool(t.any())``, ``nonzero``: on a GPU each stalls the launch queue), as (operator, input dtype)."""
-    import torch
-    from torch.utils._python_dispatch import TorchDispatchMode
-
-    class ReadBacks(TorchDispatchMode):
-        def __init__(self):
-            super().__init__()
-            self.calls: list[tuple[str, torch.dtype]] = []
-
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            if str(func) in READ_BACKS:
-                self.calls.append((str(func), args[0].dtype))
-            return func(*args, **(kwargs or {}))
+    from cobotguard_train.readbacks import ReadBacks
 
     return ReadBacks

@@ -239,16 +239,16 @@ def _fit_total(out: Path, folders: list[Path], limit: float) -> list[str]:
     The names removed, also written to ``out/logs/dropped.json``. Raises (nothing removed) if even without any
     checkpoint it would not fit."""
     total = sum(_size(d) for d in folders)
-    ckpts = [c for d in folders for c in [d / "checkpoint", *d.glob("checkpoint*.pt")] if c.exists()]
-    if total - sum(_size(c) for c in ckpts) > limit:
+    size = {c: _size(c) for d in folders for c in [d / "checkpoint", *d.glob("checkpoint*.pt")] if c.exists()}
+    if total - sum(size.values()) > limit:
         raise RuntimeError(f"{total / 2**20:.1f} MiB to bring back, over {limit / 2**20:.0f} MiB even without "
                            f"the resume checkpoints")
-    too_big = [c for c in ckpts if c.is_file() and c.stat().st_size > MAX_FILE_MIB * 2**20]
+    too_big = [c for c in size if c.is_file() and c.stat().st_size > MAX_FILE_MIB * 2**20]
     dropped = []
-    for c in too_big + sorted(set(ckpts) - set(too_big), key=_size, reverse=True):
+    for c in too_big + sorted(set(size) - set(too_big), key=size.get, reverse=True):
         if total <= limit and c not in too_big:
             break
-        total -= _size(c)
+        total -= size[c]
         shutil.rmtree(c) if c.is_dir() else c.unlink()
         dropped.append(str(c.relative_to(out)))
     if dropped:

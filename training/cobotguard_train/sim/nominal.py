@@ -53,6 +53,7 @@ class BatchedNominal:
         margin = kin.robot.joint_limit_margin_rad
         self.lower = kin.q_lower + margin
         self.upper = kin.q_upper - margin
+        self._eye = torch.eye(6, dtype=self.lower.dtype, device=self.lower.device)
         self._step = torch.compile(self._iteration, dynamic=False, backend=backend) if compiled else self._iteration
 
     def intermediate_target(self, q_ref: torch.Tensor, p_goal: torch.Tensor, R_goal: torch.Tensor):
@@ -88,7 +89,7 @@ class BatchedNominal:
         active = (e[:, :3].norm(dim=-1) > c.solve_tol_m) | (e[:, 3:].norm(dim=-1) > c.solve_tol_rad)
         J = kin.jacobian(T)
         lam2 = c.dls_damping + 1e-2 * (e * e).sum(-1)
-        A = J @ J.transpose(1, 2) + lam2[:, None, None] * torch.eye(6, dtype=q.dtype, device=q.device)
+        A = J @ J.transpose(1, 2) + lam2[:, None, None] * self._eye
         dq = (J.transpose(1, 2) @ torch.linalg.solve(A, e.unsqueeze(-1))).squeeze(-1)
         big = dq.abs().amax(-1, keepdim=True)
         dq = dq * torch.where(big > c.dls_max_step_rad, c.dls_max_step_rad / big.clamp_min(1e-12), 1.0)
