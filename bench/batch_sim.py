@@ -57,19 +57,21 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def time_steps(sim: BatchedSim, steps: int, warmup: int, device: str) -> tuple[float, State]:
-    """Seconds per step of ``sim`` (after ``warmup`` steps) and the last state."""
+def time_steps(sim: BatchedSim, steps: int, warmup: int, device: str) -> tuple[float, State, float]:
+    """Seconds per step of ``sim`` (after ``warmup`` steps), the last state, and the seconds of the reset and the
+    warm-up steps (where torch.compile compiles)."""
     g = torch.Generator(device=device).manual_seed(0)
+    t0 = time.perf_counter()
     s = sim.reset(g)
     a = 0.02 * torch.randn(sim.num_envs, sim.kin.dof, device=device, generator=g)
     for _ in range(warmup):
         s = sim.step(s, a, g)
     _sync(device)
-    t0 = time.perf_counter()
+    t1 = time.perf_counter()
     for _ in range(steps):
         s = sim.step(s, a, g)
     _sync(device)
-    return (time.perf_counter() - t0) / steps, s
+    return (time.perf_counter() - t1) / steps, s, t1 - t0
 
 
 def main(cfg: BenchConfig) -> dict:
@@ -87,14 +89,14 @@ def main(cfg: BenchConfig) -> dict:
                      reset_pool=None if cfg.reset_pool < 0 else cfg.reset_pool)
     if cfg.safety_levels:
         sim.safety = BatchedSafetyFilter(sim.kin, task.control_dt_s, levels_per_pass=cfg.safety_levels)
-    sec, s = time_steps(sim, cfg.steps, cfg.warmup, cfg.device)
+    sec, s, warm_s = time_steps(sim, cfg.steps, cfg.warmup, cfg.device)
     res = {
         "num_envs": cfg.num_envs, "device": cfg.device, "task": cfg.task, "stride": cc.stride,
         "rays_per_env": sim.rays.height * sim.rays.width, "rays_cast_per_env": int(sim.rays.cast_index.numel()),
         "env_chunk": cc.env_chunk, "compile": cfg.compile, "compile_arm": cfg.compile_arm,
         "safety_levels": sim.safety.levels, "reset_pool": sim.reset_pool,
         "labels": sim.labels,
-        "threads": cfg.threads, "step_ms": 1e3 * sec, "env_steps_per_s": cfg.num_envs / sec,
+        "threads": cfg.threads, "warmup_s": warm_s, "step_ms": 1e3 * sec, "env_steps_per_s": cfg.num_envs / sec,
         "state_bytes_per_env": state_bytes(s) / cfg.num_envs,
     }
     if cfg.device.startswith("cuda"):
