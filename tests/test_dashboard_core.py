@@ -271,8 +271,13 @@ def test_event_log_alerts_on_rejections():
                    "message": "goal: unreachable (best error 0.2 m)", "stamp_ns": 2, "key": "x/cmd/goal"})
     assert "REJECTED" in log.alert_html() and "rejected by ik: goal: unreachable" in log.alert_html()
     log.refuse("goal: position x=1.500 m is outside the workspace")
-    assert "not sent: goal: position x=1.500" in log.alert_html()
-    log.add_event({"service": "ik", "level": "info", "kind": "goal", "message": "goal accepted: {}", "stamp_ns": 3})
+    assert "REJECTED" in log.alert_html() and "not sent: goal: position x=1.500" in log.alert_html()
+    # an error that is not a refused command (a stale depth frame) is an ERROR, not a rejection
+    log.add_event({"service": "perception", "level": "error", "kind": "stale_depth",
+                   "message": "depth frame rejected: 140 ms old", "stamp_ns": 3})
+    assert "ERROR" in log.alert_html() and "REJECTED" not in log.alert_html()
+    assert "stale_depth by perception" in log.alert_html()
+    log.add_event({"service": "ik", "level": "info", "kind": "goal", "message": "goal accepted: {}", "stamp_ns": 4})
     assert log.alert.level == "info"  # an accepted goal replaces a stale rejection
     assert len(log.events()) == 3
     assert "goal accepted" in log.markdown()
@@ -368,10 +373,12 @@ def test_toasts_for_a_repeated_error_are_throttled_and_counted():
     another kind or service pops up at once."""
     t = ToastThrottle(min_interval_s=10.0)
     ev = {"service": "perception", "level": "error", "kind": "stale_depth", "message": "depth frame rejected"}
-    assert t.admit(ev, 0.0) == ("Rejected by perception", "depth frame rejected")
+    assert t.admit(ev, 0.0) == ("Error from perception: stale_depth", "depth frame rejected")
     assert [t.admit(ev, s) for s in (1.0, 2.0, 9.9)] == [None, None, None]
     assert t.admit({**ev, "kind": "bad_frame"}, 3.0) is not None  # another kind
-    assert t.admit({**ev, "service": "ik"}, 3.0) == ("Rejected by ik", "depth frame rejected")
+    assert t.admit({**ev, "service": "ik"}, 3.0) == ("Error from ik: stale_depth", "depth frame rejected")
+    cmd = {"service": "ik", "level": "error", "kind": "rejected_command", "message": "goal: unreachable"}
+    assert t.admit(cmd, 3.0) == ("Rejected by ik", "goal: unreachable")  # a refused command
     title, body = t.admit(ev, 12.0)
     assert body == "depth frame rejected (3 more like it in the last 12 s)"
     assert t.admit(ev, 13.0) is None

@@ -38,6 +38,20 @@ def _actor(seed: int = 0, gain: float = 1.0) -> Actor:
     return actor.eval()
 
 
+def _watch_previous_action(core: PolicyCore) -> list[np.ndarray]:
+    """The previous-action slot of every observation ``core`` builds from now on (after the 3 x 6 joint history)."""
+    seen: list[np.ndarray] = []
+    orig = core.observation
+
+    def spy(latent, command):
+        obs = orig(latent, command)
+        seen.append(obs[0, 18:24].numpy().copy())
+        return obs
+
+    core.observation = spy
+    return seen
+
+
 class Feed:
     """Scripted inputs, one control tick at a time: joint states and latents arrive at DT each."""
 
@@ -112,15 +126,7 @@ def test_measured_previous_action_is_the_joint_step_in_actor_units(kin):
     core = PolicyCore(_actor(gain=300.0), kin.fk, DT)
     assert core.cfg.previous_action == "measured"
     feed = Feed(core, goal=True)
-    seen = []
-    orig = core.observation
-
-    def spy(latent, command):
-        obs = orig(latent, command)
-        seen.append(obs[0, 18:24].numpy().copy())
-        return obs
-
-    core.observation = spy
+    seen = _watch_previous_action(core)
     scale, clip = core.actor.cfg.action_scale_rad, core.actor.cfg.action_clip
     feed.step(q=HOME)
     assert np.all(seen[-1] == 0)  # one state, repeated: no motion yet
@@ -134,18 +140,40 @@ def test_measured_previous_action_is_the_joint_step_in_actor_units(kin):
         PolicyCoreConfig(previous_action="teacher")
 
 
+def test_commanded_previous_action_is_the_last_command_residual_while_fresh(kin):
+    """``commanded``: the last joint command's residual (against the joints it was computed from) over the action
+    scale, clipped; zeros before the first command, when it is stale and on a history restart."""
+    core = PolicyCore(_actor(gain=300.0), kin.fk, DT, PolicyCoreConfig(previous_action="commanded"))
+    feed = Feed(core)
+    seen = _watch_previous_action(core)
+    scale, clip = core.actor.cfg.action_scale_rad, core.actor.cfg.action_clip
+
+    def step(commanded, **kw):
+        feed.t += DT
+        q = HOME if kw.get("q") is None else kw["q"]
+        feed.joints = [Stamped(q, feed.t)] + feed.joints[:2]
+        feed.origin += 1
+        feed.latent = Stamped(np.linspace(-1, 1, LATENT_DIM).astype(np.float32), feed.t)
+        return core.step(PolicyInputs(feed.t, feed.latent, feed.origin, tuple(feed.joints), feed.command, commanded))
+
+    step(None)
+    assert np.all(seen[-1] == 0)  # no command yet
+    r = np.array([0.01, -0.02, 0.0, 0.005, 0.15, -0.15])
+    out = step(Stamped(r, feed.t))
+    assert out.q_rad is not None
+    np.testing.assert_allclose(seen[-1], np.clip(r / scale, -clip, clip), atol=1e-6)  # 0.15 rad: clipped
+    step(Stamped(r, feed.t - 4 * DT))  # older than stale_periods (3) control periods
+    assert np.all(seen[-1] == 0)
+    step(Stamped(r, feed.t), q=HOME + 0.5)  # the joints jumped: the history restarts, as an episode starts
+    assert np.all(seen[-1] == 0) and core.restarts == 1
+    step(Stamped(-r, feed.t), q=HOME + 0.5)
+    np.testing.assert_allclose(seen[-1], np.clip(-r / scale, -clip, clip), atol=1e-6)
+
+
 def test_previous_action_resets_on_start_goal_change_history_restart_and_pauses(kin):
     core = PolicyCore(_actor(gain=300.0), kin.fk, DT, PolicyCoreConfig(previous_action="own"))
     feed = Feed(core)
-    seen = []
-    orig = core.observation
-
-    def spy(latent, command):
-        obs = orig(latent, command)
-        seen.append(obs[0, 18:24].numpy().copy())  # the previous action, after the 3 x 6 joint history
-        return obs
-
-    core.observation = spy
+    seen = _watch_previous_action(core)
     a = feed.step()
     assert np.all(seen[-1] == 0)  # zeros at start
     b = feed.step()

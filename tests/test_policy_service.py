@@ -325,3 +325,39 @@ def test_the_shell_decoder_and_the_perception_model_check(tmp_path, caplog):
         assert not caplog.records
         _check_perception(cfg, {"perception_sha256": "0" * 64})
     assert len(caplog.records) == 1 and "may mean something else" in caplog.records[0].getMessage()
+
+
+def test_the_commanded_previous_action_reads_the_ik_command_and_reports_a_bad_one(bus, session, model_file):
+    """``--core.previous-action commanded``: the service subscribes to the ik's joint command; a valid one keeps the
+    targets flowing, a NaN one is a ``bad_joint_command`` error event and never stops or corrupts them."""
+    keys = Keys("policycmd")
+    bus.start("policy", "--model", str(model_file), "--core.previous-action", "commanded",
+              env={"COBOTGUARD_ROBOT": "policycmd"})
+    watch, feed = Watch(session, keys), Feed(session, keys)
+    pub = session.declare_publisher(keys.joint_command)
+
+    def command(q):
+        jc = M.JointCommand(controller="ik")
+        jc.q_rad.extend(list(q))
+        return M.stamp(jc, 1).SerializeToString()
+
+    try:
+        wait_alive(session, keys, ["policy"], timeout_s=60)
+        wait_until(lambda: watch.targets_since(0), 15, what="policy targets")
+        for _ in range(25):
+            pub.put(command(HOME + 0.05))
+            time.sleep(0.02)
+        t_bad = time.monotonic()
+        pub.put(command([np.nan] * 6))
+        wait_until(lambda: watch.events_since(t_bad, "bad_joint_command"), 5, what="a bad_joint_command event")
+        e = watch.events_since(t_bad, "bad_joint_command")[0]
+        assert e["level"] == "error" and e["service"] == "policy" and "JointCommand.q_rad" in e["message"]
+        t_after = time.monotonic()
+        wait_until(lambda: len(watch.targets_since(t_after)) > 5, 5, what="targets after the bad command")
+        for m in watch.targets_since(t_after):
+            assert np.all(np.isfinite(m.q_rad)) and np.all(np.abs(np.array(m.q_rad) - HOME) <= BOUND + 1e-6)
+    finally:
+        pub.undeclare()
+        feed.close()
+        watch.close()
+        bus.stop("policy")

@@ -136,7 +136,8 @@ def test_critic_values_from_the_teacher_features_equal_the_direct_ones():
 
 def test_previous_action_input_is_the_measured_joint_step_or_the_executed_action():
     """``measured``: the actor's previous-action slot holds the last joint step over the action scale (what the
-    policy service feeds), zeros on an episode's first tick; ``own``: the executed (clipped) action. A teacher's
+    policy service feeds), zeros on an episode's first tick; ``own`` and ``commanded``: the executed (clipped)
+    action. A teacher's
     observation takes the executed action either way."""
     from cobotguard.learn.policy import DOF, JOINT_HISTORY, PolicyConfig, measured_action
     from cobotguard_train.policy.task import PolicyTask
@@ -159,9 +160,15 @@ def test_previous_action_input_is_the_measured_joint_step_or_the_executed_action
     own.step(u)
     assert torch.equal(own.obs[:, sl], u.clamp(-cfg.action_clip, cfg.action_clip))
     assert torch.equal(own.teacher_obs[:, sl], own.obs[:, sl])
+    # commanded: the last command's residual; in training the policy computed every command, so it is the
+    # executed action
+    commanded = PolicyTask(TASKS["default"], 4, torch.device("cpu"), cfg, None, torch.Generator().manual_seed(3),
+                           actor_input="privileged", previous_action="commanded")
+    commanded.step(u)
+    assert torch.equal(commanded.obs[:, sl], own.obs[:, sl])
     with pytest.raises(ValueError, match="previous_action"):
         PolicyTask(TASKS["default"], 2, torch.device("cpu"), cfg, None, gen, actor_input="privileged",
-                   previous_action="commanded")
+                   previous_action="teacher")
 
 
 def _toy_teacher_and_perception():

@@ -4,7 +4,9 @@ Start-up, before the node exists (so a bad model file never announces ``alive/po
 (``--model``, a missing or corrupt one is exit 2 with its reason), build the Pinocchio kinematics (the ik's FK), run
 the actor once. Then a :class:`cobotguard.node.Node`: the latent, joint state and the command state are decoded and
 checked in their callbacks (``bad_latent``, also for a latent whose length is not the model's, ``bad_joint_state``,
-``bad_command_state`` error events; the joint states kept as the history the core reads); one ``control`` loop
+``bad_command_state`` error events; the joint states kept as the history the core reads; with
+``--core.previous-action commanded`` also the ik's ``control/joint_command``, ``bad_joint_command``, kept as its
+residual against the newest joint state at its arrival); one ``control`` loop
 steps on each new latent (perception's 50 Hz) and publishes ``policy/target``, its header's origin the latent's (the
 depth frame's). An exception in the loop ends the process (exit 70): launch / compose start a fresh one.
 """
@@ -110,6 +112,11 @@ def _joint_state(payload: bytes) -> tuple[np.ndarray, int]:
     return M.finite_vector(js.q_rad, 6, "JointState.q_rad"), js.header.origin_stamp_ns
 
 
+def _joint_command(payload: bytes) -> tuple[np.ndarray, int]:
+    jc = M.decode_stream("joint_command", payload)
+    return M.finite_vector(jc.q_rad, 6, "JointCommand.q_rad"), jc.header.origin_stamp_ns
+
+
 def _command_state(payload: bytes) -> tuple[dict, int]:
     return command_state_json(payload), 0
 
@@ -127,6 +134,12 @@ class PolicyService:
         self.joint = Latest(_joint_state, "bad_joint_state", node.events.error, lock=self._lock)
         self.joints: deque[Stamped] = deque(maxlen=JOINT_HISTORY)  # newest first
         node.subscribe(keys.joint_state, self._on_joint_state)
+        # the ik's last joint command, as its residual against the joints it was computed from (the newest joint
+        # state here when it arrives: the ik steps on each joint state); only the previous action "commanded" uses it
+        self.joint_command = Latest(_joint_command, "bad_joint_command", node.events.error, lock=self._lock)
+        self.commanded: Stamped | None = None
+        if core.cfg.previous_action == "commanded":
+            node.subscribe(keys.joint_command, self._on_joint_command)
         self.pub = stream_publisher(node.session, keys.policy_target)
         self.seq = self.ticks = self.published = 0
 
@@ -135,11 +148,19 @@ class PolicyService:
             with self._lock:
                 self.joints.appendleft(Stamped(self.joint.value, self.joint.stamp_s))
 
+    def _on_joint_command(self, sample) -> None:
+        if self.joint_command.offer(sample.payload.to_bytes()):
+            with self._lock:
+                if self.joints:
+                    self.commanded = Stamped(self.joint_command.value - self.joints[0].value,
+                                             self.joint_command.stamp_s)
+
     def tick(self, now_s: float) -> None:
         with self._lock:
             latent = None if self.latent.stamp_s is None else Stamped(self.latent.value, self.latent.stamp_s)
             inp = PolicyInputs(now_s, latent, self.latent.origin_ns, tuple(self.joints),
-                               None if self.command.value is None else command_from_state(self.command.value))
+                               None if self.command.value is None else command_from_state(self.command.value),
+                               self.commanded)
         out = self.core.step(inp)
         for level, kind, message in out.events:
             self.events.publish(level, kind, message)

@@ -120,7 +120,10 @@ class EvalRunner:
             policy_target, critic = s.policy_target, s.critic
             sources.update(latent=lambda: s.latent, critic=lambda: s.critic)
         obs = self.observe.build(t_s, command, joints, policy_target, critic, sources=sources)
-        return self.pipeline.step(obs)
+        out = self.pipeline.step(obs)
+        if self.stack is not None and out.q_cmd_rad is not None:
+            self.stack.sent(out.q_cmd_rad, world.q, t_s)
+        return out
 
     def _delay(self, s, t_s: float):
         """The stack's output of ``stack_delay_ticks`` ticks ago (the oldest held until there are that many),
@@ -245,6 +248,9 @@ class EvalArgs:
     release_ticks: int = ArbiterConfig().release_ticks
     """ours: the policy keeps the arm until V has stayed below the threshold this many ticks in a row (the ik's
     default, ``ArbiterConfig.release_ticks``; 0: the paper's memoryless switch)"""
+    previous_action: str = "measured"
+    """ours: the policy's previous-action input (the policy service's ``--core.previous-action``,
+    ``PolicyCoreConfig.previous_action``): measured, commanded or own"""
     stack_delay_ticks: int = 0
     """ours, headless: deliver the latent, critic and policy target this many control ticks late, a probe of the
     live system's latency (on 2 cores a depth frame reaches the joint command ~3 ticks after it is taken)"""
@@ -260,6 +266,10 @@ class EvalArgs:
             raise ValueError("goal_rate_hz must be > 0")
         if self.stack_delay_ticks < 0:
             raise ValueError("stack_delay_ticks must be >= 0")
+        if registry.spec(self.controller).requires_policy:  # torch only for ours
+            from cobotguard.learn.policy import check_previous_action
+
+            check_previous_action(self.previous_action)
         self.arbiter()  # its own checks: threshold in (0, 1), release_ticks in range, else ValueError
         if self.realtime and self.stack_delay_ticks:
             raise ValueError("--stack-delay-ticks is a headless option: live, the latency is the system's own")
@@ -294,8 +304,10 @@ def _stack(args: EvalArgs):
     if not registry.spec(args.controller).requires_policy:
         return None
     from cobotguard.eval_stack import DeployedStack, StackConfig
+    from cobotguard.policy.core import PolicyCoreConfig
 
-    return DeployedStack(StackConfig(args.perception_model, args.policy_model, args.device), 1.0 / CONTROL_HZ)
+    return DeployedStack(StackConfig(args.perception_model, args.policy_model, args.device,
+                                     policy=PolicyCoreConfig(previous_action=args.previous_action)), 1.0 / CONTROL_HZ)
 
 
 def _trials(args: EvalArgs, scenarios: list[Scenario], run) -> tuple[list[TrialResult], dict]:
@@ -334,6 +346,7 @@ def evaluate(args: EvalArgs) -> dict:
                    "--pipeline.arbiter.release-ticks", str(args.release_ticks)) if uses_policy else ()
         with LiveSystem(args.controller, models=(args.perception_model, args.policy_model) if uses_policy else None,
                         device=args.device, ik_args=ik_args, arm=args.arm, perception=args.perception,
+                        policy_args=("--core.previous-action", args.previous_action) if uses_policy else (),
                         sdf_model=args.sdf_model if "sdf" in spec.needs else None) as live:
             results, per_scenario = _trials(args, scenarios,
                                             lambda sc, seed: run_live_trial(sc, live, seed, args.goal_rate_hz))
@@ -357,7 +370,8 @@ def evaluate(args: EvalArgs) -> dict:
     sim_s = sum(sc.duration_s for sc in scenarios) * args.trials
     out = {"controller": args.controller, "perception": sorted(spec.needs),
            **({"critic_threshold": args.critic_threshold, "release_ticks": args.release_ticks,
-               "stack_delay_ticks": args.stack_delay_ticks} if uses_policy else {}),
+               "stack_delay_ticks": args.stack_delay_ticks, "previous_action": args.previous_action}
+              if uses_policy else {}),
            **({"models": models} if models else {}), **({"hull": hull} if hull else {}),
            "backend": "live" if args.realtime else "headless", **({"arm": args.arm} if args.realtime else {}),
            "seed": args.seed, **summarize(results),

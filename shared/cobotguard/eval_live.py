@@ -46,12 +46,13 @@ class LiveSystem:
     """Router + sim + ik as processes on a free loopback port; a client session to drive them. ``models``:
     (perception model, policy model) files, required by a controller that requires the policy; ``device``: theirs.
     ``perception``: a baseline's perception variant (``registry.perceptions``), read by the ik itself (ground truth
-    from ``sim/obstacles``; hulls or learned fields from ``sensor/depth``, ``sdf_model``)."""
+    from ``sim/obstacles``; hulls or learned fields from ``sensor/depth``, ``sdf_model``). ``policy_args``: the
+    policy service's extra arguments."""
 
     def __init__(self, controller: str, log_dir: Path | None = None, camera: bool | None = None,
                  models: tuple[Path, Path] | None = None, device: str = "cpu", ik_args: tuple[str, ...] = (),
                  arm: str = "sim", bridge_args: tuple[str, ...] = FAKE_BRIDGE_ARGS, perception: str | None = None,
-                 sdf_model: Path | None = None):
+                 sdf_model: Path | None = None, policy_args: tuple[str, ...] = ()):
         if arm not in ARM_SERVICES:
             raise ValueError(f"arm must be one of {sorted(ARM_SERVICES)}, got {arm!r}")
         self.controller, self.ik_args, self.arm, self.bridge_args = controller, tuple(ik_args), arm, tuple(bridge_args)
@@ -59,7 +60,7 @@ class LiveSystem:
         if spec.requires_policy and models is None:
             raise ValueError(f"controller {controller!r} moves only on the policy's targets: give the perception and "
                              "policy model files")
-        self.models, self.device = models, device
+        self.models, self.device, self.policy_args = models, device, tuple(policy_args)
         self.camera = bool(spec.needs - {"ground_truth"}) if camera is None else camera
         if perception is not None:  # a baseline's variant: the ik reads sim/obstacles or runs the tracked perception
             self.ik_args += ("--perception", perception, *(("--sdf-model", str(sdf_model)) if sdf_model else ()))
@@ -92,7 +93,8 @@ class LiveSystem:
             dev = ["--device", self.device]
             self.procs["perception"] = start_service("perception", ["--model", perception, *dev], self.env,
                                                      self.log_dir, "wb")
-            self.procs["policy"] = start_service("policy", ["--model", policy, "--perception-model", perception, *dev],
+            self.procs["policy"] = start_service("policy", ["--model", policy, "--perception-model", perception, *dev,
+                                                            *self.policy_args],
                                                  self.env, self.log_dir, "wb")
         self.procs["ik"] = start_service("ik", ["--controller", self.controller, *self.ik_args], self.env,
                                          self.log_dir, "wb")

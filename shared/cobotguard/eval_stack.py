@@ -26,6 +26,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from cobotguard.control.observation import CommandState, Stamped
@@ -135,7 +136,13 @@ class DeployedStack:
         self.latent_origin_ns = 0
         self.target: Stamped | None = None
         self.joints: deque[Stamped] = deque(maxlen=JOINT_HISTORY)  # newest first, as the policy shell keeps them
+        self.commanded: Stamped | None = None  # the last joint command's residual, as the policy shell keeps it
         self.unknown_ticks = 0
+
+    def sent(self, q_cmd_rad: np.ndarray, q_then_rad: np.ndarray, t_s: float) -> None:
+        """The ik sent ``q_cmd_rad``, computed from the joints ``q_then_rad``, at ``t_s``: the policy's previous
+        action ``commanded`` reads it on the next step (the policy shell's ``control/joint_command``)."""
+        self.commanded = Stamped(np.asarray(q_cmd_rad, dtype=float) - np.asarray(q_then_rad, dtype=float), t_s)
 
     @property
     def stride(self) -> int:
@@ -161,7 +168,8 @@ class DeployedStack:
         if not p.unknown:  # perception publishes no latent with an unknown critic
             self.latent, self.latent_origin_ns = Stamped(p.latent, t_s), p.origin_stamp_ns
         self.joints.appendleft(q)
-        out = self.policy.step(PolicyInputs(t_s, self.latent, self.latent_origin_ns, tuple(self.joints), command))
+        out = self.policy.step(PolicyInputs(t_s, self.latent, self.latent_origin_ns, tuple(self.joints), command,
+                                            self.commanded))
         if out.q_rad is not None:
             self.target = Stamped(out.q_rad, t_s)
         return StackOutput(self.latent, critic, self.target, p.new_frame)

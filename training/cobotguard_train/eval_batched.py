@@ -28,7 +28,7 @@ import torch
 from cobotguard.control import registry
 from cobotguard.control.arbiter import ArbiterConfig
 from cobotguard.learn.device import select_device
-from cobotguard.learn.policy import check_previous_action
+from cobotguard.learn.policy import check_previous_action, commanded_action
 from tqdm import tqdm
 
 from .sim.config import TASKS
@@ -57,7 +57,8 @@ class BatchedOurs:
 
     ``previous_action``: the observation's previous action, as the policy service takes it
     (``PolicyCoreConfig.previous_action``): ``measured``, the last joint step over the action scale (the action
-    the arm carried out, whoever drove), or ``own``, the policy's last output."""
+    the arm carried out, whoever drove), ``own``, the policy's last output, or ``commanded``, the residual of
+    the last joint command (policy or IK, before the sim's safety filter, as the ik's joint command is)."""
 
     def __init__(self, sim: BatchedSim, perception, actor, nominal: BatchedNominal, threshold: float,
                  privileged: bool = False, oracle_switch_m: float = 0.0, previous_action: str = "measured",
@@ -102,6 +103,8 @@ class BatchedOurs:
                 links, corners = split_clearance(self.prev_clearance < self.oracle_switch_m)
                 v = torch.stack([links[:, 1:].any(-1), corners.any(-1)], -1).float()
         cfg = self.actor.cfg
+        if self.previous_action == "commanded":  # zeros on an episode's first tick, as in training
+            self.prev_u = torch.where((st.t == 0)[:, None], torch.zeros_like(self.prev_u), self.prev_u)
         u = self.actor(actor_observation(st, previous_input(self.previous_action, cfg, st, self.prev_u), latent))
         self.prev_u = u.clamp(-cfg.action_clip, cfg.action_clip)
         q_pol = st.q + self.actor.residual(u)
@@ -119,6 +122,8 @@ class BatchedOurs:
         else:
             p_step, R_step = self.nominal.intermediate_target(st.q_des_1, st.target_pos, st.target_R)
             q = torch.where(through[:, None], q_pol, self.nominal.solve(q_pol, p_step, R_step))
+        if self.previous_action == "commanded":
+            self.prev_u = commanded_action(cfg, q, st.q)
         self.policy_ticks += through.float().mean()
         self.ticks += 1
         return q - st.q
@@ -142,7 +147,8 @@ class BatchedEvalArgs:
     """ours: Eq. 3's switch (the ik's default; the paper's 0.8); 0 = the policy alone (RL only)"""
     oracle_switch_m: float = 0.0  # ours, diagnostic: switch on the true clearance < this [m] instead of the critic
     previous_action: str = "measured"
-    """ours: the policy's previous-action input, as deployed (``PolicyCoreConfig.previous_action``): measured or own"""
+    """ours: the policy's previous-action input, as deployed (``PolicyCoreConfig.previous_action``): measured, own
+    or commanded"""
     compile_sim: bool = True  # on CUDA, the camera's ray tests through torch.compile (ignored on the CPU)
     compile_arm: bool = False  # on CUDA, also the tick's fixed part: ~35 s to compile, ~10 ms a tick back
     compile_nominal: bool = False  # on CUDA, the IK's DLS iteration compiled (bench/nominal_solve.py measures it)

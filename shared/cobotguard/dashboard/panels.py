@@ -35,11 +35,13 @@ def expected_services(alive: dict[str, bool]) -> list[str]:
 
 @dataclass(frozen=True)
 class Alert:
-    """A visible message: ``level`` error | warn | info, ``text`` for the user, ``stamp_s`` wall clock."""
+    """A visible message: ``level`` error | warn | info, ``text`` for the user, ``stamp_s`` wall clock; ``tag``
+    the banner's word (None: the level's, e.g. ERROR; REJECTED for a command the ik or the dashboard refused)."""
 
     level: str
     text: str
     stamp_s: float
+    tag: str | None = None
 
 
 def _escape(text: str) -> str:
@@ -68,7 +70,7 @@ class ToastThrottle:
         body = str(ev.get("message", ""))
         if held:
             body += f" ({held} more like it in the last {now_s - last:.0f} s)"
-        return f"Rejected by {key[0]}", body
+        return (f"Rejected by {key[0]}" if key[1] == "rejected_command" else f"Error from {key[0]}: {key[1]}"), body
 
 
 class EventLog:
@@ -85,15 +87,17 @@ class EventLog:
         self._events.append(ev)
         level, kind = ev.get("level"), ev.get("kind", "")
         if level == "error":
-            what = "rejected" if kind == "rejected_command" else kind or "error"
+            # a refused command is REJECTED; any other error (a stale depth frame, a bad message) is an ERROR
+            command = kind == "rejected_command"
+            what = "rejected" if command else kind or "error"
             self.alert = Alert("error", f"{what} by {ev.get('service', '?')}: {ev.get('message', '')}",
-                               ev.get("stamp_ns", time.time_ns()) * 1e-9)
+                               ev.get("stamp_ns", time.time_ns()) * 1e-9, "REJECTED" if command else None)
         elif kind == "goal" and self.alert is not None and self.alert.level == "error":
             self.alert = Alert("info", str(ev.get("message", "goal accepted")), ev.get("stamp_ns", 0) * 1e-9)
 
     def refuse(self, reason: str) -> None:
         """A command the dashboard did not send because it is invalid (validated like the receiver does)."""
-        self.alert = Alert("error", f"not sent: {reason}", time.time())
+        self.alert = Alert("error", f"not sent: {reason}", time.time(), "REJECTED")
         self._events.append({"service": "dashboard", "level": "error", "kind": "invalid_input",
                              "message": reason, "stamp_ns": time.time_ns()})
 
@@ -105,10 +109,10 @@ class EventLog:
         return list(self._events)
 
     def alert_html(self) -> str:
-        """A coloured banner: red for a rejection / refusal, green when none, blue for info."""
+        """A coloured banner: red for a rejected command or another error, green when none, blue for info."""
         if self.alert is None:
-            return _banner("ok", "No rejected commands")
-        return _banner(self.alert.level, self.alert.text)
+            return _banner("ok", "No rejected commands or errors")
+        return _banner(self.alert.level, self.alert.text, self.alert.tag)
 
     def markdown(self, limit: int = 8) -> str:
         rows = []
@@ -121,13 +125,14 @@ class EventLog:
 
 
 # Plain CSS colours and ASCII words: headless browsers and kiosks often lack colour-emoji fonts.
-_BANNER = {"error": ("#fdecea", "#b3261e", "REJECTED"), "warn": ("#fff4e5", "#8a5300", "WARNING"),
+_BANNER = {"error": ("#fdecea", "#b3261e", "ERROR"), "warn": ("#fff4e5", "#8a5300", "WARNING"),
            "info": ("#e8f1fd", "#1f4e8c", "OK"), "ok": ("#e9f6ec", "#1e6b34", "OK")}
 _HEALTH = {True: ("#2e9d4f", "up"), False: ("#d93025", "lost"), None: ("#b0b0b0", "not started")}
 
 
-def _banner(level: str, text: str) -> str:
-    bg, fg, tag = _BANNER.get(level, _BANNER["info"])
+def _banner(level: str, text: str, tag: str | None = None) -> str:
+    bg, fg, word = _BANNER.get(level, _BANNER["info"])
+    tag = tag or word
     return (f'<div style="background:{bg};color:{fg};border-left:4px solid {fg};padding:6px 8px;'
             f'border-radius:4px;font-size:0.85em"><b>{tag}</b> {_escape(text)}</div>')
 

@@ -14,8 +14,9 @@ Per step (:meth:`PolicyCore.step`, driven by each new latent: perception publish
    restarted) starts it again from the newest, repeated (as an episode starts in training).
 3. **Observation** (:func:`cobotguard.learn.policy.policy_observation`, its layout is training's): the history; the
    previous action (``PolicyCoreConfig.previous_action``: by default the one the arm carried out, from the last two
-   joint states; or the previous output u, zeros at start, after a history restart, when the goal changes and
-   after any pause); the latent; the goal position and rotation
+   joint states; ``commanded``, the residual of the last joint command the ik sent, zeros without a fresh one or
+   after a history restart; or the previous output u, zeros at start, after a history restart, when the goal
+   changes and after any pause); the latent; the goal position and rotation
    (``geometry.rpy_to_matrix`` of the accepted rpy); the TCP pose of the newest joints by the ik's own Pinocchio FK
    (:meth:`cobotguard.control.kinematics.ArmKinematics.fk`, pinned to the training sim's torch FK by a test);
    Protective -> 1.0; the accepted tool box (size, offset: ``command_from_state``, the ik's defaults).
@@ -43,6 +44,7 @@ from cobotguard.learn.policy import (
     JOINT_HISTORY,
     Actor,
     check_previous_action,
+    commanded_action,
     measured_action,
     policy_observation,
 )
@@ -67,7 +69,10 @@ class PolicyCoreConfig:
     and the policy's own last output was then never executed. ``own``: that last output anyway (reset to zeros on
     a new goal). Measured on MuJoCo with the goal streamed at 10 Hz as the live system gets it (crossing_0.2 and
     static_center, 10 trials each, seeds 1000-1009, switch 0.65): ``own`` 0 % success / 100 % collision on the
-    crossing, ``measured`` 100 % / 0 % on both (docs/policy.md, "The previous action")."""
+    crossing, ``measured`` 100 % / 0 % on both (docs/policy.md, "The previous action"). ``commanded``: the last
+    joint command the ik sent (``control/joint_command``, whoever computed it) less the joints it was computed
+    from, over the action scale, clipped: where the policy drove that is its own output, the value training
+    feeds, where the joint step lags it through the arm's dynamics."""
 
     def __post_init__(self) -> None:
         if not (self.stale_periods > 0 and self.joint_jump_rad > 0):
@@ -80,13 +85,16 @@ class PolicyInputs:
     """One step's inputs. ``now_s``: monotonic [s] (the arrival stamps' clock). ``latent``: the latest valid latent
     (value: (latent_dim,) float32, stamp_s: its arrival); ``latent_origin_ns``: its header's origin (the depth frame
     it derives from). ``joints``: the last joint states received (value: (6,) q_rad), newest first, up to
-    ``JOINT_HISTORY``. ``command``: the accepted command (``state/command``), None before the first."""
+    ``JOINT_HISTORY``. ``command``: the accepted command (``state/command``), None before the first.
+    ``commanded``: the last joint command's residual (value: (6,) q_command - the newest joint state at its
+    arrival [rad], stamp_s: its arrival), None before the first (``previous_action = "commanded"`` reads it)."""
 
     now_s: float
     latent: Stamped | None = None
     latent_origin_ns: int = 0
     joints: Sequence[Stamped] = ()
     command: CommandState | None = None
+    commanded: Stamped | None = None
 
 
 @dataclass(frozen=True)
@@ -119,6 +127,7 @@ class PolicyCore:
         self._latent_s: float | None = None  # arrival of the last latent stepped on
         self._goal: Goal | None = None
         self._u: np.ndarray | None = None  # the previous output; None = zeros (module docstring)
+        self._commanded: np.ndarray | None = None  # this step's last-command residual [rad]; None = zeros
         self._paused: tuple[str, str] | None = ("start", "")  # (what, reason) while publishing nothing
         self.steps = self.restarts = 0
 
@@ -184,6 +193,9 @@ class PolicyCore:
 
         if self.cfg.previous_action == "measured":  # a restarted history repeats one state: zeros
             u = measured_action(self.actor.cfg, torch.as_tensor(self._hist[0]), torch.as_tensor(self._hist[1])).numpy()
+        elif self.cfg.previous_action == "commanded":
+            u = np.zeros(DOF) if self._commanded is None else commanded_action(
+                self.actor.cfg, torch.as_tensor(self._commanded), torch.zeros(DOF, dtype=torch.float64)).numpy()
         else:
             u = np.zeros(DOF) if self._u is None else self._u
         protective = torch.tensor([command.mode == "protective"], device=self.device)
@@ -194,7 +206,11 @@ class PolicyCore:
     @torch.inference_mode()
     def step(self, inp: PolicyInputs) -> PolicyOutput:
         events: list[Event] = []
+        restarts = self.restarts
         self._take_joints(inp.joints)
+        c = inp.commanded
+        fresh = c is not None and inp.now_s - c.stamp_s <= self.stale_s and self.restarts == restarts
+        self._commanded = np.asarray(c.value, dtype=np.float64).reshape(DOF) if fresh else None
         paused = self._why_paused(inp)
         self._transition(paused, events)
         if paused is not None:

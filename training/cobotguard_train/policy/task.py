@@ -82,7 +82,8 @@ def actor_observation(st: State, prev_u: torch.Tensor, latent: torch.Tensor) -> 
 
 def previous_input(kind: str, cfg: PolicyConfig, st: State, own: torch.Tensor) -> torch.Tensor:
     """The observation's previous action (``PREVIOUS_ACTIONS``): ``measured``, the last joint step of ``st``
-    (zeros on an episode's first tick, whose history repeats one state); ``own``, the given executed action."""
+    (zeros on an episode's first tick, whose history repeats one state); ``own`` or ``commanded``, the given
+    executed action (in training the policy computed every command)."""
     return measured_action(cfg, st.q_hist[:, 0], st.q_hist[:, 1]) if kind == "measured" else own
 
 
