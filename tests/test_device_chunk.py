@@ -37,10 +37,12 @@ def test_perception_then_policy_chunks_resume(tmp_path):
     e = tmp_path / "e"
     assert device_chunk.main(["eval", "--out", str(e), "--device", "cpu", "--perception", str(b / "perception.pt"),
                               "--policy", str(d / "policy.pt"), "--eval-episodes", "2", "--eval-episode-s", "0.1",
-                              "--eval-tasks", "static", "--eval-thresholds", "0.65,0", "--nominal"]) == 0
+                              "--eval-tasks", "static", "--eval-thresholds", "0.65,0", "--nominal",
+                              "--eval-previous-action", "measured,commanded"]) == 0
     table = [json.loads(x) for x in (e / "table3.jsonl").read_text().splitlines()]
-    assert [(r["mode"], r["controller"], r.get("critic_threshold")) for r in table] == [
-        (m, c, t) for m in ("protective", "engage") for c, t in (("nominal", None), ("ours", 0.65), ("ours", 0.0))]
+    ours = [(c, t, p) for t in (0.65, 0.0) for c, p in (("ours", "measured"), ("ours", "commanded"))]
+    assert [(r["mode"], r["controller"], r.get("critic_threshold"), r.get("previous_action")) for r in table] == [
+        (m, c, t, p) for m in ("protective", "engage") for c, t, p in [("nominal", None, None), *ours]]
     with pytest.raises(SystemExit):
         device_chunk.main(["distill", "--out", str(e)])  # training needs --minutes
 

@@ -129,24 +129,25 @@ def run_eval(args) -> dict:
 def _table3(out: Path, perception, row: dict, args, policy: Path | None = None) -> None:
     from .eval_batched import BatchedEvalArgs, evaluate
 
-    rows = [("ours", float(t)) for t in args.eval_thresholds.split(",")]
+    rows = [("ours", float(t), p) for t in args.eval_thresholds.split(",")
+            for p in args.eval_previous_action.split(",")]
     if args.nominal:
-        rows.insert(0, ("nominal", 0.0))
+        rows.insert(0, ("nominal", 0.0, "measured"))
     with open(out / "table3.jsonl", "a") as f:
         for task in args.eval_tasks.split(","):
             for mode in ("protective", "engage"):
-                for controller, thr in rows:
+                for controller, thr, prev in rows:
                     r = evaluate(BatchedEvalArgs(controller=controller, mode=mode, episodes=args.eval_episodes,
                                                  batch=min(args.eval_episodes, 4096), seed=7, device=args.device,
                                                  task=task, perception=str(perception),
                                                  policy=str(policy or out / "policy.pt"), critic_threshold=thr,
-                                                 episode_s=args.eval_episode_s),
+                                                 episode_s=args.eval_episode_s, previous_action=prev),
                                  progress=False)
                     r["policy_iterations"] = row.get("iteration")
                     f.write(json.dumps(r) + "\n")
                     f.flush()  # each row kept even if the call runs out of time
-                    print(task, mode, controller, thr, r["success_rate"]["value"], r["collision_rate"]["value"],
-                          r["tool_collision_rate"]["value"], r.get("wall_s"), flush=True)
+                    print(task, mode, controller, thr, prev, r["success_rate"]["value"],
+                          r["collision_rate"]["value"], r["tool_collision_rate"]["value"], r.get("wall_s"), flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -163,6 +164,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--eval-tasks", default="default", help="tasks of those rows, comma-separated (sim/config.py)")
     ap.add_argument("--eval-thresholds", default="0.8,0",
                     help="critic thresholds of those rows, comma-separated (0: the policy alone)")
+    ap.add_argument("--eval-previous-action", default="measured",
+                    help="the policy's previous-action input in those rows, comma-separated (measured, commanded, own)")
     ap.add_argument("--policy", default=None, help="eval: the policy file to score")
     ap.add_argument("--nominal", action="store_true", help="eval: the nominal controller's rows first")
     ap.add_argument("--set", default=None, help='config overrides as JSON, e.g. \'{"num_envs": 2048}\'')
