@@ -4,7 +4,8 @@
     cobotguard send mode protective
     cobotguard send tool --size 0.08 0.14 0.10 --offset 0 0 0.05
     cobotguard send stop
-    cobotguard send scenario crossing_0.2        # sim only: a packaged name or a file
+    cobotguard send scenario crossing_0.2        # sim only: loads its obstacles (a packaged name or a file);
+                                                 # `cobotguard play crossing_0.2` also drives its goal path
     cobotguard status
 
 ``send`` waits (up to 5 s) until a service subscribes to the key, then briefly for an ``events`` error
@@ -54,7 +55,7 @@ def build(argv: list[str]) -> tuple[str, bytes]:
     t.add_argument("--size", type=float, nargs=3, required=True)
     t.add_argument("--offset", type=float, nargs=3, default=[0.0, 0.0, 0.0])
     sub.add_parser("stop")
-    s = sub.add_parser("scenario")
+    s = sub.add_parser("scenario", help="load a scenario's scene in the sim (its goals: `cobotguard play`)")
     s.add_argument("scenario", help="packaged scenario name or a YAML/JSON file")
     r = sub.add_parser("raw", help="publish a raw payload on a key attribute (goal, mode, ...)")
     r.add_argument("key")
