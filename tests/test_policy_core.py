@@ -170,6 +170,18 @@ def test_commanded_previous_action_is_the_last_command_residual_while_fresh(kin)
     np.testing.assert_allclose(seen[-1], np.clip(-r / scale, -clip, clip), atol=1e-6)
 
 
+def test_a_command_is_paired_with_the_joint_state_it_was_computed_from():
+    """The ik stamps its command with the origin of the joint state it stepped on: the residual is against that
+    state, not the newest one, when a newer state arrived first; the newest when no recent state has the origin."""
+    from cobotguard.policy.core import command_residual
+
+    recent = [(100, HOME), (120, HOME + 0.01), (140, HOME + 0.02)]
+    cmd = HOME + 0.05
+    np.testing.assert_allclose(command_residual(cmd, 120, recent, HOME + 0.02), 0.04 * np.ones(6))
+    np.testing.assert_allclose(command_residual(cmd, 999, recent, HOME + 0.02), 0.03 * np.ones(6))
+    np.testing.assert_allclose(command_residual(cmd, 0, recent, HOME + 0.02), 0.03 * np.ones(6))
+
+
 def test_previous_action_resets_on_start_goal_change_history_restart_and_pauses(kin):
     core = PolicyCore(_actor(gain=300.0), kin.fk, DT, PolicyCoreConfig(previous_action="own"))
     feed = Feed(core)

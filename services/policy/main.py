@@ -32,7 +32,7 @@ from cobotguard.learn.checkpoint import CheckpointError, file_sha256
 from cobotguard.learn.device import select_device
 from cobotguard.learn.policy import JOINT_HISTORY, load_policy
 from cobotguard.node import Latest, Node, triggered_ticks
-from cobotguard.policy.core import PolicyCore, PolicyCoreConfig, PolicyInputs, PolicyOutput
+from cobotguard.policy.core import PolicyCore, PolicyCoreConfig, PolicyInputs, PolicyOutput, command_residual
 
 log = logging.getLogger("cobotguard.policy")
 SERVICE = "policy"
@@ -134,10 +134,12 @@ class PolicyService:
         self.joint = Latest(_joint_state, "bad_joint_state", node.events.error, lock=self._lock)
         self.joints: deque[Stamped] = deque(maxlen=JOINT_HISTORY)  # newest first
         node.subscribe(keys.joint_state, self._on_joint_state)
-        # the ik's last joint command, as its residual against the joints it was computed from (the newest joint
-        # state here when it arrives: the ik steps on each joint state); only the previous action "commanded" uses it
+        # the ik's last joint command, as its residual against the joints it was computed from: the joint state
+        # whose origin stamp the command's header carries (the newest one here if none of the recent ones has it);
+        # only the previous action "commanded" uses it
         self.joint_command = Latest(_joint_command, "bad_joint_command", node.events.error, lock=self._lock)
         self.commanded: Stamped | None = None
+        self._by_origin: deque[tuple[int, np.ndarray]] = deque(maxlen=8)  # (origin_ns, q) of recent joint states
         if core.cfg.previous_action == "commanded":
             node.subscribe(keys.joint_command, self._on_joint_command)
         self.pub = stream_publisher(node.session, keys.policy_target)
@@ -147,13 +149,15 @@ class PolicyService:
         if self.joint.offer(sample.payload.to_bytes()):
             with self._lock:
                 self.joints.appendleft(Stamped(self.joint.value, self.joint.stamp_s))
+                self._by_origin.append((self.joint.origin_ns, self.joint.value))
 
     def _on_joint_command(self, sample) -> None:
         if self.joint_command.offer(sample.payload.to_bytes()):
             with self._lock:
                 if self.joints:
-                    self.commanded = Stamped(self.joint_command.value - self.joints[0].value,
-                                             self.joint_command.stamp_s)
+                    r = command_residual(self.joint_command.value, self.joint_command.origin_ns, self._by_origin,
+                                         self.joints[0].value)
+                    self.commanded = Stamped(r, self.joint_command.stamp_s)
 
     def tick(self, now_s: float) -> None:
         with self._lock:

@@ -80,6 +80,16 @@ class PolicyCoreConfig:
         check_previous_action(self.previous_action)
 
 
+def command_residual(q_command: np.ndarray, origin_ns: int, recent: Sequence[tuple[int, np.ndarray]],
+                     newest: np.ndarray) -> np.ndarray:
+    """The ik's joint command less the joints it was computed from (``PolicyInputs.commanded``'s value): the ik
+    stamps a command with the origin of the joint state it stepped on, so that state is the one of ``recent``
+    ((origin_ns, q) of the last joint states received) with the command's ``origin_ns``; ``newest`` if none has it
+    (an origin of 0, or a state older than ``recent`` holds)."""
+    q_then = next((q for o, q in reversed(recent) if origin_ns and o == origin_ns), newest)
+    return np.asarray(q_command, dtype=np.float64) - np.asarray(q_then, dtype=np.float64)
+
+
 @dataclass(frozen=True)
 class PolicyInputs:
     """One step's inputs. ``now_s``: monotonic [s] (the arrival stamps' clock). ``latent``: the latest valid latent
