@@ -6,7 +6,7 @@ the actor once. Then a :class:`cobotguard.node.Node`: the latent, joint state an
 checked in their callbacks (``bad_latent``, also for a latent whose length is not the model's, ``bad_joint_state``,
 ``bad_command_state`` error events; the joint states kept as the history the core reads; with
 ``--core.previous-action commanded`` also the ik's ``control/joint_command``, ``bad_joint_command``, kept as its
-residual against the newest joint state at its arrival); one ``control`` loop
+residual against the joint state it was computed from, ``policy.core.command_residual``); one ``control`` loop
 steps on each new latent (perception's 50 Hz) and publishes ``policy/target``, its header's origin the latent's (the
 depth frame's). An exception in the loop ends the process (exit 70): launch / compose start a fresh one.
 """

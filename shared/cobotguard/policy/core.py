@@ -96,8 +96,8 @@ class PolicyInputs:
     (value: (latent_dim,) float32, stamp_s: its arrival); ``latent_origin_ns``: its header's origin (the depth frame
     it derives from). ``joints``: the last joint states received (value: (6,) q_rad), newest first, up to
     ``JOINT_HISTORY``. ``command``: the accepted command (``state/command``), None before the first.
-    ``commanded``: the last joint command's residual (value: (6,) q_command - the newest joint state at its
-    arrival [rad], stamp_s: its arrival), None before the first (``previous_action = "commanded"`` reads it)."""
+    ``commanded``: the last joint command's residual (value: (6,) :func:`command_residual` [rad], stamp_s: its
+    arrival), None before the first (``previous_action = "commanded"`` reads it)."""
 
     now_s: float
     latent: Stamped | None = None
