@@ -273,7 +273,9 @@ def test_eval_apf_on_hulls_moves_and_reports_its_perception(tmp_path, capsys):
     live = json.loads(capsys.readouterr().out)
     assert live["backend"] == "live" and live["perception"] == ["hull"] and live["collision_rate"] == 0.0
     counts = live["hull"]["counts"]
-    assert counts["frames"] >= 10 and counts["too_old"] == 0, counts  # 15 Hz for 1.5 s
+    # 15 Hz for 1.5 s; on the loaded 2-core machine (make test builds the docker images meanwhile) a frame may
+    # now and then arrive too old, which the ik drops (one of 21 seen)
+    assert counts["frames"] >= 10 and counts["too_old"] <= 2, counts
     assert counts["no_joints"] <= 2, counts  # a first frame may come before the first joint state
     assert counts["world_replaced"] >= 1, counts  # the trial's scenario load: tracks from before it forgotten
     assert live["detail"][0]["final_error_m"] < 0.65
