@@ -28,7 +28,7 @@ import torch
 from cobotguard.control import registry
 from cobotguard.control.arbiter import ArbiterConfig
 from cobotguard.learn.device import select_device
-from cobotguard.learn.policy import check_previous_action, commanded_action
+from cobotguard.learn.policy import actor_units, check_previous_action
 from tqdm import tqdm
 
 from .sim.config import TASKS
@@ -122,11 +122,12 @@ class BatchedOurs:
         else:
             p_step, R_step = self.nominal.intermediate_target(st.q_des_1, st.target_pos, st.target_R)
             q = torch.where(through[:, None], q_pol, self.nominal.solve(q_pol, p_step, R_step))
+        step = q - st.q
         if self.previous_action == "commanded":
-            self.prev_u = commanded_action(cfg, q, st.q)
+            self.prev_u = actor_units(cfg, step)
         self.policy_ticks += through.float().mean()
         self.ticks += 1
-        return q - st.q
+        return step
 
 
 @dataclass(frozen=True)

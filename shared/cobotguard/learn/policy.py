@@ -192,7 +192,7 @@ class Actor(nn.Module):
 PREVIOUS_ACTIONS = ("measured", "own", "commanded")
 """What a deployed policy's observation takes as its previous action (``PolicyCoreConfig.previous_action``):
 ``measured``, :func:`measured_action`; ``own``, the policy's own last output; ``commanded``,
-:func:`commanded_action`: the residual of the last joint command the arm was sent, whichever controller
+:func:`actor_units` of the residual of the last joint command the arm was sent, whichever controller
 computed it. In training the policy drives every tick, so its executed action is all three's meaning there;
 ``commanded`` is the one whose deployed value is the training value where the policy drives (``measured`` is
 the joint step, which lags the command through the arm's dynamics: docs/policy.md, "The previous action")."""
@@ -205,18 +205,18 @@ def check_previous_action(kind: str) -> str:
     return kind
 
 
+def actor_units(cfg: PolicyConfig, dq: torch.Tensor) -> torch.Tensor:
+    """A joint step ``dq`` (..., 6) [rad] in actor units: over the action scale, clipped to the action range (the
+    inverse of :func:`residual` within the clip). ``commanded``'s previous action is this of the last command's
+    residual: where the policy drove, its own clipped output, the training value."""
+    return (dq / cfg.action_scale_rad).clamp(-cfg.action_clip, cfg.action_clip)
+
+
 def measured_action(cfg: PolicyConfig, q_newest: torch.Tensor, q_before: torch.Tensor) -> torch.Tensor:
     """The action the arm carried out, in actor units: the last joint step (..., 6) [rad] over the action scale,
     clipped to the action range (zeros for a history that repeats one state). The policy service and the batched
     evaluator both take it for the previous action."""
-    return ((q_newest - q_before) / cfg.action_scale_rad).clamp(-cfg.action_clip, cfg.action_clip)
-
-
-def commanded_action(cfg: PolicyConfig, q_command: torch.Tensor, q_then: torch.Tensor) -> torch.Tensor:
-    """The last command in actor units: (q_command - q_then) / action_scale_rad, clipped to the action range,
-    where ``q_command`` (..., 6) is the joint target the arm was last sent and ``q_then`` the joints it was
-    computed from [rad]. Where the policy drove, this is its own clipped output, the training value."""
-    return ((q_command - q_then) / cfg.action_scale_rad).clamp(-cfg.action_clip, cfg.action_clip)
+    return actor_units(cfg, q_newest - q_before)
 
 
 def residual(cfg: PolicyConfig, u: torch.Tensor) -> torch.Tensor:

@@ -43,8 +43,8 @@ from cobotguard.learn.policy import (
     DOF,
     JOINT_HISTORY,
     Actor,
+    actor_units,
     check_previous_action,
-    commanded_action,
     measured_action,
     policy_observation,
 )
@@ -204,8 +204,8 @@ class PolicyCore:
         if self.cfg.previous_action == "measured":  # a restarted history repeats one state: zeros
             u = measured_action(self.actor.cfg, torch.as_tensor(self._hist[0]), torch.as_tensor(self._hist[1])).numpy()
         elif self.cfg.previous_action == "commanded":
-            u = np.zeros(DOF) if self._commanded is None else commanded_action(
-                self.actor.cfg, torch.as_tensor(self._commanded), torch.zeros(DOF, dtype=torch.float64)).numpy()
+            u = np.zeros(DOF) if self._commanded is None else actor_units(self.actor.cfg,
+                                                                          torch.as_tensor(self._commanded)).numpy()
         else:
             u = np.zeros(DOF) if self._u is None else self._u
         protective = torch.tensor([command.mode == "protective"], device=self.device)

@@ -37,6 +37,7 @@ from cobotguard.learn.perception import PerceptionNet
 from cobotguard.learn.policy import (
     DOF,
     PolicyConfig,
+    actor_units,
     check_previous_action,
     measured_action,
     policy_observation,
@@ -163,9 +164,7 @@ class PolicyTask:
     def nominal_u(self) -> torch.Tensor:
         """The nominal controller's action at the current state, in actor units (the BC warm start's label)."""
         st = self.state
-        a = self.nominal(st.q_des_1, st.target_pos, st.target_R) - st.q
-        c = self.policy_cfg
-        return (a / c.action_scale_rad).clamp(-c.action_clip, c.action_clip)
+        return actor_units(self.policy_cfg, self.nominal(st.q_des_1, st.target_pos, st.target_R) - st.q)
 
     @torch.no_grad()
     def step(self, u: torch.Tensor) -> dict[str, torch.Tensor]:
