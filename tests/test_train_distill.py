@@ -314,3 +314,64 @@ def test_a_rollout_reads_back_only_the_ended_envs(read_backs):
         d.rollout()
     assert sorted(r.calls) == sorted([("aten.nonzero.default", torch.bool),
                                       ("aten._local_scalar_dense.default", torch.long)] * cfg.steps_per_env), r.calls
+
+
+def test_near_obstacles_marks_links_by_obstacles_and_the_tool_box_by_anything_in_protective_mode():
+    from dataclasses import replace
+
+    from cobotguard_train.policy.distill import near_obstacles
+    from cobotguard_train.sim.scene import park, table_sdf
+
+    sim = BatchedSim(TASKS["default"], 4, "cpu", render=False, labels=False)
+    st = sim.reset(torch.Generator().manual_seed(5))
+    sc = st.scene
+    empty = park(sc, torch.zeros(sc.box_centre.shape[:2], dtype=torch.bool),
+                 torch.zeros(sc.cyl_centre.shape[:2], dtype=torch.bool))
+    protective = torch.tensor([False, True, False, True])
+    st = replace(st, scene=empty, protective=protective)
+    # No obstacle: the links are never near (the table is left out for them: the first link sits on it); the
+    # tool box is near where the table is within reach of a corner, and only in Protective mode.
+    tool_table = table_sdf(st.tool_corners).min(-1).values < 0.1
+    assert torch.equal(near_obstacles(sim, st, 0.1), protective & tool_table)
+    # A box on the wrist of envs 0 and 1 (Engage and Protective) makes both near; a far one does not.
+    kin = sim.kin
+    centres, _ = kin.spheres(kin.link_transforms(st.q))
+    wrist = centres[:, -1]
+    box_centre = empty.box_centre.clone()
+    box_centre[:2, 0] = wrist[:2] + torch.tensor([0.0, 0.0, 0.12])
+    box_centre[2:, 0] = wrist[2:] + torch.tensor([0.0, 0.0, 0.6])
+    half = empty.box_half.clone()
+    half[:, 0] = 0.05
+    st = replace(st, scene=empty._replace(box_centre=box_centre, box_half=half))
+    got = near_obstacles(sim, st, 0.1)
+    assert got[0] and got[1]
+    assert torch.equal(got[2:], (protective & tool_table)[2:])
+
+
+def test_the_distillation_weights_near_samples_by_near_weight():
+    """Two samples with one input and opposite labels: the weighted mean's minimiser is (w - 1) / (w + 1) with w
+    = 1 + near_weight, so the near label pulls as hard as near_weight says; unweighted it is 0."""
+    from types import SimpleNamespace
+
+    from cobotguard_train.policy.distill import DistillConfig, Distiller
+
+    def fit(near_weight):
+        torch.manual_seed(0)
+        d = object.__new__(Distiller)
+        d.cfg = DistillConfig(epochs=400, minibatches=1, lr=0.05, near_weight=near_weight)
+        d.policy_cfg = SimpleNamespace(action_clip=3.0)
+        d.device, d.e2e = torch.device("cpu"), False
+        d.gen = torch.Generator().manual_seed(0)
+        d.student = torch.nn.Linear(1, 6)
+        d.opt = torch.optim.Adam(d.student.parameters(), lr=d.cfg.lr)
+        d._near = torch.tensor([True, False])
+        errors = d.update(torch.ones(2, 1), torch.stack([torch.ones(6), -torch.ones(6)]))
+        return d.student(torch.ones(1, 1)).detach(), errors
+
+    out0, e0 = fit(0.0)
+    out9, e9 = fit(9.0)
+    assert torch.allclose(out0, torch.zeros(6), atol=0.02)
+    assert torch.allclose(out9, torch.full((6,), 9 / 11), atol=0.02)
+    # The logged errors are unweighted: over both samples, and over the near one alone.
+    assert e9["action_mse_near"] < e0["action_mse_near"] and e9["action_mse"] > e0["action_mse"]
+    assert e0["action_mse"] == pytest.approx(6.0, abs=0.5)

@@ -37,6 +37,7 @@ from ..perception.representation import perception_proprio
 from ..sim.clearance import feature_scale
 from ..sim.config import TASKS
 from ..sim.env import use_compiled
+from ..sim.scene import obstacle_sdf, scene_sdf
 from .task import EpisodeTally, PolicyTask, StepTimer, check_run_sizes, task_for
 
 
@@ -73,6 +74,13 @@ class DistillConfig:
     previous_action: str = "measured"
     """the student's previous-action input (``task.PolicyTask``): measured, the last joint step, as the policy
     service feeds it; own, the executed action (the shipped student, policy-dagger-it188, trained on it)"""
+    near_m: float = 0.1
+    """a sample is *near* when a collision link is within this of an obstacle or, in Protective mode, the tool
+    box is within it of anything collidable (:func:`near_obstacles`); the curves log the action error on those
+    samples apart (``action_mse_near``): the decisions that avoid a collision are made there"""
+    near_weight: float = 0.0
+    """extra loss weight of a near sample (1 + near_weight against 1; the loss is the weighted mean): the
+    shipped student's error is 2-3x higher on them, which are ~5 % of the samples (docs/policy.md)"""
     init_from: Path | None = None
     """start the student from this policy file (same latent size) instead of from scratch"""
     hidden: tuple[int, ...] = (256, 128, 64)
@@ -88,8 +96,21 @@ class DistillConfig:
         check_run_sizes(self, min_iterations=0)  # 0: export the student as built (a clearance student: the teacher)
         if self.beta_iterations < 0 or self.action_noise < 0 or self.lr <= 0:
             raise ValueError("beta_iterations >= 0, action_noise >= 0, lr > 0")
+        if self.near_m <= 0 or self.near_weight < 0:
+            raise ValueError(f"near_m > 0 and near_weight >= 0, got {self.near_m}, {self.near_weight}")
         if self.student_input not in ("latent", "clearance", "e2e"):
             raise ValueError(f"student_input must be 'latent', 'clearance' or 'e2e', got {self.student_input!r}")
+
+
+def near_obstacles(sim, st, near_m: float) -> torch.Tensor:
+    """(E,) bool: a collision link's sphere within ``near_m`` of an obstacle (the table left out: the first
+    link's spheres sit on it), or, in Protective mode, a tool-box corner within ``near_m`` of an obstacle or the
+    table. Ground truth, for the distillation's sample weights and curves only."""
+    kin = sim.kin
+    centres, radii = kin.spheres(kin.link_transforms(st.q))
+    body = (obstacle_sdf(st.scene, centres) - radii).min(-1).values
+    tool = scene_sdf(st.scene, st.tool_corners).min(-1).values
+    return (body < near_m) | (st.protective & (tool < near_m))
 
 
 def clearance_student(teacher: Actor, perception) -> Actor:
@@ -208,7 +229,7 @@ class Distiller:
         cfg, env = self.cfg, self.env
         clip = self.policy_cfg.action_clip
         beta = self.beta()
-        obs_buf, label_buf, vox_buf, prop_buf = [], [], [], []
+        obs_buf, label_buf, near_buf, vox_buf, prop_buf = [], [], [], [], []
         tally = EpisodeTally()
         timer = StepTimer(self.device)
         for _ in range(cfg.steps_per_env):
@@ -222,6 +243,7 @@ class Distiller:
                 u = u + cfg.action_noise * torch.randn(u.shape, device=self.device, generator=self.gen)
             obs_buf.append(obs)
             label_buf.append(u_teacher)
+            near_buf.append(near_obstacles(env.sim, env.state, cfg.near_m))
             if self.e2e:  # what the network read, to learn it again with gradients in the update
                 vox_buf.append(env.state.voxels)
                 prop_buf.append(perception_proprio(env.state))
@@ -230,12 +252,19 @@ class Distiller:
             tally.add(tr)
         self.env_steps += cfg.steps_per_env * cfg.num_envs
         self._e2e_inputs = (torch.cat(vox_buf), torch.cat(prop_buf)) if self.e2e else None
+        self._near = torch.cat(near_buf)
         return torch.cat(obs_buf), torch.cat(label_buf), {**tally.rates(), "sim_s": timer.total_s(), "beta": beta}
 
-    def update(self, obs: torch.Tensor, labels: torch.Tensor) -> float:
+    def update(self, obs: torch.Tensor, labels: torch.Tensor) -> dict:
+        """Epochs of minibatch steps on the rollout, on the weighted mean of the samples' action errors
+        (``near_weight``); returns the unweighted errors as they were before each step, averaged over the
+        minibatches of all epochs: ``action_mse`` over all samples, ``action_mse_near`` over the near ones
+        (NaN without any), and the near samples' share ``near_fraction``."""
         cfg = self.cfg
         clip = self.policy_cfg.action_clip
-        total, n = 0.0, 0
+        near = self._near.float()
+        weight = 1.0 + cfg.near_weight * near
+        sums: list[torch.Tensor] = []  # per minibatch: mean error, summed near error, near count (read once)
         for _ in range(cfg.epochs):
             perm = torch.randperm(obs.shape[0], device=self.device, generator=self.gen)
             for idx in perm.chunk(cfg.minibatches):
@@ -244,24 +273,31 @@ class Distiller:
                     vox, prop = (t[idx] for t in self._e2e_inputs)
                     latent = self.perception(vox, torch.zeros_like(vox, dtype=prop.dtype), prop)[0]
                     x = with_latent(x, latent)
-                loss = ((self.student(x).clamp(-clip, clip) - labels[idx]) ** 2).sum(-1).mean()
+                err = ((self.student(x).clamp(-clip, clip) - labels[idx]) ** 2).sum(-1)
+                w = weight[idx]
+                loss = (w * err).sum() / w.sum()
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(self.student.parameters(), cfg.grad_clip)
                 if self.e2e:
                     torch.nn.utils.clip_grad_norm_(self.perception.parameters(), cfg.grad_clip)
                 self.opt.step()
-                total, n = total + loss.item(), n + 1
-        return total / n
+                e = err.detach()
+                sums.append(torch.stack([e.mean(), (e * near[idx]).sum(), near[idx].sum()]))
+        per = torch.stack(sums)
+        mse, near_err, n_near, fraction = torch.stack([per[:, 0].mean(), per[:, 1].sum(), per[:, 2].sum(),
+                                                       near.mean()]).tolist()  # one read-back
+        return {"action_mse": mse, "action_mse_near": near_err / n_near if n_near else float("nan"),
+                "near_fraction": fraction}
 
     def train_iteration(self) -> dict:
         t0 = time.perf_counter()
         obs, labels, stats = self.rollout()
         t1 = time.perf_counter()
-        loss = self.update(obs, labels)
+        errors = self.update(obs, labels)
         t2 = time.perf_counter()
         self.iteration += 1
-        return {"iteration": self.iteration, "env_steps": self.env_steps, "action_mse": loss, **stats,
+        return {"iteration": self.iteration, "env_steps": self.env_steps, **errors, **stats,
                 "steps_per_s": obs.shape[0] / (t2 - t0), "rollout_s": t1 - t0, "update_s": t2 - t1}
 
     def export(self, path: Path, extra: dict | None = None) -> None:
@@ -272,6 +308,7 @@ class Distiller:
                 "teacher": str(cfg.teacher), "teacher_sha256": self.teacher_sha,
                 "teacher_train": {k: v for k, v in self.teacher_info.items() if k != "device"},
                 "beta_iterations": cfg.beta_iterations, "action_noise": cfg.action_noise,
+                "near_m": cfg.near_m, "near_weight": cfg.near_weight,
                 "student_input": cfg.student_input, "previous_action": cfg.previous_action,
                 "device": str(self.device), **(extra or {})}
         if self.e2e:  # the pair is the row: the network beside the policy, its sha256 in the policy file
@@ -303,7 +340,8 @@ def distill(cfg: DistillConfig, progress: bool = True) -> dict:
     row = run_chunk(d.train_iteration, lambda: d.iteration, lambda: d.save(ckpt), total=cfg.iterations,
                     out_dir=cfg.out_dir, budget_min=cfg.budget_min, checkpoint_every=cfg.checkpoint_every,
                     desc="distill", progress=progress,
-                    postfix=lambda r: {"mse": f"{r['action_mse']:.3f}", "beta": f"{r['beta']:.2f}",
+                    postfix=lambda r: {"mse": f"{r['action_mse']:.3f}", "near": f"{r['action_mse_near']:.3f}",
+                                       "beta": f"{r['beta']:.2f}",
                                        "coll": f"{r['collision_episode_rate']:.2f}",
                                        "sps": f"{r['steps_per_s']:.0f}"})
     d.export(cfg.out_dir / "policy.pt")
