@@ -80,7 +80,8 @@ class DistillConfig:
     samples apart (``action_mse_near``): the decisions that avoid a collision are made there"""
     near_weight: float = 0.0
     """extra loss weight of a near sample (1 + near_weight against 1; the loss is the weighted mean): the
-    shipped student's error is 2-3x higher on them, which are ~5 % of the samples (docs/policy.md)"""
+    shipped student's error is 2.5x higher on them, about 16 % of the samples on the default task
+    (``bench/student_error.py``, docs/policy.md)"""
     init_from: Path | None = None
     """start the student from this policy file (same latent size) instead of from scratch"""
     hidden: tuple[int, ...] = (256, 128, 64)
