@@ -18,8 +18,7 @@ from pathlib import Path
 
 import torch
 from cobotguard.learn.policy import load_policy
-from cobotguard_train.policy.distill import DistillConfig, Distiller, near_obstacles
-from cobotguard_train.sim.scene import obstacle_sdf, scene_sdf
+from cobotguard_train.policy.distill import DistillConfig, Distiller, near_clearances, near_obstacles
 
 BINS_M = (-1.0, 0.02, 0.05, 0.1, 0.2, 10.0)
 
@@ -49,12 +48,10 @@ def main() -> None:
             u_t = d.teacher(env.teacher_obs).clamp(-clip, clip)
             u_s = student(env.obs).clamp(-clip, clip)
             errs.append(((u_s - u_t) ** 2).sum(-1))
-            kin = env.sim.kin
-            centres, radii = kin.spheres(kin.link_transforms(st.q))
-            body.append((obstacle_sdf(st.scene, centres) - radii).min(-1).values)
-            corner = scene_sdf(st.scene, st.tool_corners).min(-1).values
-            tool.append(torch.where(st.protective, corner, torch.full_like(corner, float("nan"))))
-            near.append(near_obstacles(env.sim, st, a.near_m))
+            c = near_clearances(env.sim, st)
+            body.append(c[0])
+            tool.append(torch.where(st.protective, c[1], torch.full_like(c[1], float("nan"))))
+            near.append(near_obstacles(env.sim, st, a.near_m, c))
             env.step(u_s + cfg.action_noise * torch.randn(u_s.shape, device=d.device, generator=d.gen))
     e, n = torch.cat(errs), torch.cat(near)
     out = {"student": str(a.student), "task": a.task, "envs": a.envs, "steps": a.steps, "samples": e.numel(),

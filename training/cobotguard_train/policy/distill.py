@@ -103,14 +103,21 @@ class DistillConfig:
             raise ValueError(f"student_input must be 'latent', 'clearance' or 'e2e', got {self.student_input!r}")
 
 
-def near_obstacles(sim, st, near_m: float) -> torch.Tensor:
-    """(E,) bool: a collision link's sphere within ``near_m`` of an obstacle (the table left out: the first
-    link's spheres sit on it), or, in Protective mode, a tool-box corner within ``near_m`` of an obstacle or the
-    table. Ground truth, for the distillation's sample weights and curves only."""
+def near_clearances(sim, st) -> tuple[torch.Tensor, torch.Tensor]:
+    """(body, tool), each (E,) [m]: the collision links' smallest sphere clearance to an obstacle (the table
+    left out: the first link's spheres sit on it), and the tool-box corners' smallest distance to an obstacle or
+    the table. Ground truth, for the distillation's near rule and ``bench/student_error.py`` only."""
     kin = sim.kin
     centres, radii = kin.spheres(kin.link_transforms(st.q))
     body = (obstacle_sdf(st.scene, centres) - radii).min(-1).values
-    tool = scene_sdf(st.scene, st.tool_corners).min(-1).values
+    return body, scene_sdf(st.scene, st.tool_corners).min(-1).values
+
+
+def near_obstacles(sim, st, near_m: float, clearances: tuple[torch.Tensor, torch.Tensor] | None = None
+                   ) -> torch.Tensor:
+    """(E,) bool: :func:`near_clearances`' body clearance under ``near_m``, or, in Protective mode, its tool
+    clearance (``clearances``: those of ``st``, if already computed)."""
+    body, tool = clearances if clearances is not None else near_clearances(sim, st)
     return (body < near_m) | (st.protective & (tool < near_m))
 
 
