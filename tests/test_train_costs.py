@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import pytest
 import torch
@@ -64,8 +65,28 @@ def test_reward_terms_by_hand():
     assert r["orientation_tracking"].tolist() == pytest.approx([0.5, 0.8], abs=1e-5)
     assert r["smoothness_1"].tolist() == pytest.approx([6 * 0.25] * 2)
     assert r["smoothness_2"].tolist() == pytest.approx([6 * 0.1**2] * 2)
-    total = total_reward(r, RewardScales())
+    total = total_reward(r, RewardScales())  # Table I exactly: the fine term weighs 0 unless set
     assert total[0].item() == pytest.approx(0.75 + 0.5 - 1e-3 * 1.5 - 1e-4 * 0.06, abs=1e-5)
+    # the fine term, 1 - tanh(|e| / 0.1 m): |e| = 0.5 and 2.0 m here
+    assert r["position_fine"].tolist() == pytest.approx([1 - math.tanh(5.0), 1 - math.tanh(20.0)], abs=1e-6)
+    fine = total_reward(r, RewardScales(position_fine=5.0))
+    assert (fine - total)[0].item() == pytest.approx(5 * (1 - math.tanh(5.0)), abs=1e-5)
+    r2 = reward_terms(p, pt, R, Rt, q, q1, q2, fine_std_m=1.0)
+    assert r2["position_fine"][0].item() == pytest.approx(1 - math.tanh(0.5), abs=1e-6)
+
+
+def test_fine_term_is_steep_where_table_i_is_flat():
+    """Within 5 cm of the target Table I's position term changes by < 0.0025 per tick; the fine term at
+    0.1 m by > 0.4: the slope that draws the last centimetres (docs/policy.md, "The reaching teacher")."""
+    pt = torch.zeros(3, 3)
+    p = torch.tensor([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.05, 0.0, 0.0]])
+    R = rpy_to_matrix_t(torch.zeros(3, 3))
+    q = torch.zeros(3, 6)
+    r = reward_terms(p, pt, R, R, q, q, q)
+    assert r["position_tracking"][0] - r["position_tracking"][2] < 0.0026
+    assert r["position_fine"][0] - r["position_fine"][2] > 0.4
+    assert r["position_fine"][0].item() == pytest.approx(1.0, abs=1e-4)  # finite at |e| = 0
+    assert r["position_fine"][0] > r["position_fine"][1] > r["position_fine"][2]
 
 
 def _sim_with_box(centre, half, protective: bool):

@@ -24,7 +24,8 @@ def _check(sim: BatchedSim, s: State) -> None:
     assert s.voxels.shape == s.esdf.shape == s.occupancy.shape == s.occluded.shape == (E, X, Y, Z)
     assert s.voxels.dtype == torch.uint8 and s.occupancy.dtype == s.occluded.dtype == torch.bool
     assert set(s.costs) == {"collision", "tool_violation", "ee_speed", "joint_speed"}
-    assert set(s.rewards) == {"position_tracking", "orientation_tracking", "smoothness_1", "smoothness_2"}
+    assert set(s.rewards) == {"position_tracking", "position_fine", "orientation_tracking", "smoothness_1",
+                              "smoothness_2"}
     for name, x in [(f.name, getattr(s, f.name)) for f in dataclasses.fields(s)]:
         tensors = x.values() if isinstance(x, dict) else (x if isinstance(x, tuple) else [x])
         for t in tensors:

@@ -94,8 +94,8 @@ def run_policy(args) -> dict:
         cfg = dataclasses.replace(cfg, perception=None)
     row = train(cfg, progress=False)
     (out / "chunk.json").write_text(json.dumps({k: v for k, v in _jsonable(cfg).items() if k != "policy"}))
-    if args.eval_episodes and not cfg.privileged:
-        _table3(out, cfg.perception, row, args)
+    if args.eval_episodes:  # a teacher's rows: RL only (threshold 0) or, with --eval-oracle-switch-m, the
+        _table3(out, cfg.perception, row, args)  # ground-truth switch; it reads no perception model
     return row
 
 
@@ -133,6 +133,7 @@ def _table3(out: Path, perception, row: dict, args, policy: Path | None = None) 
             for p in args.eval_previous_action.split(",")]
     if args.nominal:
         rows.insert(0, ("nominal", 0.0, "measured"))
+    oracle = args.eval_oracle_switch_m
     with open(out / "table3.jsonl", "a") as f:
         for task in args.eval_tasks.split(","):
             for mode in ("protective", "engage"):
@@ -141,13 +142,15 @@ def _table3(out: Path, perception, row: dict, args, policy: Path | None = None) 
                                                  batch=min(args.eval_episodes, 4096), seed=7, device=args.device,
                                                  task=task, perception=str(perception),
                                                  policy=str(policy or out / "policy.pt"), critic_threshold=thr,
-                                                 episode_s=args.eval_episode_s, previous_action=prev),
+                                                 episode_s=args.eval_episode_s, previous_action=prev,
+                                                 oracle_switch_m=oracle if controller == "ours" and thr > 0 else 0.0),
                                  progress=False)
                     r["policy_iterations"] = row.get("iteration")
                     f.write(json.dumps(r) + "\n")
                     f.flush()  # each row kept even if the call runs out of time
                     print(task, mode, controller, thr, prev, r["success_rate"]["value"],
-                          r["collision_rate"]["value"], r["tool_collision_rate"]["value"], r.get("wall_s"), flush=True)
+                          r["collision_rate"]["value"], r["tool_collision_rate"]["value"], r["median_final_error_mm"],
+                          r.get("wall_s"), flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -166,6 +169,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="critic thresholds of those rows, comma-separated (0: the policy alone)")
     ap.add_argument("--eval-previous-action", default="measured",
                     help="the policy's previous-action input in those rows, comma-separated (measured, commanded, own)")
+    ap.add_argument("--eval-oracle-switch-m", type=float, default=0.0,
+                    help="the rows with a threshold > 0 switch on the true clearance under this margin instead "
+                         "of the critic (a diagnostic; a teacher's rows need it or threshold 0)")
     ap.add_argument("--policy", default=None, help="eval: the policy file to score")
     ap.add_argument("--nominal", action="store_true", help="eval: the nominal controller's rows first")
     ap.add_argument("--set", default=None, help='config overrides as JSON, e.g. \'{"num_envs": 2048}\'')

@@ -20,6 +20,7 @@ resumes with any number of processes.
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -59,6 +60,12 @@ class PolicyTrainConfig:
     term differs by only 0.16 per tick between 0.4 m away and on target, a tenth of what the orientation term
     spans, and the first teacher (1, 400 iterations) learnt to track orientation and give up position once the
     penalty started: final TCP error 0.17 -> 0.38 m while the return rose (docs/policy.md)"""
+    position_fine_reward: float = 0.0
+    """weight of ``1 - tanh(|dp| / position_fine_std_m)`` (ours, not Table I's; ``sim.costs.reward_terms``):
+    Table I's term is flat near the target (its slope 2|dp| vanishes there), and the teacher it616 trained on
+    it alone ends 126 mm from the target in the median on the empty task (docs/policy.md, "The reaching
+    teacher"); 0: Table I's terms only"""
+    position_fine_std_m: float = 0.1
     num_envs: int = 4096
     steps_per_env: int = 24
     iterations: int = 1500
@@ -121,6 +128,8 @@ class PolicyTrainConfig:
             raise ValueError("0 < min_std <= max_std")
         if self.init_std < 0 or (self.init_std and self.init_from is None):
             raise ValueError("init_std >= 0, and only with init_from")
+        if self.position_fine_reward < 0 or self.position_fine_std_m <= 0:
+            raise ValueError("position_fine_reward >= 0 and position_fine_std_m > 0")
 
 
 class ActorCritic(torch.nn.Module):
@@ -187,7 +196,9 @@ class PolicyTrainer:
             policy_cfg = init.cfg
         self.perception_info = info
         task = task_for(TASKS[cfg.task], info)
-        task = replace(task, rewards=replace(task.rewards, position_tracking=cfg.position_reward))
+        task = replace(task, rewards=replace(task.rewards, position_tracking=cfg.position_reward,
+                                             position_fine=cfg.position_fine_reward,
+                                             position_fine_std_m=cfg.position_fine_std_m))
         if cfg.compile_sim and self.device.type == "cuda":
             use_compiled(camera=True, arm=cfg.compile_arm)
         self.env = PolicyTask(task, self.local_envs, self.device, policy_cfg, perception, self.gen,
@@ -230,6 +241,10 @@ class PolicyTrainer:
         self.opt_critic.load_state_dict(ck["opt_critic"])
         self.lr, self.kappa = ck["lr"], ck["kappa"]
         self.iteration, self.env_steps = ck["iteration"], ck["env_steps"]
+        with torch.no_grad():  # a run resumed with a narrower std range starts inside it (the clamp's
+            # gradient is 0 outside, so the parameter would never come back by itself)
+            lo, hi = math.log(self.cfg.min_std), math.log(self.cfg.max_std)
+            self.ac.actor.log_std.clamp_(lo, hi)
         # the checkpoint holds rank 0's stream: the other ranks (and another device kind) start fresh ones
         resume_stream(self.gen, ck["gen"] if self.dist.main else None, self._rank_seed(self.cfg.seed + self.iteration))
 
@@ -379,7 +394,8 @@ class PolicyTrainer:
                 "perception_sha256": self.perception_sha, "bc_iterations": cfg.bc_iterations,
                 "privileged": cfg.privileged, "previous_action": cfg.previous_action,
                 "cost_adv_scale": cfg.cost_adv_scale,
-                "position_reward": cfg.position_reward,
+                "position_reward": cfg.position_reward, "position_fine_reward": cfg.position_fine_reward,
+                "position_fine_std_m": cfg.position_fine_std_m,
                 "init_from": str(cfg.init_from) if cfg.init_from else None,
                 "critic_warmup_iterations": cfg.critic_warmup_iterations,
                 "device": str(self.device), "processes": self.dist.world, **(extra or {})}

@@ -134,6 +134,10 @@ class RewardScales:
     orientation_tracking: float = 1.0
     smoothness_1: float = -1.0e-3
     smoothness_2: float = -1.0e-4
+    position_fine: float = 0.0
+    """ours, not Table I's: weight of ``1 - tanh(|dp| / position_fine_std_m)`` (0: Table I exactly)"""
+    position_fine_std_m: float = 0.1
+    """the length scale of ``position_fine`` [m] (a parameter, not a term: ``total_reward`` skips it)"""
 
 
 @dataclass(frozen=True)

@@ -63,15 +63,20 @@ def cost_indicators(sphere_clearance: torch.Tensor, corner_esdf: torch.Tensor, g
 
 
 def reward_terms(p: torch.Tensor, p_target: torch.Tensor, R: torch.Tensor, R_target: torch.Tensor,
-                 q_des: torch.Tensor, q_des_1: torch.Tensor, q_des_2: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Table I reward terms, unscaled, each (E,).
+                 q_des: torch.Tensor, q_des_1: torch.Tensor, q_des_2: torch.Tensor,
+                 fine_std_m: float = 0.1) -> dict[str, torch.Tensor]:
+    """Table I reward terms, unscaled, each (E,), plus ``position_fine`` (ours, weight 0 unless set).
 
     p, p_target (E, 3) TCP and target position [m]; R, R_target (E, 3, 3); q_des, q_des_1, q_des_2 (E, dof):
-    the joint targets at t, t-1, t-2 [rad].
+    the joint targets at t, t-1, t-2 [rad]; fine_std_m: the length scale of ``position_fine``.
     """
+    d2 = ((p_target - p) ** 2).sum(-1)
     return {
         # 1.0 - clip(|p_target - p|^2, 0, 1)
-        "position_tracking": 1.0 - ((p_target - p) ** 2).sum(-1).clamp(0.0, 1.0),
+        "position_tracking": 1.0 - d2.clamp(0.0, 1.0),
+        # 1 - tanh(|p_target - p| / std): steep where Table I's term is flat, within a few std of the target
+        # (the fine reaching kernel of Isaac Lab's reach task; docs/policy.md, "The reaching teacher")
+        "position_fine": 1.0 - torch.tanh(torch.sqrt(d2 + 1e-12) / fine_std_m),
         # 1.0 - 2 arccos(|(q q_target^-1)_w|): 2 arccos(|w|) is the angle of the relative rotation.
         "orientation_tracking": 1.0 - rotation_angle(R, R_target),
         "smoothness_1": ((q_des - q_des_1) ** 2).sum(-1),

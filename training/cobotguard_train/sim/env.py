@@ -93,7 +93,7 @@ class State:
 
 _MOVED = ("box_centre", "box_vel", "cyl_centre", "cyl_vel")  # the scene fields a tick changes (scene.move)
 _COST_KEYS = ("collision", "tool_violation", "ee_speed", "joint_speed")
-_REWARD_KEYS = ("position_tracking", "orientation_tracking", "smoothness_1", "smoothness_2")
+_REWARD_KEYS = ("position_tracking", "position_fine", "orientation_tracking", "smoothness_1", "smoothness_2")
 _COMPILE: dict = {"arm": False, "backend": "inductor", "fullgraph": False}
 
 
@@ -360,7 +360,8 @@ class BatchedSim:
             cost_fns.gripper_clearance(scene, T[:, -1], self._grip_centre, self._grip_half), state.protective,
             (tcp_pos - state.tcp_pos).norm(dim=-1) / dt, qdot, kin.vmax, self.robot)
         rewards = cost_fns.reward_terms(tcp_pos, state.target_pos, tcp_R, state.target_R,
-                                        q_des, state.q_des_1, state.q_des_2)
+                                        q_des, state.q_des_1, state.q_des_2,
+                                        fine_std_m=cfg.rewards.position_fine_std_m)
         target_pos, target_vel = self._move_target(state.target_pos, state.target_vel)
         # plain tensors out (no NamedTuple, no dict): what every torch.compile version hands back faithfully
         return (q_des, cmd_hist, q, qdot, tuple(getattr(scene, k) for k in _MOVED), T, tcp_pos, tcp_R, corners,
