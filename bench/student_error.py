@@ -45,7 +45,7 @@ def main() -> None:
     with torch.no_grad():
         for _ in range(a.steps):
             st = env.state
-            u_t = d.teacher(env.teacher_obs).clamp(-clip, clip)
+            u_t = env.teacher_action(d.teacher, d.teacher_prior)
             u_s = student(env.obs).clamp(-clip, clip)
             errs.append(((u_s - u_t) ** 2).sum(-1))
             c = near_clearances(env.sim, st)

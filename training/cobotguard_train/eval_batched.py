@@ -62,12 +62,15 @@ class BatchedOurs:
 
     def __init__(self, sim: BatchedSim, perception, actor, nominal: BatchedNominal, threshold: float,
                  privileged: bool = False, oracle_switch_m: float = 0.0, previous_action: str = "measured",
-                 release_ticks: int = 0):
+                 release_ticks: int = 0, nominal_prior: bool = False):
         from cobotguard.learn.policy import DOF
 
         E = sim.num_envs
         self.perception, self.actor, self.nominal, self.threshold = perception, actor, nominal, threshold
         self.privileged, self.oracle_switch_m = privileged, oracle_switch_m
+        self.nominal_prior = bool(nominal_prior)  # a teacher's file with ``nominal_prior``: u adds to the nominal's
+        if self.nominal_prior and not privileged:
+            raise ValueError("nominal_prior is a privileged teacher's")
         self.previous_action = check_previous_action(previous_action)
         self.prev_occ = torch.zeros(E, *sim.dims, device=sim.device) if perception is not None else None
         self.scene_input = None
@@ -106,6 +109,8 @@ class BatchedOurs:
         if self.previous_action == "commanded":  # zeros on an episode's first tick, as in training
             self.prev_u = torch.where((st.t == 0)[:, None], torch.zeros_like(self.prev_u), self.prev_u)
         u = self.actor(actor_observation(st, previous_input(self.previous_action, cfg, st, self.prev_u), latent))
+        if self.nominal_prior:  # as the teacher acted in its training (PolicyTask.step)
+            u = actor_units(cfg, self.nominal(st.q_des_1, st.target_pos, st.target_R) - st.q) + u
         self.prev_u = u.clamp(-cfg.action_clip, cfg.action_clip)
         q_pol = st.q + self.actor.residual(u)
         V = torch.maximum(v[:, 0], torch.where(st.protective, v[:, 1], torch.zeros_like(v[:, 1])))
@@ -239,7 +244,8 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
         if args.controller == "ours":
             controller = BatchedOurs(sim, models["perception"], models["policy"], nominal, args.critic_threshold,
                                      privileged=models["privileged"], oracle_switch_m=args.oracle_switch_m,
-                                     previous_action=args.previous_action, release_ticks=args.release_ticks)
+                                     previous_action=args.previous_action, release_ticks=args.release_ticks,
+                                     nominal_prior=bool(models["policy_info"].get("nominal_prior")))
         else:
             def controller(s, st, nominal=nominal):
                 return nominal_action(s, st, nominal)

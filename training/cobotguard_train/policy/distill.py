@@ -184,7 +184,9 @@ class Distiller:
         if cfg.compile_sim and self.device.type == "cuda":
             use_compiled(camera=True, arm=cfg.compile_arm)
         self.env = PolicyTask(task, cfg.num_envs, self.device, self.policy_cfg, perception, self.gen,
-                              teacher_obs=True, previous_action=cfg.previous_action)
+                              teacher_obs=True, previous_action=cfg.previous_action,
+                              teacher_previous_action=self.teacher_info.get("previous_action", "own"))
+        self.teacher_prior = bool(self.teacher_info.get("nominal_prior"))
         self.perception_sha = None if self.e2e else file_sha256(cfg.perception)
         self.teacher_sha = file_sha256(cfg.teacher)
         self.iteration = 0
@@ -235,7 +237,6 @@ class Distiller:
     @torch.no_grad()
     def rollout(self) -> tuple[torch.Tensor, torch.Tensor, dict]:
         cfg, env = self.cfg, self.env
-        clip = self.policy_cfg.action_clip
         beta = self.beta()
         obs_buf, label_buf, near_buf, vox_buf, prop_buf = [], [], [], [], []
         tally = EpisodeTally()
@@ -243,7 +244,7 @@ class Distiller:
         for _ in range(cfg.steps_per_env):
             obs = env.obs
             self.student.update_norm(obs)
-            u_teacher = self.teacher(env.teacher_obs).clamp(-clip, clip)
+            u_teacher = env.teacher_action(self.teacher, self.teacher_prior)
             u_student = self.student(obs)
             drive = torch.rand(env.E, 1, device=self.device, generator=self.gen) < beta
             u = torch.where(drive, u_teacher, u_student)

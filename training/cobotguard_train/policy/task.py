@@ -91,10 +91,17 @@ def previous_input(kind: str, cfg: PolicyConfig, st: State, own: torch.Tensor) -
 class PolicyTask:
     def __init__(self, task: TaskConfig, num_envs: int, device: torch.device, policy_cfg: PolicyConfig,
                  perception: PerceptionNet | None, gen: torch.Generator, actor_input: str = "latent",
-                 teacher_obs: bool = False, previous_action: str = "own"):
+                 teacher_obs: bool = False, previous_action: str = "own", nominal_prior: bool = False,
+                 teacher_previous_action: str = "own"):
         if actor_input not in ("latent", "privileged"):
             raise ValueError(f"actor_input must be 'latent' or 'privileged', got {actor_input!r}")
         self.previous_action = check_previous_action(previous_action)
+        self.teacher_previous_action = check_previous_action(teacher_previous_action)
+        # the actor's u is a residual on the nominal law's action (a privileged teacher's option, ``train
+        # policy --nominal-prior``): the executed action is clip(u_nominal + u)
+        self.nominal_prior = bool(nominal_prior)
+        if self.nominal_prior and actor_input != "privileged":
+            raise ValueError("nominal_prior is a privileged teacher's: the deployed policy is q + a alone")
         self.sim = BatchedSim(task, num_envs, device, render=perception is not None, labels=False)
         self.priv_dim = privileged_feature_dim(self.sim.kin)
         self.actor_input, self.with_teacher_obs = actor_input, teacher_obs
@@ -141,8 +148,9 @@ class PolicyTask:
         else:
             latent = st.q.new_zeros(self.E, 0)
         obs = actor_observation(st, previous_input(self.previous_action, self.policy_cfg, st, self.prev_u), latent)
-        if self.with_teacher_obs:  # the teacher reads what it was trained on: the executed action
-            self.teacher_obs = actor_observation(st, self.prev_u, priv)
+        if self.with_teacher_obs:  # the teacher reads the previous action it was trained on
+            self.teacher_obs = actor_observation(
+                st, previous_input(self.teacher_previous_action, self.policy_cfg, st, self.prev_u), priv)
         return obs, torch.cat([obs, self._privileged(st, self.prev_clearance if priv is not None else None)], -1)
 
     def _privileged(self, st: State, clearance: torch.Tensor | None = None) -> torch.Tensor:
@@ -167,10 +175,21 @@ class PolicyTask:
         return actor_units(self.policy_cfg, self.nominal(st.q_des_1, st.target_pos, st.target_R) - st.q)
 
     @torch.no_grad()
+    def teacher_action(self, teacher, prior: bool) -> torch.Tensor:
+        """A privileged teacher's mean action on ``self.teacher_obs`` in actor units, clipped: with ``prior``
+        (its file's ``nominal_prior``) added to the nominal law's, as it acted in its training."""
+        clip = self.policy_cfg.action_clip
+        u = teacher(self.teacher_obs)
+        return (self.nominal_u() + u if prior else u).clamp(-clip, clip)
+
+    @torch.no_grad()
     def step(self, u: torch.Tensor) -> dict[str, torch.Tensor]:
         """Apply actor outputs u (E, 6); returns the transition: reward (E,), costs (E, K), done (E,), and the
         finished episodes' outcomes (masks over envs: ``ended``, ``ep_success``, ``ep_collision``, ``ep_tool``,
-        ``ep_return``). ``self.obs`` / ``self.critic_obs`` then hold the next observation."""
+        ``ep_return``). ``self.obs`` / ``self.critic_obs`` then hold the next observation. With
+        ``nominal_prior`` the executed action is clip(u_nominal + u)."""
+        if self.nominal_prior:
+            u = self.nominal_u() + u
         st = self.sim.step(self.state, residual(self.policy_cfg, u), self.gen, auto_reset=False)
         reward = cost_fns.total_reward(st.rewards, self.cfg.rewards)
         costs = torch.stack([st.costs[k] for k in COSTS], -1)

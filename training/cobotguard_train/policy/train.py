@@ -55,6 +55,11 @@ class PolicyTrainConfig:
     previous_action: str = "measured"
     """the actor's previous-action input (``task.PolicyTask``): measured, the last joint step, as the policy
     service feeds it; own, the executed action (runs before session 6 trained on it)"""
+    nominal_prior: bool = False
+    """a privileged teacher's actor outputs a residual on the nominal law's action (residual policy learning,
+    Silver et al. 2018): the executed action is clip(u_nominal + u), so the teacher reaches as the nominal
+    controller does from its first iteration and learns only where to leave it (docs/policy.md, "The reaching
+    teacher"). Its student learns the sum. The BC warm start's label is then 0 (the nominal itself)"""
     position_reward: float = 10.0
     """weight of Table I's position term ``1 - clip(|dp|^2)`` (the other weights as in Table I). At 1 the
     term differs by only 0.16 per tick between 0.4 m away and on target, a tenth of what the orientation term
@@ -128,6 +133,8 @@ class PolicyTrainConfig:
             raise ValueError("0 < min_std <= max_std")
         if self.init_std < 0 or (self.init_std and self.init_from is None):
             raise ValueError("init_std >= 0, and only with init_from")
+        if self.nominal_prior and not self.privileged:
+            raise ValueError("nominal_prior needs privileged: the deployed policy is q + a alone")
         if self.position_fine_reward < 0 or self.position_fine_std_m <= 0:
             raise ValueError("position_fine_reward >= 0 and position_fine_std_m > 0")
 
@@ -203,7 +210,7 @@ class PolicyTrainer:
             use_compiled(camera=True, arm=cfg.compile_arm)
         self.env = PolicyTask(task, self.local_envs, self.device, policy_cfg, perception, self.gen,
                               actor_input="privileged" if cfg.privileged else "latent",
-                              previous_action=cfg.previous_action)
+                              previous_action=cfg.previous_action, nominal_prior=cfg.nominal_prior)
         self.ac = ActorCritic(policy_cfg, self.env.critic_obs_dim).to(self.device)
         if init is not None:
             self.ac.actor.load_state_dict(init.state_dict())
@@ -269,7 +276,8 @@ class PolicyTrainer:
             u = dist.sample()
             value, cost_value = ac.values(cobs)
             if bc:
-                buf["u_nominal"].append(env.nominal_u())
+                # with the nominal prior the actor's u is the residual on it: the nominal itself is u = 0
+                buf["u_nominal"].append(torch.zeros_like(mu) if cfg.nominal_prior else env.nominal_u())
             with timer:  # the sim's share of the loop, on CUDA by events: no sync each step
                 tr = env.step(u)
             # Episodes end by time-out only: bootstrap them with the value of the last state (rsl_rl's rule).
@@ -393,6 +401,7 @@ class PolicyTrainer:
                 "perception": str(cfg.perception) if cfg.perception else None,
                 "perception_sha256": self.perception_sha, "bc_iterations": cfg.bc_iterations,
                 "privileged": cfg.privileged, "previous_action": cfg.previous_action,
+                "nominal_prior": cfg.nominal_prior,
                 "cost_adv_scale": cfg.cost_adv_scale,
                 "position_reward": cfg.position_reward, "position_fine_reward": cfg.position_fine_reward,
                 "position_fine_std_m": cfg.position_fine_std_m,
