@@ -375,3 +375,73 @@ def test_the_distillation_weights_near_samples_by_near_weight():
     # The logged errors are unweighted: over both samples, and over the near one alone.
     assert e9["action_mse_near"] < e0["action_mse_near"] and e9["action_mse"] > e0["action_mse"]
     assert e0["action_mse"] == pytest.approx(6.0, abs=0.5)
+
+
+def test_nominal_prior_teacher_acts_as_the_nominal_law_plus_its_residual(tmp_path):
+    """``nominal_prior`` (docs/policy.md, "The reaching teacher"): the executed action is clip(u_nominal + u),
+    in training (``PolicyTask.step``), in the batched evaluator (from the file's flag) and as the distillation's
+    label (``PolicyTask.teacher_action``); u = 0 is the nominal law itself, the BC warm start's label is 0, and
+    only a privileged teacher may have it."""
+    from cobotguard.learn.policy import DOF, JOINT_HISTORY, Actor, PolicyConfig, measured_action, save_policy
+    from cobotguard_train.eval_batched import BatchedEvalArgs, BatchedOurs, evaluate
+    from cobotguard_train.policy.task import PolicyTask
+    from cobotguard_train.policy.train import PolicyTrainConfig, PolicyTrainer
+    from cobotguard_train.sim.nominal import BatchedNominal, nominal_action
+
+    cfg = PolicyConfig(latent_dim=privileged_feature_dim())
+    sl = slice(JOINT_HISTORY * DOF, (JOINT_HISTORY + 1) * DOF)
+
+    def task(prior: bool, **kw) -> PolicyTask:
+        return PolicyTask(TASKS["default"], 4, torch.device("cpu"), cfg, None, torch.Generator().manual_seed(5),
+                          actor_input="privileged", nominal_prior=prior, **kw)
+
+    prior, plain = task(True, teacher_obs=True), task(False)
+    for u in (torch.zeros(4, DOF), torch.full((4, DOF), 0.3), torch.full((4, DOF), -5.0)):
+        u_exec = (plain.nominal_u() + u).clamp(-cfg.action_clip, cfg.action_clip)
+        assert torch.equal(prior.nominal_u(), plain.nominal_u())
+        prior.step(u)
+        plain.step(u_exec)
+        assert torch.equal(prior.state.q, plain.state.q) and torch.equal(prior.obs[:, sl], u_exec)
+    zero = Actor(cfg).eval()
+    with torch.no_grad():
+        zero.net[-1].weight.zero_()
+        zero.net[-1].bias.zero_()
+    assert torch.equal(prior.teacher_action(zero, True), prior.nominal_u())
+    assert torch.equal(prior.teacher_action(zero, False), torch.zeros(4, DOF))
+    # the teacher reads the previous action it was trained on
+    meas = task(True, teacher_obs=True, teacher_previous_action="measured")
+    meas.step(torch.full((4, DOF), 0.3))
+    assert torch.equal(meas.teacher_obs[:, sl],
+                       measured_action(cfg, meas.state.q_hist[:, 0], meas.state.q_hist[:, 1]))
+    assert not torch.allclose(meas.teacher_obs[:, sl], meas.obs[:, sl], atol=1e-4)  # measured vs executed
+
+    # the batched evaluator: a zero residual on the prior is the nominal law (RL only: no IK after it)
+    sim = BatchedSim(TASKS["default"], 3, "cpu", render=False)
+    st = sim.reset_aligned(torch.Generator().manual_seed(2))
+    nominal = BatchedNominal(sim.kin)
+    a = BatchedOurs(sim, None, zero, nominal, 0.0, privileged=True, nominal_prior=True)(sim, st)
+    assert a.abs().max() > 1e-4 and torch.allclose(a, nominal_action(sim, st, nominal), atol=1e-6)
+    with pytest.raises(ValueError, match="privileged"):
+        BatchedOurs(sim, None, zero, nominal, 0.0, privileged=False, nominal_prior=True)
+    save_policy(tmp_path / "t.pt", zero, {"privileged": True, "nominal_prior": True})
+    r = evaluate(BatchedEvalArgs(controller="ours", task="empty", mode="engage", episodes=2, batch=2, device="cpu",
+                                 episode_s=3.0, perception=str(tmp_path / "missing.pt"), policy=str(tmp_path / "t.pt"),
+                                 critic_threshold=0.0, previous_action="own"), progress=False)
+    n = evaluate(BatchedEvalArgs(controller="nominal", task="empty", mode="engage", episodes=2, batch=2, device="cpu",
+                                 episode_s=3.0), progress=False)
+    assert r["median_final_error_mm"] == pytest.approx(n["median_final_error_mm"], abs=1e-3)
+
+    # training: the BC label is the zero residual; the flag travels in the exported file
+    tr = PolicyTrainer(PolicyTrainConfig(out_dir=tmp_path / "run", privileged=True, nominal_prior=True,
+                                         num_envs=4, steps_per_env=3, iterations=1, device="cpu", bc_iterations=5))
+    d, _ = tr.rollout()
+    assert torch.equal(d["u_nominal"], torch.zeros_like(d["u_nominal"]))
+    tr.export(tmp_path / "run.pt")
+    from cobotguard.learn.policy import load_policy as load
+
+    assert load(tmp_path / "run.pt", allow_privileged=True)[1]["nominal_prior"] is True
+    with pytest.raises(ValueError, match="privileged"):
+        PolicyTrainConfig(nominal_prior=True, privileged=False)
+    with pytest.raises(ValueError, match="privileged"):
+        PolicyTask(TASKS["default"], 2, torch.device("cpu"), PolicyConfig(latent_dim=0), None,
+                   torch.Generator(), nominal_prior=True)
