@@ -36,6 +36,7 @@ from ..distributed import setup, world_size, wrap
 from ..sim.config import TASKS
 from ..sim.env import use_compiled
 from .algorithm import adapt_lr, gae, gaussian_kl, p3o_loss
+from .distill import near_obstacles
 from .task import COSTS, EpisodeTally, PolicyTask, StepTimer, check_run_sizes, privileged_feature_dim, task_for
 
 
@@ -60,6 +61,13 @@ class PolicyTrainConfig:
     Silver et al. 2018): the executed action is clip(u_nominal + u), so the teacher reaches as the nominal
     controller does from its first iteration and learns only where to leave it (docs/policy.md, "The reaching
     teacher"). Its student learns the sum. The BC warm start's label is then 0 (the nominal itself)"""
+    prior_far_coef: float = 0.0
+    """with ``nominal_prior``: weight of a BC term toward u = 0 (the nominal law) on the samples away from
+    obstacles (no link within ``prior_near_m`` of one, the table left out, nor in Protective mode the tool box
+    of anything: ``distill.near_obstacles``), the whole run. Away from obstacles the deployed switch hands the arm
+    to the IK, whose law this is; without it the prior teacher on the CPU left the targets to cut its
+    collisions (docs/policy.md, "The reaching teacher")"""
+    prior_near_m: float = 0.1
     position_reward: float = 10.0
     """weight of Table I's position term ``1 - clip(|dp|^2)`` (the other weights as in Table I). At 1 the
     term differs by only 0.16 per tick between 0.4 m away and on target, a tenth of what the orientation term
@@ -133,6 +141,8 @@ class PolicyTrainConfig:
             raise ValueError("0 < min_std <= max_std")
         if self.init_std < 0 or (self.init_std and self.init_from is None):
             raise ValueError("init_std >= 0, and only with init_from")
+        if self.prior_far_coef < 0 or (self.prior_far_coef > 0 and not self.nominal_prior):
+            raise ValueError("prior_far_coef >= 0, and only with nominal_prior")
         if self.nominal_prior and not self.privileged:
             raise ValueError("nominal_prior needs privileged: the deployed policy is q + a alone")
         if self.position_fine_reward < 0 or self.position_fine_std_m <= 0:
@@ -262,7 +272,8 @@ class PolicyTrainer:
         T = cfg.steps_per_env
         bc = self.bc_weight() > 0
         keys = ("obs", "critic_obs", "u", "log_prob", "mu", "value", "cost_value", "reward", "costs", "done")
-        buf: dict[str, list] = {k: [] for k in keys + (("u_nominal",) if bc else ())}
+        far_bc = cfg.prior_far_coef > 0
+        buf: dict[str, list] = {k: [] for k in keys + (("u_nominal",) if bc else ()) + (("far",) if far_bc else ())}
         tally = EpisodeTally()
         timer = StepTimer(self.device)
         cost_sum = torch.zeros(len(COSTS), device=self.device)
@@ -278,6 +289,8 @@ class PolicyTrainer:
             if bc:
                 # with the nominal prior the actor's u is the residual on it: the nominal itself is u = 0
                 buf["u_nominal"].append(torch.zeros_like(mu) if cfg.nominal_prior else env.nominal_u())
+            if far_bc:
+                buf["far"].append((~near_obstacles(env.sim, env.state, cfg.prior_near_m)).float())
             with timer:  # the sim's share of the loop, on CUDA by events: no sync each step
                 tr = env.step(u)
             # Episodes end by time-out only: bootstrap them with the value of the last state (rsl_rl's rule).
@@ -345,6 +358,12 @@ class PolicyTrainer:
                     loss_bc = ((mu - flat["u_nominal"][idx]) ** 2).sum(-1).mean()
                     loss_actor = loss_actor + bc_w * loss_bc
                     sums["loss_bc"] = sums.get("loss_bc", 0.0) + loss_bc.item()
+                if "far" in flat:  # the nominal prior's far samples: the residual toward 0
+                    far = flat["far"][idx]
+                    loss_far = (far * (mu ** 2).sum(-1)).sum() / far.sum().clamp(min=1.0)
+                    loss_actor = loss_actor + cfg.prior_far_coef * loss_far
+                    sums["loss_far"] = sums.get("loss_far", 0.0) + loss_far.item()
+                    sums["far_fraction"] = sums.get("far_fraction", 0.0) + far.mean().item()
                 loss_v = ((v - flat["returns"][idx]) ** 2).mean()
                 loss_cv = ((cv - flat["cost_returns"][idx]) ** 2).mean()
                 with torch.no_grad():
@@ -401,7 +420,8 @@ class PolicyTrainer:
                 "perception": str(cfg.perception) if cfg.perception else None,
                 "perception_sha256": self.perception_sha, "bc_iterations": cfg.bc_iterations,
                 "privileged": cfg.privileged, "previous_action": cfg.previous_action,
-                "nominal_prior": cfg.nominal_prior,
+                "nominal_prior": cfg.nominal_prior, "prior_far_coef": cfg.prior_far_coef,
+                "prior_near_m": cfg.prior_near_m,
                 "cost_adv_scale": cfg.cost_adv_scale,
                 "position_reward": cfg.position_reward, "position_fine_reward": cfg.position_fine_reward,
                 "position_fine_std_m": cfg.position_fine_std_m,
