@@ -442,6 +442,24 @@ def test_nominal_prior_teacher_acts_as_the_nominal_law_plus_its_residual(tmp_pat
     assert load(tmp_path / "run.pt", allow_privileged=True)[1]["nominal_prior"] is True
     with pytest.raises(ValueError, match="privileged"):
         PolicyTrainConfig(nominal_prior=True, privileged=False)
+    with pytest.raises(ValueError, match="prior_far_coef"):
+        PolicyTrainConfig(privileged=True, prior_far_coef=1.0)
+
+    # the far term: the residual toward 0 on the samples away from obstacles (near_obstacles' complement);
+    # repeated updates on one rollout shrink it there
+    torch.manual_seed(0)
+    tr = PolicyTrainer(PolicyTrainConfig(out_dir=tmp_path / "far", privileged=True, nominal_prior=True,
+                                         prior_far_coef=10.0, num_envs=8, steps_per_env=4, iterations=1,
+                                         device="cpu", bc_iterations=0, constraint_delay=100))
+    with torch.no_grad():
+        tr.ac.actor.net[-1].bias.fill_(0.5)  # a residual that moves every joint
+    d, _ = tr.rollout()
+    far = d["far"]
+    assert set(far.unique().tolist()) <= {0.0, 1.0} and far.sum() > 0
+    first = tr.update(d)["loss_far"]
+    for _ in range(10):
+        last = tr.update(d)["loss_far"]
+    assert first > 1.0 and last < 0.85 * first  # the KL-adaptive step keeps it gradual
     with pytest.raises(ValueError, match="privileged"):
         PolicyTask(TASKS["default"], 2, torch.device("cpu"), PolicyConfig(latent_dim=0), None,
                    torch.Generator(), nominal_prior=True)
