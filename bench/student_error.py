@@ -8,6 +8,10 @@ state, on DAgger's own rollouts (the student drives, with the training's explora
 Body clearance: the collision links' smallest sphere clearance to an obstacle (the table left out: the first
 link sits on it); tool clearance: the tool box's corners to anything collidable, Protective episodes only. The
 near rule of ``train distill --near-weight`` is either under ``near_m`` (docs/policy.md).
+
+For a teacher with the nominal prior (``train policy --nominal-prior``) it also gives the size of the teacher's
+own part, its residual on the nominal law (``teacher_residual_sq_near`` / ``_far``, the same units): what the
+student's error has to be small beside for the teacher's avoidance to survive the distillation.
 """
 
 from __future__ import annotations
@@ -41,11 +45,13 @@ def main() -> None:
     d = Distiller(cfg)
     student, _ = load_policy(a.student, d.device)
     env, clip = d.env, d.policy_cfg.action_clip
-    errs, body, tool, near = [], [], [], []
+    errs, body, tool, near, resid = [], [], [], [], []
     with torch.no_grad():
         for _ in range(a.steps):
             st = env.state
             u_t = env.teacher_action(d.teacher, d.teacher_prior)
+            if d.teacher_prior:
+                resid.append((d.teacher(env.teacher_obs) ** 2).sum(-1))
             u_s = student(env.obs).clamp(-clip, clip)
             errs.append(((u_s - u_t) ** 2).sum(-1))
             c = near_clearances(env.sim, st)
@@ -58,6 +64,9 @@ def main() -> None:
            "previous_action": a.previous_action, "action_mse": e.mean().item(),
            "near_m": a.near_m, "near_fraction": n.float().mean().item(), "action_mse_near": e[n].mean().item(),
            "action_mse_far": e[~n].mean().item()}
+    if resid:
+        r = torch.cat(resid)
+        out.update(teacher_residual_sq_near=r[n].mean().item(), teacher_residual_sq_far=r[~n].mean().item())
     for name, c in (("body", torch.cat(body)), ("tool", torch.cat(tool))):
         valid = ~c.isnan()
         rows = []
