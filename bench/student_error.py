@@ -43,7 +43,8 @@ def main() -> None:
     cfg = DistillConfig(teacher=a.teacher, perception=a.perception, task=a.task, num_envs=a.envs, seed=a.seed,
                         previous_action=a.previous_action, device=a.device, out_dir=Path("unused"))
     d = Distiller(cfg)
-    student, _ = load_policy(a.student, d.device)
+    student, sinfo = load_policy(a.student, d.device, allow_privileged=True)
+    on_nominal = bool(sinfo.get("nominal_prior"))  # a ``distill --on-nominal`` student: compose as it acts
     env, clip = d.env, d.policy_cfg.action_clip
     errs, body, tool, near, resid = [], [], [], [], []
     with torch.no_grad():
@@ -52,7 +53,7 @@ def main() -> None:
             u_t = env.teacher_action(d.teacher, d.teacher_prior)
             if d.teacher_prior:
                 resid.append((d.teacher(env.teacher_obs) ** 2).sum(-1))
-            u_s = student(env.obs).clamp(-clip, clip)
+            u_s = (env.nominal_u() + student(env.obs) if on_nominal else student(env.obs)).clamp(-clip, clip)
             errs.append(((u_s - u_t) ** 2).sum(-1))
             c = near_clearances(env.sim, st)
             body.append(c[0])

@@ -421,8 +421,6 @@ def test_nominal_prior_teacher_acts_as_the_nominal_law_plus_its_residual(tmp_pat
     nominal = BatchedNominal(sim.kin)
     a = BatchedOurs(sim, None, zero, nominal, 0.0, privileged=True, nominal_prior=True)(sim, st)
     assert a.abs().max() > 1e-4 and torch.allclose(a, nominal_action(sim, st, nominal), atol=1e-6)
-    with pytest.raises(ValueError, match="privileged"):
-        BatchedOurs(sim, None, zero, nominal, 0.0, privileged=False, nominal_prior=True)
     save_policy(tmp_path / "t.pt", zero, {"privileged": True, "nominal_prior": True})
     r = evaluate(BatchedEvalArgs(controller="ours", task="empty", mode="engage", episodes=2, batch=2, device="cpu",
                                  episode_s=3.0, perception=str(tmp_path / "missing.pt"), policy=str(tmp_path / "t.pt"),
@@ -463,3 +461,39 @@ def test_nominal_prior_teacher_acts_as_the_nominal_law_plus_its_residual(tmp_pat
     with pytest.raises(ValueError, match="privileged"):
         PolicyTask(TASKS["default"], 2, torch.device("cpu"), PolicyConfig(latent_dim=0), None,
                    torch.Generator(), nominal_prior=True)
+
+
+def test_a_student_on_the_nominal_step_learns_the_teachers_correction_alone(tmp_path):
+    """``distill --on-nominal`` (docs/policy.md, "The reaching teacher"): with a nominal-prior teacher the labels
+    are the teacher's residual, not the sum (a zero teacher: zero labels, where the summed labels are the
+    nominal law's action); the student acts as clip(u_nominal + u); its file says so, and the deployed loader
+    refuses it while the batched evaluator takes it. A teacher without the prior is refused."""
+    from cobotguard.learn.checkpoint import CheckpointError
+    from cobotguard.learn.policy import Actor, PolicyConfig, load_policy, save_policy
+    from cobotguard_train.policy.distill import DistillConfig, Distiller
+
+    zero = Actor(PolicyConfig(latent_dim=privileged_feature_dim()))
+    with torch.no_grad():
+        zero.net[-1].weight.zero_()
+        zero.net[-1].bias.zero_()
+    save_policy(tmp_path / "prior.pt", zero, {"privileged": True, "nominal_prior": True, "previous_action": "own"})
+    save_policy(tmp_path / "plain.pt", zero, {"privileged": True})
+    save_model(tmp_path / "perc.pt", PerceptionNet(), {"camera_stride": 8.0, "camera_period_steps": 3})
+
+    def distiller(teacher: str, on_nominal: bool) -> Distiller:
+        return Distiller(DistillConfig(teacher=tmp_path / teacher, perception=tmp_path / "perc.pt",
+                                       out_dir=tmp_path / f"out-{on_nominal}", num_envs=4, steps_per_env=3,
+                                       iterations=1, beta_iterations=1, device="cpu", on_nominal=on_nominal,
+                                       task="empty"))
+
+    _, labels, _ = distiller("prior.pt", True).rollout()
+    assert torch.equal(labels, torch.zeros_like(labels))  # the zero teacher's correction
+    _, summed, _ = distiller("prior.pt", False).rollout()
+    assert summed.abs().max() > 1e-3  # the nominal law's action, as before
+    d = distiller("prior.pt", True)
+    d.export(tmp_path / "student.pt")
+    with pytest.raises(CheckpointError, match="nominal"):
+        load_policy(tmp_path / "student.pt")
+    assert load_policy(tmp_path / "student.pt", allow_privileged=True)[1]["nominal_prior"] is True
+    with pytest.raises(ValueError, match="nominal-prior"):
+        distiller("plain.pt", True)

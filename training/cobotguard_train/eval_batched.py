@@ -68,9 +68,8 @@ class BatchedOurs:
         E = sim.num_envs
         self.perception, self.actor, self.nominal, self.threshold = perception, actor, nominal, threshold
         self.privileged, self.oracle_switch_m = privileged, oracle_switch_m
-        self.nominal_prior = bool(nominal_prior)  # a teacher's file with ``nominal_prior``: u adds to the nominal's
-        if self.nominal_prior and not privileged:
-            raise ValueError("nominal_prior is a privileged teacher's")
+        # a file with ``nominal_prior`` (a teacher's, or an ``--on-nominal`` student's): u adds to the nominal's
+        self.nominal_prior = bool(nominal_prior)
         self.previous_action = check_previous_action(previous_action)
         self.prev_occ = torch.zeros(E, *sim.dims, device=sim.device) if perception is not None else None
         self.scene_input = None

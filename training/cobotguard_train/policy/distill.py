@@ -82,6 +82,11 @@ class DistillConfig:
     """extra loss weight of a near sample (1 + near_weight against 1; the loss is the weighted mean): the
     shipped student's error is 2.5x higher on them, about 16 % of the samples on the default task
     (``bench/student_error.py``, docs/policy.md)"""
+    on_nominal: bool = False
+    """the student outputs a correction on the nominal law's step, as a ``nominal_prior`` teacher does (it needs
+    one): its label is the teacher's own residual, not the sum, and it acts as clip(u_nominal + u). The file
+    records ``nominal_prior``; the batched evaluator composes it; the deployed loader refuses it until the
+    services compose it too (docs/policy.md, "The reaching teacher": the sum buries the teacher's correction)"""
     init_from: Path | None = None
     """start the student from this policy file (same latent size) instead of from scratch"""
     hidden: tuple[int, ...] = (256, 128, 64)
@@ -187,6 +192,8 @@ class Distiller:
                               teacher_obs=True, previous_action=cfg.previous_action,
                               teacher_previous_action=self.teacher_info.get("previous_action", "own"))
         self.teacher_prior = bool(self.teacher_info.get("nominal_prior"))
+        if cfg.on_nominal and not self.teacher_prior:
+            raise ValueError(f"on_nominal needs a teacher trained with --nominal-prior; {cfg.teacher} was not")
         self.perception_sha = None if self.e2e else file_sha256(cfg.perception)
         self.teacher_sha = file_sha256(cfg.teacher)
         self.iteration = 0
@@ -238,16 +245,22 @@ class Distiller:
     def rollout(self) -> tuple[torch.Tensor, torch.Tensor, dict]:
         cfg, env = self.cfg, self.env
         beta = self.beta()
+        clip = self.policy_cfg.action_clip
         obs_buf, label_buf, near_buf, vox_buf, prop_buf = [], [], [], [], []
         tally = EpisodeTally()
         timer = StepTimer(self.device)
         for _ in range(cfg.steps_per_env):
             obs = env.obs
             self.student.update_norm(obs)
-            u_teacher = env.teacher_action(self.teacher, self.teacher_prior)
+            if cfg.on_nominal:  # labels and actions both corrections on the nominal step
+                u_teacher = self.teacher(env.teacher_obs).clamp(-clip, clip)
+            else:
+                u_teacher = env.teacher_action(self.teacher, self.teacher_prior)
             u_student = self.student(obs)
             drive = torch.rand(env.E, 1, device=self.device, generator=self.gen) < beta
             u = torch.where(drive, u_teacher, u_student)
+            if cfg.on_nominal:
+                u = env.nominal_u() + u
             if cfg.action_noise > 0:
                 u = u + cfg.action_noise * torch.randn(u.shape, device=self.device, generator=self.gen)
             obs_buf.append(obs)
@@ -319,7 +332,7 @@ class Distiller:
                 "beta_iterations": cfg.beta_iterations, "action_noise": cfg.action_noise,
                 "near_m": cfg.near_m, "near_weight": cfg.near_weight,
                 "student_input": cfg.student_input, "previous_action": cfg.previous_action,
-                "device": str(self.device), **(extra or {})}
+                "nominal_prior": cfg.on_nominal, "device": str(self.device), **(extra or {})}
         if self.e2e:  # the pair is the row: the network beside the policy, its sha256 in the policy file
             net = path.parent / "perception.pt"
             save_model(net, self.perception, {"method": "e2e", "iterations": self.iteration,
