@@ -113,10 +113,12 @@ def test_jobs_wait_for_gpu_memory_and_get_the_minutes_left(tmp_path):
 def test_a_plan_runs_side_by_side_packs_and_unpacks(tmp_path):
     tiny = {"num_envs": 8, "steps_per_env": 2}
     plan = {"jobs": [
-        {"name": "teacher", "reserve_s": 25, "min_minutes": 0.1,
+        # each reserve covers its job's start-up, export and rows with room on a slow 2-core machine (2026-12-24:
+        # at 30 s the student's overhead of 30 s got it killed, its machine a third slower than the last)
+        {"name": "teacher", "reserve_s": 35, "min_minutes": 0.1,
          "args": ["policy", "--device", "cpu", "--resume", "models/candidates/resume/teacher",
                   "--set", json.dumps(tiny)]},
-        {"name": "dclear", "reserve_s": 30, "min_minutes": 0.1,
+        {"name": "dclear", "reserve_s": 45, "min_minutes": 0.1,
          "args": ["distill", "--device", "cpu", "--teacher", TEACHER, "--perception", PERCEPTION,
                   "--set", json.dumps({**tiny, "student_input": "clearance", "beta_iterations": 1}),
                   "--eval-episodes", "2", "--eval-episode-s", "0.1", "--eval-tasks", "static",
@@ -126,7 +128,7 @@ def test_a_plan_runs_side_by_side_packs_and_unpacks(tmp_path):
     (tmp_path / "plan.json").write_text(json.dumps(plan))
     out, back = tmp_path / "out", tmp_path / "back"
     # split at 2 MiB: the teacher's checkpoint (2.6 MB) comes back beside its tar, the student's (1.1 MB) inside
-    assert dp.main(["run", str(tmp_path / "plan.json"), "--budget-s", "50", "--margin-s", "8", "--out", str(out),
+    assert dp.main(["run", str(tmp_path / "plan.json"), "--budget-s", "70", "--margin-s", "8", "--out", str(out),
                     "--split-mib", "2"]) == 0
     files = sorted(p.name for p in out.iterdir())
     assert files == ["dclear.tar", "logs.tar", "teacher.1.tar", "teacher.tar"]
@@ -138,7 +140,7 @@ def test_a_plan_runs_side_by_side_packs_and_unpacks(tmp_path):
         ("static", "protective", 0.65), ("static", "engage", 0.65)]
     summary = json.loads((back / "logs" / "plan_summary.json").read_text())
     assert summary["jobs"]["later"]["skipped"] and summary["jobs"]["teacher"]["rc"] == 0
-    assert summary["jobs"]["teacher"]["minutes"] == round((50 - 8 - 25) / 60, 2)
+    assert summary["jobs"]["teacher"]["minutes"] == round((70 - 8 - 35) / 60, 2)
     # the teacher resumed: its curves go on from the shipped run's iterations
     curves = [json.loads(x) for x in (back / "teacher" / "curves.jsonl").read_text().splitlines()]
     assert curves[-1]["iteration"] > 616
