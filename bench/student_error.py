@@ -50,10 +50,11 @@ def main() -> None:
     with torch.no_grad():
         for _ in range(a.steps):
             st = env.state
-            u_t = env.teacher_action(d.teacher, d.teacher_prior)
+            u_nom = env.nominal_u() if d.teacher_prior or on_nominal else None  # one solve for both
+            u_t = env.teacher_action(d.teacher, d.teacher_prior, u_nom)
             if d.teacher_prior:
                 resid.append((d.teacher(env.teacher_obs) ** 2).sum(-1))
-            u_s = (env.nominal_u() + student(env.obs) if on_nominal else student(env.obs)).clamp(-clip, clip)
+            u_s = (u_nom + student(env.obs) if on_nominal else student(env.obs)).clamp(-clip, clip)
             errs.append(((u_s - u_t) ** 2).sum(-1))
             c = near_clearances(env.sim, st)
             body.append(c[0])

@@ -109,7 +109,7 @@ class BatchedOurs:
             self.prev_u = torch.where((st.t == 0)[:, None], torch.zeros_like(self.prev_u), self.prev_u)
         u = self.actor(actor_observation(st, previous_input(self.previous_action, cfg, st, self.prev_u), latent))
         if self.nominal_prior:  # as the teacher acted in its training (PolicyTask.step)
-            u = actor_units(cfg, self.nominal(st.q_des_1, st.target_pos, st.target_R) - st.q) + u
+            u = actor_units(cfg, nominal_action(sim, st, self.nominal)) + u
         self.prev_u = u.clamp(-cfg.action_clip, cfg.action_clip)
         q_pol = st.q + self.actor.residual(u)
         V = torch.maximum(v[:, 0], torch.where(st.protective, v[:, 1], torch.zeros_like(v[:, 1])))

@@ -55,7 +55,7 @@ from ..sim.clearance import (  # noqa: F401  (re-exported: the teacher's feature
 )
 from ..sim.config import TASKS, TaskConfig
 from ..sim.env import BatchedSim, State
-from ..sim.nominal import BatchedNominal
+from ..sim.nominal import BatchedNominal, nominal_action
 from ..sim.scene import scene_sdf
 
 COSTS = ("collision", "tool_violation", "ee_speed", "joint_speed")
@@ -171,16 +171,18 @@ class PolicyTask:
     @torch.no_grad()
     def nominal_u(self) -> torch.Tensor:
         """The nominal controller's action at the current state, in actor units (the BC warm start's label)."""
-        st = self.state
-        return actor_units(self.policy_cfg, self.nominal(st.q_des_1, st.target_pos, st.target_R) - st.q)
+        return actor_units(self.policy_cfg, nominal_action(self.sim, self.state, self.nominal))
 
     @torch.no_grad()
-    def teacher_action(self, teacher, prior: bool) -> torch.Tensor:
+    def teacher_action(self, teacher, prior: bool, u_nominal: torch.Tensor | None = None) -> torch.Tensor:
         """A privileged teacher's mean action on ``self.teacher_obs`` in actor units, clipped: with ``prior``
-        (its file's ``nominal_prior``) added to the nominal law's, as it acted in its training."""
+        (its file's ``nominal_prior``) added to the nominal law's (``u_nominal``, this tick's
+        :meth:`nominal_u` if already computed), as it acted in its training."""
         clip = self.policy_cfg.action_clip
         u = teacher(self.teacher_obs)
-        return (self.nominal_u() + u if prior else u).clamp(-clip, clip)
+        if prior:
+            u = (self.nominal_u() if u_nominal is None else u_nominal) + u
+        return u.clamp(-clip, clip)
 
     @torch.no_grad()
     def step(self, u: torch.Tensor) -> dict[str, torch.Tensor]:
