@@ -76,7 +76,7 @@ class PolicyTrainConfig:
     position_fine_reward: float = 0.0
     """weight of ``1 - tanh(|dp| / position_fine_std_m)`` (ours, not Table I's; ``sim.costs.reward_terms``):
     Table I's term is flat near the target (its slope 2|dp| vanishes there), and the teacher it616 trained on
-    it alone ends 126 mm from the target in the median on the empty task (docs/policy.md, "The reaching
+    it alone ends 150 mm from the target in the median on the empty task (docs/policy.md, "The reaching
     teacher"); 0: Table I's terms only"""
     position_fine_std_m: float = 0.1
     num_envs: int = 4096
