@@ -8,7 +8,13 @@ from cobotguard.control.arbiter import Arbiter, ArbiterConfig, Decision, critic_
 from cobotguard.control.hold import HoldConfig
 from cobotguard.control.kinematics import ArmKinematics
 from cobotguard.control.nominal import NominalConfig, NominalIk
-from cobotguard.control.observation import CommandState, ObservationBuilder, Stamped, UndeclaredInput
+from cobotguard.control.observation import (
+    CommandState,
+    NominalCorrection,
+    ObservationBuilder,
+    Stamped,
+    UndeclaredInput,
+)
 from cobotguard.control.pipeline import ControlPipeline, PipelineConfig, make_pipeline
 from cobotguard.control.safety import SafetyFilter, SafetyLimits
 from cobotguard.interface.commands import Goal
@@ -180,6 +186,46 @@ def test_policy_switching_on_critic_threshold(kin):
     # stale policy -> nominal
     out = core.step(2.0, out.q_cmd_rad, 2.0, policy_q, 1.0, (0.95, 0.95), 1.0)
     assert out.controller == "ik"
+
+
+def test_a_correction_on_the_nominal_step_is_composed_with_the_laws_target_of_the_tick(kin):
+    """A policy on the nominal law's step (``NominalCorrection``, docs/policy.md "A correction on the nominal
+    step"): a zero correction passed through drives exactly as the nominal controller does, tick for tick, from
+    the same state (the law's target from the previous safe command); a correction moves the target by itself,
+    within the step limit, before the safety filter; refined (V < threshold) it seeds the IK, which lands on the
+    nominal line as with any seed."""
+    goal = Goal((0.45, -0.25, 0.3), (np.pi, 0.0, 0.0))
+    limit = 0.1
+    nominal, ours = Core(), Core(PipelineConfig(arbiter=ArbiterConfig(release_ticks=0)), controller="ours")
+    for c in (nominal, ours):
+        c.set_goal(goal)
+    zero = NominalCorrection(np.zeros(6), limit)
+    qn = qo = HOME.copy()
+    for k in range(40):
+        t = k * DT
+        a = nominal.step(t, qn, t)
+        b = ours.step(t, qo, t, zero, t, (0.9, 0.0), t)
+        assert b.controller == "policy" and a.controller == "ik"
+        np.testing.assert_allclose(b.q_cmd_rad, a.q_cmd_rad, atol=1e-12)
+        qn, qo = a.q_cmd_rad, b.q_cmd_rad
+    assert np.linalg.norm(kin.fk(qo)[:3, 3] - kin.fk(HOME)[:3, 3]) > 0.1  # it went toward the goal
+    # a correction on joint 0 only, from a measured state 0.03 rad behind the command on joint 1
+    q_meas = qo + np.array([0.0, -0.03, 0.0, 0.0, 0.0, 0.0])
+    law = ours.pipe.nominal.solve(qo, qo)
+    c = np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.0])
+    out = ours.step(1.0, q_meas, 1.0, NominalCorrection(c, limit), 1.0, (0.9, 0.0), 1.0)
+    want = q_meas + np.clip(np.clip(law - q_meas, -limit, limit) + c, -limit, limit)
+    np.testing.assert_allclose(NominalCorrection(c, limit).joints(q_meas, law), want)
+    np.testing.assert_allclose(out.q_cmd_rad, want, atol=1e-12)  # within the filter's limits: unchanged
+    # a huge correction is cut to the step limit around the measured joints, then to the filter's speed limit
+    out = ours.step(1.02, out.q_cmd_rad, 1.02, NominalCorrection(np.full(6, 5.0), limit), 1.02, (0.9, 0.0), 1.02)
+    assert out.report.joint_speed_scaled or out.report.tcp_speed_scaled
+    # refined: the composed target seeds the IK, and the IK lands on the law's intermediate pose
+    q = out.q_cmd_rad
+    T_step = ours.pipe.nominal.intermediate_target(q)
+    out = ours.step(1.04, q, 1.04, NominalCorrection(c, limit), 1.04, (0.1, 0.0), 1.04)
+    assert out.controller == "ik"
+    assert np.linalg.norm(kin.fk(out.q_cmd_rad)[:3, 3] - T_step[:3, 3]) < 1e-5
 
 
 def test_config_validation():

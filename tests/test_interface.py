@@ -71,6 +71,26 @@ def test_critic_range_and_the_unknown_convention():
         M.decode_stream("critic", M.Critic(body=1.5, tool=0.0).SerializeToString())
 
 
+def test_a_policy_target_is_a_joint_target_or_a_correction_never_both():
+    """``PolicyTarget``: q_rad (an absolute target) or correction_rad with its step limit (a correction on the
+    nominal law's step, composed by the ik); anything else is a DecodeError naming the field."""
+    def target(**kw) -> bytes:
+        return M.PolicyTarget(**kw).SerializeToString()
+
+    assert list(M.decode_stream("policy_target", target(q_rad=[0.1] * 6, residual_rad=[0.0] * 6)).q_rad) == [0.1] * 6
+    ok = M.decode_stream("policy_target", target(correction_rad=[0.01] * 6, step_limit_rad=0.1))
+    assert list(ok.correction_rad) == [0.01] * 6 and ok.step_limit_rad == 0.1
+    for kw, reason in [({}, "PolicyTarget.q_rad: expected 6"),
+                       ({"correction_rad": [0.0] * 6, "step_limit_rad": 0.1, "q_rad": [0.0] * 6}, "not both"),
+                       ({"correction_rad": [0.0] * 5, "step_limit_rad": 0.1}, "correction_rad: expected 6"),
+                       ({"correction_rad": [0.0] * 5 + [math.nan], "step_limit_rad": 0.1}, "non-finite"),
+                       ({"correction_rad": [0.0] * 6}, "step_limit_rad must be in"),
+                       ({"correction_rad": [0.0] * 6, "step_limit_rad": math.inf}, "step_limit_rad must be in"),
+                       ({"correction_rad": [0.0] * 6, "step_limit_rad": 0.6}, "step_limit_rad must be in")]:
+        with pytest.raises(M.DecodeError, match=reason):
+            M.decode_stream("policy_target", target(**kw))
+
+
 def test_schema_descriptor_and_proto_text():
     assert len(M.file_descriptor_set()) > 100
     text = M.proto_text()

@@ -238,6 +238,30 @@ def test_stale_or_missing_inputs_publish_nothing_with_one_event_per_transition(k
     assert out.q_rad is None and "the model takes 16" in out.reason
 
 
+def test_a_policy_on_the_nominal_step_publishes_its_correction_for_the_ik_to_compose(kin):
+    """``on_nominal`` (a file with ``nominal_prior``): no joint target, the correction action_scale * u (cut at
+    twice the step limit) and the step limit L = action_scale * action_clip; ``target`` is the
+    ``NominalCorrection`` the ik composes. Its previous action cannot be its own output (training fed it the
+    executed sum): ``own`` is refused."""
+    from cobotguard.control.observation import NominalCorrection
+
+    actor = _actor(gain=3000.0)
+    core = PolicyCore(actor, kin.fk, DT, PolicyCoreConfig(previous_action="commanded"), on_nominal=True)
+    plain = PolicyCore(actor, kin.fk, DT, PolicyCoreConfig(previous_action="commanded"))
+    feed, twin = Feed(core), Feed(plain)
+    for _ in range(3):
+        out, ref = feed.step(), twin.step()
+    L = actor.cfg.action_scale_rad * actor.cfg.action_clip
+    assert out.q_rad is None and out.residual_rad is None and out.step_limit_rad == pytest.approx(L)
+    np.testing.assert_allclose(out.u, ref.u)  # the same actor on the same inputs
+    np.testing.assert_allclose(out.correction_rad, np.clip(actor.cfg.action_scale_rad * ref.u, -2 * L, 2 * L))
+    assert np.abs(ref.u).max() > 4 * actor.cfg.action_clip  # the cut mattered on some joint
+    assert isinstance(out.target, NominalCorrection) and out.target.step_limit_rad == out.step_limit_rad
+    assert isinstance(ref.target, np.ndarray)
+    with pytest.raises(ValueError, match="commanded"):
+        PolicyCore(actor, kin.fk, DT, PolicyCoreConfig(previous_action="own"), on_nominal=True)
+
+
 def test_a_non_finite_action_publishes_nothing(kin):
     actor = _actor()
     with torch.no_grad():

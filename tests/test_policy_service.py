@@ -299,6 +299,54 @@ def test_ours_moves_with_policy_and_critic_and_holds_when_either_goes(bus, sessi
         bus.stop("sim")
 
 
+def test_a_policy_on_the_nominal_step_drives_the_arm_through_the_iks_composition(bus, session, tmp_path):
+    """A model file with ``nominal_prior`` (``train distill --on-nominal``) whose correction is zero, behind sim +
+    ik --controller ours with the critic high (V >= the threshold: the policy passes through every tick): its
+    targets are corrections (no joint target), the ik composes each with its own law's target of the tick, and the
+    arm, driven by the policy alone, goes to the goal as the nominal controller does, within the limits."""
+    from cobotguard.control.kinematics import ArmKinematics
+
+    actor = Actor(CFG)
+    with torch.no_grad():
+        actor.net[-1].weight.zero_()
+        actor.net[-1].bias.zero_()
+    path = tmp_path / "on-nominal.pt"
+    save_policy(path, actor, {"nominal_prior": True, "previous_action": "commanded"})
+    keys = bus.keys
+    bus.start("sim", "--no-camera")
+    bus.start("ik", "--controller", "ours")
+    bus.start("policy", "--model", str(path), "--core.previous-action", "commanded")
+    watch = Watch(session, keys)
+    feed = Feed(session, keys, joints=False, critic=(0.9, 0.9), goal=None)
+    kin = ArmKinematics()
+    goal = np.array([0.45, -0.2, 0.25])
+    try:
+        wait_alive(session, keys, ["sim", "ik", "policy"], timeout_s=60)
+        put_json(session, keys.goal, {"position": goal.tolist()})
+        t0 = time.monotonic()
+
+        def arrived():
+            cmds = watch.commands_since(t0)
+            return bool(cmds) and np.linalg.norm(kin.tcp_position(cmds[-1][3]) - goal) < 2e-3
+
+        wait_until(arrived, 20, what="the arm at the goal under the policy's composed targets")
+        cmds = watch.commands_since(t0)
+        first = next(i for i, c in enumerate(cmds) if c[2] == "policy")  # held until its first target came
+        assert first == 0 or np.abs(cmds[first - 1][3] - HOME).max() < 1e-9  # nothing moved before it
+        on_the_way = [c for c in cmds[first:] if np.linalg.norm(kin.tcp_position(c[3]) - goal) > 0.02]
+        assert len(on_the_way) > 20 and {c[2] for c in on_the_way} == {"policy"}  # the policy had the arm
+        targets = watch.targets_since(t0)
+        assert targets and all(len(m.q_rad) == 0 and len(m.correction_rad) == 6 for m in targets)
+        assert all(m.step_limit_rad == pytest.approx(BOUND) for m in targets)
+        _within_limits(cmds)
+    finally:
+        feed.close()
+        watch.close()
+        bus.stop("policy")
+        bus.stop("ik")
+        bus.stop("sim")
+
+
 def test_the_shell_decoder_and_the_perception_model_check(tmp_path, caplog):
     """The latent goes through the one decode path, then the model's length; a policy trained on another
     perception model's latent is a warning at start-up (its train info names the perception file's sha256)."""

@@ -467,7 +467,7 @@ def test_a_student_on_the_nominal_step_learns_the_teachers_correction_alone(tmp_
     """``distill --on-nominal`` (docs/policy.md, "The reaching teacher"): with a nominal-prior teacher the labels
     are the teacher's residual, not the sum (a zero teacher: zero labels, where the summed labels are the
     nominal law's action); the student acts as clip(u_nominal + u); its file says so, and the deployed loader
-    refuses it while the batched evaluator takes it. A teacher without the prior is refused."""
+    takes it (the ik composes it) while still refusing its teacher. A teacher without the prior is refused."""
     from cobotguard.learn.checkpoint import CheckpointError
     from cobotguard.learn.policy import Actor, PolicyConfig, load_policy, save_policy
     from cobotguard_train.policy.distill import DistillConfig, Distiller
@@ -492,8 +492,8 @@ def test_a_student_on_the_nominal_step_learns_the_teachers_correction_alone(tmp_
     assert summed.abs().max() > 1e-3  # the nominal law's action, as before
     d = distiller("prior.pt", True)
     d.export(tmp_path / "student.pt")
-    with pytest.raises(CheckpointError, match="nominal"):
-        load_policy(tmp_path / "student.pt")
-    assert load_policy(tmp_path / "student.pt", allow_privileged=True)[1]["nominal_prior"] is True
+    assert load_policy(tmp_path / "student.pt")[1]["nominal_prior"] is True  # deployable: the ik composes it
+    with pytest.raises(CheckpointError, match="privileged"):  # its teacher is not
+        load_policy(tmp_path / "prior.pt")
     with pytest.raises(ValueError, match="nominal-prior"):
         distiller("plain.pt", True)

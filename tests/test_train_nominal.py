@@ -69,6 +69,35 @@ def test_batched_refinement_from_a_policy_seed_equals_pinocchio(cases):
         assert np.abs(ref.solve(seed[i].numpy(), q0) - q_t[i]).max() < 1e-4
 
 
+def test_the_iks_composition_of_a_nominal_step_correction_is_trainings(cases):
+    """A policy on the nominal law's step (``train distill --on-nominal``) acts in training and in the batched
+    evaluator as ``q + residual(actor_units(q_nominal - q) + u)``; deployed, the policy core publishes
+    ``clip(action_scale * u, +-2L)`` and the ik composes it with its own law's target
+    (``NominalCorrection.joints``). The two agree to the law's 1e-4 rad, for measured joints that lag the
+    previous command and outputs u beyond the action clip."""
+    from cobotguard.control.observation import NominalCorrection
+    from cobotguard.learn.policy import PolicyConfig, actor_units, residual
+
+    kin, cs = cases
+    cfg = PolicyConfig()
+    L = cfg.action_scale_rad * cfg.action_clip
+    ref = NominalIk(NominalConfig(), DT, kin=kin)
+    kin_t = TorchKinematics(dtype=torch.float64)
+    q_ref, p, R = _batched(kin_t, cs)
+    rng = np.random.default_rng(11)
+    q = q_ref + torch.tensor(rng.uniform(-0.04, 0.04, q_ref.shape))  # the arm behind or ahead of its command
+    u = torch.tensor(rng.uniform(-3.0, 3.0, q_ref.shape))
+    q_nom = BatchedNominal(kin_t, NominalConfig(), DT)(q_ref, p, R)
+    trained = (q + residual(cfg, actor_units(cfg, q_nom - q) + u)).numpy()
+    worst = 0.0
+    for i, (q0, goal) in enumerate(cs):
+        ref.set_goal(goal)
+        c = NominalCorrection(np.clip(cfg.action_scale_rad * u[i].numpy(), -2 * L, 2 * L), L)
+        worst = max(worst, float(np.abs(c.joints(q[i].numpy(), ref.solve(q0, q0)) - trained[i]).max()))
+    assert worst < 1e-4, worst
+    assert np.abs(trained - q_nom.numpy()).max() > 1e-2  # the correction moved the targets off the law's
+
+
 def test_intermediate_pose_is_a_speed_limited_step_on_the_line(cases):
     kin, cs = cases
     ref = NominalIk(NominalConfig(), DT, kin=kin)

@@ -32,7 +32,7 @@ from cobotguard import priority
 from cobotguard.bus import BusConfig, Health, stream_publisher
 from cobotguard.control import registry
 from cobotguard.control.nominal import NominalIk
-from cobotguard.control.observation import CommandState, ObservationBuilder, Stamped
+from cobotguard.control.observation import CommandState, NominalCorrection, ObservationBuilder, Stamped
 from cobotguard.control.pipeline import PipelineConfig, make_pipeline
 from cobotguard.graph import by_name
 from cobotguard.interface import messages as M
@@ -95,8 +95,13 @@ def _joint_state(payload: bytes) -> tuple[tuple[np.ndarray, np.ndarray | None], 
     return (q, qd), js.header.origin_stamp_ns
 
 
-def _policy_target(payload: bytes) -> tuple[np.ndarray, int]:
+def _policy_target(payload: bytes) -> tuple[np.ndarray | NominalCorrection, int]:
+    """(6,) joint target, or the correction on the nominal law's step that the pipeline composes (decode_stream
+    checks that exactly one of them is there, finite, and the correction's step limit)."""
     pt = M.decode_stream("policy_target", payload)
+    if len(pt.correction_rad):
+        correction = NominalCorrection(np.asarray(pt.correction_rad, dtype=float), pt.step_limit_rad)
+        return correction, pt.header.origin_stamp_ns
     return M.finite_vector(pt.q_rad, 6, "PolicyTarget.q_rad"), pt.header.origin_stamp_ns
 
 

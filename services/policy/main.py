@@ -82,15 +82,18 @@ def build_core(cfg: PolicyServiceConfig) -> PolicyCore:
 
     device = select_device(cfg.device)
     actor, info = load_policy(cfg.model, device)
-    core = PolicyCore(actor, ArmKinematics().fk, 1.0 / cfg.rate_hz, cfg.core, device)
+    core = PolicyCore(actor, ArmKinematics().fk, 1.0 / cfg.rate_hz, cfg.core, device,
+                      on_nominal=bool(info.get("nominal_prior")))
     t0 = time.perf_counter()
     with torch.inference_mode():
         actor(torch.zeros((1, actor.cfg.obs_dim), device=device))
         actor.residual(torch.zeros((1, DOF), device=device))
     _check_perception(cfg, info)
-    log.info("model %s (%s), latent %d, action scale %.3f rad x clip %.1f, on %s; actor warmed in %.3f s", cfg.model,
+    log.info("model %s (%s), latent %d, action scale %.3f rad x clip %.1f%s, on %s; actor warmed in %.3f s",
+             cfg.model,
              ", ".join(f"{k} {info[k]}" for k in ("iterations", "env_steps", "seed") if k in info) or "no info",
-             actor.cfg.latent_dim, actor.cfg.action_scale_rad, actor.cfg.action_clip, device, time.perf_counter() - t0)
+             actor.cfg.latent_dim, actor.cfg.action_scale_rad, actor.cfg.action_clip,
+             ", a correction on the nominal law's step" if core.on_nominal else "", device, time.perf_counter() - t0)
     return core
 
 
@@ -172,11 +175,15 @@ class PolicyService:
         self.ticks += 1
 
     def publish(self, out: PolicyOutput) -> None:
-        if out.q_rad is None:
-            return
         msg = M.PolicyTarget()
-        msg.q_rad.extend(out.q_rad.tolist())
-        msg.residual_rad.extend(out.residual_rad.tolist())
+        if out.correction_rad is not None:  # a correction on the nominal law's step: the ik composes it
+            msg.correction_rad.extend(out.correction_rad.tolist())
+            msg.step_limit_rad = out.step_limit_rad
+        elif out.q_rad is not None:
+            msg.q_rad.extend(out.q_rad.tolist())
+            msg.residual_rad.extend(out.residual_rad.tolist())
+        else:
+            return
         self.seq += 1
         self.pub.put(M.stamp(msg, self.seq, out.origin_stamp_ns or None).SerializeToString())
         self.published += 1

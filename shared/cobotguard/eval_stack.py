@@ -83,8 +83,8 @@ class StackConfig:
 @dataclass(frozen=True)
 class StackOutput:
     """One tick's inputs for the ik's observation builder: ``latent`` (latent_dim,), ``critic`` (V_body, V_tool,
-    unknown), ``policy_target`` (6,) q_rad, each Stamped with the sim time it was produced (None before the first);
-    ``new_frame``: a frame was rendered and accepted this tick."""
+    unknown), ``policy_target`` (6,) q_rad or a ``NominalCorrection``, each Stamped with the sim time it was produced
+    (None before the first); ``new_frame``: a frame was rendered and accepted this tick."""
 
     latent: Stamped | None
     critic: Stamped | None
@@ -129,7 +129,8 @@ class DeployedStack:
     def reset(self, seed: int) -> None:
         self.perception = PerceptionCore(self.model, self.voxelizer.voxelize, self.cfg.perception,
                                          self.perception_info, self.device)
-        self.policy = PolicyCore(self.actor, self.fk, self.dt_s, self.cfg.policy, self.device)
+        self.policy = PolicyCore(self.actor, self.fk, self.dt_s, self.cfg.policy, self.device,
+                                 on_nominal=bool(self.policy_info.get("nominal_prior")))
         self.feed.reset(seed)
         self.depth: Stamped | None = None
         self.latent: Stamped | None = None
@@ -170,8 +171,8 @@ class DeployedStack:
         self.joints.appendleft(q)
         out = self.policy.step(PolicyInputs(t_s, self.latent, self.latent_origin_ns, tuple(self.joints), command,
                                             self.commanded))
-        if out.q_rad is not None:
-            self.target = Stamped(out.q_rad, t_s)
+        if out.target is not None:  # a joint target, or a correction the ik's pipeline composes
+            self.target = Stamped(out.target, t_s)
         return StackOutput(self.latent, critic, self.target, p.new_frame)
 
     def describe(self) -> dict:

@@ -26,7 +26,7 @@ from typing import Literal
 
 import numpy as np
 
-from cobotguard.control.observation import Observation
+from cobotguard.control.observation import NominalCorrection, Observation
 
 
 @dataclass(frozen=True)
@@ -103,8 +103,8 @@ class Arbiter:
                            f"{self.cfg.policy_stale_ticks})")
         return out
 
-    def decide(self, obs: Observation) -> tuple[Decision, np.ndarray | None, float | None]:
-        """(decision, (6,) policy target or None, V or None)."""
+    def decide(self, obs: Observation) -> tuple[Decision, np.ndarray | NominalCorrection | None, float | None]:
+        """(decision, the policy target ((6,) joints, or a correction the pipeline composes) or None, V or None)."""
         decision, q, v = self._decide(obs)
         if decision is Decision.POLICY:
             self._policy_on, self._below = True, 0
@@ -115,7 +115,7 @@ class Arbiter:
             self._policy_on, self._below = False, 0
         return decision, q, v
 
-    def _decide(self, obs: Observation) -> tuple[Decision, np.ndarray | None, float | None]:
+    def _decide(self, obs: Observation) -> tuple[Decision, np.ndarray | NominalCorrection | None, float | None]:
         max_age = self.max_age_s
         pt, cr = obs.policy_target, obs.critic
         policy_fresh = pt is not None and pt.age_s(obs.now_s) <= max_age
@@ -126,5 +126,5 @@ class Arbiter:
         if not policy_fresh or cr is None or cr.age_s(obs.now_s) > max_age:
             return Decision.CONTROLLER, None, None
         v = critic_value(cr.value, obs.command.mode)
-        q = np.asarray(pt.value, dtype=float)
+        q = pt.value if isinstance(pt.value, NominalCorrection) else np.asarray(pt.value, dtype=float)
         return (Decision.POLICY if v >= self.cfg.critic_threshold else Decision.REFINE), q, v

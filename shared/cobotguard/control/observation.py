@@ -48,6 +48,26 @@ class Stamped:
 
 
 @dataclass(frozen=True)
+class NominalCorrection:
+    """A policy target given as a correction on the nominal law's step (``PolicyTarget.correction_rad``: a policy
+    trained on that step, ``train distill --on-nominal``, as its teacher was, ``train policy --nominal-prior``).
+    The ik composes it with the law's target of the same tick (:meth:`joints`), as training did:
+    ``q + L clip(clip((q_nominal - q) / L) + correction / L)``, which is the training sim's
+    ``q + residual(actor_units(q_nominal - q) + u)`` with ``L = action_scale_rad * action_clip`` and
+    ``correction = action_scale_rad * u``."""
+
+    correction_rad: np.ndarray  # (6,) [rad]
+    step_limit_rad: float  # L [rad]
+
+    def joints(self, q_rad: np.ndarray, q_nominal_rad: np.ndarray) -> np.ndarray:
+        """(6,) joint target from the measured joints ``q_rad`` and the nominal law's target ``q_nominal_rad``."""
+        L = self.step_limit_rad
+        q = np.asarray(q_rad, dtype=float)
+        step = np.clip(np.asarray(q_nominal_rad, dtype=float) - q, -L, L)
+        return q + np.clip(step + np.asarray(self.correction_rad, dtype=float), -L, L)
+
+
+@dataclass(frozen=True)
 class CommandState:
     """The accepted user command: goal pose, interaction mode, tool box, controlled stop."""
 
@@ -66,7 +86,7 @@ class Observation:
     now_s: float
     command: CommandState
     joints: Stamped | None = None  # value: (q_rad (6,), qd_rad_s (6,) or None)
-    policy_target: Stamped | None = None  # value: (6,) joint target of the policy [rad]
+    policy_target: Stamped | None = None  # value: (6,) joint target of the policy [rad], or a NominalCorrection
     critic: Stamped | None = None  # value: (V_body, V_tool[, unknown]), each V in [0, 1] (arbiter.critic_unknown)
     declared: frozenset[str] = frozenset()
     _inputs: Mapping[str, Stamped | None] = field(default_factory=dict, repr=False)

@@ -8,7 +8,10 @@ Per tick:
    re-seed the command stream from the measurement after a large tracking error;
    stopped or no goal -> hold;
 2. arbiter (Eq. 3): a fresh policy target + critic -> pass the policy through (V >= the threshold, 0.65) or seed the
-   nominal IK with it (V < 0.8); otherwise the pipeline's controller (registry) proposes the target;
+   nominal IK with it (V < 0.65); a target given as a correction on the nominal law's step
+   (``observation.NominalCorrection``) is first composed with this tick's law target (``NominalIk.solve`` from the
+   previous safe command, as ``NominalController`` drives); otherwise the pipeline's controller (registry) proposes
+   the target;
    an unknown critic (no depth) counts as V = 1.0: the policy passes through, or without one the arm holds;
    a controller that requires the policy (``ours``) holds while the policy target or the critic is stale;
 3. safety filter (the last stage before the robot): joint limits, joint and TCP speed, non-finite -> hold.
@@ -24,7 +27,7 @@ from cobotguard.control.arbiter import Arbiter, ArbiterConfig, Decision
 from cobotguard.control.hold import Event, Hold, HoldConfig
 from cobotguard.control.kinematics import ArmKinematics
 from cobotguard.control.nominal import NominalConfig, NominalIk
-from cobotguard.control.observation import Observation
+from cobotguard.control.observation import NominalCorrection, Observation
 from cobotguard.control.registry import requires_policy
 from cobotguard.control.safety import FilterReport, SafetyFilter, SafetyLimits
 from cobotguard.geometry import matrix_to_rpy
@@ -106,6 +109,8 @@ class ControlPipeline:
                           else ("info", "policy_stale_resume", "policy target and critic fresh again: resuming"))
         if decision in (Decision.HOLD, Decision.NO_POLICY):
             return self._hold(events)
+        if isinstance(q_policy, NominalCorrection):  # the policy's correction on the law's step of this tick
+            q_policy = q_policy.joints(obs.q_rad, self.nominal.solve(self.q_cmd, self.q_cmd))
         if decision is Decision.POLICY:
             active, q_req = POLICY, q_policy
         elif decision is Decision.REFINE:

@@ -95,8 +95,12 @@ SCHEMAS: dict[str, list[tuple[str, str, bool]]] = {
     ],
     "PolicyTarget": [
         ("header", "Header", False),
-        ("q_rad", "double", True),  # (6,) q_t + a_t, the policy's joint target
-        ("residual_rad", "double", True),  # (6,) a_t
+        ("q_rad", "double", True),  # (6,) q_t + a_t, the policy's joint target; empty with a correction
+        ("residual_rad", "double", True),  # (6,) a_t; empty with a correction
+        # (6,) a correction on the nominal law's step instead (a policy trained on it, `train distill
+        # --on-nominal`): the ik's target is q + clamp(clamp(q_nominal - q, +-L) + correction, +-L), L below
+        ("correction_rad", "double", True),
+        ("step_limit_rad", "double", False),  # L, with a correction: the policy's largest step per tick
     ],
     "ObstacleState": [
         ("shape", "string", False),  # "box" (size: full extents x, y, z) | "cylinder" (size: radius, height)
@@ -260,8 +264,23 @@ def _check_joint_command(m) -> None:
     _finite_scalars(JointCommand, gripper_m=m.gripper_m)
 
 
+POLICY_STEP_LIMIT_MAX_RAD = 0.5
+"""The largest ``PolicyTarget.step_limit_rad`` accepted (a policy's is 0.1: action scale 0.05 x clip 2)."""
+
+
 def _check_policy_target(m) -> None:
-    finite_vector(m.q_rad, 6, "PolicyTarget.q_rad")
+    """Exactly one of ``q_rad`` (an absolute target) and ``correction_rad`` (a correction on the nominal law's
+    step, with its step limit in (0, POLICY_STEP_LIMIT_MAX_RAD]) holds 6 finite values."""
+    if len(m.correction_rad) == 0:
+        finite_vector(m.q_rad, 6, "PolicyTarget.q_rad")
+        return
+    if len(m.q_rad) or len(m.residual_rad):
+        raise DecodeError("PolicyTarget: a correction (correction_rad) or a target (q_rad, residual_rad), not both")
+    finite_vector(m.correction_rad, 6, "PolicyTarget.correction_rad")
+    limit = m.step_limit_rad
+    if not (math.isfinite(limit) and 0.0 < limit <= POLICY_STEP_LIMIT_MAX_RAD):
+        raise DecodeError(f"PolicyTarget.step_limit_rad must be in (0, {POLICY_STEP_LIMIT_MAX_RAD}] with a "
+                          f"correction, got {limit}")
 
 
 def _check_critic(m) -> None:

@@ -240,9 +240,10 @@ def save_policy(path, actor: Actor, train_info: dict | None = None) -> None:
 def load_policy(path, device="cpu", allow_privileged: bool = False) -> tuple[Actor, dict]:
     """A policy file -> (actor in eval mode on ``device``, its train info). A missing, corrupt or mismatched
     file raises :class:`cobotguard.learn.checkpoint.CheckpointError` naming the file, and so does a privileged
-    training teacher (``train["privileged"]``: it reads ground-truth clearances that no robot has) or a student
-    whose output is a correction on the nominal step (``train["nominal_prior"]``) unless ``allow_privileged``
-    (distillation, the batched evaluator)."""
+    training teacher (``train["privileged"]``: it reads ground-truth clearances that no robot has) unless
+    ``allow_privileged`` (distillation, the batched evaluator). A student whose output is a correction on the
+    nominal law's step (``train["nominal_prior"]``, ``train distill --on-nominal``) loads: the policy core then
+    publishes the correction and the ik composes it (``control.observation.NominalCorrection``)."""
     from cobotguard.learn.checkpoint import CheckpointError, config_from_dict, load_model_file
 
     def build(obj: dict) -> Actor:
@@ -254,8 +255,4 @@ def load_policy(path, device="cpu", allow_privileged: bool = False) -> tuple[Act
     if info.get("privileged") and not allow_privileged:
         raise CheckpointError(f"{path}: a privileged training teacher (its input is ground-truth clearance, "
                               "not the perception latent); deploy the student distilled from it")
-    if info.get("nominal_prior") and not allow_privileged:
-        raise CheckpointError(f"{path}: its output is a correction on the nominal law's step (train distill "
-                              "--on-nominal), which the deployed services do not compose yet; the batched "
-                              "evaluator scores it (docs/policy.md)")
     return actor.to(device).eval(), info

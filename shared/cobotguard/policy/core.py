@@ -21,8 +21,12 @@ Per step (:meth:`PolicyCore.step`, driven by each new latent: perception publish
    (:meth:`cobotguard.control.kinematics.ArmKinematics.fk`, pinned to the training sim's torch FK by a test);
    Protective -> 1.0; the accepted tool box (size, offset: ``command_from_state``, the ik's defaults).
 4. **Action**: u = the actor's mean (no sampling); the target ``q_rad = q_newest + actor.residual(u)`` (scaled and
-   clipped: within ``action_scale_rad * action_clip`` of the measured joints). A non-finite u publishes nothing
-   (``bad_model_output`` error) and resets u.
+   clipped: within ``action_scale_rad * action_clip`` of the measured joints). A policy trained on the nominal
+   law's step (``on_nominal``: its file's ``nominal_prior``, ``train distill --on-nominal``) gives instead the
+   correction ``action_scale_rad * u`` (clipped to twice the step limit, beyond which the composition cannot tell)
+   and the step limit ``L = action_scale_rad * action_clip``: the ik composes it with the law's target of its tick
+   (``control.observation.NominalCorrection``), which only the ik has (it starts from the ik's previous safe
+   command). A non-finite u publishes nothing (``bad_model_output`` error) and resets u.
 
 Imports torch (through the actor): import this module lazily (the policy service does).
 """
@@ -36,7 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from cobotguard.control.observation import CommandState, Stamped
+from cobotguard.control.observation import CommandState, NominalCorrection, Stamped
 from cobotguard.geometry import rpy_to_matrix
 from cobotguard.interface.commands import Goal
 from cobotguard.learn.policy import (
@@ -109,9 +113,10 @@ class PolicyInputs:
 
 @dataclass(frozen=True)
 class PolicyOutput:
-    """``q_rad`` (6,) absolute joint target [rad] and ``residual_rad`` (6,) = q_rad - q_newest, or both None:
-    publish nothing (``reason`` says why when paused). ``u``: the actor's raw output (6,). ``origin_stamp_ns``: the
-    latent's origin."""
+    """``q_rad`` (6,) absolute joint target [rad] and ``residual_rad`` (6,) = q_rad - q_newest; or, from a policy on
+    the nominal law's step, ``correction_rad`` (6,) [rad] with ``step_limit_rad``; or none of them: publish nothing
+    (``reason`` says why when paused). ``u``: the actor's raw output (6,). ``origin_stamp_ns``: the latent's
+    origin."""
 
     q_rad: np.ndarray | None = None
     residual_rad: np.ndarray | None = None
@@ -119,16 +124,32 @@ class PolicyOutput:
     origin_stamp_ns: int = 0
     reason: str = ""
     events: tuple[Event, ...] = field(default=())
+    correction_rad: np.ndarray | None = None
+    step_limit_rad: float = 0.0
+
+    @property
+    def target(self) -> np.ndarray | NominalCorrection | None:
+        """What the ik takes: the joint target, the correction to compose, or None (nothing to publish)."""
+        if self.correction_rad is not None:
+            return NominalCorrection(self.correction_rad, self.step_limit_rad)
+        return self.q_rad
 
 
 class PolicyCore:
     """One robot's deployed policy. ``actor``: from ``load_policy`` (eval mode, on ``device``); ``fk``: (6,) q_rad ->
-    (4, 4) T_base_tcp (``ArmKinematics().fk``); ``dt_s``: the control period. Not thread-safe: one thread steps it."""
+    (4, 4) T_base_tcp (``ArmKinematics().fk``); ``dt_s``: the control period; ``on_nominal``: the actor gives a
+    correction on the nominal law's step (its file's ``nominal_prior``). Not thread-safe: one thread steps it."""
 
     def __init__(self, actor: Actor, fk: Callable[[np.ndarray], np.ndarray], dt_s: float,
-                 cfg: PolicyCoreConfig = PolicyCoreConfig(), device: torch.device | str = "cpu"):
+                 cfg: PolicyCoreConfig = PolicyCoreConfig(), device: torch.device | str = "cpu",
+                 on_nominal: bool = False):
         if dt_s <= 0:
             raise ValueError(f"dt_s must be > 0, got {dt_s}")
+        if on_nominal and cfg.previous_action == "own":
+            # in training its previous action was the executed sum, which only the ik knows: "commanded" reads it
+            raise ValueError("a policy on the nominal law's step takes previous_action 'commanded' or 'measured' "
+                             "(its own output is only the correction; training fed it the executed action)")
+        self.on_nominal = bool(on_nominal)
         self.actor, self.fk, self.dt_s, self.cfg = actor, fk, dt_s, cfg
         self.device = torch.device(device)
         self.latent_dim = actor.cfg.latent_dim
@@ -239,7 +260,13 @@ class PolicyCore:
             self._u = None
             events.append(("error", "bad_model_output", "the actor gave a non-finite action: nothing published"))
             return PolicyOutput(events=tuple(events))
-        residual = self.actor.residual(u_t)[0].double().cpu().numpy()
         self._u = u
         self.steps += 1
+        if self.on_nominal:
+            cfg = self.actor.cfg
+            limit = cfg.action_scale_rad * cfg.action_clip
+            correction = np.clip(cfg.action_scale_rad * u, -2.0 * limit, 2.0 * limit)
+            return PolicyOutput(correction_rad=correction, step_limit_rad=limit, u=u,
+                                origin_stamp_ns=inp.latent_origin_ns, events=tuple(events))
+        residual = self.actor.residual(u_t)[0].double().cpu().numpy()
         return PolicyOutput(self._hist[0] + residual, residual, u, inp.latent_origin_ns, events=tuple(events))

@@ -85,8 +85,8 @@ class DistillConfig:
     on_nominal: bool = False
     """the student outputs a correction on the nominal law's step, as a ``nominal_prior`` teacher does (it needs
     one): its label is the teacher's own residual, not the sum, and it acts as clip(u_nominal + u). The file
-    records ``nominal_prior``; the batched evaluator composes it; the deployed loader refuses it until the
-    services compose it too (docs/policy.md, "The reaching teacher": the sum buries the teacher's correction)"""
+    records ``nominal_prior``; the batched evaluator composes it, and so does the deployed ik (docs/policy.md, "A
+    correction on the nominal step"; "The reaching teacher": the sum buries the teacher's correction)"""
     init_from: Path | None = None
     """start the student from this policy file (same latent size) instead of from scratch"""
     hidden: tuple[int, ...] = (256, 128, 64)
