@@ -10,7 +10,6 @@ file's state is unknown, launch / compose restart the recorder, and ``cobotguard
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from dataclasses import dataclass
@@ -20,6 +19,7 @@ import zenoh
 from cobotguard.bus import BusConfig
 from cobotguard.node import Node
 from cobotguard.record.control import Session
+from cobotguard.record.inbox import ByteBoundedInbox
 from cobotguard.record.writer import RecorderConfig
 
 log = logging.getLogger("cobotguard.recorder")
@@ -37,6 +37,9 @@ class RecorderServiceConfig:
     """stop and exit after this long (0 = until SIGINT / SIGTERM)"""
     queue_max: int = 8192
     """samples buffered between the Zenoh callback and the writer thread; beyond it samples are dropped"""
+    queue_max_bytes: int = 512 * 1024 * 1024
+    """bytes buffered there (the payloads'); beyond it samples are dropped too (8192 depth frames of 1280 x 720
+    would be 15 GB)"""
     writer_deadline_s: float = 5.0
     """the writer must come round at least this often [s], or the recorder withdraws its liveliness token"""
 
@@ -45,7 +48,7 @@ class RecorderService:
     def __init__(self, node: Node, bus: BusConfig, cfg: RecorderServiceConfig):
         self.session, self.keys, self.cfg = node.session, bus.keys, cfg
         self.events = node.events
-        self.inbox: queue.Queue = queue.Queue(maxsize=cfg.queue_max)
+        self.inbox = ByteBoundedInbox(cfg.queue_max, cfg.queue_max_bytes)
         self._sub: zenoh.Subscriber | None = None
         meta = {"robot": bus.robot, "service": SERVICE}
         self.rec = Session(cfg.recorder, cfg.key_expr or self.keys.everything, meta, self._subscribe,
@@ -58,9 +61,7 @@ class RecorderService:
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
             return
-        try:
-            self.inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
-        except queue.Full:
+        if not self.inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())):
             self.rec.dropped += 1
 
     def _subscribe(self, key_expr: str) -> None:
@@ -87,21 +88,15 @@ class RecorderService:
 
     # ---------------------------------------------------------------- writer thread
     def _drain(self) -> None:
-        while True:
-            try:
-                key, payload, t = self.inbox.get_nowait()
-            except queue.Empty:
-                return
-            self.rec.write(key, payload, t)
+        while (item := self.inbox.get_nowait()) is not None:
+            self.rec.write(*item)
 
     def run(self, stop) -> None:
         """The writer worker (``stop``: the node's :class:`~cobotguard.node.Heartbeat`)."""
         while not stop.is_set():
-            try:
-                key, payload, t = self.inbox.get(timeout=0.1)
-                self.rec.write(key, payload, t)
-            except queue.Empty:
-                pass
+            item = self.inbox.get(timeout_s=0.1)
+            if item is not None:
+                self.rec.write(*item)
             self.rec.tick()  # force a chunk out every flush_interval_s even when idle
         if self.rec.recorder is not None:
             self._stop(None)
