@@ -140,6 +140,19 @@ def test_measured_previous_action_is_the_joint_step_in_actor_units(kin):
         PolicyCoreConfig(previous_action="teacher")
 
 
+def test_auto_takes_the_previous_action_the_model_was_trained_on():
+    """``auto`` (the default, ``previous_action_for``): a file trained on ``commanded`` or ``measured`` gets it; one
+    trained on its executed action (``own``) or recording none (the shipped student) gets ``measured``; an explicit
+    choice stands."""
+    auto = PolicyCoreConfig()
+    assert auto.previous_action == "auto"
+    assert auto.for_model({"previous_action": "commanded"}).previous_action == "commanded"
+    assert auto.for_model({"previous_action": "measured"}).previous_action == "measured"
+    assert auto.for_model({"previous_action": "own"}).previous_action == "measured"
+    assert auto.for_model({}).previous_action == "measured"
+    assert PolicyCoreConfig(previous_action="own").for_model({"previous_action": "commanded"}).previous_action == "own"
+
+
 def test_commanded_previous_action_is_the_last_command_residual_while_fresh(kin):
     """``commanded``: the last joint command's residual (against the joints it was computed from) over the action
     scale, clipped; zeros before the first command, when it is stale and on a history restart."""

@@ -82,18 +82,19 @@ def build_core(cfg: PolicyServiceConfig) -> PolicyCore:
 
     device = select_device(cfg.device)
     actor, info = load_policy(cfg.model, device)
-    core = PolicyCore(actor, ArmKinematics().fk, 1.0 / cfg.rate_hz, cfg.core, device,
+    core = PolicyCore(actor, ArmKinematics().fk, 1.0 / cfg.rate_hz, cfg.core.for_model(info), device,
                       on_nominal=bool(info.get("nominal_prior")))
     t0 = time.perf_counter()
     with torch.inference_mode():
         actor(torch.zeros((1, actor.cfg.obs_dim), device=device))
         actor.residual(torch.zeros((1, DOF), device=device))
     _check_perception(cfg, info)
-    log.info("model %s (%s), latent %d, action scale %.3f rad x clip %.1f%s, on %s; actor warmed in %.3f s",
-             cfg.model,
+    log.info("model %s (%s), latent %d, action scale %.3f rad x clip %.1f%s, previous action %s, on %s; actor "
+             "warmed in %.3f s", cfg.model,
              ", ".join(f"{k} {info[k]}" for k in ("iterations", "env_steps", "seed") if k in info) or "no info",
              actor.cfg.latent_dim, actor.cfg.action_scale_rad, actor.cfg.action_clip,
-             ", a correction on the nominal law's step" if core.on_nominal else "", device, time.perf_counter() - t0)
+             ", a correction on the nominal law's step" if core.on_nominal else "", core.cfg.previous_action, device,
+             time.perf_counter() - t0)
     return core
 
 

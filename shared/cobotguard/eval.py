@@ -248,9 +248,10 @@ class EvalArgs:
     release_ticks: int = ArbiterConfig().release_ticks
     """ours: the policy keeps the arm until V has stayed below the threshold this many ticks in a row (the ik's
     default, ``ArbiterConfig.release_ticks``; 0: the paper's memoryless switch)"""
-    previous_action: str = "measured"
+    previous_action: str = "auto"
     """ours: the policy's previous-action input (the policy service's ``--core.previous-action``,
-    ``PolicyCoreConfig.previous_action``): measured, commanded or own"""
+    ``PolicyCoreConfig.previous_action``): auto (the model file's, ``learn.policy.previous_action_for``),
+    measured, commanded or own"""
     stack_delay_ticks: int = 0
     """ours, headless: deliver the latent, critic and policy target this many control ticks late, a probe of the
     live system's latency (on 2 cores a depth frame reaches the joint command ~3 ticks after it is taken)"""
@@ -269,7 +270,7 @@ class EvalArgs:
         if registry.spec(self.controller).requires_policy:  # torch only for ours
             from cobotguard.learn.policy import check_previous_action
 
-            check_previous_action(self.previous_action)
+            check_previous_action(self.previous_action, allow_auto=True)
         self.arbiter()  # its own checks: threshold in (0, 1), release_ticks in range, else ValueError
         if self.realtime and self.stack_delay_ticks:
             raise ValueError("--stack-delay-ticks is a headless option: live, the latency is the system's own")

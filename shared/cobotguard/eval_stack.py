@@ -129,8 +129,8 @@ class DeployedStack:
     def reset(self, seed: int) -> None:
         self.perception = PerceptionCore(self.model, self.voxelizer.voxelize, self.cfg.perception,
                                          self.perception_info, self.device)
-        self.policy = PolicyCore(self.actor, self.fk, self.dt_s, self.cfg.policy, self.device,
-                                 on_nominal=bool(self.policy_info.get("nominal_prior")))
+        self.policy = PolicyCore(self.actor, self.fk, self.dt_s, self.cfg.policy.for_model(self.policy_info),
+                                 self.device, on_nominal=bool(self.policy_info.get("nominal_prior")))
         self.feed.reset(seed)
         self.depth: Stamped | None = None
         self.latent: Stamped | None = None
@@ -193,4 +193,5 @@ class DeployedStack:
                        "noise": {"base_m": self.cfg.depth_noise.base_m, "quad_per_m": self.cfg.depth_noise.quad_per_m,
                                  "dropout": self.cfg.depth_noise.dropout}},
             "recurrence": self.perception.recurrence, "device": str(self.device),
+            "previous_action": self.policy.cfg.previous_action,
         }

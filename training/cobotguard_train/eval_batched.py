@@ -28,7 +28,7 @@ import torch
 from cobotguard.control import registry
 from cobotguard.control.arbiter import ArbiterConfig
 from cobotguard.learn.device import select_device
-from cobotguard.learn.policy import actor_units, check_previous_action
+from cobotguard.learn.policy import actor_units, check_previous_action, previous_action_for
 from tqdm import tqdm
 
 from .sim.config import TASKS
@@ -151,9 +151,9 @@ class BatchedEvalArgs:
     release_ticks: int = ArbiterConfig().release_ticks  # ours: the switch's release, as the ik's (ArbiterConfig)
     """ours: Eq. 3's switch (the ik's default; the paper's 0.8); 0 = the policy alone (RL only)"""
     oracle_switch_m: float = 0.0  # ours, diagnostic: switch on the true clearance < this [m] instead of the critic
-    previous_action: str = "measured"
-    """ours: the policy's previous-action input, as deployed (``PolicyCoreConfig.previous_action``): measured, own
-    or commanded"""
+    previous_action: str = "auto"
+    """ours: the policy's previous-action input, as deployed (``PolicyCoreConfig.previous_action``): auto (the
+    model file's, ``learn.policy.previous_action_for``), measured, own or commanded"""
     compile_sim: bool = True  # on CUDA, the camera's ray tests through torch.compile (ignored on the CPU)
     compile_arm: bool = False  # on CUDA, also the tick's fixed part: ~35 s to compile, ~10 ms a tick back
     compile_nominal: bool = False  # on CUDA, the IK's DLS iteration compiled (bench/nominal_solve.py measures it)
@@ -243,7 +243,9 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
         if args.controller == "ours":
             controller = BatchedOurs(sim, models["perception"], models["policy"], nominal, args.critic_threshold,
                                      privileged=models["privileged"], oracle_switch_m=args.oracle_switch_m,
-                                     previous_action=args.previous_action, release_ticks=args.release_ticks,
+                                     previous_action=previous_action_for(args.previous_action,
+                                                                         models["policy_info"]),
+                                     release_ticks=args.release_ticks,
                                      nominal_prior=bool(models["policy_info"].get("nominal_prior")))
         else:
             def controller(s, st, nominal=nominal):
@@ -264,7 +266,7 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
     extra = {}
     if args.controller == "ours":
         extra = {"critic_threshold": args.critic_threshold, "release_ticks": args.release_ticks,
-                 "previous_action": args.previous_action,
+                 "previous_action": previous_action_for(args.previous_action, models["policy_info"]),
                  "privileged_teacher": models["privileged"], "oracle_switch_m": args.oracle_switch_m,
                  "perception_model": args.perception if models["perception"] is not None else None,
                  "policy_model": args.policy, "policy_tick_share": round(float(res["policy_share"].mean()), 4)}

@@ -198,11 +198,28 @@ computed it. In training the policy drives every tick, so its executed action is
 the joint step, which lags the command through the arm's dynamics: docs/policy.md, "The previous action")."""
 
 
-def check_previous_action(kind: str) -> str:
-    """``kind`` if it is one of :data:`PREVIOUS_ACTIONS`, else ValueError naming them."""
-    if kind not in PREVIOUS_ACTIONS:
-        raise ValueError(f"previous_action must be one of {PREVIOUS_ACTIONS}, got {kind!r}")
+AUTO = "auto"
+"""A deployed previous action chosen by the model file (:func:`previous_action_for`)."""
+
+
+def check_previous_action(kind: str, allow_auto: bool = False) -> str:
+    """``kind`` if it is one of :data:`PREVIOUS_ACTIONS` (or :data:`AUTO`, where allowed), else ValueError naming
+    them."""
+    known = (*PREVIOUS_ACTIONS, AUTO) if allow_auto else PREVIOUS_ACTIONS
+    if kind not in known:
+        raise ValueError(f"previous_action must be one of {known}, got {kind!r}")
     return kind
+
+
+def previous_action_for(kind: str, info: dict) -> str:
+    """The deployed previous action: ``kind`` itself, or for :data:`AUTO` the one the model was trained on (its
+    train info's ``previous_action``) where that is ``measured`` or ``commanded``, else ``measured``. A student
+    trained on its executed action (``own``, or a file that records none: the shipped ``policy-dagger-it188``)
+    deploys on ``measured``, which beat ``own`` on MuJoCo (docs/policy.md, "The previous action")."""
+    if check_previous_action(kind, allow_auto=True) != AUTO:
+        return kind
+    trained = info.get("previous_action")
+    return trained if trained in ("measured", "commanded") else "measured"
 
 
 def actor_units(cfg: PolicyConfig, dq: torch.Tensor) -> torch.Tensor:

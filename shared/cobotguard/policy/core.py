@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -51,6 +51,7 @@ from cobotguard.learn.policy import (
     check_previous_action,
     measured_action,
     policy_observation,
+    previous_action_for,
 )
 
 Event = tuple[str, str, str]  # (level, kind, message), as the control pipeline's
@@ -66,22 +67,28 @@ class PolicyCoreConfig:
     joint_jump_rad: float = 0.2
     """Two consecutive joint states further apart than this (any joint) restart the history: the arm cannot move
     that far in one tick (0.8 x its speed limit is at most 0.07 rad per 20 ms), so the source restarted."""
-    previous_action: str = "measured"
-    """What the observation's previous action is. ``measured``: the action the arm carried out, read off the last
-    two joint states, (q_newest - q_before) / action_scale_rad, clipped to the action range. In training the
-    previous action is always the executed one (the policy drives every tick); deployed, the IK drives most ticks,
-    and the policy's own last output was then never executed. ``own``: that last output anyway (reset to zeros on
-    a new goal). Measured on MuJoCo with the goal streamed at 10 Hz as the live system gets it (crossing_0.2 and
-    static_center, 10 trials each, seeds 1000-1009, switch 0.65): ``own`` 0 % success / 100 % collision on the
-    crossing, ``measured`` 100 % / 0 % on both (docs/policy.md, "The previous action"). ``commanded``: the last
-    joint command the ik sent (``control/joint_command``, whoever computed it) less the joints it was computed
-    from, over the action scale, clipped: where the policy drove that is its own output, the value training
-    feeds, where the joint step lags it through the arm's dynamics."""
+    previous_action: str = "auto"
+    """What the observation's previous action is. ``auto`` (the default): the one the model file was trained on where
+    that is ``measured`` or ``commanded``, else ``measured`` (``learn.policy.previous_action_for``;
+    :meth:`for_model` resolves it, a core built without the file's info takes ``measured``). ``measured``: the
+    action the arm carried out, read off the last two joint states, (q_newest - q_before) / action_scale_rad,
+    clipped to the action range. In training the previous action is always the executed one (the policy drives every
+    tick); deployed, the IK drives most ticks, and the policy's own last output was then never executed. ``own``:
+    that last output anyway (reset to zeros on a new goal). Measured on MuJoCo with the goal streamed at 10 Hz as
+    the live system gets it (crossing_0.2 and static_center, 10 trials each, seeds 1000-1009, switch 0.65): ``own``
+    0 % success / 100 % collision on the crossing, ``measured`` 100 % / 0 % on both (docs/policy.md, "The previous
+    action"). ``commanded``: the last joint command the ik sent (``control/joint_command``, whoever computed it)
+    less the joints it was computed from, over the action scale, clipped: where the policy drove that is its own
+    output, the value training feeds, where the joint step lags it through the arm's dynamics."""
 
     def __post_init__(self) -> None:
         if not (self.stale_periods > 0 and self.joint_jump_rad > 0):
             raise ValueError("stale_periods and joint_jump_rad must be > 0")
-        check_previous_action(self.previous_action)
+        check_previous_action(self.previous_action, allow_auto=True)
+
+    def for_model(self, info: dict) -> PolicyCoreConfig:
+        """This config with ``auto`` resolved for a model file's train info."""
+        return replace(self, previous_action=previous_action_for(self.previous_action, info))
 
 
 def command_residual(q_command: np.ndarray, origin_ns: int, recent: Sequence[tuple[int, np.ndarray]],
@@ -145,6 +152,7 @@ class PolicyCore:
                  on_nominal: bool = False):
         if dt_s <= 0:
             raise ValueError(f"dt_s must be > 0, got {dt_s}")
+        cfg = cfg.for_model({})  # "auto" without the file's info: measured
         if on_nominal and cfg.previous_action == "own":
             # in training its previous action was the executed sum, which only the ik knows: "commanded" reads it
             raise ValueError("a policy on the nominal law's step takes previous_action 'commanded' or 'measured' "
