@@ -89,7 +89,8 @@ class BatchedOurs:
 
     @torch.no_grad()
     def __call__(self, sim: BatchedSim, st) -> torch.Tensor:
-        from .policy.task import actor_observation, perceive, previous_input, privileged_features, split_clearance
+        from .policy.task import actor_observation, perceive, previous_input, privileged_features
+        from .sim.clearance import oracle_critic
 
         if self.perception is not None:
             latent, self.prev_occ, v = perceive(self.perception, st, self.prev_occ, self.scene_input,
@@ -101,9 +102,7 @@ class BatchedOurs:
             if self.privileged:
                 latent = feats
             if self.oracle_switch_m > 0:
-                # Link 1 turns in place on the mount, 0.04 m over the table whatever q: it is left out.
-                links, corners = split_clearance(self.prev_clearance < self.oracle_switch_m)
-                v = torch.stack([links[:, 1:].any(-1), corners.any(-1)], -1).float()
+                v = oracle_critic(self.prev_clearance, self.oracle_switch_m)
         cfg = self.actor.cfg
         if self.previous_action == "commanded":  # zeros on an episode's first tick, as in training
             self.prev_u = torch.where((st.t == 0)[:, None], torch.zeros_like(self.prev_u), self.prev_u)
@@ -219,6 +218,7 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
 
         models["policy"], models["policy_info"] = load_policy(args.policy, device, allow_privileged=True)
         models["privileged"] = bool(models["policy_info"].get("privileged"))
+        models["previous_action"] = previous_action_for(args.previous_action, models["policy_info"])
         models["perception"] = None
         critic_needed = args.critic_threshold > 0 and args.oracle_switch_m <= 0
         if not models["privileged"] or critic_needed:  # the latent or the critic is needed
@@ -243,9 +243,7 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
         if args.controller == "ours":
             controller = BatchedOurs(sim, models["perception"], models["policy"], nominal, args.critic_threshold,
                                      privileged=models["privileged"], oracle_switch_m=args.oracle_switch_m,
-                                     previous_action=previous_action_for(args.previous_action,
-                                                                         models["policy_info"]),
-                                     release_ticks=args.release_ticks,
+                                     previous_action=models["previous_action"], release_ticks=args.release_ticks,
                                      nominal_prior=bool(models["policy_info"].get("nominal_prior")))
         else:
             def controller(s, st, nominal=nominal):
@@ -266,7 +264,7 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
     extra = {}
     if args.controller == "ours":
         extra = {"critic_threshold": args.critic_threshold, "release_ticks": args.release_ticks,
-                 "previous_action": previous_action_for(args.previous_action, models["policy_info"]),
+                 "previous_action": models["previous_action"],
                  "privileged_teacher": models["privileged"], "oracle_switch_m": args.oracle_switch_m,
                  "perception_model": args.perception if models["perception"] is not None else None,
                  "policy_model": args.policy, "policy_tick_share": round(float(res["policy_share"].mean()), 4)}

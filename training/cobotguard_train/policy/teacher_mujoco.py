@@ -21,13 +21,14 @@ from types import SimpleNamespace
 
 import numpy as np
 import torch
+from cobotguard.control.arbiter import critic_value
 from cobotguard.control.nominal import NominalIk
-from cobotguard.control.observation import Observation
+from cobotguard.control.observation import NominalCorrection, Observation
 from cobotguard.geometry import rpy_to_matrix
 from cobotguard.learn.policy import DOF, JOINT_HISTORY, actor_units, load_policy
 
 from ..sim.camera_check import scene_from_obstacles
-from ..sim.clearance import privileged_features, split_clearance
+from ..sim.clearance import oracle_critic, privileged_features
 from ..sim.kinematics import TorchKinematics, tool_corners
 from .task import actor_observation
 
@@ -93,14 +94,15 @@ class TeacherController:
         feats, self._prev_clearance = privileged_features(self.sim, st, self._prev_clearance, fresh)
         cfg = self.actor.cfg
         u = self.actor(actor_observation(st, self._prev_u, feats)).double()  # the composition in float64
-        if self.prior:
-            q_nom = self.nominal.solve(q_ref_rad, q_ref_rad)
-            u = actor_units(cfg, torch.tensor(q_nom - q, dtype=torch.float64)[None]) + u
-        self._prev_u = u.clamp(-cfg.action_clip, cfg.action_clip).float()
-        q_teacher = q + self.actor.residual(u)[0].numpy()
+        if self.prior:  # composed as the ik composes a student's correction
+            correction = NominalCorrection(cfg.action_scale_rad * u[0].numpy(), cfg.action_scale_rad * cfg.action_clip)
+            q_teacher = correction.joints(q, self.nominal.solve(q_ref_rad, q_ref_rad))
+        else:
+            q_teacher = q + self.actor.residual(u)[0].numpy()
+        self._prev_u = actor_units(cfg, torch.from_numpy(q_teacher - q)[None]).float()  # the executed action
         if self.oracle_switch_m > 0:
-            links, corners = split_clearance(self._prev_clearance < self.oracle_switch_m)
-            near = bool(links[0, 1:].any()) or (obs.command.mode == "protective" and bool(corners.any()))
+            v = oracle_critic(self._prev_clearance, self.oracle_switch_m)[0]
+            near = critic_value((float(v[0]), float(v[1])), obs.command.mode) > 0  # Eq. 3's V, as the arbiter's
             self.active = "policy" if near else "ik"
             if not near:
                 return self.nominal.solve(q_teacher, q_ref_rad)

@@ -72,6 +72,14 @@ def privileged_features(sim: BatchedSim, st: State, prev_clearance: torch.Tensor
     return torch.cat([clearance, grads, change], 1), clearance
 
 
+def oracle_critic(clearance: torch.Tensor, margin_m: float) -> torch.Tensor:
+    """The switch's perfect critic from :func:`privileged_features`' clearance (E, links + 8): (V_body, V_tool)
+    (E, 2) = 1.0 where a collision link, or a tool-box corner, is within ``margin_m`` of the collidable world,
+    else 0.0. Link 1 is left out: it turns in place on the mount, 0.04 m over the table whatever q."""
+    links, corners = split_clearance(clearance < margin_m)
+    return torch.stack([links[:, 1:].any(-1), corners.any(-1)], -1).float()
+
+
 FEATURE_SCALES_M = (0.05, 1.0, 0.01)
 """typical size of each feature group (clearance [m], SDF gradient [1], change per tick [m]; 0.5 m/s is 0.01 m a
 tick): features divided by these are of order one, the perception model's clearance head regresses those."""
