@@ -72,3 +72,27 @@ def test_the_features_are_trainings_and_only_a_teacher_is_taken(tmp_path):
     assert scene_from_obstacles([tuple(world.current_obstacles())]).box_half[0, 0, 2] == pytest.approx(0.15)
     with pytest.raises(ValueError, match="not a privileged teacher"):
         TeacherController(_teacher(tmp_path / "s.pt", privileged=False), runner.pipeline.nominal)
+
+
+def test_the_features_can_be_fed_at_a_cameras_rate_and_late(tmp_path):
+    """The probe of the camera's rate: at 50 / 15 ticks the fed features change every 3 or 4 ticks (10 refreshes in
+    the first 31 ticks), each the exact ones of its refresh tick, and a delay feeds those of K ticks before."""
+    path = _teacher(tmp_path / "t.pt")
+    nominal = EvalRunner("nominal").pipeline.nominal
+    held = TeacherController(path, nominal, feature_period_ticks=50 / 15)
+    fed = [float(held._seen(torch.full((1, 3), float(t)))[0, 0]) for t in range(31)]
+    refresh = [t for t in range(31) if fed[t] == t]
+    assert refresh[0] == 0 and len(refresh) == 10 and {b - a for a, b in zip(refresh, refresh[1:])} == {3, 4}
+    assert all(fed[t] == max(r for r in refresh if r <= t) for t in range(31))
+    late = TeacherController(path, nominal, feature_delay_ticks=2)
+    assert [float(late._seen(torch.full((1, 3), float(t)))[0, 0]) for t in range(5)] == [0, 0, 0, 1, 2]
+    with pytest.raises(ValueError, match="period_ticks must be"):
+        TeacherController(path, nominal, feature_period_ticks=-1)
+    # a teacher trained on such features is fed them by default (its file's train info)
+    actor = Actor(PolicyConfig(latent_dim=privileged_feature_dim()))
+    save_policy(tmp_path / "cam.pt", actor, {"privileged": True, "nominal_prior": True,
+                                             "teacher_feature_period_ticks": 3, "teacher_feature_delay_ticks": 2})
+    own = TeacherController(tmp_path / "cam.pt", nominal)
+    assert (own.feature_period_ticks, own.feature_delay_ticks) == (3, 2)
+    assert TeacherController(tmp_path / "cam.pt", nominal, 0.0, 0, 0).feature_period_ticks == 0
+    assert (held.feature_period_ticks, TeacherController(path, nominal).feature_delay_ticks) == (50 / 15, 0)

@@ -9,7 +9,7 @@ import pytest
 import torch
 from cobotguard.learn.checkpoint import CheckpointError
 from cobotguard.learn.perception import PerceptionNet, save_model
-from cobotguard.learn.policy import load_policy
+from cobotguard.learn.policy import _LATENT_AT, load_policy
 from cobotguard_train.policy.task import (
     CLEARANCE_CLIP_M,
     N_CORNERS,
@@ -497,3 +497,55 @@ def test_a_student_on_the_nominal_step_learns_the_teachers_correction_alone(tmp_
         load_policy(tmp_path / "prior.pt")
     with pytest.raises(ValueError, match="nominal-prior"):
         distiller("plain.pt", True)
+
+
+def test_a_teacher_can_be_trained_on_its_features_at_the_cameras_rate_and_late(tmp_path):
+    """``teacher_feature_period_ticks`` / ``_delay_ticks`` (``sim.clearance.CameraRateFeatures``): the actor's
+    features change only on the frame ticks, each ``delay`` ticks old, an env that resets takes its own at once;
+    the file records the view and the batched evaluator and the MuJoCo probe feed it back; only a teacher has it."""
+    from cobotguard_train.policy.train import PolicyTrainConfig, PolicyTrainer
+    from cobotguard_train.sim.clearance import CameraRateFeatures, teacher_feature_view
+
+    view = CameraRateFeatures(3, 1)
+    f = [torch.full((2, 1), float(t)) for t in range(8)]
+    fed = [view(f[t], t, torch.tensor([t == 5, False]))[:, 0].tolist() for t in range(8)]
+    assert [a for a, _ in fed] == [0, 0, 0, 2, 2, 5, 5, 5]  # env 0 restarts at tick 5: its own, then held
+    assert [b for _, b in fed] == [0, 0, 0, 2, 2, 2, 5, 5]  # frames at 0, 3, 6, each a tick old
+    assert CameraRateFeatures()(f[3], 3) is f[3]
+
+    cfg = PolicyTrainConfig(out_dir=tmp_path / "run", privileged=True, nominal_prior=True, num_envs=3,
+                            steps_per_env=7, iterations=1, device="cpu", teacher_feature_period_ticks=3,
+                            teacher_feature_delay_ticks=0)
+    tr = PolicyTrainer(cfg)
+    env = tr.env
+    dim = privileged_feature_dim()
+    at = _LATENT_AT
+    fed = []
+    for _ in range(7):
+        fed.append((int(env.state.clock), env.obs[:, at:at + dim].clone(),
+                    privileged_features(env.sim, env.state, None)[0][:, :dim // 5].clone()))
+        env.step(torch.full((3, 6), 0.5))  # the arm moves, so the exact clearances change every tick
+    for (t0, a, _), (t1, b, exact) in zip(fed, fed[1:]):
+        if t1 % 3:  # between frames the actor's features are held
+            assert torch.equal(a, b), t1
+        else:  # on a frame tick they are the tick's own (the clearance columns; the change ones need the last tick)
+            assert torch.allclose(b[:, :dim // 5], exact, atol=1e-6) and not torch.equal(a, b), t1
+    tr.export(tmp_path / "t.pt")
+    info = load_policy(tmp_path / "t.pt", allow_privileged=True)[1]
+    assert info["teacher_feature_period_ticks"] == 3 and info["teacher_feature_delay_ticks"] == 0
+    got = teacher_feature_view(info)
+    assert got is not None and got.period_ticks == 3 and got.delay_ticks == 0
+    assert teacher_feature_view({**info, "privileged": False}) is None
+    assert teacher_feature_view({"privileged": True}) is None  # files from before: exact features
+    from cobotguard.learn.policy import save_policy
+    from cobotguard_train.eval_batched import BatchedEvalArgs, evaluate
+
+    actor = load_policy(tmp_path / "t.pt", allow_privileged=True)[0]
+    save_policy(tmp_path / "exact.pt", actor, {**info, "teacher_feature_period_ticks": 0})
+    rows = [evaluate(BatchedEvalArgs(controller="ours", task="static", mode="engage", episodes=2, batch=2,
+                                     device="cpu", episode_s=1.0, perception="none.pt", policy=str(tmp_path / f),
+                                     critic_threshold=0.0, previous_action="own"), progress=False)
+            for f in ("t.pt", "exact.pt")]
+    assert rows[0]["median_final_error_mm"] != rows[1]["median_final_error_mm"]  # the evaluator feeds the view
+    with pytest.raises(ValueError, match="privileged teacher's"):
+        PolicyTrainConfig(teacher_feature_period_ticks=3)

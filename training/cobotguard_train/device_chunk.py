@@ -167,8 +167,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--eval-tasks", default="default", help="tasks of those rows, comma-separated (sim/config.py)")
     ap.add_argument("--eval-thresholds", default="0.8,0",
                     help="critic thresholds of those rows, comma-separated (0: the policy alone)")
-    ap.add_argument("--eval-previous-action", default="measured",
-                    help="the policy's previous-action input in those rows, comma-separated (measured, commanded, own)")
+    ap.add_argument("--eval-previous-action", default="auto",
+                    help="the policy's previous-action input in those rows, comma-separated (auto: the model file's, "
+                         "as the policy service deploys it; measured, commanded, own)")
     ap.add_argument("--eval-oracle-switch-m", type=float, default=0.0,
                     help="the rows with a threshold > 0 switch on the true clearance under this margin instead "
                          "of the critic (a diagnostic; a teacher's rows need it or threshold 0)")

@@ -31,6 +31,7 @@ from cobotguard.learn.device import select_device
 from cobotguard.learn.policy import actor_units, check_previous_action, previous_action_for
 from tqdm import tqdm
 
+from .sim.clearance import teacher_feature_view
 from .sim.config import TASKS
 from .sim.env import BatchedSim
 from .sim.nominal import BatchedNominal, nominal_action
@@ -62,7 +63,7 @@ class BatchedOurs:
 
     def __init__(self, sim: BatchedSim, perception, actor, nominal: BatchedNominal, threshold: float,
                  privileged: bool = False, oracle_switch_m: float = 0.0, previous_action: str = "measured",
-                 release_ticks: int = 0, nominal_prior: bool = False):
+                 release_ticks: int = 0, nominal_prior: bool = False, feature_view=None):
         from cobotguard.learn.policy import DOF
 
         E = sim.num_envs
@@ -78,6 +79,7 @@ class BatchedOurs:
 
             self.scene_input = SceneInput(perception.cfg.representation, sim)
         self.prev_clearance = None
+        self.feature_view = feature_view  # a privileged teacher's, as it was trained (sim.clearance)
         self.prev_u = torch.zeros(E, DOF, device=sim.device)
         self.policy_ticks = torch.zeros((), device=sim.device)
         self.ticks = 0
@@ -100,7 +102,7 @@ class BatchedOurs:
         if self.privileged or self.oracle_switch_m > 0:
             feats, self.prev_clearance = privileged_features(sim, st, self.prev_clearance)
             if self.privileged:
-                latent = feats
+                latent = feats if self.feature_view is None else self.feature_view(feats, int(st.clock), st.t == 0)
             if self.oracle_switch_m > 0:
                 v = oracle_critic(self.prev_clearance, self.oracle_switch_m)
         cfg = self.actor.cfg
@@ -244,7 +246,8 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
             controller = BatchedOurs(sim, models["perception"], models["policy"], nominal, args.critic_threshold,
                                      privileged=models["privileged"], oracle_switch_m=args.oracle_switch_m,
                                      previous_action=models["previous_action"], release_ticks=args.release_ticks,
-                                     nominal_prior=bool(models["policy_info"].get("nominal_prior")))
+                                     nominal_prior=bool(models["policy_info"].get("nominal_prior")),
+                                     feature_view=teacher_feature_view(models["policy_info"]))
         else:
             def controller(s, st, nominal=nominal):
                 return nominal_action(s, st, nominal)

@@ -92,7 +92,7 @@ class PolicyTask:
     def __init__(self, task: TaskConfig, num_envs: int, device: torch.device, policy_cfg: PolicyConfig,
                  perception: PerceptionNet | None, gen: torch.Generator, actor_input: str = "latent",
                  teacher_obs: bool = False, previous_action: str = "own", nominal_prior: bool = False,
-                 teacher_previous_action: str = "own"):
+                 teacher_previous_action: str = "own", feature_view=None):
         if actor_input not in ("latent", "privileged"):
             raise ValueError(f"actor_input must be 'latent' or 'privileged', got {actor_input!r}")
         self.previous_action = check_previous_action(previous_action)
@@ -115,6 +115,8 @@ class PolicyTask:
         elif perception is None and policy_cfg.latent_dim != 0:
             raise ValueError("without a perception model the policy's latent_dim must be 0")
         self.prev_clearance: torch.Tensor | None = None
+        # a privileged actor's view of its features (sim.clearance.CameraRateFeatures; None: exact every tick)
+        self.feature_view = feature_view
         self._fresh: torch.Tensor | None = None
         self.teacher_obs: torch.Tensor | None = None
         self.cfg, self.policy_cfg, self.perception, self.gen = task, policy_cfg, perception, gen
@@ -141,7 +143,7 @@ class PolicyTask:
         if self.actor_input == "privileged" or self.with_teacher_obs:
             priv, self.prev_clearance = privileged_features(self.sim, st, self.prev_clearance, self._fresh)
         if self.actor_input == "privileged":
-            latent = priv
+            latent = priv if self.feature_view is None else self.feature_view(priv, int(st.clock), self._fresh)
         elif self.perception is not None:
             latent, self.prev_occ, self.v_perception = perceive(self.perception, st, self.prev_occ, self.scene_input,
                                                                 self._fresh)

@@ -28,7 +28,7 @@ from cobotguard.geometry import rpy_to_matrix
 from cobotguard.learn.policy import DOF, JOINT_HISTORY, actor_units, load_policy
 
 from ..sim.camera_check import scene_from_obstacles
-from ..sim.clearance import oracle_critic, privileged_features
+from ..sim.clearance import CameraRateFeatures, oracle_critic, privileged_features, teacher_feature_view
 from ..sim.kinematics import TorchKinematics, tool_corners
 from .task import actor_observation
 
@@ -42,15 +42,26 @@ class TeacherController:
     needs: frozenset[str] = frozenset({"ground_truth"})
     requires_policy = False
 
-    def __init__(self, policy: Path, nominal: NominalIk, oracle_switch_m: float = 0.0):
+    def __init__(self, policy: Path, nominal: NominalIk, oracle_switch_m: float = 0.0,
+                 feature_period_ticks: float | None = None, feature_delay_ticks: int | None = None):
         """``oracle_switch_m`` > 0: the deployed switch with a perfect critic, as the batched evaluator's
         ``--oracle-switch-m``: the teacher's target passes through only while a collision link (link 1, which
         turns in place on the mount, left out) or, in Protective mode, a tool-box corner is within this of the
-        collidable world; otherwise it seeds the nominal law's IK (the arbiter's refinement)."""
+        collidable world; otherwise it seeds the nominal law's IK (the arbiter's refinement).
+
+        ``feature_period_ticks`` > 0 refreshes the features only every this many control ticks and holds them in
+        between (50 / 15 = 3.33: a depth camera at 15 Hz, as the deployed perception sees the world), and
+        ``feature_delay_ticks`` feeds those of that many ticks before: a probe of how much of a student's loss is
+        the camera's rate and latency alone, with exact features (the switch, if any, stays on the exact ones).
+        None: the file's own (``teacher_feature_*_ticks`` of a teacher trained so, else 0)."""
         if oracle_switch_m < 0:
             raise ValueError(f"oracle_switch_m must be >= 0, got {oracle_switch_m}")
         self.oracle_switch_m = oracle_switch_m
         self.actor, self.info = load_policy(policy, allow_privileged=True)
+        own = teacher_feature_view(self.info) or CameraRateFeatures()
+        self.feature_period_ticks = own.period_ticks if feature_period_ticks is None else feature_period_ticks
+        self.feature_delay_ticks = own.delay_ticks if feature_delay_ticks is None else feature_delay_ticks
+        CameraRateFeatures(self.feature_period_ticks, self.feature_delay_ticks)  # checks them
         if not self.info.get("privileged"):
             raise ValueError(f"{policy}: not a privileged teacher (train policy --privileged)")
         prev = self.info.get("previous_action") or "own"
@@ -67,6 +78,14 @@ class TeacherController:
         self._hist: list[np.ndarray] = []
         self._prev_clearance: torch.Tensor | None = None
         self._prev_u = torch.zeros(1, DOF)
+        self._view = CameraRateFeatures(self.feature_period_ticks, self.feature_delay_ticks)
+        self._tick = 0
+
+    def _seen(self, feats: torch.Tensor) -> torch.Tensor:
+        """The features the teacher is fed this tick (:class:`CameraRateFeatures`)."""
+        fed = self._view(feats, self._tick)
+        self._tick += 1
+        return fed
 
     def _state(self, q: np.ndarray, obs: Observation, obstacles) -> SimpleNamespace:
         c = obs.command
@@ -93,7 +112,7 @@ class TeacherController:
         fresh = torch.tensor([self._prev_clearance is None])
         feats, self._prev_clearance = privileged_features(self.sim, st, self._prev_clearance, fresh)
         cfg = self.actor.cfg
-        u = self.actor(actor_observation(st, self._prev_u, feats)).double()  # the composition in float64
+        u = self.actor(actor_observation(st, self._prev_u, self._seen(feats))).double()  # composed in float64
         if self.prior:  # composed as the ik composes a student's correction
             correction = NominalCorrection(cfg.action_scale_rad * u[0].numpy(), cfg.action_scale_rad * cfg.action_clip)
             q_teacher = correction.joints(q, self.nominal.solve(q_ref_rad, q_ref_rad))

@@ -33,6 +33,7 @@ from cobotguard.learn.policy import Actor, PolicyConfig, RunningNorm, load_polic
 
 from ..chunks import resume_stream, run_chunk
 from ..distributed import setup, world_size, wrap
+from ..sim.clearance import CameraRateFeatures
 from ..sim.config import TASKS
 from ..sim.env import use_compiled
 from .algorithm import adapt_lr, gae, gaussian_kl, p3o_loss
@@ -68,6 +69,14 @@ class PolicyTrainConfig:
     to the IK, whose law this is; without it the prior teacher on the CPU left the targets to cut its
     collisions (docs/policy.md, "The reaching teacher")"""
     prior_near_m: float = 0.1
+    teacher_feature_period_ticks: float = 0.0
+    """a privileged teacher reads its features refreshed only every this many ticks (the training sim's camera
+    period, 3; 0: every tick), as a camera-bound student can know them (``sim.clearance.CameraRateFeatures``;
+    docs/policy.md, "The nineteenth session": on MuJoCo the camera's rate and latency cost the exact-feature
+    teacher most of its fast-crossing avoidance). The file records it; the batched evaluator and the MuJoCo probe
+    feed it so"""
+    teacher_feature_delay_ticks: int = 0
+    """with it, those features are this many ticks old (the deployed stack's ~3 ticks on 2 cores)"""
     position_reward: float = 10.0
     """weight of Table I's position term ``1 - clip(|dp|^2)`` (the other weights as in Table I). At 1 the
     term differs by only 0.16 per tick between 0.4 m away and on target, a tenth of what the orientation term
@@ -145,6 +154,9 @@ class PolicyTrainConfig:
             raise ValueError("prior_far_coef >= 0, and only with nominal_prior")
         if self.nominal_prior and not self.privileged:
             raise ValueError("nominal_prior needs privileged: the deployed policy is q + a alone")
+        if (self.teacher_feature_period_ticks or self.teacher_feature_delay_ticks) and not self.privileged:
+            raise ValueError("teacher_feature_period_ticks and teacher_feature_delay_ticks are a privileged "
+                             "teacher's: a student reads the perception model's latent at the camera's rate already")
         if self.position_fine_reward < 0 or self.position_fine_std_m <= 0:
             raise ValueError("position_fine_reward >= 0 and position_fine_std_m > 0")
 
@@ -220,7 +232,9 @@ class PolicyTrainer:
             use_compiled(camera=True, arm=cfg.compile_arm)
         self.env = PolicyTask(task, self.local_envs, self.device, policy_cfg, perception, self.gen,
                               actor_input="privileged" if cfg.privileged else "latent",
-                              previous_action=cfg.previous_action, nominal_prior=cfg.nominal_prior)
+                              previous_action=cfg.previous_action, nominal_prior=cfg.nominal_prior,
+                              feature_view=CameraRateFeatures(cfg.teacher_feature_period_ticks,
+                                                              cfg.teacher_feature_delay_ticks))
         self.ac = ActorCritic(policy_cfg, self.env.critic_obs_dim).to(self.device)
         if init is not None:
             self.ac.actor.load_state_dict(init.state_dict())
@@ -422,6 +436,8 @@ class PolicyTrainer:
                 "privileged": cfg.privileged, "previous_action": cfg.previous_action,
                 "nominal_prior": cfg.nominal_prior, "prior_far_coef": cfg.prior_far_coef,
                 "prior_near_m": cfg.prior_near_m,
+                "teacher_feature_period_ticks": cfg.teacher_feature_period_ticks,
+                "teacher_feature_delay_ticks": cfg.teacher_feature_delay_ticks,
                 "cost_adv_scale": cfg.cost_adv_scale,
                 "position_reward": cfg.position_reward, "position_fine_reward": cfg.position_fine_reward,
                 "position_fine_std_m": cfg.position_fine_std_m,

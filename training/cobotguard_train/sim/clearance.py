@@ -9,6 +9,8 @@ auxiliary head, docs/perception.md), so that the latent carries what the teacher
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from .env import BatchedSim, State
@@ -96,3 +98,60 @@ def entity_columns(values: torch.Tensor) -> torch.Tensor:
     """Per-entity values (..., n) -> the same value on each of that entity's 5 feature columns (..., 5 n), in
     :func:`privileged_features`' layout."""
     return torch.cat([values, values.repeat_interleave(3, -1), values], -1)
+
+
+class CameraRateFeatures:
+    """What a camera-bound policy could know of :func:`privileged_features`: refreshed only on the ticks a depth
+    frame arrives (every ``period_ticks``, a float: 50 / 15 for a 15 Hz camera at 50 Hz, 3 for the training
+    sim's), each ``delay_ticks`` old (the deployed stack's frame-to-command latency). ``period_ticks`` 0 and
+    ``delay_ticks`` 0: the exact features of every tick.
+
+    For a privileged teacher trained on what its student will see (``cobotguard train policy
+    --teacher-feature-period-ticks``) and for the MuJoCo probe of the camera's cost
+    (``policy.teacher_mujoco.TeacherController``). An episode's start has no history: the envs marked ``fresh``
+    take their current features into every slot, as the joint history repeats its first state."""
+
+    def __init__(self, period_ticks: float = 0.0, delay_ticks: int = 0):
+        if period_ticks < 0 or delay_ticks < 0 or int(delay_ticks) != delay_ticks:
+            raise ValueError(f"period_ticks must be >= 0 and delay_ticks an integer >= 0, got {period_ticks}, "
+                             f"{delay_ticks}")
+        self.period_ticks, self.delay_ticks = float(period_ticks), int(delay_ticks)
+        self.reset()
+
+    @property
+    def exact(self) -> bool:
+        return self.period_ticks == 0 and self.delay_ticks == 0
+
+    def reset(self) -> None:
+        self._past: list[torch.Tensor] = []  # oldest first, at most delay_ticks + 1
+        self._held: torch.Tensor | None = None
+        self._frame = -1
+
+    def __call__(self, feats: torch.Tensor, tick: int, fresh: torch.Tensor | None = None) -> torch.Tensor:
+        """This tick's features (E, F) -> those fed (E, F); ``tick``: the clock (frames are taken at the ticks
+        where ``floor(tick / period_ticks)`` changes); ``fresh`` (E,) bool, or None."""
+        if self.exact:
+            return feats
+        if fresh is not None and self._past:
+            self._past = [torch.where(fresh[:, None], feats, p) for p in self._past]
+            if self._held is not None:
+                self._held = torch.where(fresh[:, None], feats, self._held)
+        self._past = (self._past + [feats])[-(self.delay_ticks + 1):]
+        late = self._past[0]  # delay_ticks old, or the oldest there is
+        if self.period_ticks == 0:
+            return late
+        frame = math.floor(tick / self.period_ticks + 1e-9)
+        if self._held is None or frame != self._frame:
+            self._frame, self._held = frame, late
+        return self._held
+
+
+def teacher_feature_view(info: dict) -> CameraRateFeatures | None:
+    """The view a privileged teacher's file was trained on (its train info's ``teacher_feature_period_ticks``
+    and ``teacher_feature_delay_ticks``), or None for the exact features of every tick (the files before these
+    options, and students)."""
+    if not info.get("privileged"):
+        return None
+    view = CameraRateFeatures(float(info.get("teacher_feature_period_ticks") or 0.0),
+                              int(info.get("teacher_feature_delay_ticks") or 0))
+    return None if view.exact else view
