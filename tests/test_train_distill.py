@@ -525,7 +525,7 @@ def test_a_teacher_can_be_trained_on_its_features_at_the_cameras_rate_and_late(t
         fed.append((int(env.state.clock), env.obs[:, at:at + dim].clone(),
                     privileged_features(env.sim, env.state, None)[0][:, :dim // 5].clone()))
         env.step(torch.full((3, 6), 0.5))  # the arm moves, so the exact clearances change every tick
-    for (t0, a, _), (t1, b, exact) in zip(fed, fed[1:]):
+    for (_, a, _), (t1, b, exact) in zip(fed, fed[1:]):
         if t1 % 3:  # between frames the actor's features are held
             assert torch.equal(a, b), t1
         else:  # on a frame tick they are the tick's own (the clearance columns; the change ones need the last tick)
