@@ -31,7 +31,7 @@ from cobotguard.learn.device import select_device
 from cobotguard.learn.policy import actor_units, check_previous_action, previous_action_for
 from tqdm import tqdm
 
-from .sim.clearance import teacher_feature_view
+from .sim.clearance import oracle_critic, teacher_feature_view
 from .sim.config import TASKS
 from .sim.env import BatchedSim
 from .sim.nominal import BatchedNominal, nominal_action
@@ -92,7 +92,6 @@ class BatchedOurs:
     @torch.no_grad()
     def __call__(self, sim: BatchedSim, st) -> torch.Tensor:
         from .policy.task import actor_observation, perceive, previous_input, privileged_features
-        from .sim.clearance import oracle_critic
 
         if self.perception is not None:
             latent, self.prev_occ, v = perceive(self.perception, st, self.prev_occ, self.scene_input,

@@ -59,9 +59,8 @@ class TeacherController:
         self.oracle_switch_m = oracle_switch_m
         self.actor, self.info = load_policy(policy, allow_privileged=True)
         own = teacher_feature_view(self.info) or CameraRateFeatures()
-        self.feature_period_ticks = own.period_ticks if feature_period_ticks is None else feature_period_ticks
-        self.feature_delay_ticks = own.delay_ticks if feature_delay_ticks is None else feature_delay_ticks
-        CameraRateFeatures(self.feature_period_ticks, self.feature_delay_ticks)  # checks them
+        self._view = CameraRateFeatures(own.period_ticks if feature_period_ticks is None else feature_period_ticks,
+                                        own.delay_ticks if feature_delay_ticks is None else feature_delay_ticks)
         if not self.info.get("privileged"):
             raise ValueError(f"{policy}: not a privileged teacher (train policy --privileged)")
         prev = self.info.get("previous_action") or "own"
@@ -78,8 +77,16 @@ class TeacherController:
         self._hist: list[np.ndarray] = []
         self._prev_clearance: torch.Tensor | None = None
         self._prev_u = torch.zeros(1, DOF)
-        self._view = CameraRateFeatures(self.feature_period_ticks, self.feature_delay_ticks)
+        self._view.reset()
         self._tick = 0
+
+    @property
+    def feature_period_ticks(self) -> float:
+        return self._view.period_ticks
+
+    @property
+    def feature_delay_ticks(self) -> int:
+        return self._view.delay_ticks
 
     def _seen(self, feats: torch.Tensor) -> torch.Tensor:
         """The features the teacher is fed this tick (:class:`CameraRateFeatures`)."""

@@ -230,11 +230,11 @@ class PolicyTrainer:
                                              position_fine_std_m=cfg.position_fine_std_m))
         if cfg.compile_sim and self.device.type == "cuda":
             use_compiled(camera=True, arm=cfg.compile_arm)
+        view = CameraRateFeatures(cfg.teacher_feature_period_ticks, cfg.teacher_feature_delay_ticks)
         self.env = PolicyTask(task, self.local_envs, self.device, policy_cfg, perception, self.gen,
                               actor_input="privileged" if cfg.privileged else "latent",
                               previous_action=cfg.previous_action, nominal_prior=cfg.nominal_prior,
-                              feature_view=CameraRateFeatures(cfg.teacher_feature_period_ticks,
-                                                              cfg.teacher_feature_delay_ticks))
+                              feature_view=None if view.exact else view)
         self.ac = ActorCritic(policy_cfg, self.env.critic_obs_dim).to(self.device)
         if init is not None:
             self.ac.actor.load_state_dict(init.state_dict())
