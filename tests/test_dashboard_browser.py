@@ -200,7 +200,11 @@ def _type_vector(page, label: str, values) -> None:
     inputs = _vector_inputs(page, label)
     for i, v in enumerate(values):
         inputs.nth(i).fill(str(v))
-        inputs.nth(i).press("Tab")  # the update goes out before any later click: in order on one websocket
+        inputs.nth(i).press("Tab")
+    # viser's client sends GUI updates and button clicks through one 50 ms throttled sender that keeps only the
+    # latest message (client/src/WebsocketUtils.ts, makeThrottledMessageSender): a click, or another field's
+    # update, within 50 ms of this one replaces it and the server never sees the value. Let it go out first.
+    page.wait_for_timeout(200)
 
 
 def test_page_shows_robot_on_a_non_blank_canvas(page):

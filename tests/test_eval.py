@@ -75,3 +75,33 @@ def test_batched_table3_evaluator_smoke():
     bad = subprocess.run([sys.executable, "-m", "cobotguard.cli", "eval", "--backend", "batched", "--controller",
                           "nope"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "unknown controller" in bad.stderr
+
+
+def test_batched_rows_split_by_scene_and_the_observer_sees_every_tick():
+    """Table III rows split into scenes with only standing obstacles and scenes with a moving one: the parts add
+    up to the row, ``static`` without crossing obstacles has no moving scene, and the per-tick hook that the
+    collision anatomy uses sees every tick of every batch without changing the rows."""
+    import dataclasses
+
+    import torch
+    from cobotguard_train.eval_batched import BatchedEvalArgs, evaluate, has_moving_obstacle
+    from cobotguard_train.sim.config import TASKS
+    from cobotguard_train.sim.env import BatchedSim
+
+    args = BatchedEvalArgs(controller="nominal", task="default", episodes=24, batch=12, device="cpu", episode_s=0.2)
+    ticks = []
+    rows = evaluate(args, progress=False, observer=lambda sim, before, after: ticks.append(int(after.t.max())))
+    assert ticks == list(range(1, 11)) * 2
+    plain = evaluate(args, progress=False)
+    assert {k: v for k, v in rows.items() if k != "wall_s"} == {k: v for k, v in plain.items() if k != "wall_s"}
+    parts = rows["by_scene"]
+    assert parts["standing_only"]["episodes"] + parts["with_moving_obstacle"]["episodes"] == 24
+    assert parts["with_moving_obstacle"]["episodes"] > 0  # default: 30 % of obstacles bounce
+    for key in ("success", "collision", "tool_collision"):
+        assert sum((p[f"{key}_rate"] or {"count": 0})["count"] for p in parts.values()) == rows[f"{key}_rate"]["count"]
+    def scenes(task):
+        sim = BatchedSim(task, 16, "cpu", render=False, labels=False)
+        return sim.reset_aligned(torch.Generator().manual_seed(0)).scene
+
+    assert not has_moving_obstacle(scenes(dataclasses.replace(TASKS["static"], crossing_prob=0.0))).any()
+    assert has_moving_obstacle(scenes(TASKS["dynamic"])).all()

@@ -189,21 +189,45 @@ def _rate(k: int, n: int) -> dict:
     return {"value": k / n, "ci95": [round(lo, 5), round(hi, 5)], "count": k}
 
 
-def run_batch(sim: BatchedSim, controller, gen: torch.Generator, position_tol_m: float) -> dict[str, torch.Tensor]:
-    """One aligned episode in every env of ``sim``: per-env (E,) bool success, collision, tool collision."""
+def has_moving_obstacle(scene) -> torch.Tensor:
+    """(E,) bool: the env's scene has an obstacle that moves (on ``static``, the crossing ones)."""
+    return (scene.box_vel.norm(dim=-1) > 0).any(1) | (scene.cyl_vel.norm(dim=-1) > 0).any(1)
+
+
+def split_rates(res: dict[str, torch.Tensor]) -> dict:
+    """The episodes' rates apart for scenes with only standing obstacles and scenes with a moving one."""
+    out = {}
+    for name, m in (("standing_only", ~res["moving_obstacle"]), ("with_moving_obstacle", res["moving_obstacle"])):
+        k = int(m.sum())
+        out[name] = {"episodes": k, **{f"{key}_rate": _rate(int(res[key][m].sum()), k) if k else None
+                                       for key in ("success", "collision", "tool_collision")}}
+    return out
+
+
+def run_batch(sim: BatchedSim, controller, gen: torch.Generator, position_tol_m: float,
+              observer=None) -> dict[str, torch.Tensor]:
+    """One aligned episode in every env of ``sim``: per-env (E,) bool success, collision, tool collision.
+    ``observer(sim, before, after)``, if given, sees every tick's states (a diagnostic's hook: it must not
+    change them)."""
     state = sim.reset_aligned(gen)
+    moving = has_moving_obstacle(state.scene)
     body = torch.zeros(sim.num_envs, dtype=torch.bool, device=sim.device)
     tool = torch.zeros_like(body)
     for _ in range(sim.cfg.episode_steps):
+        before = state
         state = sim.step(state, controller(sim, state), gen, auto_reset=False)
+        if observer is not None:
+            observer(sim, before, state)
         body |= state.costs["collision"] > 0
         tool |= state.costs["tool_violation"] > 0
     err = (state.tcp_pos - state.target_pos).norm(dim=-1)
     success = (err <= position_tol_m) & ~body & ~tool
-    return {"success": success, "collision": body, "tool_collision": tool, "final_error_m": err}
+    return {"success": success, "collision": body, "tool_collision": tool, "final_error_m": err,
+            "moving_obstacle": moving}
 
 
-def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
+def evaluate(args: BatchedEvalArgs, progress: bool = True, observer=None) -> dict:
+    """The rows of ``args``; ``observer`` is :func:`run_batch`'s per-tick hook, called for every batch."""
     device = select_device(args.device)
     if args.compile_sim and device.type == "cuda":
         from .sim.env import use_compiled
@@ -251,7 +275,7 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
             def controller(s, st, nominal=nominal):
                 return nominal_action(s, st, nominal)
 
-        r = run_batch(sim, controller, gen, args.position_tol_m)
+        r = run_batch(sim, controller, gen, args.position_tol_m, observer)
         if isinstance(controller, BatchedOurs):  # the share of ticks the policy passed through, this batch
             r["policy_share"] = torch.full((n,), float(controller.policy_ticks) / controller.ticks)
         for k in r:
@@ -277,6 +301,7 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True) -> dict:
         "collision_rate": _rate(int(res["collision"].sum()), n),
         "tool_collision_rate": _rate(int(res["tool_collision"].sum()), n),
         "median_final_error_mm": round(1000 * float(res["final_error_m"].median()), 3),
+        "by_scene": split_rates(res),
         "wall_s": round(time.perf_counter() - t0, 2), **extra,
     }
 
