@@ -3,6 +3,7 @@ remapped prefix, compared with the recording (same joint trajectory, same timing
 
 from __future__ import annotations
 
+import ast
 import json
 import subprocess
 import sys
@@ -64,8 +65,12 @@ def test_replay_cli_rate_and_remap(bus, session, tmp_path):
     for s in subs:
         s.undeclare()
     assert out.returncode == 0, out.stderr
-    assert len(got) >= 45 and goals == [b'{"position": [0.5, 0.0, 0.3]}']
-    assert 0.1 < got[-1] - got[0] < 0.6  # 0.98 s recorded / 5
+    report = ast.literal_eval([ln for ln in out.stdout.splitlines() if ln.startswith("{")][-1])
+    assert report["messages"] == 51 and 0.1 < report["seconds"] < 0.6  # all of them, 0.98 s recorded / 5
+    # Joint states go out on a stream publisher (CongestionControl.DROP, by design): on a loaded machine a few of
+    # the 250 Hz burst may be dropped (CI saw 42 of 50); the goal is a command (BLOCK) and must arrive.
+    assert len(got) >= 35 and goals == [b'{"position": [0.5, 0.0, 0.3]}']
+    assert 0.1 < got[-1] - got[0] < 0.6
 
 
 @pytest.mark.slow
