@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 from cobotguard.robot.table import INDY7
-from cobotguard_train.eval_batched import BatchedEvalArgs, evaluate, has_moving_obstacle
+from cobotguard_train.eval_batched import BatchedEvalArgs, evaluate, has_moving_obstacle, moving_slots
 from cobotguard_train.sim import costs as cost_fns
 from cobotguard_train.sim.scene import obstacle_sdf, park, table_sdf
 
@@ -31,11 +31,13 @@ SOURCES = ("table", "standing", "moving")
 NEAR_TARGET_M = 0.05
 
 
-def _split(scene):
-    """The scene's standing and moving obstacles apart (velocity 0 or not, at this tick)."""
-    mb = scene.box_vel.norm(dim=-1) > 0
-    mc = scene.cyl_vel.norm(dim=-1) > 0
-    return park(scene, ~mb, ~mc), park(scene, mb, mc), has_moving_obstacle(scene)
+def _source_sdfs(st, idx: torch.Tensor):
+    """For the envs ``idx`` of state ``st``: the signed-distance functions of the table, of the standing
+    obstacles and of the moving ones (velocity 0 or not, at this tick), in ``SOURCES``' order."""
+    scene = type(st.scene)(*(f[idx] for f in st.scene))
+    mb, mc = moving_slots(scene)
+    standing, moving = park(scene, ~mb, ~mc), park(scene, mb, mc)
+    return table_sdf, lambda x: obstacle_sdf(standing, x), lambda x: obstacle_sdf(moving, x)
 
 
 class Anatomy:
@@ -43,19 +45,17 @@ class Anatomy:
 
     def __init__(self) -> None:
         self.episodes: list[dict] = []
+        self.dt_s: float | None = None
         self._open: dict | None = None
 
     def _start(self, sim, st) -> None:
         E = sim.num_envs
-        self._open = {"moving": _split(st.scene)[2].cpu(), "body": [None] * E, "tool": [None] * E}
+        self.dt_s = sim.cfg.control_dt_s
+        self._open = {"moving": has_moving_obstacle(st.scene).cpu(), "body": [None] * E, "tool": [None] * E}
 
     def _body(self, sim, st, idx: torch.Tensor) -> list[dict]:
-        T = sim.kin.link_transforms(st.q[idx])
-        centres, radii = sim.kin.spheres(T)
-        scene = type(st.scene)(*(f[idx] for f in st.scene))
-        standing, moving, _ = _split(scene)
-        clr = torch.stack([table_sdf(centres), obstacle_sdf(standing, centres), obstacle_sdf(moving, centres)],
-                          1) - radii  # (n, 3, S)
+        centres, radii = sim.kin.spheres(sim.kin.link_transforms(st.q[idx]))
+        clr = torch.stack([f(centres) for f in _source_sdfs(st, idx)], 1) - radii  # (n, 3, S)
         src = clr.min(-1).values.argmin(1)
         sphere = clr.gather(1, src[:, None, None].expand(-1, 1, clr.shape[-1]))[:, 0].argmin(-1)
         link = sim.kin.sphere_link[sphere]
@@ -64,12 +64,9 @@ class Anatomy:
     def _tool(self, sim, st, idx: torch.Tensor) -> list[dict]:
         T_tcp = sim.kin.link_transforms(st.q[idx])[:, -1]
         corners = st.tool_corners[idx]
-        p = cost_fns.box_surface_points(sim._grip_centre, sim._grip_half)  # as cost_fns.gripper_clearance
-        grip = T_tcp[:, None, :3, 3] + p @ T_tcp[:, :3, :3].transpose(1, 2)
-        scene = type(st.scene)(*(f[idx] for f in st.scene))
-        standing, moving, _ = _split(scene)
-        sdfs = (table_sdf, lambda x: obstacle_sdf(standing, x), lambda x: obstacle_sdf(moving, x))
-        per = [(f(corners).min(-1).values - INDY7.tool_margin_m, f(grip).min(-1).values) for f in sdfs]
+        grip = cost_fns.gripper_points(T_tcp, sim._grip_centre, sim._grip_half)
+        per = [(f(corners).min(-1).values - INDY7.tool_margin_m, f(grip).min(-1).values)
+               for f in _source_sdfs(st, idx)]
         src = torch.stack([torch.minimum(c, g) for c, g in per], 1).argmin(1)  # the source most in violation
         return [{"source": SOURCES[s], "gripper_contact": bool(per[s][1][i] < 0),
                  "corner_margin": bool(per[s][0][i] < 0)} for i, s in enumerate(src.tolist())]
@@ -139,7 +136,7 @@ def main() -> None:
                            previous_action=a.previous_action)
     anat = Anatomy()
     rows = evaluate(args, observer=anat)
-    summ = summary(anat.episodes, 0.02)
+    summ = summary(anat.episodes, anat.dt_s)
     print(json.dumps({"rows": rows, "anatomy": summ}, indent=1))
     if a.out is not None:
         a.out.write_text(json.dumps({"args": vars(a) | {"out": str(a.out)}, "rows": rows, "anatomy": summ,

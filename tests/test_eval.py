@@ -99,6 +99,7 @@ def test_batched_rows_split_by_scene_and_the_observer_sees_every_tick():
     assert parts["with_moving_obstacle"]["episodes"] > 0  # default: 30 % of obstacles bounce
     for key in ("success", "collision", "tool_collision"):
         assert sum((p[f"{key}_rate"] or {"count": 0})["count"] for p in parts.values()) == rows[f"{key}_rate"]["count"]
+
     def scenes(task):
         sim = BatchedSim(task, 16, "cpu", render=False, labels=False)
         return sim.reset_aligned(torch.Generator().manual_seed(0)).scene

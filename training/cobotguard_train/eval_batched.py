@@ -189,9 +189,15 @@ def _rate(k: int, n: int) -> dict:
     return {"value": k / n, "ci95": [round(lo, 5), round(hi, 5)], "count": k}
 
 
+def moving_slots(scene) -> tuple[torch.Tensor, torch.Tensor]:
+    """(E, B) and (E, C) bool: which box and cylinder slots move (velocity not 0)."""
+    return scene.box_vel.norm(dim=-1) > 0, scene.cyl_vel.norm(dim=-1) > 0
+
+
 def has_moving_obstacle(scene) -> torch.Tensor:
     """(E,) bool: the env's scene has an obstacle that moves (on ``static``, the crossing ones)."""
-    return (scene.box_vel.norm(dim=-1) > 0).any(1) | (scene.cyl_vel.norm(dim=-1) > 0).any(1)
+    boxes, cylinders = moving_slots(scene)
+    return boxes.any(1) | cylinders.any(1)
 
 
 def split_rates(res: dict[str, torch.Tensor]) -> dict:

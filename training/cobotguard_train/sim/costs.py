@@ -30,6 +30,13 @@ def box_surface_points(centre: torch.Tensor, half: torch.Tensor, n: int = 3) -> 
     return (centre[:, None] + g[None] * half[:, None]).reshape(-1, 3)
 
 
+def gripper_points(T_tcp: torch.Tensor, grip_centre: torch.Tensor, grip_half: torch.Tensor) -> torch.Tensor:
+    """Surface points (E, P, 3) in base of the gripper boxes (grip_centre, grip_half (G, 3), TCP frame) at the
+    TCP poses T_tcp (E, 4, 4): the points :func:`gripper_clearance` tests."""
+    p = box_surface_points(grip_centre, grip_half)  # (P, 3) in the TCP frame
+    return T_tcp[:, None, :3, 3] + p @ T_tcp[:, :3, :3].transpose(1, 2)
+
+
 def gripper_clearance(scene: Scene, T_tcp: torch.Tensor, grip_centre: torch.Tensor,
                       grip_half: torch.Tensor) -> torch.Tensor:
     """Smallest scene SDF (E,) [m] over surface points of the gripper boxes (< 0: a box penetrates an obstacle
@@ -38,9 +45,7 @@ def gripper_clearance(scene: Scene, T_tcp: torch.Tensor, grip_centre: torch.Tens
     Sampling the surface rather than the corners only also catches an obstacle edge across a box face; the
     obstacles are at least 4 cm across and the finger pads 1.2-5 cm, so a contact that no lattice point sees
     is a graze of a few mm (the MuJoCo comparison agrees on every sampled configuration)."""
-    p = box_surface_points(grip_centre, grip_half)  # (P, 3) in the TCP frame
-    pts = T_tcp[:, None, :3, 3] + p @ T_tcp[:, :3, :3].transpose(1, 2)  # (E, P, 3) in base
-    return scene_sdf(scene, pts).min(dim=-1).values
+    return scene_sdf(scene, gripper_points(T_tcp, grip_centre, grip_half)).min(dim=-1).values
 
 
 def cost_indicators(sphere_clearance: torch.Tensor, corner_esdf: torch.Tensor, grip_clearance: torch.Tensor,
