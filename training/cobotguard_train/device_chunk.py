@@ -143,7 +143,8 @@ def _table3(out: Path, perception, row: dict, args, policy: Path | None = None) 
                                                  task=task, perception=str(perception),
                                                  policy=str(policy or out / "policy.pt"), critic_threshold=thr,
                                                  episode_s=args.eval_episode_s, previous_action=prev,
-                                                 oracle_switch_m=oracle if controller == "ours" and thr > 0 else 0.0),
+                                                 oracle_switch_m=oracle if controller == "ours" and thr > 0 else 0.0,
+                                                 teacher_on_occupancy=args.eval_on_occupancy and controller == "ours"),
                                  progress=False)
                     r["policy_iterations"] = row.get("iteration")
                     f.write(json.dumps(r) + "\n")
@@ -173,6 +174,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--eval-oracle-switch-m", type=float, default=0.0,
                     help="the rows with a threshold > 0 switch on the true clearance under this margin instead "
                          "of the critic (a diagnostic; a teacher's rows need it or threshold 0)")
+    ap.add_argument("--eval-on-occupancy", action="store_true",
+                    help="eval of a privileged teacher: its features from the perception model's decoded occupancy "
+                         "(BatchedEvalArgs.teacher_on_occupancy)")
     ap.add_argument("--policy", default=None, help="eval: the policy file to score")
     ap.add_argument("--nominal", action="store_true", help="eval: the nominal controller's rows first")
     ap.add_argument("--set", default=None, help='config overrides as JSON, e.g. \'{"num_envs": 2048}\'')

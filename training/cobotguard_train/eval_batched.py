@@ -63,7 +63,8 @@ class BatchedOurs:
 
     def __init__(self, sim: BatchedSim, perception, actor, nominal: BatchedNominal, threshold: float,
                  privileged: bool = False, oracle_switch_m: float = 0.0, previous_action: str = "measured",
-                 release_ticks: int = 0, nominal_prior: bool = False, feature_view=None):
+                 release_ticks: int = 0, nominal_prior: bool = False, feature_view=None,
+                 on_occupancy: bool = False):
         from cobotguard.learn.policy import DOF
 
         E = sim.num_envs
@@ -80,6 +81,12 @@ class BatchedOurs:
             self.scene_input = SceneInput(perception.cfg.representation, sim)
         self.prev_clearance = None
         self.feature_view = feature_view  # a privileged teacher's, as it was trained (sim.clearance)
+        # a privileged teacher on the features of the perception model's decoded occupancy (the zero-shot
+        # occupancy student: BatchedEvalArgs.teacher_on_occupancy)
+        self.on_occupancy = bool(on_occupancy)
+        if self.on_occupancy and (not privileged or perception is None):
+            raise ValueError("on_occupancy: a privileged teacher and a perception model of the collidable world")
+        self.prev_occ_clearance = None
         self.prev_u = torch.zeros(E, DOF, device=sim.device)
         self.policy_ticks = torch.zeros((), device=sim.device)
         self.ticks = 0
@@ -100,7 +107,10 @@ class BatchedOurs:
             v = torch.ones(sim.num_envs, 2, device=sim.device)  # RL only: the policy always passes through
         if self.privileged or self.oracle_switch_m > 0:
             feats, self.prev_clearance = privileged_features(sim, st, self.prev_clearance)
-            if self.privileged:
+            if self.on_occupancy:  # this tick's decoded occupancy (the last frame's view) and this tick's q
+                latent, self.prev_occ_clearance = privileged_features(
+                    sim, st, self.prev_occ_clearance, st.t == 0, occupied=self.prev_occ > 0.5)
+            elif self.privileged:
                 latent = feats if self.feature_view is None else self.feature_view(feats, int(st.clock), st.t == 0)
             if self.oracle_switch_m > 0:
                 v = oracle_critic(self.prev_clearance, self.oracle_switch_m)
@@ -151,6 +161,10 @@ class BatchedEvalArgs:
     release_ticks: int = ArbiterConfig().release_ticks  # ours: the switch's release, as the ik's (ArbiterConfig)
     """ours: Eq. 3's switch (the ik's default; the paper's 0.8); 0 = the policy alone (RL only)"""
     oracle_switch_m: float = 0.0  # ours, diagnostic: switch on the true clearance < this [m] instead of the critic
+    teacher_on_occupancy: bool = False
+    """ours with a privileged teacher: its features computed from the perception model's decoded occupancy
+    (``sim.clearance.privileged_features(occupied=...)``: the occupied cells less the robot's own and the tool
+    box's, and the table) instead of the ground truth: the zero-shot occupancy student"""
     previous_action: str = "auto"
     """ours: the policy's previous-action input, as deployed (``PolicyCoreConfig.previous_action``): auto (the
     model file's, ``learn.policy.previous_action_for``), measured, own or commanded"""
@@ -252,7 +266,9 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True, observer=None) -> dic
         models["previous_action"] = previous_action_for(args.previous_action, models["policy_info"])
         models["perception"] = None
         critic_needed = args.critic_threshold > 0 and args.oracle_switch_m <= 0
-        if not models["privileged"] or critic_needed:  # the latent or the critic is needed
+        if args.teacher_on_occupancy and not models["privileged"]:
+            raise ValueError("teacher_on_occupancy needs a privileged teacher's policy file")
+        if not models["privileged"] or critic_needed or args.teacher_on_occupancy:  # latent, critic or occupancy
             models["perception"], p_info = load_model(args.perception, device)
             base = task_for(base, p_info)
     task = dataclasses.replace(base, protective_prob=1.0 if args.mode == "protective" else 0.0,
@@ -276,7 +292,8 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True, observer=None) -> dic
                                      privileged=models["privileged"], oracle_switch_m=args.oracle_switch_m,
                                      previous_action=models["previous_action"], release_ticks=args.release_ticks,
                                      nominal_prior=bool(models["policy_info"].get("nominal_prior")),
-                                     feature_view=teacher_feature_view(models["policy_info"]))
+                                     feature_view=teacher_feature_view(models["policy_info"]),
+                                     on_occupancy=args.teacher_on_occupancy)
         else:
             def controller(s, st, nominal=nominal):
                 return nominal_action(s, st, nominal)
@@ -298,6 +315,7 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True, observer=None) -> dic
         extra = {"critic_threshold": args.critic_threshold, "release_ticks": args.release_ticks,
                  "previous_action": models["previous_action"],
                  "privileged_teacher": models["privileged"], "oracle_switch_m": args.oracle_switch_m,
+                 "teacher_on_occupancy": args.teacher_on_occupancy,
                  "perception_model": args.perception if models["perception"] is not None else None,
                  "policy_model": args.policy, "policy_tick_share": round(float(res["policy_share"].mean()), 4)}
     return {

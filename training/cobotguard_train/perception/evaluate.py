@@ -95,7 +95,8 @@ MEMORY_BUCKETS = ((0, 0), (1, 8), (9, 25), (26, 50), (51, 100), (101, 10**9))
 
 @torch.no_grad()
 def evaluate(model_path: str, envs: int = 64, steps: int = 500, seed: int = 123, task: str = "default",
-             mode: str = "mixed", gamma: float = 0.99, device: str = "cpu") -> dict:
+             mode: str = "mixed", gamma: float = 0.99, device: str = "cpu", occupancy_clearance: bool = False
+             ) -> dict:
     model, info = load_model(model_path, device)
     base = TASKS[task]
     cam = dataclasses.replace(base.camera, stride=float(info.get("camera_stride", base.camera.stride)),
@@ -119,19 +120,37 @@ def evaluate(model_path: str, envs: int = 64, steps: int = 500, seed: int = 123,
     head = model.clearance_head is not None
     prev_clear = None
     clear_err = np.zeros((2, 2))  # links, corners: (sum of |error| [m], count) over those within 0.2 m
+    # the same features computed from an occupancy grid (sim.clearance.occupancy_sdf): the model's decoded
+    # occupancy ("decoded") and the ground-truth grid ("grid", the grid's own resolution limit); per source and
+    # links / corners: (sum |error|, count) within 0.2 m, and (false safe, count) where the truth is under 0.05 m
+    # and the estimate over 0.1 m; (false alarm, count) where the truth is over 0.15 m and the estimate under
+    # 0.05 m; the sum of signed errors within 0.2 m
+    occ_err = {k: np.zeros((2, 7)) for k in ("head", "decoded", "grid")}
+    prev_occ = {"decoded": None, "grid": None}
     for _ in range(min(steps, cfg.episode_steps)):
         state = sim.step(state, nominal_action(sim, state, nominal), gen, auto_reset=False)
         prop = proprio_vector(state.q_hist[:, :JOINT_HISTORY], state.target_pos, state.target_R, state.protective,
                               state.tool_size, state.tool_offset)
         latent, logits, critic = model(state.voxels.float(), prev, prop)
         prev = torch.sigmoid(logits)
+        _, prev_clear = privileged_features(sim, state, prev_clear)
+        n = prev_clear.shape[1]
+        estimates = {}
         if head:
-            _, prev_clear = privileged_features(sim, state, prev_clear)
-            n = prev_clear.shape[1]
-            pred_c = model.clearance(latent, prop)[:, :n] * feature_scale(n, device)[:n]
-            for i, (p_c, t_c) in enumerate(zip(split_clearance(pred_c), split_clearance(prev_clear))):
-                m = t_c < 0.2
-                clear_err[i] += (float((p_c - t_c).abs()[m].sum()), int(m.sum()))
+            estimates["head"] = model.clearance(latent, prop)[:, :n] * feature_scale(n, device)[:n]
+        if occupancy_clearance:
+            for key, grid in (("decoded", logits > 0), ("grid", state.occupancy)):
+                _, prev_occ[key] = privileged_features(sim, state, prev_occ[key], occupied=grid)
+                estimates[key] = prev_occ[key]
+        for key, est in estimates.items():
+            for i, (p_c, t_c) in enumerate(zip(split_clearance(est), split_clearance(prev_clear))):
+                m, close, far = t_c < 0.2, t_c < 0.05, t_c > 0.15
+                err = (float((p_c - t_c).abs()[m].sum()), int(m.sum()), int((close & (p_c > 0.1)).sum()),
+                       int(close.sum()), int((far & (p_c < 0.05)).sum()), int(far.sum()),
+                       float((p_c - t_c)[m].sum()))
+                occ_err[key][i] += err
+                if key == "head":
+                    clear_err[i] += err[:2]
         pred, lab, occl = logits > 0, state.occupancy, state.occluded
         for key, m in (("", None), ("_v", ~occl), ("_o", occl)):
             p, lb = (pred, lab) if m is None else (pred & m, lab & m)
@@ -195,6 +214,15 @@ def evaluate(model_path: str, envs: int = 64, steps: int = 500, seed: int = 123,
     if head:
         out["clearance_mae_within_0.2m"] = {k: round(float(e / n), 4) if n else None
                                             for k, (e, n) in zip(("links", "tool_corners"), clear_err)}
+    rows = {k: v for k, v in occ_err.items() if v[:, 1].sum() or v[:, 3].sum()}
+    if occupancy_clearance or head:
+        out["clearance_sources"] = {
+            k: {ent: {"mae_within_0.2m": round(float(e[0] / e[1]), 4) if e[1] else None,
+                      "false_safe_under_0.05m": round(float(e[2] / e[3]), 4) if e[3] else None,
+                      "under_0.05m": int(e[3]),
+                      "false_alarm_over_0.15m": round(float(e[4] / e[5]), 4) if e[5] else None,
+                      "bias_within_0.2m": round(float(e[6] / e[1]), 4) if e[1] else None}
+                for ent, e in zip(("links", "tool_corners"), v)} for k, v in rows.items()}
     Vs = np.where(prot_mask[None], V.max(-1), V[..., 0])
     out["switch_rate_at_0.8"] = float((Vs >= 0.8).mean())
     return out
@@ -209,8 +237,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=123)
     ap.add_argument("--mode", default="mixed", choices=("mixed", "engage", "protective"))
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--task", default="default", choices=sorted(TASKS))
+    ap.add_argument("--occupancy-clearance", action="store_true",
+                    help="also score the teacher's features computed from the decoded occupancy and from the "
+                         "ground-truth grid (sim.clearance.occupancy_sdf) beside the clearance head")
     a = ap.parse_args(argv)
-    print(json.dumps(evaluate(a.model, a.envs, a.steps, a.seed, mode=a.mode, device=a.device), indent=1))
+    print(json.dumps(evaluate(a.model, a.envs, a.steps, a.seed, task=a.task, mode=a.mode, device=a.device,
+                              occupancy_clearance=a.occupancy_clearance), indent=1))
     return 0
 
 
