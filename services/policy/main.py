@@ -32,7 +32,9 @@ from cobotguard.learn.checkpoint import CheckpointError, file_sha256
 from cobotguard.learn.device import select_device
 from cobotguard.learn.policy import JOINT_HISTORY, load_policy
 from cobotguard.node import Latest, Node, triggered_ticks
+from cobotguard.perception import grid
 from cobotguard.policy.core import PolicyCore, PolicyCoreConfig, PolicyInputs, PolicyOutput, command_residual
+from cobotguard.robot.table import INDY7
 
 log = logging.getLogger("cobotguard.policy")
 SERVICE = "policy"
@@ -111,6 +113,17 @@ def latent_decoder(latent_dim: int):
     return decode
 
 
+def _occupancy(payload: bytes) -> tuple[np.ndarray, int]:
+    """A ``perception/occupancy`` grid -> its bytes (X, Y, Z) and origin: the workspace grid only (dims checked by
+    the one decode path; its origin and voxel size here, since an occupancy policy's features place its cells)."""
+    msg = M.decode_stream("occupancy", payload)
+    ws = INDY7.workspace
+    if not (np.allclose(msg.origin_m, ws.lower_m, atol=1e-6) and abs(msg.voxel_m - ws.voxel_m) < 1e-9):
+        raise M.DecodeError(f"VoxelGrid: origin {list(msg.origin_m)} m, voxel {msg.voxel_m} m; the workspace grid "
+                            f"is at {list(ws.lower_m)} m, {ws.voxel_m} m")
+    return grid.decode_grid(msg, states=False), msg.header.origin_stamp_ns
+
+
 def _joint_state(payload: bytes) -> tuple[np.ndarray, int]:
     js = M.decode_stream("joint_state", payload)
     return M.finite_vector(js.q_rad, 6, "JointState.q_rad"), js.header.origin_stamp_ns
@@ -129,10 +142,16 @@ class PolicyService:
     def __init__(self, node: Node, cfg: PolicyServiceConfig, core: PolicyCore):
         keys = node.keys
         self.cfg, self.core, self.events = cfg, core, node.events
-        self.latent_arrived = threading.Event()
+        self.latent_arrived = threading.Event()  # the driver's arrival: the latent's, or an occupancy policy's grid
         self._lock = threading.Lock()  # shared by the holders: one snapshot of all per step
-        self.latent = node.latest(keys.latent, latent_decoder(core.latent_dim), "bad_latent", self.latent_arrived,
-                                  self._lock)
+        self.occupancy = None
+        if core.features is None:
+            self.latent = node.latest(keys.latent, latent_decoder(core.latent_dim), "bad_latent",
+                                      self.latent_arrived, self._lock)
+        else:  # its input is the decoded occupancy (PolicyConfig.occupancy_input), not the latent
+            self.latent = Latest(latent_decoder(core.latent_dim), "bad_latent", node.events.error, lock=self._lock)
+            self.occupancy = node.latest(keys.occupancy, _occupancy, "bad_occupancy", self.latent_arrived,
+                                         self._lock)
         self.command = node.latest(keys.command_state, _command_state, "bad_command_state", lock=self._lock)
         # every valid joint state (not just the latest): the core's history is the last JOINT_HISTORY received
         self.joint = Latest(_joint_state, "bad_joint_state", node.events.error, lock=self._lock)
@@ -166,9 +185,12 @@ class PolicyService:
     def tick(self, now_s: float) -> None:
         with self._lock:
             latent = None if self.latent.stamp_s is None else Stamped(self.latent.value, self.latent.stamp_s)
+            occ = self.occupancy
             inp = PolicyInputs(now_s, latent, self.latent.origin_ns, tuple(self.joints),
                                None if self.command.value is None else command_from_state(self.command.value),
-                               self.commanded)
+                               self.commanded,
+                               None if occ is None or occ.stamp_s is None else Stamped(occ.value, occ.stamp_s),
+                               0 if occ is None else occ.origin_ns)
         out = self.core.step(inp)
         for level, kind, message in out.events:
             self.events.publish(level, kind, message)

@@ -35,6 +35,7 @@ from cobotguard.interface.keys import RATE_DEPTH_HZ
 from cobotguard.learn.checkpoint import file_sha256
 from cobotguard.learn.policy import JOINT_HISTORY
 from cobotguard.perception.core import PerceptionCore, PerceptionCoreConfig, PerceptionInputs
+from cobotguard.perception.grid import occupancy_bytes
 from cobotguard.policy.core import PolicyCore, PolicyCoreConfig, PolicyInputs
 from cobotguard.sim.camera import DepthNoise
 from cobotguard.sim.world import SimWorld
@@ -116,7 +117,7 @@ class DeployedStack:
         except ValueError as exc:
             raise StackError(str(exc)) from None
         self.actor, self.policy_info = load_policy(cfg.policy_model, self.device)
-        if self.actor.cfg.latent_dim != self.model.cfg.latent_dim:
+        if not self.actor.cfg.occupancy_input and self.actor.cfg.latent_dim != self.model.cfg.latent_dim:
             raise StackError(f"policy {cfg.policy_model} takes a latent of {self.actor.cfg.latent_dim}, perception "
                              f"{cfg.perception_model} gives {self.model.cfg.latent_dim}")
         self.voxelizer = Voxelizer(VoxelizerConfig(device=str(self.device) if self.device.type == "cuda" else "cpu"))
@@ -135,6 +136,7 @@ class DeployedStack:
         self.depth: Stamped | None = None
         self.latent: Stamped | None = None
         self.latent_origin_ns = 0
+        self.occupancy: Stamped | None = None  # the perception/occupancy grid's bytes, as the policy shell gets it
         self.target: Stamped | None = None
         self.joints: deque[Stamped] = deque(maxlen=JOINT_HISTORY)  # newest first, as the policy shell keeps them
         self.commanded: Stamped | None = None  # the last joint command's residual, as the policy shell keeps it
@@ -168,9 +170,10 @@ class DeployedStack:
         self.unknown_ticks += p.unknown
         if not p.unknown:  # perception publishes no latent with an unknown critic
             self.latent, self.latent_origin_ns = Stamped(p.latent, t_s), p.origin_stamp_ns
+            self.occupancy = Stamped(occupancy_bytes(p.occupancy), t_s)
         self.joints.appendleft(q)
         out = self.policy.step(PolicyInputs(t_s, self.latent, self.latent_origin_ns, tuple(self.joints), command,
-                                            self.commanded))
+                                            self.commanded, self.occupancy, self.latent_origin_ns))
         if out.target is not None:  # a joint target, or a correction the ik's pipeline composes
             self.target = Stamped(out.target, t_s)
         return StackOutput(self.latent, critic, self.target, p.new_frame)

@@ -83,9 +83,9 @@ class BatchedOurs:
         self.feature_view = feature_view  # a privileged teacher's, as it was trained (sim.clearance)
         # a privileged teacher on the features of the perception model's decoded occupancy (the zero-shot
         # occupancy student: BatchedEvalArgs.teacher_on_occupancy)
-        self.on_occupancy = bool(on_occupancy)
-        if self.on_occupancy and (not privileged or perception is None):
-            raise ValueError("on_occupancy: a privileged teacher and a perception model of the collidable world")
+        self.on_occupancy = bool(on_occupancy) or bool(actor.cfg.occupancy_input)
+        if self.on_occupancy and perception is None:
+            raise ValueError("on_occupancy: a perception model of the collidable world")
         self.prev_occ_clearance = None
         self.prev_u = torch.zeros(E, DOF, device=sim.device)
         self.policy_ticks = torch.zeros((), device=sim.device)
@@ -105,12 +105,12 @@ class BatchedOurs:
                                                 fresh=st.t == 0)
         else:
             v = torch.ones(sim.num_envs, 2, device=sim.device)  # RL only: the policy always passes through
+        if self.on_occupancy:  # this tick's decoded occupancy (the last frame's view) and this tick's q
+            latent, self.prev_occ_clearance = privileged_features(
+                sim, st, self.prev_occ_clearance, st.t == 0, occupied=self.prev_occ >= 0.5)
         if self.privileged or self.oracle_switch_m > 0:
             feats, self.prev_clearance = privileged_features(sim, st, self.prev_clearance)
-            if self.on_occupancy:  # this tick's decoded occupancy (the last frame's view) and this tick's q
-                latent, self.prev_occ_clearance = privileged_features(
-                    sim, st, self.prev_occ_clearance, st.t == 0, occupied=self.prev_occ > 0.5)
-            elif self.privileged:
+            if self.privileged and not self.on_occupancy:
                 latent = feats if self.feature_view is None else self.feature_view(feats, int(st.clock), st.t == 0)
             if self.oracle_switch_m > 0:
                 v = oracle_critic(self.prev_clearance, self.oracle_switch_m)
@@ -268,7 +268,8 @@ def evaluate(args: BatchedEvalArgs, progress: bool = True, observer=None) -> dic
         critic_needed = args.critic_threshold > 0 and args.oracle_switch_m <= 0
         if args.teacher_on_occupancy and not models["privileged"]:
             raise ValueError("teacher_on_occupancy needs a privileged teacher's policy file")
-        if not models["privileged"] or critic_needed or args.teacher_on_occupancy:  # latent, critic or occupancy
+        occupancy_needed = args.teacher_on_occupancy or models["policy"].cfg.occupancy_input
+        if not models["privileged"] or critic_needed or occupancy_needed:  # latent, critic or occupancy
             models["perception"], p_info = load_model(args.perception, device)
             base = task_for(base, p_info)
     task = dataclasses.replace(base, protective_prob=1.0 if args.mode == "protective" else 0.0,

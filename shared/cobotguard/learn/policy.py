@@ -56,6 +56,12 @@ class PolicyConfig:
     the perception model's clearance head predicts from the latent and the proprioception (:class:`ClearanceFront`)."""
     clearance_hidden: int = 256
     """hidden width of that head (the perception model's ``critic_hidden``)"""
+    occupancy_input: bool = False
+    """True: the latent's slot holds, instead of a latent, the clearance features that
+    :class:`cobotguard.learn.clearance.OccupancyFeatures` computes from the perception model's decoded occupancy
+    grid and the joints (``latent_dim`` = their number): the privileged teacher's input from what the robot sees
+    (``cobotguard train distill --student-input occupancy``); the policy service then reads
+    ``perception/occupancy``, not ``perception/latent``"""
 
     def __post_init__(self) -> None:
         if self.latent_dim < 0 or not self.hidden or min(self.hidden) < 1:
@@ -66,6 +72,8 @@ class PolicyConfig:
             raise ValueError("clearance_input >= 0 and clearance_hidden >= 1")
         if self.clearance_input and self.latent_dim == 0:
             raise ValueError("a clearance front reads a latent: latent_dim must be > 0")
+        if self.occupancy_input and self.clearance_input:
+            raise ValueError("occupancy_input and clearance_input exclude each other (one input in the latent's slot)")
 
     @property
     def obs_dim(self) -> int:

@@ -20,6 +20,11 @@ Per step (:meth:`PolicyCore.step`, driven by each new latent: perception publish
    (``geometry.rpy_to_matrix`` of the accepted rpy); the TCP pose of the newest joints by the ik's own Pinocchio FK
    (:meth:`cobotguard.control.kinematics.ArmKinematics.fk`, pinned to the training sim's torch FK by a test);
    Protective -> 1.0; the accepted tool box (size, offset: ``command_from_state``, the ik's defaults).
+   A policy with ``occupancy_input`` (``learn.policy.PolicyConfig``) reads in the latent's place the clearance
+   features of the latest ``perception/occupancy`` grid (:class:`cobotguard.learn.clearance.OccupancyFeatures`:
+   its occupied cells less the robot's own at the newest joints and the accepted tool box's, the table exact);
+   the grid then drives the steps, is checked for staleness and shape as the latent is, and the features'
+   clearance change starts again after a pause or a history restart.
 4. **Action**: u = the actor's mean (no sampling); the target ``q_rad = q_newest + actor.residual(u)`` (scaled and
    clipped: within ``action_scale_rad * action_clip`` of the measured joints). A policy trained on the nominal
    law's step (``on_nominal``: its file's ``nominal_prior``, ``train distill --on-nominal``) gives instead the
@@ -53,6 +58,7 @@ from cobotguard.learn.policy import (
     policy_observation,
     previous_action_for,
 )
+from cobotguard.perception.grid import OCCUPIED_THRESHOLD
 
 Event = tuple[str, str, str]  # (level, kind, message), as the control pipeline's
 
@@ -108,7 +114,9 @@ class PolicyInputs:
     it derives from). ``joints``: the last joint states received (value: (6,) q_rad), newest first, up to
     ``JOINT_HISTORY``. ``command``: the accepted command (``state/command``), None before the first.
     ``commanded``: the last joint command's residual (value: (6,) :func:`command_residual` [rad], stamp_s: its
-    arrival), None before the first (``previous_action = "commanded"`` reads it)."""
+    arrival), None before the first (``previous_action = "commanded"`` reads it). ``occupancy``: the latest
+    ``perception/occupancy`` grid (value: (X, Y, Z) uint8 bytes, ``perception.grid``; stamp_s: its arrival) with
+    its origin ``occupancy_origin_ns``, which a policy with ``occupancy_input`` reads in the latent's place."""
 
     now_s: float
     latent: Stamped | None = None
@@ -116,6 +124,8 @@ class PolicyInputs:
     joints: Sequence[Stamped] = ()
     command: CommandState | None = None
     commanded: Stamped | None = None
+    occupancy: Stamped | None = None
+    occupancy_origin_ns: int = 0
 
 
 @dataclass(frozen=True)
@@ -161,6 +171,17 @@ class PolicyCore:
         self.actor, self.fk, self.dt_s, self.cfg = actor, fk, dt_s, cfg
         self.device = torch.device(device)
         self.latent_dim = actor.cfg.latent_dim
+        # a policy on the decoded occupancy (PolicyConfig.occupancy_input): its features are the latent slot and
+        # the grid drives the steps (module docstring, step 3)
+        self.features = None
+        if actor.cfg.occupancy_input:
+            from cobotguard.learn.clearance import OccupancyFeatures
+
+            self.features = OccupancyFeatures(device=self.device)
+            if self.features.dim != self.latent_dim:
+                raise ValueError(f"an occupancy policy reads {self.latent_dim} features; the robot table gives "
+                                 f"{self.features.dim}")
+        self.input_name = "occupancy" if self.features is not None else "latent"
         self._hist: list[np.ndarray] = []  # newest first, JOINT_HISTORY entries once started
         self._joint_s: float | None = None  # arrival of the newest joint state taken into the history
         self._latent_s: float | None = None  # arrival of the last latent stepped on
@@ -168,6 +189,7 @@ class PolicyCore:
         self._u: np.ndarray | None = None  # the previous output; None = zeros (module docstring)
         self._commanded: np.ndarray | None = None  # this step's last-command residual [rad]; None = zeros
         self._paused: tuple[str, str] | None = ("start", "")  # (what, reason) while publishing nothing
+        self._features_fresh = True  # an occupancy policy's next features have no previous clearance
         self.steps = self.restarts = 0
 
     @property
@@ -192,14 +214,18 @@ class PolicyCore:
     def _why_paused(self, inp: PolicyInputs) -> tuple[str, str] | None:
         """(what, reason) when nothing may be published, else None."""
         ms = 1e3 * self.dt_s
-        if inp.latent is None:
-            return "latent", "no latent yet"
-        if inp.now_s - inp.latent.stamp_s > self.stale_s:
-            return "latent", (f"no latent for {1e3 * (inp.now_s - inp.latent.stamp_s):.0f} ms (stale_periods "
-                              f"{self.cfg.stale_periods:g} x {ms:.0f} ms)")
-        n = np.asarray(inp.latent.value).size
-        if n != self.latent_dim:  # the shell's decoder refuses these; a core fed otherwise refuses them too
-            return "latent", f"a latent of {n} values; the model takes {self.latent_dim}"
+        name, driver = self.input_name, self._driver(inp)
+        if driver is None:
+            return name, f"no {name} yet"
+        if inp.now_s - driver.stamp_s > self.stale_s:
+            return name, (f"no {name} for {1e3 * (inp.now_s - driver.stamp_s):.0f} ms (stale_periods "
+                          f"{self.cfg.stale_periods:g} x {ms:.0f} ms)")
+        if self.features is None:
+            n = np.asarray(driver.value).size
+            if n != self.latent_dim:  # the shell's decoder refuses these; a core fed otherwise refuses them too
+                return name, f"a latent of {n} values; the model takes {self.latent_dim}"
+        elif np.shape(driver.value) != tuple(self.features.dims):
+            return name, f"an occupancy grid of {np.shape(driver.value)} cells; the workspace is {self.features.dims}"
         if self._joint_s is None:
             return "joint_state", "no joint state yet"
         if inp.now_s - self._joint_s > self.stale_s:
@@ -210,6 +236,23 @@ class PolicyCore:
         if inp.command.stopped:
             return "goal", "stopped (until the next goal)"
         return None
+
+    def _driver(self, inp: PolicyInputs) -> Stamped | None:
+        """The input whose arrival drives the steps: the occupancy grid for an occupancy policy, else the latent."""
+        return inp.occupancy if self.features is not None else inp.latent
+
+    def _occupancy_features(self, cells: np.ndarray, command: CommandState) -> np.ndarray:
+        """The occupancy policy's latent slot: :class:`OccupancyFeatures` of the grid's bytes at the newest
+        joints and the accepted tool box; the clearance's change starts again after a pause or a restart."""
+        assert self.features is not None
+        t = torch.as_tensor
+        occ = t(np.asarray(cells) >= OCCUPIED_THRESHOLD, device=self.device)[None]
+        kw = dict(device=self.device, dtype=torch.float32)
+        feats = self.features(occ, t(self._hist[0], **kw)[None], t(command.tool.size, **kw)[None],
+                              t(command.tool.offset, **kw)[None],
+                              fresh=torch.tensor([self._features_fresh], device=self.device))
+        self._features_fresh = False
+        return feats[0].cpu().numpy()
 
     def _transition(self, paused: tuple[str, str] | None, events: list[Event]) -> None:
         was = self._paused
@@ -252,17 +295,21 @@ class PolicyCore:
         self._commanded = np.asarray(c.value, dtype=np.float64).reshape(DOF) if fresh else None
         paused = self._why_paused(inp)
         self._transition(paused, events)
+        if self.restarts != restarts:
+            self._features_fresh = True
         if paused is not None:
-            self._u = None
+            self._u, self._features_fresh = None, True
             return PolicyOutput(reason=paused[1], events=tuple(events))
-        latent = inp.latent
-        assert latent is not None and inp.command is not None
-        if latent.stamp_s == self._latent_s:  # no new latent: the latent drives the steps
+        driver = self._driver(inp)
+        assert driver is not None and inp.command is not None
+        if driver.stamp_s == self._latent_s:  # no new latent (or grid): it drives the steps
             return PolicyOutput(events=tuple(events))
-        self._latent_s = latent.stamp_s
+        self._latent_s = driver.stamp_s
+        origin = inp.latent_origin_ns if self.features is None else inp.occupancy_origin_ns
         if inp.command.goal != self._goal:
             self._goal, self._u = inp.command.goal, None
-        u_t = self.actor(self.observation(latent.value, inp.command))
+        latent = driver.value if self.features is None else self._occupancy_features(driver.value, inp.command)
+        u_t = self.actor(self.observation(latent, inp.command))
         u = u_t[0].double().cpu().numpy()
         if not all(math.isfinite(x) for x in u):  # a broken model: nothing, never a target from NaN
             self._u = None
@@ -275,6 +322,6 @@ class PolicyCore:
             limit = cfg.action_scale_rad * cfg.action_clip
             correction = np.clip(cfg.action_scale_rad * u, -2.0 * limit, 2.0 * limit)
             return PolicyOutput(correction_rad=correction, step_limit_rad=limit, u=u,
-                                origin_stamp_ns=inp.latent_origin_ns, events=tuple(events))
+                                origin_stamp_ns=origin, events=tuple(events))
         residual = self.actor.residual(u_t)[0].double().cpu().numpy()
-        return PolicyOutput(self._hist[0] + residual, residual, u, inp.latent_origin_ns, events=tuple(events))
+        return PolicyOutput(self._hist[0] + residual, residual, u, origin, events=tuple(events))

@@ -70,7 +70,8 @@ class DistillConfig:
     e2e: Table III's End-to-End row, an MLP over the latent of a perception network of the same architecture,
     randomly initialised and trained by the student's own loss alone (no pretraining; it reads the raw voxels,
     no memory; ``perception`` is ignored, the network is exported beside the policy, its decoder and critic
-    heads untrained: score the pair RL only, threshold 0)"""
+    heads untrained: score the pair RL only, threshold 0); occupancy: the teacher's MLP over the clearance
+    features of the perception model's decoded occupancy (:func:`occupancy_student`, ``PolicyConfig.occupancy_input``; exported as built: ``iterations`` 0 only)"""
     previous_action: str = "measured"
     """the student's previous-action input (``task.PolicyTask``): measured, the last joint step, as the policy
     service feeds it; own, the executed action (the shipped student, policy-dagger-it188, trained on it)"""
@@ -104,8 +105,12 @@ class DistillConfig:
             raise ValueError("beta_iterations >= 0, action_noise >= 0, lr > 0")
         if self.near_m <= 0 or self.near_weight < 0:
             raise ValueError(f"near_m > 0 and near_weight >= 0, got {self.near_m}, {self.near_weight}")
-        if self.student_input not in ("latent", "clearance", "e2e"):
-            raise ValueError(f"student_input must be 'latent', 'clearance' or 'e2e', got {self.student_input!r}")
+        if self.student_input not in ("latent", "clearance", "e2e", "occupancy"):
+            raise ValueError("student_input must be 'latent', 'clearance', 'e2e' or 'occupancy', got "
+                             f"{self.student_input!r}")
+        if self.student_input == "occupancy" and self.iterations != 0:
+            raise ValueError("an occupancy student is the teacher on the decoded occupancy's features, exported as "
+                             "built: iterations must be 0 (its DAgger is not implemented)")
 
 
 def near_clearances(sim, st) -> tuple[torch.Tensor, torch.Tensor]:
@@ -146,6 +151,43 @@ def clearance_student(teacher: Actor, perception) -> Actor:
         student.log_std.copy_(teacher.log_std)
         student.front.scale.copy_(feature_scale(tcfg.latent_dim // 5, student.front.scale.device))
     return student
+
+
+def occupancy_student(teacher: Actor) -> Actor:
+    """A deployable actor that is the privileged ``teacher`` on the clearance features of the perception model's
+    decoded occupancy (``PolicyConfig.occupancy_input``: the batched evaluator and the policy service compute
+    them, ``cobotguard.learn.clearance.OccupancyFeatures``): the teacher's normalizer, MLP and log std as they
+    are. ValueError unless the teacher reads those features (its ``latent_dim`` is their number)."""
+    from cobotguard.learn.clearance import feature_dim
+
+    tcfg = teacher.cfg
+    if tcfg.latent_dim != feature_dim() or tcfg.clearance_input:
+        raise ValueError(f"the teacher reads {tcfg.latent_dim} values; the occupancy features are {feature_dim()}")
+    student = Actor(PolicyConfig(**{**tcfg.to_dict(), "occupancy_input": True}))
+    student.load_state_dict(teacher.state_dict())
+    return student.to(next(teacher.parameters()).device)
+
+
+def export_occupancy_student(cfg: DistillConfig) -> dict:
+    """``student_input="occupancy"``: the teacher as an occupancy student in ``out_dir/policy.pt``, no training."""
+    from cobotguard.learn.clearance import OCCUPANCY_CUBE_HALF_M
+
+    teacher, tinfo = load_policy(cfg.teacher, "cpu", allow_privileged=True)
+    if not tinfo.get("privileged"):
+        raise ValueError(f"{cfg.teacher}: not a privileged teacher (train it with --privileged)")
+    model, _ = load_model(cfg.perception, "cpu")
+    if model.cfg.representation != "collidable":
+        raise ValueError(f"{cfg.perception}: a {model.cfg.representation!r} model; the occupancy features need the "
+                         "decoded collidable occupancy")
+    cfg.out_dir.mkdir(parents=True, exist_ok=True)
+    info = {"iterations": 0, "env_steps": 0, "task": cfg.task, "method": "teacher on the decoded occupancy",
+            "perception": str(cfg.perception), "perception_sha256": file_sha256(cfg.perception),
+            "teacher": str(cfg.teacher), "teacher_sha256": file_sha256(cfg.teacher),
+            "teacher_train": {k: v for k, v in tinfo.items() if k != "device"}, "student_input": "occupancy",
+            "occupancy_cube_half_m": OCCUPANCY_CUBE_HALF_M, "previous_action": cfg.previous_action,
+            "nominal_prior": bool(tinfo.get("nominal_prior"))}
+    save_policy(cfg.out_dir / "policy.pt", occupancy_student(teacher), info)
+    return {"iteration": 0, "policy": str(cfg.out_dir / "policy.pt")}
 
 
 class Distiller:
@@ -354,6 +396,8 @@ def _e2e_part(path: Path, moment: str = "") -> Path:
 
 def distill(cfg: DistillConfig, progress: bool = True) -> dict:
     """Run (or resume) to ``cfg.iterations``; returns the last logged row."""
+    if cfg.student_input == "occupancy":
+        return export_occupancy_student(cfg)
     cfg.out_dir.mkdir(parents=True, exist_ok=True)
     d = Distiller(cfg)
     ckpt = cfg.out_dir / "checkpoint.pt"

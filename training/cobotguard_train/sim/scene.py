@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import torch
-from cobotguard.robot.table import INDY7, TableTop
+from cobotguard.learn.clearance import box_sdf_local, table_sdf  # noqa: F401  (table_sdf re-exported)
 
 from .config import TaskConfig
 
@@ -132,19 +132,6 @@ def move(scene: Scene, cfg: TaskConfig) -> Scene:
     return scene._replace(box_centre=bc, box_vel=bv, cyl_centre=cc, cyl_vel=cv)
 
 
-def _box_sdf_local(p: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
-    """Points in box frames (..., 3), half extents (..., 3) -> exact signed distance (...)."""
-    q = p.abs() - half
-    return q.clamp_min(0).norm(dim=-1) + q.max(dim=-1).values.clamp_max(0)
-
-
-def table_sdf(points: torch.Tensor, table: TableTop = INDY7.table) -> torch.Tensor:
-    """Points (E, P, 3) -> signed distance to the table slab (E, P)."""
-    lo = torch.tensor(table.lower_m, device=points.device, dtype=points.dtype)
-    hi = torch.tensor(table.upper_m, device=points.device, dtype=points.dtype)
-    return _box_sdf_local(points - (lo + hi) / 2, (hi - lo) / 2)
-
-
 def obstacle_sdf(scene: Scene, points: torch.Tensor) -> torch.Tensor:
     """Points (E, P, 3) -> signed distance to the nearest obstacle (E, P) (+inf with no slots); table excluded."""
     E, P = points.shape[:2]
@@ -154,7 +141,7 @@ def obstacle_sdf(scene: Scene, points: torch.Tensor) -> torch.Tensor:
         c, s = scene.box_yaw.cos().unsqueeze(1), scene.box_yaw.sin().unsqueeze(1)  # (E, 1, B)
         # Into the box frame: rotate by -yaw about z.
         local = torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], d[..., 2]], -1)
-        out = torch.minimum(out, _box_sdf_local(local, scene.box_half.unsqueeze(1)).min(dim=-1).values)
+        out = torch.minimum(out, box_sdf_local(local, scene.box_half.unsqueeze(1)).min(dim=-1).values)
     if scene.cyl_centre.shape[1]:
         d = points.unsqueeze(2) - scene.cyl_centre.unsqueeze(1)  # (E, P, C, 3)
         q = torch.stack([d[..., :2].norm(dim=-1) - scene.cyl_radius.unsqueeze(1),

@@ -1,0 +1,175 @@
+"""The clearance features of the robot's collision geometry and tool box: the privileged policy teacher's input
+(docs/policy.md), from any signed distance field of the collidable world.
+
+Per collision link (its smallest sphere clearance) and per tool-box corner, in this order: the clearance (the SDF
+minus the sphere radius, clipped to ``CLEARANCE_CLIP_M``), the SDF gradient there (central differences,
+``GRAD_STEP_M``) and the clearance's change over the last tick; ``5 * (links + 8)`` values (:func:`features`).
+Training computes them from the ground-truth scene (``cobotguard_train.sim.clearance``); a deployed policy with
+``PolicyConfig.occupancy_input`` from the perception model's decoded occupancy grid (:class:`OccupancyFeatures`:
+:func:`occupancy_sdf` over the occupied cells less the robot's own and the tool box's, the table exact), the
+same function in the batched evaluator and in the policy service.
+
+Imports torch: import this module lazily.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from cobotguard.learn.kinematics import TorchKinematics, tool_box_pose, tool_corners
+from cobotguard.robot.table import INDY7, TableTop, Workspace
+
+CLEARANCE_CLIP_M = (-0.1, 0.5)
+GRAD_STEP_M = 0.01
+N_CORNERS = 8
+OCCUPANCY_CUBE_HALF_M = 0.0125
+"""the half side of an occupied cell in :func:`occupancy_sdf` as :class:`OccupancyFeatures` uses it: a quarter
+voxel. A cell is occupied when its centre lies within half a voxel of a surface, so a full cube (0.025 m) puts
+the surface 2 cm nearer than it is on average; on ground-truth grids (static task, 16 envs x 300 ticks,
+``python -m cobotguard_train.perception.evaluate --occupancy-clearance``) 0.0125 m errs 1.0 cm on links and 1.3 cm
+on tool corners within 0.2 m (0.025 m: 2.0 and 2.5 cm), never on the unsafe side (no truth under 0.05 m read
+over 0.1 m)"""
+
+
+def box_sdf_local(p: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
+    """Points in box frames (..., 3), half extents (..., 3) -> exact signed distance (...)."""
+    q = p.abs() - half
+    return q.clamp_min(0).norm(dim=-1) + q.max(dim=-1).values.clamp_max(0)
+
+
+def table_sdf(points: torch.Tensor, table: TableTop = INDY7.table) -> torch.Tensor:
+    """Points (E, P, 3) -> signed distance to the table slab (E, P)."""
+    lo = torch.tensor(table.lower_m, device=points.device, dtype=points.dtype)
+    hi = torch.tensor(table.upper_m, device=points.device, dtype=points.dtype)
+    return box_sdf_local(points - (lo + hi) / 2, (hi - lo) / 2)
+
+
+def voxel_centres(workspace: Workspace = INDY7.workspace, device="cpu") -> torch.Tensor:
+    """Centres of the workspace grid (X * Y * Z, 3) [m] in base, x-major (index (i * Y + j) * Z + k), the bus
+    grids' layout (``cobotguard.perception.grid``)."""
+    axes = [lo + (torch.arange(n, device=device, dtype=torch.float32) + 0.5) * workspace.voxel_m
+            for lo, n in zip(workspace.lower_m, workspace.dims)]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+
+def feature_dim(kin: TorchKinematics | None = None) -> int:
+    """Size of :func:`features`: per collision link and per tool corner, clearance, gradient (3), change."""
+    links = int((kin or TorchKinematics()).sphere_link.unique().numel())
+    return 5 * (links + N_CORNERS)
+
+
+def clearance_and_grad(sdf: Callable[[torch.Tensor], torch.Tensor], points: torch.Tensor,
+                       radius: torch.Tensor | float):
+    """``sdf`` (points (E, Q, 3) -> (E, Q)) minus ``radius`` at points (E, P, 3), clipped, and its
+    central-difference gradient (E, P, 3)."""
+    E, P, _ = points.shape
+    h = GRAD_STEP_M
+    offs = torch.eye(3, device=points.device, dtype=points.dtype) * h
+    probe = torch.cat([points, points.unsqueeze(2).add(offs).reshape(E, 3 * P, 3),
+                       points.unsqueeze(2).sub(offs).reshape(E, 3 * P, 3)], 1)
+    d = sdf(probe)
+    d0, dp, dm = d[:, :P], d[:, P:4 * P].reshape(E, P, 3), d[:, 4 * P:].reshape(E, P, 3)
+    grad = (dp - dm) / (2 * h)
+    return (d0 - radius).clamp(*CLEARANCE_CLIP_M), grad
+
+
+def features(kin: TorchKinematics, sdf: Callable[[torch.Tensor], torch.Tensor], q: torch.Tensor,
+             corners: torch.Tensor, prev_clearance: torch.Tensor | None, fresh: torch.Tensor | None = None):
+    """The features (module docstring) of joints q (E, 6) and tool-box corners (E, 8, 3) [base] in the world of
+    ``sdf``; each clearance's change since ``prev_clearance`` (zero when None, and for the envs where ``fresh``
+    (E,) bool). Returns (features (E, feature_dim), clearance (E, links + 8) for the next tick)."""
+    centres, radii = kin.spheres(kin.link_transforms(q))
+    d, g = clearance_and_grad(sdf, centres, radii)  # (E, S), (E, S, 3)
+    links = kin.sphere_link.unique()
+    member = kin.sphere_link[None, :] == links[:, None]  # (L, S)
+    masked = torch.where(member[None], d[:, None, :], torch.full_like(d[:, None, :], float("inf")))
+    d_link, arg = masked.min(-1)  # (E, L)
+    g_link = torch.gather(g, 1, arg[..., None].expand(-1, -1, 3))  # (E, L, 3)
+    d_c, g_c = clearance_and_grad(sdf, corners, 0.0)
+    clearance = torch.cat([d_link, d_c], 1)
+    change = clearance - prev_clearance if prev_clearance is not None else torch.zeros_like(clearance)
+    if fresh is not None:
+        change = torch.where(fresh[:, None], torch.zeros_like(change), change)
+    E = clearance.shape[0]
+    grads = torch.cat([g_link, g_c], 1).reshape(E, -1)
+    return torch.cat([clearance, grads, change], 1), clearance
+
+
+def self_cells(kin: TorchKinematics, q: torch.Tensor, tool_size: torch.Tensor, tool_offset: torch.Tensor,
+               centres: torch.Tensor) -> torch.Tensor:
+    """(E, N) bool: the cell centres (N, 3) inside one of the robot's collision spheres at q (E, 6), or inside
+    its tool box (full size, offset (E, 3) in the TCP frame): the robot's own cells, which an occupancy grid's
+    clearance leaves out."""
+    T = kin.link_transforms(q)
+    c, r = kin.spheres(T)
+    pts = centres[None]
+    inside = ((pts[:, :, None] - c[:, None]).norm(dim=-1) < r).any(-1)  # (E, N, S) -> (E, N)
+    centre, R = tool_box_pose(T[:, -1], tool_offset)
+    local = (pts - centre[:, None]) @ R  # into the tool frame
+    return inside | (local.abs() <= tool_size[:, None] / 2).all(-1)
+
+
+def occupancy_sdf(occupied: torch.Tensor, centres: torch.Tensor, points: torch.Tensor,
+                  cube_half_m: float = OCCUPANCY_CUBE_HALF_M, chunk: int = 64) -> torch.Tensor:
+    """Signed distance [m] at points (E, P, 3) to the collidable world as an occupancy grid sees it: the table
+    top exactly (the robot stands on it: base frame z = 0) and every occupied cell (E, X, Y, Z) bool above the
+    grid's bottom layer as a cube of half side ``cube_half_m`` about its centre (``centres`` (X*Y*Z, 3)). The
+    bottom layer is left out: its cells all touch the table, which is exact here (an obstacle's lowest voxel is
+    then seen from the layer above). Chunked over envs (``chunk``)."""
+    E = points.shape[0]
+    keep = occupied.clone()
+    keep[..., 0] = False
+    flat = keep.reshape(E, -1)
+    out = []
+    for a in range(0, E, chunk):
+        pts, occ = points[a:a + chunk], flat[a:a + chunk]
+        k = max(int(occ.sum(-1).max()), 1)
+        # each env's occupied cells first (a stable sort of the mask), padded with cells masked out
+        order = torch.sort(occ.to(torch.int8), dim=-1, descending=True, stable=True).indices[:, :k]
+        cells = centres[order]  # (e, k, 3)
+        valid = torch.gather(occ, 1, order)  # (e, k)
+        d = box_sdf_local(pts[:, :, None, :] - cells[:, None], torch.full((3,), cube_half_m, device=pts.device))
+        out.append(d.masked_fill(~valid[:, None, :], float("inf")).min(-1).values)
+    return torch.minimum(torch.cat(out), table_sdf(points))
+
+
+class OccupancyFeatures:
+    """:func:`features` of an occupancy grid, one per control tick, for E robots: the occupied cells less the
+    robot's own (:func:`self_cells`) through :func:`occupancy_sdf`. Keeps the last clearance for the change;
+    :meth:`reset` (or ``fresh``) starts it again (an episode's start, a restarted joint history)."""
+
+    def __init__(self, kin: TorchKinematics | None = None, workspace: Workspace = INDY7.workspace,
+                 device="cpu", cube_half_m: float = OCCUPANCY_CUBE_HALF_M):
+        self.kin = kin or TorchKinematics(device=device)
+        self.dims = workspace.dims
+        self.centres = voxel_centres(workspace, device)
+        self.cube_half_m = cube_half_m
+        self.prev: torch.Tensor | None = None
+
+    @property
+    def dim(self) -> int:
+        return feature_dim(self.kin)
+
+    def reset(self) -> None:
+        self.prev = None
+
+    def __call__(self, occupied: torch.Tensor, q: torch.Tensor, tool_size: torch.Tensor,
+                 tool_offset: torch.Tensor, fresh: torch.Tensor | None = None) -> torch.Tensor:
+        """occupied (E, X, Y, Z) bool, q (E, 6), tool size and offset (E, 3) [TCP frame] -> (E, dim)."""
+        if tuple(occupied.shape[1:]) != tuple(self.dims):
+            raise ValueError(f"an occupancy grid of {tuple(occupied.shape[1:])} cells; the workspace is {self.dims}")
+        seen = occupied & ~self_cells(self.kin, q, tool_size, tool_offset, self.centres).view_as(occupied)
+        T_tcp = self.kin.link_transforms(q)[:, -1]
+        feats, self.prev = features(self.kin, lambda p: occupancy_sdf(seen, self.centres, p, self.cube_half_m), q,
+                                    tool_corners(T_tcp, tool_size, tool_offset), self.prev, fresh)
+        return feats
+
+
+def occupied_from_bytes(cells: np.ndarray) -> torch.Tensor:
+    """A ``perception/occupancy`` grid's bytes (X, Y, Z) -> (1, X, Y, Z) bool (byte >= 128: p >= 0.5)."""
+    from cobotguard.perception.grid import occupied
+
+    return torch.as_tensor(occupied(cells))[None]
