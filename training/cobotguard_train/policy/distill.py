@@ -71,7 +71,8 @@ class DistillConfig:
     randomly initialised and trained by the student's own loss alone (no pretraining; it reads the raw voxels,
     no memory; ``perception`` is ignored, the network is exported beside the policy, its decoder and critic
     heads untrained: score the pair RL only, threshold 0); occupancy: the teacher's MLP over the clearance
-    features of the perception model's decoded occupancy (:func:`occupancy_student`, ``PolicyConfig.occupancy_input``; exported as built: ``iterations`` 0 only)"""
+    features of the perception model's decoded occupancy
+    (:func:`occupancy_student`, ``PolicyConfig.occupancy_input``; exported as built: ``iterations`` 0 only)"""
     previous_action: str = "measured"
     """the student's previous-action input (``task.PolicyTask``): measured, the last joint step, as the policy
     service feeds it; own, the executed action (the shipped student, policy-dagger-it188, trained on it)"""

@@ -1,0 +1,194 @@
+"""Occupancy policies (``PolicyConfig.occupancy_input``): the privileged teacher's clearance features computed from
+an occupancy grid (``cobotguard.learn.clearance``) agree with the ground truth on the training sim's own grid and
+never err on the unsafe side there; the robot's own cells do not count; the deployed policy core computes exactly
+the training evaluator's features from the bus bytes and steps on the grid; a wrong-shaped, stale or misplaced grid
+publishes nothing; the exporter refuses what it cannot build."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+from cobotguard.control.kinematics import ArmKinematics  # noqa: E402
+from cobotguard.control.observation import CommandState, Stamped  # noqa: E402
+from cobotguard.interface import messages as M  # noqa: E402
+from cobotguard.interface.commands import Goal, Tool  # noqa: E402
+from cobotguard.learn.clearance import OccupancyFeatures, feature_dim, voxel_centres  # noqa: E402
+from cobotguard.learn.kinematics import TorchKinematics  # noqa: E402
+from cobotguard.learn.policy import Actor, PolicyConfig, policy_observation  # noqa: E402
+from cobotguard.perception import grid  # noqa: E402
+from cobotguard.policy.core import PolicyCore, PolicyCoreConfig, PolicyInputs  # noqa: E402
+from cobotguard.robot.table import INDY7  # noqa: E402
+from cobotguard_train.sim.clearance import privileged_features, split_clearance  # noqa: E402
+from cobotguard_train.sim.config import TASKS  # noqa: E402
+from cobotguard_train.sim.env import BatchedSim  # noqa: E402
+from cobotguard_train.sim.nominal import BatchedNominal, nominal_action  # noqa: E402
+
+DT = 0.02
+HOME = np.array(INDY7.q_home_rad)
+GOAL = Goal((0.5, 0.2, 0.3), (np.pi, 0.0, 0.0))
+
+
+@pytest.fixture(scope="module")
+def rollout():
+    """States of 16 static-task envs under the nominal controller, every 10th of 150 ticks, with their grids."""
+    cfg = dataclasses.replace(TASKS["static"], protective_prob=1.0)
+    sim = BatchedSim(cfg, 16, "cpu", render=False)
+    nominal = BatchedNominal(sim.kin, dt_s=cfg.control_dt_s)
+    gen = torch.Generator().manual_seed(5)
+    st = sim.reset_aligned(gen)
+    states = []
+    for t in range(150):
+        st = sim.step(st, nominal_action(sim, st, nominal), gen, auto_reset=False)
+        if t % 10 == 0:
+            states.append(st)
+    return sim, states
+
+
+def test_features_of_the_true_grid_match_the_ground_truth_and_never_read_safe_what_is_close(rollout):
+    sim, states = rollout
+    err, n, unsafe, close = 0.0, 0, 0, 0
+    for st in states:
+        truth, c_true = privileged_features(sim, st, None)
+        est, c_est = privileged_features(sim, st, None, occupied=st.occupancy)
+        assert est.shape == truth.shape == (sim.num_envs, feature_dim())
+        m = c_true < 0.2
+        err += float((c_est - c_true).abs()[m].sum())
+        n += int(m.sum())
+        near = c_true < 0.05
+        close += int(near.sum())
+        unsafe += int((near & (c_est > 0.1)).sum())
+    assert n > 500 and close > 50  # the nominal controller passes obstacles and the table closely
+    assert err / n < 0.02  # 1-1.3 cm measured (learn.clearance.OCCUPANCY_CUBE_HALF_M)
+    assert unsafe == 0
+
+
+def test_the_robots_own_cells_do_not_count(rollout):
+    """A grid that holds only the robot's and the tool box's own cells reads as the table alone."""
+    sim, states = rollout
+    st = states[3]
+    from cobotguard.learn.clearance import self_cells
+
+    own = self_cells(sim.kin, st.q, st.tool_size, st.tool_offset, sim.centres).view(-1, *sim.dims)
+    assert int(own.sum()) > 0
+    empty = torch.zeros_like(own)
+    with_robot, _ = privileged_features(sim, st, None, occupied=own)
+    table_only, _ = privileged_features(sim, st, None, occupied=empty)
+    assert torch.equal(with_robot, table_only)
+    links, corners = split_clearance(privileged_features(sim, st, None, occupied=~own)[1])
+    assert float(links.min()) < 0.05  # the rest of the grid full: everything is close
+
+
+def _occupancy_actor(seed: int = 0) -> Actor:
+    torch.manual_seed(seed)
+    actor = Actor(PolicyConfig(latent_dim=feature_dim(), hidden=(32, 16), occupancy_input=True))
+    with torch.no_grad():
+        actor.net[-1].weight.mul_(100.0)
+        actor.norm.mean.normal_()
+        actor.norm.var.uniform_(0.5, 2.0)
+    return actor.eval()
+
+
+def _grid_bytes(rng) -> np.ndarray:
+    """A predicted-occupancy grid's bus bytes with a box of p ~ 0.9 in front of the robot and noise below 0.5."""
+    p = rng.uniform(0.0, 0.45, INDY7.workspace.dims)
+    p[4:7, 8:12, 1:6] = 0.9
+    return grid.occupancy_bytes(p)
+
+
+def test_the_policy_core_computes_the_evaluators_features_from_the_bus_bytes_and_steps_on_the_grid():
+    actor = _occupancy_actor()
+    core = PolicyCore(actor, ArmKinematics().fk, DT, PolicyCoreConfig(previous_action="own"))
+    assert core.input_name == "occupancy"
+    tool = Tool((0.1, 0.08, 0.12), (0.0, 0.0, 0.05))
+    command = CommandState(GOAL, tool=tool)
+    rng = np.random.default_rng(0)
+    q = HOME + 0.05 * rng.standard_normal(6)
+    joints = tuple(Stamped(q, 0.02 * k) for k in (3, 2, 1))
+    cells = _grid_bytes(rng)
+    seen = []
+    orig = core.observation
+    core.observation = lambda latent, cmd: (seen.append(np.array(latent)), orig(latent, cmd))[1]
+    out = core.step(PolicyInputs(0.06, None, 0, joints, command, occupancy=Stamped(cells, 0.06),
+                                 occupancy_origin_ns=77))
+    assert out.q_rad is not None and out.origin_stamp_ns == 77
+    # the evaluator's path: p >= 0.5 of the same grid, the training sim's torch kinematics
+    kin = TorchKinematics()
+    occ = torch.as_tensor(grid.occupancy_probability(cells) >= 0.5)[None]
+    ref = OccupancyFeatures(kin)(occ, torch.tensor(q, dtype=torch.float32)[None],
+                                 torch.tensor(tool.size, dtype=torch.float32)[None],
+                                 torch.tensor(tool.offset, dtype=torch.float32)[None])
+    np.testing.assert_allclose(seen[0], ref[0].numpy(), atol=1e-5)
+    assert float(np.abs(seen[0]).sum()) > 0
+    T = kin.link_transforms(torch.tensor(np.stack([q] * 3), dtype=torch.float32))[:1, -1]
+    obs = policy_observation(torch.tensor(np.stack([q] * 3), dtype=torch.float32)[None], torch.zeros(1, 6), ref,
+                             torch.tensor(GOAL.position, dtype=torch.float32)[None],
+                             torch.tensor(_rot(GOAL), dtype=torch.float32)[None],
+                             T[:, :3, 3], T[:, :3, :3], torch.tensor([False]),
+                             torch.tensor(tool.size, dtype=torch.float32)[None],
+                             torch.tensor(tool.offset, dtype=torch.float32)[None])
+    u = actor(obs)[0].detach().numpy()
+    np.testing.assert_allclose(out.u, u, atol=1e-4)
+    # the same grid again (no new arrival): nothing; a new grid: a step whose change feature is the difference
+    assert core.step(PolicyInputs(0.07, None, 0, joints, command, occupancy=Stamped(cells, 0.06))).u is None
+    out2 = core.step(PolicyInputs(0.08, None, 0, joints, command, occupancy=Stamped(np.zeros_like(cells), 0.08)))
+    assert out2.u is not None
+    n = feature_dim() // 5
+    np.testing.assert_allclose(seen[1][4 * n:], seen[1][:n] - seen[0][:n], atol=1e-6)
+
+
+def _rot(goal: Goal) -> np.ndarray:
+    from cobotguard.geometry import rpy_to_matrix
+
+    return rpy_to_matrix(goal.rpy)
+
+
+@pytest.mark.parametrize("case", ["shape", "stale", "missing"])
+def test_a_bad_or_stale_grid_publishes_nothing(case):
+    core = PolicyCore(_occupancy_actor(), ArmKinematics().fk, DT, PolicyCoreConfig(previous_action="own"))
+    joints = tuple(Stamped(HOME, 0.02 * k) for k in (3, 2, 1))
+    cells = np.zeros(INDY7.workspace.dims, np.uint8)
+    occ = {"shape": Stamped(cells[:, :, :6], 0.06), "stale": Stamped(cells, 0.0), "missing": None}[case]
+    out = core.step(PolicyInputs(0.06 if case != "stale" else 0.2, None, 0, joints, CommandState(GOAL),
+                                 occupancy=occ))
+    assert out.target is None and out.u is None
+    assert any(kind == "policy_paused" and "occupancy" in msg for _, kind, msg in out.events)
+
+
+def test_the_policy_service_refuses_a_grid_of_another_origin_or_voxel():
+    from cobotguard_services.policy.main import _occupancy
+
+    cells = np.zeros(INDY7.workspace.dims, np.uint8)
+    good = grid.encode_grid(cells, 1, 5)
+    value, origin = _occupancy(good.SerializeToString())
+    assert value.shape == INDY7.workspace.dims and origin == 5
+    moved = grid.encode_grid(cells, 1, 5)
+    moved.origin_m[:] = [0.0, 0.0, 0.0]
+    with pytest.raises(M.DecodeError, match="workspace grid"):
+        _occupancy(moved.SerializeToString())
+    coarse = grid.encode_grid(cells, 1, 5)
+    coarse.voxel_m = 0.1
+    with pytest.raises(M.DecodeError, match="workspace grid"):
+        _occupancy(coarse.SerializeToString())
+
+
+def test_the_exporter_refuses_training_and_a_teacher_of_another_input(tmp_path):
+    from cobotguard.learn.policy import save_policy
+    from cobotguard_train.policy.distill import DistillConfig, occupancy_student
+
+    with pytest.raises(ValueError, match="iterations must be 0"):
+        DistillConfig(student_input="occupancy", iterations=5)
+    with pytest.raises(ValueError, match="occupancy features"):
+        occupancy_student(Actor(PolicyConfig(latent_dim=16, hidden=(8,))))
+    teacher = Actor(PolicyConfig(latent_dim=feature_dim(), hidden=(8,)))
+    student = occupancy_student(teacher)
+    assert student.cfg.occupancy_input and student.cfg.latent_dim == feature_dim()
+    save_policy(tmp_path / "s.pt", student, {"student_input": "occupancy"})
+    from cobotguard.learn.policy import load_policy
+
+    again, info = load_policy(tmp_path / "s.pt")
+    assert again.cfg.occupancy_input and info["student_input"] == "occupancy"
+    assert voxel_centres().shape == (int(np.prod(INDY7.workspace.dims)), 3)
