@@ -175,20 +175,31 @@ def test_the_policy_service_refuses_a_grid_of_another_origin_or_voxel():
         _occupancy(coarse.SerializeToString())
 
 
-def test_the_exporter_refuses_training_and_a_teacher_of_another_input(tmp_path):
-    from cobotguard.learn.policy import save_policy
-    from cobotguard_train.policy.distill import DistillConfig, occupancy_student
+def test_the_occupancy_student_starts_as_its_teacher_and_learns_by_dagger(tmp_path):
+    """``distill --student-input occupancy``: at iteration 0 the teacher itself on the decoded occupancy's
+    features (a deployable file), two toy DAgger iterations train its MLP on them; a teacher of another input, and
+    a nominal-prior teacher without ``--on-nominal``, are refused."""
+    from cobotguard.learn.perception import PerceptionNet, save_model
+    from cobotguard.learn.policy import load_policy, save_policy
+    from cobotguard_train.policy.distill import DistillConfig, distill, occupancy_student
 
-    with pytest.raises(ValueError, match="iterations must be 0"):
-        DistillConfig(student_input="occupancy", iterations=5)
     with pytest.raises(ValueError, match="occupancy features"):
         occupancy_student(Actor(PolicyConfig(latent_dim=16, hidden=(8,))))
-    teacher = Actor(PolicyConfig(latent_dim=feature_dim(), hidden=(8,)))
-    student = occupancy_student(teacher)
-    assert student.cfg.occupancy_input and student.cfg.latent_dim == feature_dim()
-    save_policy(tmp_path / "s.pt", student, {"student_input": "occupancy"})
-    from cobotguard.learn.policy import load_policy
-
-    again, info = load_policy(tmp_path / "s.pt")
-    assert again.cfg.occupancy_input and info["student_input"] == "occupancy"
+    torch.manual_seed(0)
+    teacher = Actor(PolicyConfig(latent_dim=feature_dim(), hidden=(16, 8)))
+    save_policy(tmp_path / "teacher.pt", teacher, {"privileged": True, "nominal_prior": True})
+    save_model(tmp_path / "perc.pt", PerceptionNet(), {"camera_stride": 8.0, "camera_period_steps": 3}, half=False)
+    base = dict(teacher=tmp_path / "teacher.pt", perception=tmp_path / "perc.pt", num_envs=4, steps_per_env=4,
+                beta_iterations=0, device="cpu", student_input="occupancy", task="static",
+                previous_action="commanded")
+    with pytest.raises(ValueError, match="on-nominal"):
+        distill(DistillConfig(out_dir=tmp_path / "no", iterations=0, **base), progress=False)
+    distill(DistillConfig(out_dir=tmp_path / "zero", iterations=0, on_nominal=True, **base), progress=False)
+    zero, info = load_policy(tmp_path / "zero" / "policy.pt")  # deployable
+    assert zero.cfg.occupancy_input and info["student_input"] == "occupancy" and info["nominal_prior"] is True
+    assert torch.equal(zero.net[0].weight, teacher.net[0].weight)
+    distill(DistillConfig(out_dir=tmp_path / "two", iterations=2, on_nominal=True, **base), progress=False)
+    two, info2 = load_policy(tmp_path / "two" / "policy.pt")
+    assert two.cfg.occupancy_input and info2["iterations"] == 2
+    assert not torch.equal(two.net[0].weight, teacher.net[0].weight)  # the MLP learnt
     assert voxel_centres().shape == (int(np.prod(INDY7.workspace.dims)), 3)

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import torch
 from cobotguard.learn.checkpoint import file_sha256, load_checkpoint, save_checkpoint
+from cobotguard.learn.clearance import OCCUPANCY_CUBE_HALF_M
 from cobotguard.learn.device import select_device
 from cobotguard.learn.perception import PerceptionConfig, PerceptionNet, load_model, save_model
 from cobotguard.learn.policy import Actor, PolicyConfig, load_policy, save_policy, with_latent
@@ -71,8 +72,8 @@ class DistillConfig:
     randomly initialised and trained by the student's own loss alone (no pretraining; it reads the raw voxels,
     no memory; ``perception`` is ignored, the network is exported beside the policy, its decoder and critic
     heads untrained: score the pair RL only, threshold 0); occupancy: the teacher's MLP over the clearance
-    features of the perception model's decoded occupancy
-    (:func:`occupancy_student`, ``PolicyConfig.occupancy_input``; exported as built: ``iterations`` 0 only)"""
+    features of the perception model's decoded occupancy (:func:`occupancy_student`,
+    ``PolicyConfig.occupancy_input``: the teacher itself at iteration 0, DAgger from there)"""
     previous_action: str = "measured"
     """the student's previous-action input (``task.PolicyTask``): measured, the last joint step, as the policy
     service feeds it; own, the executed action (the shipped student, policy-dagger-it188, trained on it)"""
@@ -109,9 +110,7 @@ class DistillConfig:
         if self.student_input not in ("latent", "clearance", "e2e", "occupancy"):
             raise ValueError("student_input must be 'latent', 'clearance', 'e2e' or 'occupancy', got "
                              f"{self.student_input!r}")
-        if self.student_input == "occupancy" and self.iterations != 0:
-            raise ValueError("an occupancy student is the teacher on the decoded occupancy's features, exported as "
-                             "built: iterations must be 0 (its DAgger is not implemented)")
+
 
 
 def near_clearances(sim, st) -> tuple[torch.Tensor, torch.Tensor]:
@@ -169,28 +168,6 @@ def occupancy_student(teacher: Actor) -> Actor:
     return student.to(next(teacher.parameters()).device)
 
 
-def export_occupancy_student(cfg: DistillConfig) -> dict:
-    """``student_input="occupancy"``: the teacher as an occupancy student in ``out_dir/policy.pt``, no training."""
-    from cobotguard.learn.clearance import OCCUPANCY_CUBE_HALF_M
-
-    teacher, tinfo = load_policy(cfg.teacher, "cpu", allow_privileged=True)
-    if not tinfo.get("privileged"):
-        raise ValueError(f"{cfg.teacher}: not a privileged teacher (train it with --privileged)")
-    model, _ = load_model(cfg.perception, "cpu")
-    if model.cfg.representation != "collidable":
-        raise ValueError(f"{cfg.perception}: a {model.cfg.representation!r} model; the occupancy features need the "
-                         "decoded collidable occupancy")
-    cfg.out_dir.mkdir(parents=True, exist_ok=True)
-    info = {"iterations": 0, "env_steps": 0, "task": cfg.task, "method": "teacher on the decoded occupancy",
-            "perception": str(cfg.perception), "perception_sha256": file_sha256(cfg.perception),
-            "teacher": str(cfg.teacher), "teacher_sha256": file_sha256(cfg.teacher),
-            "teacher_train": {k: v for k, v in tinfo.items() if k != "device"}, "student_input": "occupancy",
-            "occupancy_cube_half_m": OCCUPANCY_CUBE_HALF_M, "previous_action": cfg.previous_action,
-            "nominal_prior": bool(tinfo.get("nominal_prior"))}
-    save_policy(cfg.out_dir / "policy.pt", occupancy_student(teacher), info)
-    return {"iteration": 0, "policy": str(cfg.out_dir / "policy.pt")}
-
-
 class Distiller:
     def __init__(self, cfg: DistillConfig):
         self.cfg = cfg
@@ -213,6 +190,12 @@ class Distiller:
         tcfg = self.teacher.cfg
         if cfg.student_input == "clearance":
             self.student = clearance_student(self.teacher, perception)
+            self.policy_cfg = self.student.cfg
+        elif cfg.student_input == "occupancy":
+            if perception.cfg.representation != "collidable":
+                raise ValueError(f"{cfg.perception}: a {perception.cfg.representation!r} model; the occupancy "
+                                 "features need the decoded collidable occupancy")
+            self.student = occupancy_student(self.teacher)
             self.policy_cfg = self.student.cfg
         else:
             self.policy_cfg = PolicyConfig(latent_dim=perception.cfg.latent_dim, hidden=tuple(cfg.hidden),
@@ -237,6 +220,9 @@ class Distiller:
         self.teacher_prior = bool(self.teacher_info.get("nominal_prior"))
         if cfg.on_nominal and not self.teacher_prior:
             raise ValueError(f"on_nominal needs a teacher trained with --nominal-prior; {cfg.teacher} was not")
+        if cfg.student_input == "occupancy" and self.teacher_prior and not cfg.on_nominal:
+            raise ValueError("an occupancy student starts as its teacher, a correction on the nominal step: "
+                             "distill it --on-nominal")
         self.perception_sha = None if self.e2e else file_sha256(cfg.perception)
         self.teacher_sha = file_sha256(cfg.teacher)
         self.iteration = 0
@@ -375,6 +361,7 @@ class Distiller:
                 "beta_iterations": cfg.beta_iterations, "action_noise": cfg.action_noise,
                 "near_m": cfg.near_m, "near_weight": cfg.near_weight,
                 "student_input": cfg.student_input, "previous_action": cfg.previous_action,
+                **({"occupancy_cube_half_m": OCCUPANCY_CUBE_HALF_M} if cfg.student_input == "occupancy" else {}),
                 "nominal_prior": cfg.on_nominal, "device": str(self.device), **(extra or {})}
         if self.e2e:  # the pair is the row: the network beside the policy, its sha256 in the policy file
             net = path.parent / "perception.pt"
@@ -397,8 +384,6 @@ def _e2e_part(path: Path, moment: str = "") -> Path:
 
 def distill(cfg: DistillConfig, progress: bool = True) -> dict:
     """Run (or resume) to ``cfg.iterations``; returns the last logged row."""
-    if cfg.student_input == "occupancy":
-        return export_occupancy_student(cfg)
     cfg.out_dir.mkdir(parents=True, exist_ok=True)
     d = Distiller(cfg)
     ckpt = cfg.out_dir / "checkpoint.pt"

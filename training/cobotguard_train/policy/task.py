@@ -110,11 +110,17 @@ class PolicyTask:
                 raise ValueError("a privileged teacher reads ground truth, not a perception model")
             if policy_cfg.latent_dim != self.priv_dim:
                 raise ValueError(f"a privileged teacher's latent_dim must be {self.priv_dim}")
+        elif policy_cfg.occupancy_input:  # a student on the decoded occupancy's features (learn.clearance)
+            if perception is None or perception.cfg.representation != "collidable":
+                raise ValueError("an occupancy student needs a perception model of the collidable occupancy")
+            if policy_cfg.latent_dim != self.priv_dim:
+                raise ValueError(f"an occupancy student's latent_dim must be {self.priv_dim}")
         elif perception is not None and perception.cfg.latent_dim != policy_cfg.latent_dim:
             raise ValueError(f"policy latent_dim {policy_cfg.latent_dim} != perception's {perception.cfg.latent_dim}")
         elif perception is None and policy_cfg.latent_dim != 0:
             raise ValueError("without a perception model the policy's latent_dim must be 0")
         self.prev_clearance: torch.Tensor | None = None
+        self.prev_occ_clearance: torch.Tensor | None = None  # an occupancy student's, for the change feature
         # a privileged actor's view of its features (sim.clearance.CameraRateFeatures; None: exact every tick)
         self.feature_view = feature_view
         self._fresh: torch.Tensor | None = None
@@ -147,6 +153,9 @@ class PolicyTask:
         elif self.perception is not None:
             latent, self.prev_occ, self.v_perception = perceive(self.perception, st, self.prev_occ, self.scene_input,
                                                                 self._fresh)
+            if self.policy_cfg.occupancy_input:  # the features of this tick's decoded occupancy, as deployed
+                latent, self.prev_occ_clearance = privileged_features(
+                    self.sim, st, self.prev_occ_clearance, self._fresh, occupied=self.prev_occ >= 0.5)
         else:
             latent = st.q.new_zeros(self.E, 0)
         obs = actor_observation(st, previous_input(self.previous_action, self.policy_cfg, st, self.prev_u), latent)
