@@ -171,8 +171,9 @@ NODES: tuple[NodeSpec, ...] = (
              compose_note="perception (torch, image learn) runs in the gpu profile only, on the GPU; the default "
                           "profile stays torch-free. Its model comes from the checkout's models/ (read-only); on "
                           "the CPU it runs with `cobotguard launch` or `cobotguard perception`."),
-    NodeSpec("policy", "P3O policy: latent, joint history and command -> joint target",
-             reads=("joint_state", "latent", "command_state"), writes=("policy_target",),
+    NodeSpec("policy", "P3O policy: latent (an occupancy policy: the occupancy grid), joint history and command -> "
+             "joint target",
+             reads=("joint_state", "latent", "occupancy", "command_state"), writes=("policy_target",),
              image="learn", profile="gpu", compose_args=("--device", "cuda"),
              volumes=("./models:/var/lib/cobotguard/models:ro",), requires=("models/policy.pt",),
              compose_note="policy (torch, image learn) runs in the gpu profile only, beside perception; its model "

@@ -2,7 +2,7 @@
 
 A ``VoxelGrid`` carries the workspace grid (``INDY7.workspace``: 12 x 20 x 12 cells of 0.05 m, ``origin_m`` its
 lower corner) as ``nx * ny * nz`` bytes in C order, x slowest: cell (i, j, k) is byte ``(i * ny + j) * nz + k``
-and its centre is ``origin_m + (i, j, k + 0.5) * voxel_m``. One byte per cell, two meanings by key:
+and its centre is ``origin_m + (i + 0.5, j + 0.5, k + 0.5) * voxel_m``. One byte per cell, two meanings by key:
 
 - ``perception/voxels`` (the measured input grid): ``FREE`` = 0 (seen empty: the depth ray through the cell
   reached beyond it), ``UNKNOWN`` = 127 (not seen: outside the image or the range, occluded, or its pixel gave
