@@ -33,6 +33,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
+from cobotguard.learn.clearance import OCCUPANCY_CUBE_HALF_M
 from cobotguard.learn.perception import PROPRIO_DIM, rotation_6d
 
 JOINT_HISTORY = 3
@@ -62,6 +63,8 @@ class PolicyConfig:
     grid and the joints (``latent_dim`` = their number): the privileged teacher's input from what the robot sees
     (``cobotguard train distill --student-input occupancy``); the policy service then reads
     ``perception/occupancy``, not ``perception/latent``"""
+    occupancy_cube_half_m: float = OCCUPANCY_CUBE_HALF_M
+    """an occupancy policy's occupied cell as a cube of this half side (``learn.clearance.occupancy_sdf``)"""
 
     def __post_init__(self) -> None:
         if self.latent_dim < 0 or not self.hidden or min(self.hidden) < 1:
@@ -72,6 +75,8 @@ class PolicyConfig:
             raise ValueError("clearance_input >= 0 and clearance_hidden >= 1")
         if self.clearance_input and self.latent_dim == 0:
             raise ValueError("a clearance front reads a latent: latent_dim must be > 0")
+        if not 0.0 <= self.occupancy_cube_half_m <= 0.025:
+            raise ValueError(f"occupancy_cube_half_m in [0, 0.025] (half a voxel), got {self.occupancy_cube_half_m}")
         if self.occupancy_input and self.clearance_input:
             raise ValueError("occupancy_input and clearance_input exclude each other (one input in the latent's slot)")
 

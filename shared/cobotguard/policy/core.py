@@ -177,7 +177,7 @@ class PolicyCore:
         if actor.cfg.occupancy_input:
             from cobotguard.learn.clearance import OccupancyFeatures
 
-            self.features = OccupancyFeatures(device=self.device)
+            self.features = OccupancyFeatures(device=self.device, cube_half_m=actor.cfg.occupancy_cube_half_m)
             if self.features.dim != self.latent_dim:
                 raise ValueError(f"an occupancy policy reads {self.latent_dim} features; the robot table gives "
                                  f"{self.features.dim}")

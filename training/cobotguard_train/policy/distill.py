@@ -74,6 +74,9 @@ class DistillConfig:
     heads untrained: score the pair RL only, threshold 0); occupancy: the teacher's MLP over the clearance
     features of the perception model's decoded occupancy (:func:`occupancy_student`,
     ``PolicyConfig.occupancy_input``: the teacher itself at iteration 0, DAgger from there)"""
+    occupancy_cube_half_m: float = OCCUPANCY_CUBE_HALF_M
+    """an occupancy student's occupied cell as a cube of this half side [m] (``learn.clearance.occupancy_sdf``;
+    recorded in its ``PolicyConfig``)"""
     previous_action: str = "measured"
     """the student's previous-action input (``task.PolicyTask``): measured, the last joint step, as the policy
     service feeds it; own, the executed action (the shipped student, policy-dagger-it188, trained on it)"""
@@ -153,7 +156,7 @@ def clearance_student(teacher: Actor, perception) -> Actor:
     return student
 
 
-def occupancy_student(teacher: Actor) -> Actor:
+def occupancy_student(teacher: Actor, cube_half_m: float = OCCUPANCY_CUBE_HALF_M) -> Actor:
     """A deployable actor that is the privileged ``teacher`` on the clearance features of the perception model's
     decoded occupancy (``PolicyConfig.occupancy_input``: the batched evaluator and the policy service compute
     them, ``cobotguard.learn.clearance.OccupancyFeatures``): the teacher's normalizer, MLP and log std as they
@@ -163,7 +166,7 @@ def occupancy_student(teacher: Actor) -> Actor:
     tcfg = teacher.cfg
     if tcfg.latent_dim != feature_dim() or tcfg.clearance_input:
         raise ValueError(f"the teacher reads {tcfg.latent_dim} values; the occupancy features are {feature_dim()}")
-    student = Actor(PolicyConfig(**{**tcfg.to_dict(), "occupancy_input": True}))
+    student = Actor(PolicyConfig(**{**tcfg.to_dict(), "occupancy_input": True, "occupancy_cube_half_m": cube_half_m}))
     student.load_state_dict(teacher.state_dict())
     return student.to(next(teacher.parameters()).device)
 
@@ -195,7 +198,7 @@ class Distiller:
             if perception.cfg.representation != "collidable":
                 raise ValueError(f"{cfg.perception}: a {perception.cfg.representation!r} model; the occupancy "
                                  "features need the decoded collidable occupancy")
-            self.student = occupancy_student(self.teacher)
+            self.student = occupancy_student(self.teacher, cfg.occupancy_cube_half_m)
             self.policy_cfg = self.student.cfg
         else:
             self.policy_cfg = PolicyConfig(latent_dim=perception.cfg.latent_dim, hidden=tuple(cfg.hidden),
@@ -361,7 +364,6 @@ class Distiller:
                 "beta_iterations": cfg.beta_iterations, "action_noise": cfg.action_noise,
                 "near_m": cfg.near_m, "near_weight": cfg.near_weight,
                 "student_input": cfg.student_input, "previous_action": cfg.previous_action,
-                **({"occupancy_cube_half_m": OCCUPANCY_CUBE_HALF_M} if cfg.student_input == "occupancy" else {}),
                 "nominal_prior": cfg.on_nominal, "device": str(self.device), **(extra or {})}
         if self.e2e:  # the pair is the row: the network beside the policy, its sha256 in the policy file
             net = path.parent / "perception.pt"

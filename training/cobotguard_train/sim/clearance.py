@@ -16,6 +16,7 @@ from cobotguard.learn.clearance import (  # noqa: F401  (re-exported: training's
     CLEARANCE_CLIP_M,
     GRAD_STEP_M,
     N_CORNERS,
+    OCCUPANCY_CUBE_HALF_M,
     feature_dim,
     features,
     occupancy_sdf,
@@ -39,7 +40,8 @@ def split_clearance(clearance: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor
 
 
 def privileged_features(sim: BatchedSim, st: State, prev_clearance: torch.Tensor | None,
-                        fresh: torch.Tensor | None = None, occupied: torch.Tensor | None = None):
+                        fresh: torch.Tensor | None = None, occupied: torch.Tensor | None = None,
+                        cube_half_m: float = OCCUPANCY_CUBE_HALF_M):
     """The privileged teacher's view of the scene, from ground truth (``cobotguard.learn.clearance.features``):
     for each collision link the smallest sphere clearance (scene SDF minus radius) with the SDF gradient at that
     sphere, and for each tool-box corner its clearance and gradient; each clearance's change since
@@ -48,7 +50,7 @@ def privileged_features(sim: BatchedSim, st: State, prev_clearance: torch.Tensor
     (E, links + 8) for the next tick).
     ``occupied`` (E, X, Y, Z) bool: the same features of the world as that occupancy grid sees it (a perception
     model's decoded occupancy: the occupied cells less the robot's own, ``occupancy_sdf``), as the policy service
-    computes them (``cobotguard.learn.clearance.OccupancyFeatures``)."""
+    computes them (``cobotguard.learn.clearance.OccupancyFeatures``), its cells cubes of half side ``cube_half_m``."""
     kin = sim.kin
     if occupied is None:
         def sdf(p):
@@ -57,7 +59,7 @@ def privileged_features(sim: BatchedSim, st: State, prev_clearance: torch.Tensor
         seen = occupied & ~self_cells(kin, st.q, st.tool_size, st.tool_offset, sim.centres).view_as(occupied)
 
         def sdf(p):
-            return occupancy_sdf(seen, sim.centres, p)
+            return occupancy_sdf(seen, sim.centres, p, cube_half_m)
     return features(kin, sdf, st.q, st.tool_corners, prev_clearance, fresh)
 
 
