@@ -203,3 +203,25 @@ def test_the_occupancy_student_starts_as_its_teacher_and_learns_by_dagger(tmp_pa
     assert two.cfg.occupancy_input and info2["iterations"] == 2
     assert not torch.equal(two.net[0].weight, teacher.net[0].weight)  # the MLP learnt
     assert voxel_centres().shape == (int(np.prod(INDY7.workspace.dims)), 3)
+
+
+def test_the_policy_file_decides_its_cells_size():
+    """``PolicyConfig.occupancy_cube_half_m`` is what the core computes with (and out of range is refused)."""
+    rng = np.random.default_rng(3)
+    cells = _grid_bytes(rng)
+    q = HOME + 0.05 * rng.standard_normal(6)
+    joints = tuple(Stamped(q, 0.02 * k) for k in (3, 2, 1))
+    seen = {}
+    for h in (0.0, 0.025):
+        torch.manual_seed(0)
+        actor = Actor(PolicyConfig(latent_dim=feature_dim(), hidden=(8,), occupancy_input=True,
+                                   occupancy_cube_half_m=h)).eval()
+        core = PolicyCore(actor, ArmKinematics().fk, DT, PolicyCoreConfig(previous_action="own"))
+        assert core.features.cube_half_m == h
+        orig = core.observation
+        core.observation = lambda latent, cmd, h=h: (seen.__setitem__(h, np.array(latent)), orig(latent, cmd))[1]
+        core.step(PolicyInputs(0.06, None, 0, joints, CommandState(GOAL), occupancy=Stamped(cells, 0.06)))
+    n = feature_dim() // 5
+    assert (seen[0.0][:n] >= seen[0.025][:n] - 1e-6).all() and (seen[0.0][:n] > seen[0.025][:n] + 0.01).any()
+    with pytest.raises(ValueError, match="half a voxel"):
+        PolicyConfig(latent_dim=feature_dim(), occupancy_input=True, occupancy_cube_half_m=0.05)
