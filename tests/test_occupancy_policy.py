@@ -219,7 +219,12 @@ def test_the_policy_file_decides_its_cells_size():
         core = PolicyCore(actor, ArmKinematics().fk, DT, PolicyCoreConfig(previous_action="own"))
         assert core.features.cube_half_m == h
         orig = core.observation
-        core.observation = lambda latent, cmd, h=h: (seen.__setitem__(h, np.array(latent)), orig(latent, cmd))[1]
+
+        def spy(latent, cmd, h=h, orig=orig):
+            seen[h] = np.array(latent)
+            return orig(latent, cmd)
+
+        core.observation = spy
         core.step(PolicyInputs(0.06, None, 0, joints, CommandState(GOAL), occupancy=Stamped(cells, 0.06)))
     n = feature_dim() // 5
     assert (seen[0.0][:n] >= seen[0.025][:n] - 1e-6).all() and (seen[0.0][:n] > seen[0.025][:n] + 0.01).any()
