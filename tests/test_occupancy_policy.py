@@ -230,3 +230,29 @@ def test_the_policy_file_decides_its_cells_size():
     assert (seen[0.0][:n] >= seen[0.025][:n] - 1e-6).all() and (seen[0.0][:n] > seen[0.025][:n] + 0.01).any()
     with pytest.raises(ValueError, match="half a voxel"):
         PolicyConfig(latent_dim=feature_dim(), occupancy_input=True, occupancy_cube_half_m=0.05)
+
+
+def test_the_policy_file_decides_which_cells_count_as_occupied():
+    """``PolicyConfig.occupancy_threshold``: cells of p = 0.7 count at 0.5, not at 0.9 (then as an empty grid)."""
+    p = np.zeros(INDY7.workspace.dims)
+    p[4:7, 8:12, 1:6] = 0.7
+    joints = tuple(Stamped(HOME, 0.02 * k) for k in (3, 2, 1))
+    seen = {}
+    for thr, cells in ((0.5, p), (0.9, p), (0.9, np.zeros_like(p))):
+        torch.manual_seed(0)
+        actor = Actor(PolicyConfig(latent_dim=feature_dim(), hidden=(8,), occupancy_input=True,
+                                   occupancy_threshold=thr)).eval()
+        core = PolicyCore(actor, ArmKinematics().fk, DT, PolicyCoreConfig(previous_action="own"))
+        orig, this = core.observation, (thr, float(cells.max()))
+
+        def spy(latent, cmd, key=this, orig=orig):
+            seen[key] = np.array(latent)
+            return orig(latent, cmd)
+
+        core.observation = spy
+        core.step(PolicyInputs(0.06, None, 0, joints, CommandState(GOAL),
+                               occupancy=Stamped(grid.occupancy_bytes(cells), 0.06)))
+    np.testing.assert_array_equal(seen[(0.9, 0.7)], seen[(0.9, 0.0)])
+    assert not np.allclose(seen[(0.5, 0.7)], seen[(0.9, 0.7)])
+    with pytest.raises(ValueError, match="occupancy_threshold"):
+        PolicyConfig(occupancy_threshold=1.0)

@@ -107,7 +107,8 @@ class BatchedOurs:
             v = torch.ones(sim.num_envs, 2, device=sim.device)  # RL only: the policy always passes through
         if self.on_occupancy:  # this tick's decoded occupancy (the last frame's view) and this tick's q
             latent, self.prev_occ_clearance = privileged_features(
-                sim, st, self.prev_occ_clearance, st.t == 0, occupied=self.prev_occ >= 0.5,
+                sim, st, self.prev_occ_clearance, st.t == 0,
+                occupied=self.prev_occ >= self.actor.cfg.occupancy_threshold,
                 cube_half_m=self.actor.cfg.occupancy_cube_half_m)
         if self.privileged or self.oracle_switch_m > 0:
             feats, self.prev_clearance = privileged_features(sim, st, self.prev_clearance)

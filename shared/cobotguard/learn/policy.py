@@ -65,6 +65,10 @@ class PolicyConfig:
     ``perception/occupancy``, not ``perception/latent``"""
     occupancy_cube_half_m: float = OCCUPANCY_CUBE_HALF_M
     """an occupancy policy's occupied cell as a cube of this half side (``learn.clearance.occupancy_sdf``)"""
+    occupancy_threshold: float = 0.5
+    """an occupancy policy's cell counts as occupied where the decoded probability is at least this (0.5: the
+    bus grids' own reading, ``perception.grid``); the perception model dilates obstacles by about a cell on MuJoCo
+    frames (docs/policy.md, "The twenty-first session"), which a higher threshold undoes"""
 
     def __post_init__(self) -> None:
         if self.latent_dim < 0 or not self.hidden or min(self.hidden) < 1:
@@ -77,6 +81,8 @@ class PolicyConfig:
             raise ValueError("a clearance front reads a latent: latent_dim must be > 0")
         if not 0.0 <= self.occupancy_cube_half_m <= 0.025:
             raise ValueError(f"occupancy_cube_half_m in [0, 0.025] (half a voxel), got {self.occupancy_cube_half_m}")
+        if not 0.0 < self.occupancy_threshold < 1.0:
+            raise ValueError(f"occupancy_threshold in (0, 1), got {self.occupancy_threshold}")
         if self.occupancy_input and self.clearance_input:
             raise ValueError("occupancy_input and clearance_input exclude each other (one input in the latent's slot)")
 

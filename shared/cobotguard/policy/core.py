@@ -58,7 +58,7 @@ from cobotguard.learn.policy import (
     policy_observation,
     previous_action_for,
 )
-from cobotguard.perception.grid import OCCUPIED_THRESHOLD
+from cobotguard.perception.grid import occupancy_probability
 
 Event = tuple[str, str, str]  # (level, kind, message), as the control pipeline's
 
@@ -242,11 +242,12 @@ class PolicyCore:
         return inp.occupancy if self.features is not None else inp.latent
 
     def _occupancy_features(self, cells: np.ndarray, command: CommandState) -> np.ndarray:
-        """The occupancy policy's latent slot: :class:`OccupancyFeatures` of the grid's bytes at the newest
+        """The occupancy policy's latent slot: :class:`OccupancyFeatures` of the grid's cells whose probability is at
+        least the file's ``occupancy_threshold``, at the newest
         joints and the accepted tool box; the clearance's change starts again after a pause or a restart."""
         assert self.features is not None
         t = torch.as_tensor
-        occ = t(np.asarray(cells) >= OCCUPIED_THRESHOLD, device=self.device)[None]
+        occ = t(occupancy_probability(cells) >= self.actor.cfg.occupancy_threshold, device=self.device)[None]
         kw = dict(device=self.device, dtype=torch.float32)
         feats = self.features(occ, t(self._hist[0], **kw)[None], t(command.tool.size, **kw)[None],
                               t(command.tool.offset, **kw)[None],

@@ -77,6 +77,8 @@ class DistillConfig:
     occupancy_cube_half_m: float = OCCUPANCY_CUBE_HALF_M
     """an occupancy student's occupied cell as a cube of this half side [m] (``learn.clearance.occupancy_sdf``;
     recorded in its ``PolicyConfig``)"""
+    occupancy_threshold: float = 0.5
+    """an occupancy student's occupied cells: decoded probability at least this (``PolicyConfig``)"""
     previous_action: str = "measured"
     """the student's previous-action input (``task.PolicyTask``): measured, the last joint step, as the policy
     service feeds it; own, the executed action (the shipped student, policy-dagger-it188, trained on it)"""
@@ -156,7 +158,7 @@ def clearance_student(teacher: Actor, perception) -> Actor:
     return student
 
 
-def occupancy_student(teacher: Actor, cube_half_m: float = OCCUPANCY_CUBE_HALF_M) -> Actor:
+def occupancy_student(teacher: Actor, cube_half_m: float = OCCUPANCY_CUBE_HALF_M, threshold: float = 0.5) -> Actor:
     """A deployable actor that is the privileged ``teacher`` on the clearance features of the perception model's
     decoded occupancy (``PolicyConfig.occupancy_input``: the batched evaluator and the policy service compute
     them, ``cobotguard.learn.clearance.OccupancyFeatures``): the teacher's normalizer, MLP and log std as they
@@ -166,7 +168,8 @@ def occupancy_student(teacher: Actor, cube_half_m: float = OCCUPANCY_CUBE_HALF_M
     tcfg = teacher.cfg
     if tcfg.latent_dim != feature_dim() or tcfg.clearance_input:
         raise ValueError(f"the teacher reads {tcfg.latent_dim} values; the occupancy features are {feature_dim()}")
-    student = Actor(PolicyConfig(**{**tcfg.to_dict(), "occupancy_input": True, "occupancy_cube_half_m": cube_half_m}))
+    student = Actor(PolicyConfig(**{**tcfg.to_dict(), "occupancy_input": True, "occupancy_cube_half_m": cube_half_m,
+                                 "occupancy_threshold": threshold}))
     student.load_state_dict(teacher.state_dict())
     return student.to(next(teacher.parameters()).device)
 
@@ -198,7 +201,7 @@ class Distiller:
             if perception.cfg.representation != "collidable":
                 raise ValueError(f"{cfg.perception}: a {perception.cfg.representation!r} model; the occupancy "
                                  "features need the decoded collidable occupancy")
-            self.student = occupancy_student(self.teacher, cfg.occupancy_cube_half_m)
+            self.student = occupancy_student(self.teacher, cfg.occupancy_cube_half_m, cfg.occupancy_threshold)
             self.policy_cfg = self.student.cfg
         else:
             self.policy_cfg = PolicyConfig(latent_dim=perception.cfg.latent_dim, hidden=tuple(cfg.hidden),

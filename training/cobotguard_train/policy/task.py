@@ -155,7 +155,8 @@ class PolicyTask:
                                                                 self._fresh)
             if self.policy_cfg.occupancy_input:  # the features of this tick's decoded occupancy, as deployed
                 latent, self.prev_occ_clearance = privileged_features(
-                    self.sim, st, self.prev_occ_clearance, self._fresh, occupied=self.prev_occ >= 0.5,
+                    self.sim, st, self.prev_occ_clearance, self._fresh,
+                    occupied=self.prev_occ >= self.policy_cfg.occupancy_threshold,
                     cube_half_m=self.policy_cfg.occupancy_cube_half_m)
         else:
             latent = st.q.new_zeros(self.E, 0)
