@@ -110,7 +110,7 @@ class BatchedOurs:
                 sim, st, self.prev_occ_clearance, st.t == 0,
                 occupied=self.prev_occ >= self.actor.cfg.occupancy_threshold,
                 cube_half_m=self.actor.cfg.occupancy_cube_half_m)
-        if self.privileged or self.oracle_switch_m > 0:
+        if (self.privileged and not self.on_occupancy) or self.oracle_switch_m > 0:
             feats, self.prev_clearance = privileged_features(sim, st, self.prev_clearance)
             if self.privileged and not self.on_occupancy:
                 latent = feats if self.feature_view is None else self.feature_view(feats, int(st.clock), st.t == 0)

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-import numpy as np
 import torch
 
 from cobotguard.learn.kinematics import TorchKinematics, tool_box_pose, tool_corners
@@ -77,11 +76,13 @@ def clearance_and_grad(sdf: Callable[[torch.Tensor], torch.Tensor], points: torc
 
 
 def features(kin: TorchKinematics, sdf: Callable[[torch.Tensor], torch.Tensor], q: torch.Tensor,
-             corners: torch.Tensor, prev_clearance: torch.Tensor | None, fresh: torch.Tensor | None = None):
+             corners: torch.Tensor, prev_clearance: torch.Tensor | None, fresh: torch.Tensor | None = None,
+             T_links: torch.Tensor | None = None):
     """The features (module docstring) of joints q (E, 6) and tool-box corners (E, 8, 3) [base] in the world of
     ``sdf``; each clearance's change since ``prev_clearance`` (zero when None, and for the envs where ``fresh``
-    (E,) bool). Returns (features (E, feature_dim), clearance (E, links + 8) for the next tick)."""
-    centres, radii = kin.spheres(kin.link_transforms(q))
+    (E,) bool). ``T_links``: ``kin.link_transforms(q)`` if the caller has it. Returns (features (E, feature_dim),
+    clearance (E, links + 8) for the next tick)."""
+    centres, radii = kin.spheres(kin.link_transforms(q) if T_links is None else T_links)
     d, g = clearance_and_grad(sdf, centres, radii)  # (E, S), (E, S, 3)
     links = kin.sphere_link.unique()
     member = kin.sphere_link[None, :] == links[:, None]  # (L, S)
@@ -98,18 +99,27 @@ def features(kin: TorchKinematics, sdf: Callable[[torch.Tensor], torch.Tensor], 
     return torch.cat([clearance, grads, change], 1), clearance
 
 
-def self_cells(kin: TorchKinematics, q: torch.Tensor, tool_size: torch.Tensor, tool_offset: torch.Tensor,
-               centres: torch.Tensor) -> torch.Tensor:
-    """(E, N) bool: the cell centres (N, 3) inside one of the robot's collision spheres at q (E, 6), or inside
-    its tool box (full size, offset (E, 3) in the TCP frame): the robot's own cells, which an occupancy grid's
-    clearance leaves out."""
-    T = kin.link_transforms(q)
-    c, r = kin.spheres(T)
+def robot_and_tool_cells(kin: TorchKinematics, T_links: torch.Tensor, tool_size: torch.Tensor,
+                         tool_offset: torch.Tensor, centres: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(E, N) bool each: the cell centres (N, 3) inside one of the robot's collision spheres at the link
+    transforms ``T_links`` (``kin.link_transforms``), and inside its tool box (full size, offset (E, 3) in the
+    TCP frame)."""
+    c, r = kin.spheres(T_links)
     pts = centres[None]
     inside = ((pts[:, :, None] - c[:, None]).norm(dim=-1) < r).any(-1)  # (E, N, S) -> (E, N)
-    centre, R = tool_box_pose(T[:, -1], tool_offset)
+    centre, R = tool_box_pose(T_links[:, -1], tool_offset)
     local = (pts - centre[:, None]) @ R  # into the tool frame
-    return inside | (local.abs() <= tool_size[:, None] / 2).all(-1)
+    return inside, (local.abs() <= tool_size[:, None] / 2).all(-1)
+
+
+def self_cells(kin: TorchKinematics, q: torch.Tensor, tool_size: torch.Tensor, tool_offset: torch.Tensor,
+               centres: torch.Tensor, T_links: torch.Tensor | None = None) -> torch.Tensor:
+    """(E, N) bool: the cell centres (N, 3) inside one of the robot's collision spheres at q (E, 6), or inside
+    its tool box (:func:`robot_and_tool_cells`): the robot's own cells, which an occupancy grid's clearance leaves
+    out. ``T_links``: ``kin.link_transforms(q)`` if the caller has it."""
+    robot, tool = robot_and_tool_cells(kin, kin.link_transforms(q) if T_links is None else T_links, tool_size,
+                                       tool_offset, centres)
+    return robot | tool
 
 
 def occupancy_sdf(occupied: torch.Tensor, centres: torch.Tensor, points: torch.Tensor,
@@ -161,15 +171,9 @@ class OccupancyFeatures:
         """occupied (E, X, Y, Z) bool, q (E, 6), tool size and offset (E, 3) [TCP frame] -> (E, dim)."""
         if tuple(occupied.shape[1:]) != tuple(self.dims):
             raise ValueError(f"an occupancy grid of {tuple(occupied.shape[1:])} cells; the workspace is {self.dims}")
-        seen = occupied & ~self_cells(self.kin, q, tool_size, tool_offset, self.centres).view_as(occupied)
-        T_tcp = self.kin.link_transforms(q)[:, -1]
+        T = self.kin.link_transforms(q)
+        own = self_cells(self.kin, q, tool_size, tool_offset, self.centres, T_links=T)
+        seen = occupied & ~own.view_as(occupied)
         feats, self.prev = features(self.kin, lambda p: occupancy_sdf(seen, self.centres, p, self.cube_half_m), q,
-                                    tool_corners(T_tcp, tool_size, tool_offset), self.prev, fresh)
+                                    tool_corners(T[:, -1], tool_size, tool_offset), self.prev, fresh, T_links=T)
         return feats
-
-
-def occupied_from_bytes(cells: np.ndarray) -> torch.Tensor:
-    """A ``perception/occupancy`` grid's bytes (X, Y, Z) -> (1, X, Y, Z) bool (byte >= 128: p >= 0.5)."""
-    from cobotguard.perception.grid import occupied
-
-    return torch.as_tensor(occupied(cells))[None]

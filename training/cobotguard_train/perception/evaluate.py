@@ -26,6 +26,7 @@ import json
 
 import numpy as np
 import torch
+from cobotguard.learn.clearance import robot_and_tool_cells
 from cobotguard.learn.perception import JOINT_HISTORY, load_model, proprio_vector
 
 from ..sim.clearance import feature_scale, privileged_features, split_clearance
@@ -76,15 +77,10 @@ def future_within(c: np.ndarray, horizon: int) -> np.ndarray:
 
 
 def _robot_cells(sim: BatchedSim, state) -> tuple[torch.Tensor, torch.Tensor]:
-    """(E, X, Y, Z) bool each: cell centres inside a collision sphere of the robot, and inside the tool box."""
-    T = sim.kin.link_transforms(state.q)
-    c, r = sim.kin.spheres(T)
-    pts = sim.centres.reshape(1, -1, 3)  # (1, N, 3)
-    inside = ((pts[:, :, None] - c[:, None]).norm(dim=-1) < r).any(-1)  # (E, N)
-    T_tcp = T[:, -1]
-    local = (pts - T_tcp[:, None, :3, 3] - (T_tcp[:, :3, :3] @ state.tool_offset.unsqueeze(-1)).squeeze(-1)[:, None])
-    local = local @ T_tcp[:, :3, :3]  # into the tool frame
-    in_tool = (local.abs() <= state.tool_size[:, None] / 2).all(-1)
+    """(E, X, Y, Z) bool each: cell centres inside a collision sphere of the robot, and inside the tool box
+    (``cobotguard.learn.clearance.robot_and_tool_cells``)."""
+    inside, in_tool = robot_and_tool_cells(sim.kin, sim.kin.link_transforms(state.q), state.tool_size,
+                                           state.tool_offset, sim.centres)
     return inside.reshape(-1, *sim.dims), in_tool.reshape(-1, *sim.dims)
 
 
@@ -119,9 +115,9 @@ def evaluate(model_path: str, envs: int = 64, steps: int = 500, seed: int = 123,
     tool_fp = torch.zeros(envs, dtype=torch.long, device=device)
     head = model.clearance_head is not None
     prev_clear = None
-    clear_err = np.zeros((2, 2))  # links, corners: (sum of |error| [m], count) over those within 0.2 m
-    # the same features computed from an occupancy grid (sim.clearance.occupancy_sdf): the model's decoded
-    # occupancy ("decoded") and the ground-truth grid ("grid", the grid's own resolution limit); per source and
+    # the clearance head's features ("head") and the same features computed from an occupancy grid
+    # (sim.clearance.occupancy_sdf): the model's decoded occupancy ("decoded") and the ground-truth grid ("grid",
+    # the grid's own resolution limit); per source and
     # links / corners: (sum |error|, count) within 0.2 m, and (false safe, count) where the truth is under 0.05 m
     # and the estimate over 0.1 m; (false alarm, count) where the truth is over 0.15 m and the estimate under
     # 0.05 m; the sum of signed errors within 0.2 m
@@ -133,9 +129,10 @@ def evaluate(model_path: str, envs: int = 64, steps: int = 500, seed: int = 123,
                               state.tool_size, state.tool_offset)
         latent, logits, critic = model(state.voxels.float(), prev, prop)
         prev = torch.sigmoid(logits)
-        _, prev_clear = privileged_features(sim, state, prev_clear)
-        n = prev_clear.shape[1]
         estimates = {}
+        if head or occupancy_clearance:
+            _, prev_clear = privileged_features(sim, state, prev_clear)
+            n = prev_clear.shape[1]
         if head:
             estimates["head"] = model.clearance(latent, prop)[:, :n] * feature_scale(n, device)[:n]
         if occupancy_clearance:
@@ -149,8 +146,6 @@ def evaluate(model_path: str, envs: int = 64, steps: int = 500, seed: int = 123,
                        int(close.sum()), int((far & (p_c < 0.05)).sum()), int(far.sum()),
                        float((p_c - t_c)[m].sum()))
                 occ_err[key][i] += err
-                if key == "head":
-                    clear_err[i] += err[:2]
         pred, lab, occl = logits > 0, state.occupancy, state.occluded
         for key, m in (("", None), ("_v", ~occl), ("_o", occl)):
             p, lb = (pred, lab) if m is None else (pred & m, lab & m)
@@ -212,8 +207,8 @@ def evaluate(model_path: str, envs: int = 64, steps: int = 500, seed: int = 123,
             {"tercile": name, "volume_l": [round(float(vol[m].min() * 1e3), 2), round(float(vol[m].max() * 1e3), 2)]
              if m.any() else None, "cells": n, "fraction": round(float(tf[m].sum() / n), 4) if n else None})
     if head:
-        out["clearance_mae_within_0.2m"] = {k: round(float(e / n), 4) if n else None
-                                            for k, (e, n) in zip(("links", "tool_corners"), clear_err)}
+        out["clearance_mae_within_0.2m"] = {k: round(float(e[0] / e[1]), 4) if e[1] else None
+                                            for k, e in zip(("links", "tool_corners"), occ_err["head"])}
     rows = {k: v for k, v in occ_err.items() if v[:, 1].sum() or v[:, 3].sum()}
     if occupancy_clearance or head:
         out["clearance_sources"] = {

@@ -52,15 +52,17 @@ def privileged_features(sim: BatchedSim, st: State, prev_clearance: torch.Tensor
     model's decoded occupancy: the occupied cells less the robot's own, ``occupancy_sdf``), as the policy service
     computes them (``cobotguard.learn.clearance.OccupancyFeatures``), its cells cubes of half side ``cube_half_m``."""
     kin = sim.kin
+    T = kin.link_transforms(st.q)
     if occupied is None:
         def sdf(p):
             return scene_sdf(st.scene, p)
     else:
-        seen = occupied & ~self_cells(kin, st.q, st.tool_size, st.tool_offset, sim.centres).view_as(occupied)
+        own = self_cells(kin, st.q, st.tool_size, st.tool_offset, sim.centres, T_links=T)
+        seen = occupied & ~own.view_as(occupied)
 
         def sdf(p):
             return occupancy_sdf(seen, sim.centres, p, cube_half_m)
-    return features(kin, sdf, st.q, st.tool_corners, prev_clearance, fresh)
+    return features(kin, sdf, st.q, st.tool_corners, prev_clearance, fresh, T_links=T)
 
 
 def oracle_critic(clearance: torch.Tensor, margin_m: float) -> torch.Tensor:

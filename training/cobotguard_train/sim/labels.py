@@ -8,7 +8,8 @@ construction, and cells the camera cannot see are labelled all the same. Shapes:
 from __future__ import annotations
 
 import torch
-from cobotguard.robot.table import Camera
+from cobotguard.learn.clearance import voxel_centres as workspace_centres
+from cobotguard.robot.table import Camera, Workspace
 
 from .camera import project
 from .config import TaskConfig
@@ -21,11 +22,10 @@ OCCUPANCY_TOL_M = 1e-4
 
 
 def voxel_centres(cfg: TaskConfig, device="cpu") -> torch.Tensor:
-    """Centres of the workspace grid (X * Y * Z, 3) [m] in base, x-major (index (i * Y + j) * Z + k)."""
-    X, Y, Z = cfg.grid_dims
-    axes = [lo + (torch.arange(n, device=device, dtype=torch.float32) + 0.5) * cfg.voxel_m
-            for lo, n in zip(cfg.workspace_lower_m, (X, Y, Z))]
-    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    """Centres of the task's workspace grid (X * Y * Z, 3) [m] in base, x-major (index (i * Y + j) * Z + k):
+    ``cobotguard.learn.clearance.voxel_centres``, the deployed layout."""
+    ws = Workspace(tuple(cfg.workspace_lower_m), tuple(cfg.workspace_upper_m), cfg.voxel_m)
+    return workspace_centres(ws, device)
 
 
 def esdf_grid(scene: Scene, centres: torch.Tensor, dims: tuple[int, int, int]) -> torch.Tensor:
