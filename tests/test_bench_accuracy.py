@@ -85,3 +85,26 @@ def test_perception_sim2sim_labels_and_scores_by_hand():
     above = coll[:, :, 1:]
     assert above.sum() == 2 * 2 * 3 and above[6:8, 9:11, :3].all()  # the box's cells above the table layer
     assert inside.any() and not (inside & coll.reshape(-1)).any() and near.sum() <= coll.sum()
+
+
+def test_perception_dilation_rays_thresholds_and_a_small_run():
+    """bench/perception_dilation.py: its strided pixels are CameraFrame.strided's for an odd stride, the training
+    camera's nearest for 1.5; on five scenes the three inputs agree (voxel IoU >= 0.85, the camera parity) and a
+    higher threshold never decodes more cells."""
+    import importlib.util
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    spec = importlib.util.spec_from_file_location("dilation", "bench/perception_dilation.py")
+    m = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(m)
+    assert list(m.nearest_pixels(12, 3)) == list(range(1, 12, 3))  # strided(3): off 1, every 3rd
+    p = m.nearest_pixels(240, 1.5)
+    assert len(p) == 160 and p[0] == 0 and p[-1] == 239 and (np.diff(p) >= 1).all()
+    out = m.run(SimpleNamespace(model="models/perception.pt", scenes=5, seed=0, ticks=2))
+    assert out["calibrated_thresholds"]["near"] > out["calibrated_thresholds"]["far"] > 0.5
+    for k in m.INPUTS:
+        assert out["inputs"][k]["iou_vs_training"] >= 0.85
+        d = [out["decoded"]["all"][k][t]["decoded"] for t in ("0.5", "0.8", "0.9")]
+        assert d[0] >= d[1] >= d[2]

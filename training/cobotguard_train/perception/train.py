@@ -380,8 +380,9 @@ def train(cfg: PerceptionTrainConfig, progress: bool = True) -> dict:
             "camera_stride": trainer.sim.cfg.camera.stride, "camera_period_steps": cfg.camera_period,
             "camera_latency_steps": cfg.camera_latency,
             "gamma": cfg.gamma, "lam": cfg.lam, "num_envs": cfg.num_envs, "unroll": cfg.unroll, "lr": cfg.lr,
-            "epochs": cfg.epochs, "minibatches": cfg.minibatches, "near_weight": cfg.near_weight,
-            "clearance_weight": cfg.clearance_weight, "representation": trainer.model.cfg.representation,
+            "epochs": cfg.epochs, "minibatches": cfg.minibatches, "occ_pos_weight": cfg.occ_pos_weight,
+            "near_weight": cfg.near_weight, "near_m": cfg.near_m, "clearance_weight": cfg.clearance_weight,
+            "representation": trainer.model.cfg.representation,
             "init_from": str(cfg.init_from) if cfg.init_from else None,
             "device": str(trainer.device)}
     save_model(cfg.out_dir / "perception.pt", trainer.model, info)
