@@ -67,8 +67,9 @@ class PolicyConfig:
     """an occupancy policy's occupied cell as a cube of this half side (``learn.clearance.occupancy_sdf``)"""
     occupancy_threshold: float = 0.5
     """an occupancy policy's cell counts as occupied where the decoded probability is at least this (0.5: the
-    bus grids' own reading, ``perception.grid``); the perception model dilates obstacles by about a cell on MuJoCo
-    frames (docs/policy.md, "The twenty-first session"), which a higher threshold undoes"""
+    bus grids' own reading, ``perception.grid``); the perception model's weighted loss dilates obstacles by about
+    a cell on both sims' frames (docs/perception.md, ``bench/perception_dilation.py``), which a higher threshold
+    undoes"""
 
     def __post_init__(self) -> None:
         if self.latent_dim < 0 or not self.hidden or min(self.hidden) < 1:
