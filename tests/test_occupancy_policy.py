@@ -256,3 +256,54 @@ def test_the_policy_file_decides_which_cells_count_as_occupied():
     assert not np.allclose(seen[(0.5, 0.7)], seen[(0.9, 0.7)])
     with pytest.raises(ValueError, match="occupancy_threshold"):
         PolicyConfig(occupancy_threshold=1.0)
+
+
+def test_the_clearance_window_reads_an_obstacles_speed_from_frames_every_third_tick():
+    """``ClearanceWindow``: 1 tick is the one-tick change; over a camera's period (3) a clearance that moves only
+    when a frame lands (0.03 m every 3rd tick: 0.01 m a tick) reads 0.01 m a tick at every tick once the window
+    is full, where the one-tick change reads 0, 0, 0.03; an env's fresh start drops its history, the others keep
+    theirs; a window under one whole tick is refused."""
+    from cobotguard.learn.clearance import ClearanceWindow
+
+    one, three = ClearanceWindow(1), ClearanceWindow(3)
+    got1, got3 = [], []
+    for t in range(10):
+        c = torch.tensor([[0.5 - 0.03 * (t // 3)], [0.2]])  # env 0 sees frames every 3 ticks, env 1 stands
+        got1.append(one.change(c)[:, 0].tolist())
+        got3.append(three.change(c)[:, 0].tolist())
+    np.testing.assert_allclose([g[0] for g in got1], [0, 0, 0, -0.03, 0, 0, -0.03, 0, 0, -0.03], atol=1e-7)
+    np.testing.assert_allclose([g[0] for g in got3[3:]], [-0.01] * 7, atol=1e-7)
+    assert got3[0] == [0.0, 0.0] and all(g[1] == 0.0 for g in got3)
+    np.testing.assert_allclose(got3[1][0], 0.0, atol=1e-7)  # ticks 0-1 hold one frame: no change yet
+    c = torch.tensor([[0.1], [0.3]])
+    out = three.change(c, fresh=torch.tensor([True, False]))
+    assert out[0, 0] == 0.0 and abs(float(out[1, 0]) - 0.1 / 3) < 1e-6  # env 1: (0.3 - 0.2) / 3
+    out = three.change(torch.tensor([[0.16], [0.3]]))
+    assert abs(float(out[0, 0]) - 0.06) < 1e-6  # one tick of history since its start: 0.06 / 1
+    with pytest.raises(ValueError, match="whole ticks"):
+        ClearanceWindow(0)
+    with pytest.raises(ValueError, match="occupancy_change_ticks"):
+        PolicyConfig(occupancy_change_ticks=2.5)
+
+
+def test_the_policy_file_decides_the_change_window_and_the_evaluator_and_core_agree(rollout):
+    """``PolicyConfig.occupancy_change_ticks`` reaches the policy core's features, and the training side's
+    features with a window (``privileged_features(window=)``) are the core's ``OccupancyFeatures`` of the same
+    grids, tick for tick, change included."""
+    from cobotguard.learn.clearance import ClearanceWindow
+
+    actor = Actor(PolicyConfig(latent_dim=feature_dim(), hidden=(8,), occupancy_input=True,
+                               occupancy_change_ticks=3)).eval()
+    core = PolicyCore(actor, ArmKinematics().fk, DT, PolicyCoreConfig(previous_action="own"))
+    assert core.features.window.ticks == 3
+    sim, states = rollout
+    kin = TorchKinematics()
+    window, ours = ClearanceWindow(3), OccupancyFeatures(kin, change_ticks=3)
+    n = feature_dim() // 5
+    for k, st in enumerate(states[:5]):
+        fresh = torch.full((st.q.shape[0],), k == 0)
+        a, _ = privileged_features(sim, st, None, fresh, occupied=st.occupancy, window=window)
+        b = ours(st.occupancy, st.q, st.tool_size, st.tool_offset, fresh=fresh)
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
+        if k >= 2:
+            assert a[:, -n:].abs().max() > 0  # the arm moves: the change is read

@@ -31,7 +31,7 @@ from cobotguard.learn.device import select_device
 from cobotguard.learn.policy import actor_units, check_previous_action, previous_action_for
 from tqdm import tqdm
 
-from .sim.clearance import oracle_critic, teacher_feature_view
+from .sim.clearance import ClearanceWindow, oracle_critic, teacher_feature_view
 from .sim.config import TASKS
 from .sim.env import BatchedSim
 from .sim.nominal import BatchedNominal, nominal_action
@@ -86,7 +86,7 @@ class BatchedOurs:
         self.on_occupancy = bool(on_occupancy) or bool(actor.cfg.occupancy_input)
         if self.on_occupancy and perception is None:
             raise ValueError("on_occupancy: a perception model of the collidable world")
-        self.prev_occ_clearance = None
+        self.occ_window = ClearanceWindow(actor.cfg.occupancy_change_ticks)  # the occupancy features' change
         self.prev_u = torch.zeros(E, DOF, device=sim.device)
         self.policy_ticks = torch.zeros((), device=sim.device)
         self.ticks = 0
@@ -106,8 +106,8 @@ class BatchedOurs:
         else:
             v = torch.ones(sim.num_envs, 2, device=sim.device)  # RL only: the policy always passes through
         if self.on_occupancy:  # this tick's decoded occupancy (the last frame's view) and this tick's q
-            latent, self.prev_occ_clearance = privileged_features(
-                sim, st, self.prev_occ_clearance, st.t == 0,
+            latent, _ = privileged_features(
+                sim, st, None, st.t == 0, window=self.occ_window,
                 occupied=self.prev_occ >= self.actor.cfg.occupancy_threshold,
                 cube_half_m=self.actor.cfg.occupancy_cube_half_m)
         if (self.privileged and not self.on_occupancy) or self.oracle_switch_m > 0:

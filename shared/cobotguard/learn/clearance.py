@@ -75,12 +75,51 @@ def clearance_and_grad(sdf: Callable[[torch.Tensor], torch.Tensor], points: torc
     return (d0 - radius).clamp(*CLEARANCE_CLIP_M), grad
 
 
+class ClearanceWindow:
+    """The change feature over a window: each clearance's change per tick over the last ``ticks`` ticks,
+    (c_t - c_{t-k}) / k, k = ``ticks`` or the ticks since the env's episode started if fewer (zero on its first
+    tick). ``ticks`` 1 is the one-tick change of :func:`features`.
+
+    For features of a camera-bound world. An occupancy grid moves an obstacle only when a depth frame arrives (every
+    3 ticks in the training sim, 3.33 at 15 Hz), so its one-tick change is zero between frames and three ticks'
+    worth on the tick a frame lands. A window of the camera's period sees one frame in it, and so reads an
+    obstacle's speed at every tick. The robot's own motion is read every tick either way."""
+
+    def __init__(self, ticks: int = 1):
+        if int(ticks) != ticks or ticks < 1:
+            raise ValueError(f"a clearance window of >= 1 whole ticks, got {ticks!r}")
+        self.ticks = int(ticks)
+        self.reset()
+
+    def reset(self) -> None:
+        self._hist: torch.Tensor | None = None  # (ticks, E, C) the last clearances, newest last
+        self._age: torch.Tensor | None = None  # (E,) ticks of history held, at most ``ticks``
+
+    def change(self, clearance: torch.Tensor, fresh: torch.Tensor | None = None) -> torch.Tensor:
+        """This tick's clearances (E, C) -> their change per tick over the window (E, C); ``fresh`` (E,) bool:
+        the envs whose episode starts at this tick (their history is dropped)."""
+        E = clearance.shape[0]
+        if self._hist is None or self._hist.shape[1:] != clearance.shape:
+            self._hist = clearance.detach().unsqueeze(0).repeat(self.ticks, 1, 1)
+            self._age = torch.zeros(E, dtype=torch.long, device=clearance.device)
+        assert self._age is not None
+        if fresh is not None:
+            self._age = torch.where(fresh, torch.zeros_like(self._age), self._age)
+        k = self._age.clamp_min(1)
+        ref = self._hist[self.ticks - k, torch.arange(E, device=clearance.device)]
+        out = torch.where((self._age > 0)[:, None], (clearance - ref) / k[:, None], torch.zeros_like(clearance))
+        self._hist = torch.cat([self._hist[1:], clearance.detach()[None]])
+        self._age = (self._age + 1).clamp_max(self.ticks)
+        return out
+
+
 def features(kin: TorchKinematics, sdf: Callable[[torch.Tensor], torch.Tensor], q: torch.Tensor,
              corners: torch.Tensor, prev_clearance: torch.Tensor | None, fresh: torch.Tensor | None = None,
-             T_links: torch.Tensor | None = None):
+             T_links: torch.Tensor | None = None, window: ClearanceWindow | None = None):
     """The features (module docstring) of joints q (E, 6) and tool-box corners (E, 8, 3) [base] in the world of
     ``sdf``; each clearance's change since ``prev_clearance`` (zero when None, and for the envs where ``fresh``
-    (E,) bool). ``T_links``: ``kin.link_transforms(q)`` if the caller has it. Returns (features (E, feature_dim),
+    (E,) bool), or with ``window`` its change per tick over the window's ticks (``prev_clearance`` unused).
+    ``T_links``: ``kin.link_transforms(q)`` if the caller has it. Returns (features (E, feature_dim),
     clearance (E, links + 8) for the next tick)."""
     centres, radii = kin.spheres(kin.link_transforms(q) if T_links is None else T_links)
     d, g = clearance_and_grad(sdf, centres, radii)  # (E, S), (E, S, 3)
@@ -91,9 +130,12 @@ def features(kin: TorchKinematics, sdf: Callable[[torch.Tensor], torch.Tensor], 
     g_link = torch.gather(g, 1, arg[..., None].expand(-1, -1, 3))  # (E, L, 3)
     d_c, g_c = clearance_and_grad(sdf, corners, 0.0)
     clearance = torch.cat([d_link, d_c], 1)
-    change = clearance - prev_clearance if prev_clearance is not None else torch.zeros_like(clearance)
-    if fresh is not None:
-        change = torch.where(fresh[:, None], torch.zeros_like(change), change)
+    if window is not None:
+        change = window.change(clearance, fresh)
+    else:
+        change = clearance - prev_clearance if prev_clearance is not None else torch.zeros_like(clearance)
+        if fresh is not None:
+            change = torch.where(fresh[:, None], torch.zeros_like(change), change)
     E = clearance.shape[0]
     grads = torch.cat([g_link, g_c], 1).reshape(E, -1)
     return torch.cat([clearance, grads, change], 1), clearance
@@ -148,23 +190,24 @@ def occupancy_sdf(occupied: torch.Tensor, centres: torch.Tensor, points: torch.T
 
 class OccupancyFeatures:
     """:func:`features` of an occupancy grid, one per control tick, for E robots: the occupied cells less the
-    robot's own (:func:`self_cells`) through :func:`occupancy_sdf`. Keeps the last clearance for the change;
-    :meth:`reset` (or ``fresh``) starts it again (an episode's start, a restarted joint history)."""
+    robot's own (:func:`self_cells`) through :func:`occupancy_sdf`. Keeps the last clearances for the change
+    (a :class:`ClearanceWindow` of ``change_ticks``); :meth:`reset` (or ``fresh``) starts it again (an episode's
+    start, a restarted joint history)."""
 
     def __init__(self, kin: TorchKinematics | None = None, workspace: Workspace = INDY7.workspace,
-                 device="cpu", cube_half_m: float = OCCUPANCY_CUBE_HALF_M):
+                 device="cpu", cube_half_m: float = OCCUPANCY_CUBE_HALF_M, change_ticks: int = 1):
         self.kin = kin or TorchKinematics(device=device)
         self.dims = workspace.dims
         self.centres = voxel_centres(workspace, device)
         self.cube_half_m = cube_half_m
-        self.prev: torch.Tensor | None = None
+        self.window = ClearanceWindow(change_ticks)
 
     @property
     def dim(self) -> int:
         return feature_dim(self.kin)
 
     def reset(self) -> None:
-        self.prev = None
+        self.window.reset()
 
     def __call__(self, occupied: torch.Tensor, q: torch.Tensor, tool_size: torch.Tensor,
                  tool_offset: torch.Tensor, fresh: torch.Tensor | None = None) -> torch.Tensor:
@@ -174,6 +217,7 @@ class OccupancyFeatures:
         T = self.kin.link_transforms(q)
         own = self_cells(self.kin, q, tool_size, tool_offset, self.centres, T_links=T)
         seen = occupied & ~own.view_as(occupied)
-        feats, self.prev = features(self.kin, lambda p: occupancy_sdf(seen, self.centres, p, self.cube_half_m), q,
-                                    tool_corners(T[:, -1], tool_size, tool_offset), self.prev, fresh, T_links=T)
+        feats, _ = features(self.kin, lambda p: occupancy_sdf(seen, self.centres, p, self.cube_half_m), q,
+                            tool_corners(T[:, -1], tool_size, tool_offset), None, fresh, T_links=T,
+                            window=self.window)
         return feats

@@ -71,6 +71,11 @@ class PolicyConfig:
     a cell on both sims' frames (docs/perception.md, ``bench/perception_dilation.py``), which a higher threshold
     undoes"""
 
+    occupancy_change_ticks: int = 1
+    """an occupancy policy's change feature: each clearance's change per tick over this many ticks
+    (``learn.clearance.ClearanceWindow``). 1 is the one-tick change, which jumps on the tick a depth frame lands;
+    the camera's period (3) reads an obstacle's speed at every tick"""
+
     def __post_init__(self) -> None:
         if self.latent_dim < 0 or not self.hidden or min(self.hidden) < 1:
             raise ValueError("latent_dim >= 0 and hidden layers of >= 1 unit")
@@ -82,6 +87,8 @@ class PolicyConfig:
             raise ValueError("a clearance front reads a latent: latent_dim must be > 0")
         if not 0.0 <= self.occupancy_cube_half_m <= 0.025:
             raise ValueError(f"occupancy_cube_half_m in [0, 0.025] (half a voxel), got {self.occupancy_cube_half_m}")
+        if int(self.occupancy_change_ticks) != self.occupancy_change_ticks or self.occupancy_change_ticks < 1:
+            raise ValueError(f"occupancy_change_ticks >= 1 whole ticks, got {self.occupancy_change_ticks}")
         if not 0.0 < self.occupancy_threshold < 1.0:
             raise ValueError(f"occupancy_threshold in (0, 1), got {self.occupancy_threshold}")
         if self.occupancy_input and self.clearance_input:

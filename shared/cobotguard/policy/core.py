@@ -177,7 +177,8 @@ class PolicyCore:
         if actor.cfg.occupancy_input:
             from cobotguard.learn.clearance import OccupancyFeatures
 
-            self.features = OccupancyFeatures(device=self.device, cube_half_m=actor.cfg.occupancy_cube_half_m)
+            self.features = OccupancyFeatures(device=self.device, cube_half_m=actor.cfg.occupancy_cube_half_m,
+                                              change_ticks=actor.cfg.occupancy_change_ticks)
             if self.features.dim != self.latent_dim:
                 raise ValueError(f"an occupancy policy reads {self.latent_dim} features; the robot table gives "
                                  f"{self.features.dim}")

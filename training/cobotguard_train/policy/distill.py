@@ -79,6 +79,9 @@ class DistillConfig:
     recorded in its ``PolicyConfig``)"""
     occupancy_threshold: float = 0.5
     """an occupancy student's occupied cells: decoded probability at least this (``PolicyConfig``)"""
+    occupancy_change_ticks: int = 1
+    """an occupancy student's change feature over this many ticks (``PolicyConfig.occupancy_change_ticks``;
+    3: the training camera's period)"""
     previous_action: str = "measured"
     """the student's previous-action input (``task.PolicyTask``): measured, the last joint step, as the policy
     service feeds it; own, the executed action (the shipped student, policy-dagger-it188, trained on it)"""
@@ -158,7 +161,8 @@ def clearance_student(teacher: Actor, perception) -> Actor:
     return student
 
 
-def occupancy_student(teacher: Actor, cube_half_m: float = OCCUPANCY_CUBE_HALF_M, threshold: float = 0.5) -> Actor:
+def occupancy_student(teacher: Actor, cube_half_m: float = OCCUPANCY_CUBE_HALF_M, threshold: float = 0.5,
+                      change_ticks: int = 1) -> Actor:
     """A deployable actor that is the privileged ``teacher`` on the clearance features of the perception model's
     decoded occupancy (``PolicyConfig.occupancy_input``: the batched evaluator and the policy service compute
     them, ``cobotguard.learn.clearance.OccupancyFeatures``): the teacher's normalizer, MLP and log std as they
@@ -169,7 +173,7 @@ def occupancy_student(teacher: Actor, cube_half_m: float = OCCUPANCY_CUBE_HALF_M
     if tcfg.latent_dim != feature_dim() or tcfg.clearance_input:
         raise ValueError(f"the teacher reads {tcfg.latent_dim} values; the occupancy features are {feature_dim()}")
     student = Actor(PolicyConfig(**{**tcfg.to_dict(), "occupancy_input": True, "occupancy_cube_half_m": cube_half_m,
-                                 "occupancy_threshold": threshold}))
+                                 "occupancy_threshold": threshold, "occupancy_change_ticks": change_ticks}))
     student.load_state_dict(teacher.state_dict())
     return student.to(next(teacher.parameters()).device)
 
@@ -201,7 +205,8 @@ class Distiller:
             if perception.cfg.representation != "collidable":
                 raise ValueError(f"{cfg.perception}: a {perception.cfg.representation!r} model; the occupancy "
                                  "features need the decoded collidable occupancy")
-            self.student = occupancy_student(self.teacher, cfg.occupancy_cube_half_m, cfg.occupancy_threshold)
+            self.student = occupancy_student(self.teacher, cfg.occupancy_cube_half_m, cfg.occupancy_threshold,
+                                             cfg.occupancy_change_ticks)
             self.policy_cfg = self.student.cfg
         else:
             self.policy_cfg = PolicyConfig(latent_dim=perception.cfg.latent_dim, hidden=tuple(cfg.hidden),

@@ -49,6 +49,7 @@ from ..sim import costs as cost_fns
 from ..sim.clearance import (  # noqa: F401  (re-exported: the teacher's features are this task's)
     CLEARANCE_CLIP_M,
     N_CORNERS,
+    ClearanceWindow,
     privileged_feature_dim,
     privileged_features,
     split_clearance,
@@ -120,7 +121,8 @@ class PolicyTask:
         elif perception is None and policy_cfg.latent_dim != 0:
             raise ValueError("without a perception model the policy's latent_dim must be 0")
         self.prev_clearance: torch.Tensor | None = None
-        self.prev_occ_clearance: torch.Tensor | None = None  # an occupancy student's, for the change feature
+        # an occupancy student's clearances, for its change feature (PolicyConfig.occupancy_change_ticks)
+        self.occ_window = ClearanceWindow(policy_cfg.occupancy_change_ticks)
         # a privileged actor's view of its features (sim.clearance.CameraRateFeatures; None: exact every tick)
         self.feature_view = feature_view
         self._fresh: torch.Tensor | None = None
@@ -154,8 +156,8 @@ class PolicyTask:
             latent, self.prev_occ, self.v_perception = perceive(self.perception, st, self.prev_occ, self.scene_input,
                                                                 self._fresh)
             if self.policy_cfg.occupancy_input:  # the features of this tick's decoded occupancy, as deployed
-                latent, self.prev_occ_clearance = privileged_features(
-                    self.sim, st, self.prev_occ_clearance, self._fresh,
+                latent, _ = privileged_features(
+                    self.sim, st, None, self._fresh, window=self.occ_window,
                     occupied=self.prev_occ >= self.policy_cfg.occupancy_threshold,
                     cube_half_m=self.policy_cfg.occupancy_cube_half_m)
         else:

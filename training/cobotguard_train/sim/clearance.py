@@ -17,6 +17,7 @@ from cobotguard.learn.clearance import (  # noqa: F401  (re-exported: training's
     GRAD_STEP_M,
     N_CORNERS,
     OCCUPANCY_CUBE_HALF_M,
+    ClearanceWindow,
     feature_dim,
     features,
     occupancy_sdf,
@@ -41,7 +42,7 @@ def split_clearance(clearance: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor
 
 def privileged_features(sim: BatchedSim, st: State, prev_clearance: torch.Tensor | None,
                         fresh: torch.Tensor | None = None, occupied: torch.Tensor | None = None,
-                        cube_half_m: float = OCCUPANCY_CUBE_HALF_M):
+                        cube_half_m: float = OCCUPANCY_CUBE_HALF_M, window: ClearanceWindow | None = None):
     """The privileged teacher's view of the scene, from ground truth (``cobotguard.learn.clearance.features``):
     for each collision link the smallest sphere clearance (scene SDF minus radius) with the SDF gradient at that
     sphere, and for each tool-box corner its clearance and gradient; each clearance's change since
@@ -50,7 +51,8 @@ def privileged_features(sim: BatchedSim, st: State, prev_clearance: torch.Tensor
     (E, links + 8) for the next tick).
     ``occupied`` (E, X, Y, Z) bool: the same features of the world as that occupancy grid sees it (a perception
     model's decoded occupancy: the occupied cells less the robot's own, ``occupancy_sdf``), as the policy service
-    computes them (``cobotguard.learn.clearance.OccupancyFeatures``), its cells cubes of half side ``cube_half_m``."""
+    computes them (``cobotguard.learn.clearance.OccupancyFeatures``), its cells cubes of half side ``cube_half_m``.
+    ``window``: the change over a ``ClearanceWindow`` (which keeps the clearances; ``prev_clearance`` unused)."""
     kin = sim.kin
     T = kin.link_transforms(st.q)
     if occupied is None:
@@ -62,7 +64,7 @@ def privileged_features(sim: BatchedSim, st: State, prev_clearance: torch.Tensor
 
         def sdf(p):
             return occupancy_sdf(seen, sim.centres, p, cube_half_m)
-    return features(kin, sdf, st.q, st.tool_corners, prev_clearance, fresh, T_links=T)
+    return features(kin, sdf, st.q, st.tool_corners, prev_clearance, fresh, T_links=T, window=window)
 
 
 def oracle_critic(clearance: torch.Tensor, margin_m: float) -> torch.Tensor:
