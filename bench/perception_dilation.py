@@ -80,6 +80,8 @@ def training_voxels(stride: float, qs: np.ndarray, obstacles: list, noise: tuple
 
 
 def run(args) -> dict:
+    from cobotguard.learn.clearance import voxel_centres
+    from cobotguard.learn.kinematics import TorchKinematics
     from cobotguard.learn.perception import JOINT_HISTORY, load_model, proprio_vector
     from cobotguard.perception.reference import cell_centres
     from cobotguard.robot.kinematics import tcp_pose
@@ -90,7 +92,7 @@ def run(args) -> dict:
     from cobotguard_train.perception.representation import near_robot
     from cobotguard_train.perception.train import PerceptionTrainConfig
     from cobotguard_train.sim import camera_check as cc
-    from cobotguard_train.sim.env import BatchedSim
+    from cobotguard_train.sim.labels import occupancy as collidable
 
     model, train = load_model(args.model)  # the file's training settings
     model.eval()
@@ -104,10 +106,10 @@ def run(args) -> dict:
     dn = DepthNoise()
     noise = (dn.base_m, dn.quad_per_m, dn.dropout)
     ours = training_voxels(stride, qs, obstacles, noise)
-    kin_sim = BatchedSim(cc.CFG, 1, render=False)
+    kin, cell_t = TorchKinematics(), voxel_centres(INDY7.workspace)
     q_t = torch.tensor(qs, dtype=torch.float32)
-    near = near_robot(kin_sim.kin, q_t, kin_sim.centres, dims, near_m).numpy()
-    inside = near_robot(kin_sim.kin, q_t, kin_sim.centres, dims, 0.0).numpy()  # the robot's own cells
+    near = near_robot(kin, q_t, cell_t, dims, near_m).numpy()
+    inside = near_robot(kin, q_t, cell_t, dims, 0.0).numpy()  # the robot's own cells
     centres = cell_centres(INDY7.workspace).astype(np.float64)
     camera, world, rng = DepthCamera(noise=dn), SimWorld(), np.random.default_rng(args.seed)
     H, W = camera.camera.height_px, camera.camera.width_px
@@ -138,7 +140,7 @@ def run(args) -> dict:
         depth = camera.render(world, rng)
         grids = {"training": ours[e], "mujoco": cc.voxelize_np(depth_to_points(depth)),
                  "mujoco_strided": cc.voxelize_np(depth_to_points(np.where(mask, depth, 0.0)))}
-        label = (scene_sdf(centres, obstacles[e]) < 0.5 * INDY7.workspace.voxel_m + 1e-4).reshape(dims)
+        label = collidable(scene_sdf(centres, obstacles[e]), INDY7.workspace.voxel_m).reshape(dims)
         labels.append(int(label.sum()))
         cut = np.where(near[e], w_near / (1 + w_near), w_far / (1 + w_far))
         for k, g in grids.items():

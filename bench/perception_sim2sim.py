@@ -55,8 +55,9 @@ class Grid:
         """(collidable, near the robot (within 0.1 m of a sphere's surface) and collidable, inside the robot)
         as flat bool arrays over the grid."""
         from cobotguard.sim.esdf import scene_sdf
+        from cobotguard_train.sim.labels import occupancy as collidable
 
-        coll = scene_sdf(self.centres, obstacles) < 0.5 * self.voxel_m + 1e-4
+        coll = collidable(scene_sdf(self.centres, obstacles), self.voxel_m)
         d = np.linalg.norm(self.centres[:, None] - self.spheres(q)[None], axis=-1) - self.radii[None]
         return coll, coll & (d.min(1) < 0.1), (d.min(1) < 0) & ~coll
 

@@ -70,7 +70,6 @@ class PolicyConfig:
     bus grids' own reading, ``perception.grid``); the perception model's weighted loss dilates obstacles by about
     a cell on both sims' frames (docs/perception.md, ``bench/perception_dilation.py``), which a higher threshold
     undoes"""
-
     occupancy_change_ticks: int = 1
     """an occupancy policy's change feature: each clearance's change per tick over this many ticks
     (``learn.clearance.ClearanceWindow``). 1 is the one-tick change, which jumps on the tick a depth frame lands;

@@ -35,7 +35,8 @@ def esdf_grid(scene: Scene, centres: torch.Tensor, dims: tuple[int, int, int]) -
 
 
 def occupancy(esdf: torch.Tensor, voxel_m: float) -> torch.Tensor:
-    """ESDF (E, X, Y, Z) -> collidable occupancy (E, X, Y, Z) bool: ESDF below half a voxel."""
+    """ESDF (E, X, Y, Z) -> collidable occupancy (E, X, Y, Z) bool: ESDF below half a voxel. Elementwise, so any
+    shape, torch or numpy (the MuJoCo benches label their worlds with it)."""
     return esdf < 0.5 * voxel_m + OCCUPANCY_TOL_M
 
 
