@@ -82,6 +82,50 @@ def test_the_robots_own_cells_do_not_count(rollout):
     assert float(links.min()) < 0.05  # the rest of the grid full: everything is close
 
 
+def test_the_nearest_cell_sdf_is_the_dense_one_to_the_last_bit():
+    """The CPU's k-d tree path (``OccupancySDF`` "nearest") gives the dense path's values exactly: on empty, sparse,
+    full and walled grids, at probes inside cells, on their faces and far away, and where a probe has more
+    candidate cells than the tree is asked for (a wall, a full grid: the fall-back to all cells)."""
+    from cobotguard.learn.clearance import OccupancySDF
+
+    c = voxel_centres()
+    dims = INDY7.workspace.dims
+    gen = torch.Generator().manual_seed(3)
+    lo = torch.tensor(INDY7.workspace.lower_m)
+    hi = lo + torch.tensor(dims) * INDY7.workspace.voxel_m
+    occ = torch.zeros(6, c.shape[0], dtype=torch.bool)
+    for e, n in enumerate((1, 10, 100, 600)):
+        occ[e, torch.randperm(c.shape[0], generator=gen)[:n]] = True
+    occ[4] = True  # the grid full
+    occ = occ.view(6, *dims)
+    occ[5, 6, :, 2:] = True  # a wall: equidistant cells for probes in front of it
+    occ = torch.cat([occ, torch.zeros(1, *dims, dtype=torch.bool)])  # and an empty grid
+    pts = lo - 0.3 + torch.rand(7, 400, 3, generator=gen) * (hi - lo + 0.6)
+    cells = c[torch.randint(0, c.shape[0], (7, 100), generator=gen)]
+    pts[:, :100] = cells + (torch.rand(7, 100, 3, generator=gen) - 0.5) * 0.03  # in and about the cubes
+    pts[:, 100:130] = cells[:, :30] + torch.tensor([0.0125, 0.0, 0.0])  # on a face
+    wall_x = float(c.view(*dims, 3)[6, 0, 0, 0])
+    pts[5, 130:200, 0] = wall_x + torch.linspace(0.02, 0.6, 70)  # straight out from the wall
+    dense = OccupancySDF(occ, c, method="dense")(pts)
+    nearest = OccupancySDF(occ, c, method="nearest")
+    assert OccupancySDF(occ, c).method == "nearest"  # the CPU's default
+    assert torch.equal(dense, nearest(pts))
+    assert torch.isfinite(dense).all()  # the table bounds every probe, the empty grid's too
+    with pytest.raises(ValueError, match="method"):
+        OccupancySDF(occ, c, method="fast")
+
+
+def test_the_cpus_own_cell_test_on_the_occupied_cells_alone_is_the_full_one(rollout):
+    """``seen_cells`` tests only the occupied cells for the robot's own on the CPU; the result is the full test's."""
+    from cobotguard.learn.clearance import seen_cells, self_cells
+
+    sim, states = rollout
+    for st in states[::4]:
+        own = self_cells(sim.kin, st.q, st.tool_size, st.tool_offset, sim.centres).view(-1, *sim.dims)
+        occ = st.occupancy | (own & (torch.rand(own.shape) < 0.5))  # some of the robot's own cells seen
+        assert torch.equal(seen_cells(sim.kin, occ, st.q, st.tool_size, st.tool_offset, sim.centres), occ & ~own)
+
+
 def _occupancy_actor(seed: int = 0) -> Actor:
     torch.manual_seed(seed)
     actor = Actor(PolicyConfig(latent_dim=feature_dim(), hidden=(32, 16), occupancy_input=True))

@@ -164,28 +164,114 @@ def self_cells(kin: TorchKinematics, q: torch.Tensor, tool_size: torch.Tensor, t
     return robot | tool
 
 
+def seen_cells(kin: TorchKinematics, occupied: torch.Tensor, q: torch.Tensor, tool_size: torch.Tensor,
+               tool_offset: torch.Tensor, centres: torch.Tensor, T_links: torch.Tensor | None = None) -> torch.Tensor:
+    """(E, X, Y, Z) bool: the occupied cells (E, X, Y, Z) less the robot's own at q (E, 6) and its tool box's
+    (:func:`self_cells`), the cells an occupancy grid's clearance reads. On the CPU the own-cell test runs on the
+    cells occupied in some env only (the same test, cell by cell, on fewer cells); on CUDA on every cell, which
+    keeps the tick free of a host sync."""
+    T = kin.link_transforms(q) if T_links is None else T_links
+    E = occupied.shape[0]
+    flat = occupied.reshape(E, -1)
+    if centres.device.type != "cpu":
+        return occupied & ~self_cells(kin, q, tool_size, tool_offset, centres, T_links=T).view_as(occupied)
+    some = torch.nonzero(flat.any(0)).squeeze(1)
+    out = torch.zeros_like(flat)
+    if some.numel():
+        own = self_cells(kin, q, tool_size, tool_offset, centres[some], T_links=T)
+        out[:, some] = flat[:, some] & ~own
+    return out.view_as(occupied)
+
+
+class OccupancySDF:
+    """Signed distance [m] to the collidable world as an occupancy grid sees it: the table top exactly (the robot
+    stands on it: base frame z = 0) and every occupied cell (E, X, Y, Z) bool above the grid's bottom layer as a
+    cube of half side ``cube_half_m`` about its centre (``centres`` (X*Y*Z, 3)). The bottom layer is left out: its
+    cells all touch the table, which is exact here (an obstacle's lowest voxel is then seen from the layer above).
+    Built once per grid, called on points (E, P, 3) -> (E, P), as often as the features' probes need.
+
+    Two ways to the same value, chosen by the device (``method`` "auto") or named:
+
+    - ``"dense"``: every probe against every occupied cell, chunked over envs (``chunk``). For CUDA, where the
+      batched trainer and evaluator run it.
+    - ``"nearest"``: only the cells that can hold a probe's minimum, found with a k-d tree of each env's occupied
+      centres (scipy). For the CPU: the deployed policy service and the CPU's batched evaluator. Exact, not an
+      approximation: a cube of half side h holds the ball of radius h about its centre and lies in the ball of
+      radius h*sqrt(3), so with D the distance to the nearest occupied centre, a cell whose centre is farther than
+      D + h*(sqrt(3) - 1) cannot be nearer than the nearest centre's own cube. Its candidates' distances are the
+      dense path's arithmetic on the same values, so the two agree to the last bit
+      (tests/test_occupancy_policy.py); ``bench/occupancy_features.py`` times both."""
+
+    NEAREST_K = 16
+    """centres asked of the tree per probe; a probe with more candidates than these is checked against all its
+    env's cells (a flat wall of cells 0.5 m away has about 13)"""
+
+    def __init__(self, occupied: torch.Tensor, centres: torch.Tensor, cube_half_m: float = OCCUPANCY_CUBE_HALF_M,
+                 method: str = "auto", chunk: int = 64):
+        if method == "auto":
+            method = "nearest" if centres.device.type == "cpu" else "dense"
+        if method not in ("dense", "nearest"):
+            raise ValueError(f"an occupancy SDF method of 'auto', 'dense' or 'nearest', got {method!r}")
+        keep = occupied.clone()
+        keep[..., 0] = False
+        self.flat = keep.reshape(keep.shape[0], -1)
+        self.centres, self.method, self.chunk = centres, method, chunk
+        self.half = torch.full((3,), cube_half_m, device=centres.device, dtype=centres.dtype)
+        self._trees: list | None = None
+        if method == "nearest":
+            from scipy.spatial import cKDTree
+
+            c64 = centres.detach().cpu().double().numpy()
+            self._cells = [torch.nonzero(f).squeeze(1) for f in self.flat.cpu()]
+            self._trees = [cKDTree(c64[i.numpy()]) if i.numel() else None for i in self._cells]
+            # float32 rounding of the cube distances is far below this; the bound itself is exact
+            self._margin = cube_half_m * (3 ** 0.5 - 1) + 1e-5
+
+    def __call__(self, points: torch.Tensor) -> torch.Tensor:
+        d = self._dense(points) if self.method == "dense" else self._nearest(points)
+        return torch.minimum(d, table_sdf(points))
+
+    def _dense(self, points: torch.Tensor) -> torch.Tensor:
+        E, out = points.shape[0], []
+        for a in range(0, E, self.chunk):
+            pts, occ = points[a:a + self.chunk], self.flat[a:a + self.chunk]
+            k = max(int(occ.sum(-1).max()), 1)
+            # each env's occupied cells first (a stable sort of the mask), padded with cells masked out
+            order = torch.sort(occ.to(torch.int8), dim=-1, descending=True, stable=True).indices[:, :k]
+            cells = self.centres[order]  # (e, k, 3)
+            valid = torch.gather(occ, 1, order)  # (e, k)
+            d = box_sdf_local(pts[:, :, None, :] - cells[:, None], self.half)
+            out.append(d.masked_fill(~valid[:, None, :], float("inf")).min(-1).values)
+        return torch.cat(out)
+
+    def _nearest(self, points: torch.Tensor) -> torch.Tensor:
+        assert self._trees is not None
+        E, P, _ = points.shape
+        out = torch.full((E, P), float("inf"), dtype=points.dtype, device=points.device)
+        p64 = points.detach().cpu().double().numpy()
+        for e, (tree, cells) in enumerate(zip(self._trees, self._cells)):
+            if tree is None:
+                continue
+            n = cells.numel()
+            k = min(self.NEAREST_K, n)
+            dist, j = tree.query(p64[e], k=k)
+            dist, j = dist.reshape(P, k), j.reshape(P, k)
+            near = cells[torch.from_numpy(j)]  # (P, k) cell indices, nearest first
+            d = box_sdf_local(points[e][:, None, :] - self.centres[near], self.half)  # (P, k)
+            d = d.min(-1).values  # the cells past the bound cannot hold the minimum, nor lower it
+            if k < n:  # probes whose candidates may run past the k asked: all of the env's cells
+                more = torch.from_numpy(dist[:, -1] <= dist[:, 0] + self._margin)
+                if bool(more.any()):
+                    rest = box_sdf_local(points[e][more][:, None, :] - self.centres[cells][None], self.half)
+                    d[more] = rest.min(-1).values
+            out[e] = d
+        return out
+
+
 def occupancy_sdf(occupied: torch.Tensor, centres: torch.Tensor, points: torch.Tensor,
-                  cube_half_m: float = OCCUPANCY_CUBE_HALF_M, chunk: int = 64) -> torch.Tensor:
-    """Signed distance [m] at points (E, P, 3) to the collidable world as an occupancy grid sees it: the table
-    top exactly (the robot stands on it: base frame z = 0) and every occupied cell (E, X, Y, Z) bool above the
-    grid's bottom layer as a cube of half side ``cube_half_m`` about its centre (``centres`` (X*Y*Z, 3)). The
-    bottom layer is left out: its cells all touch the table, which is exact here (an obstacle's lowest voxel is
-    then seen from the layer above). Chunked over envs (``chunk``)."""
-    E = points.shape[0]
-    keep = occupied.clone()
-    keep[..., 0] = False
-    flat = keep.reshape(E, -1)
-    out = []
-    for a in range(0, E, chunk):
-        pts, occ = points[a:a + chunk], flat[a:a + chunk]
-        k = max(int(occ.sum(-1).max()), 1)
-        # each env's occupied cells first (a stable sort of the mask), padded with cells masked out
-        order = torch.sort(occ.to(torch.int8), dim=-1, descending=True, stable=True).indices[:, :k]
-        cells = centres[order]  # (e, k, 3)
-        valid = torch.gather(occ, 1, order)  # (e, k)
-        d = box_sdf_local(pts[:, :, None, :] - cells[:, None], torch.full((3,), cube_half_m, device=pts.device))
-        out.append(d.masked_fill(~valid[:, None, :], float("inf")).min(-1).values)
-    return torch.minimum(torch.cat(out), table_sdf(points))
+                  cube_half_m: float = OCCUPANCY_CUBE_HALF_M, chunk: int = 64, method: str = "auto") -> torch.Tensor:
+    """:class:`OccupancySDF` of ``occupied`` (E, X, Y, Z) bool at points (E, P, 3) -> (E, P), built for one call."""
+    return OccupancySDF(occupied, centres, cube_half_m, method, chunk)(points)
 
 
 class OccupancyFeatures:
@@ -195,11 +281,13 @@ class OccupancyFeatures:
     start, a restarted joint history)."""
 
     def __init__(self, kin: TorchKinematics | None = None, workspace: Workspace = INDY7.workspace,
-                 device="cpu", cube_half_m: float = OCCUPANCY_CUBE_HALF_M, change_ticks: int = 1):
+                 device="cpu", cube_half_m: float = OCCUPANCY_CUBE_HALF_M, change_ticks: int = 1,
+                 method: str = "auto"):
         self.kin = kin or TorchKinematics(device=device)
         self.dims = workspace.dims
         self.centres = voxel_centres(workspace, device)
         self.cube_half_m = cube_half_m
+        self.method = method  # OccupancySDF's
         self.window = ClearanceWindow(change_ticks)
 
     @property
@@ -215,9 +303,8 @@ class OccupancyFeatures:
         if tuple(occupied.shape[1:]) != tuple(self.dims):
             raise ValueError(f"an occupancy grid of {tuple(occupied.shape[1:])} cells; the workspace is {self.dims}")
         T = self.kin.link_transforms(q)
-        own = self_cells(self.kin, q, tool_size, tool_offset, self.centres, T_links=T)
-        seen = occupied & ~own.view_as(occupied)
-        feats, _ = features(self.kin, lambda p: occupancy_sdf(seen, self.centres, p, self.cube_half_m), q,
+        seen = seen_cells(self.kin, occupied, q, tool_size, tool_offset, self.centres, T_links=T)
+        feats, _ = features(self.kin, OccupancySDF(seen, self.centres, self.cube_half_m, self.method), q,
                             tool_corners(T[:, -1], tool_size, tool_offset), None, fresh, T_links=T,
                             window=self.window)
         return feats

@@ -18,9 +18,11 @@ from cobotguard.learn.clearance import (  # noqa: F401  (re-exported: training's
     N_CORNERS,
     OCCUPANCY_CUBE_HALF_M,
     ClearanceWindow,
+    OccupancySDF,
     feature_dim,
     features,
     occupancy_sdf,
+    seen_cells,
     self_cells,
 )
 
@@ -59,11 +61,8 @@ def privileged_features(sim: BatchedSim, st: State, prev_clearance: torch.Tensor
         def sdf(p):
             return scene_sdf(st.scene, p)
     else:
-        own = self_cells(kin, st.q, st.tool_size, st.tool_offset, sim.centres, T_links=T)
-        seen = occupied & ~own.view_as(occupied)
-
-        def sdf(p):
-            return occupancy_sdf(seen, sim.centres, p, cube_half_m)
+        sdf = OccupancySDF(seen_cells(kin, occupied, st.q, st.tool_size, st.tool_offset, sim.centres, T_links=T),
+                           sim.centres, cube_half_m)
     return features(kin, sdf, st.q, st.tool_corners, prev_clearance, fresh, T_links=T, window=window)
 
 
