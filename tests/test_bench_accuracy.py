@@ -108,3 +108,14 @@ def test_perception_dilation_rays_thresholds_and_a_small_run():
         assert out["inputs"][k]["iou_vs_training"] >= 0.85
         d = [out["decoded"]["all"][k][t]["decoded"] for t in ("0.5", "0.8", "0.9")]
         assert d[0] >= d[1] >= d[2]
+
+
+def test_occupancy_features_bench_times_both_methods_and_checks_them_equal(tmp_path):
+    out = tmp_path / "f.json"
+    r = subprocess.run([sys.executable, "bench/occupancy_features.py", "--envs", "1", "2", "--cells", "30", "300",
+                        "--repeats", "3", "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(out.read_text())
+    assert [(row["envs"], row["cells"]) for row in rep["rows"]] == [(1, 30), (1, 300), (2, 30), (2, 300)]
+    for row in rep["rows"]:
+        assert row["equal"] and row["ms"]["dense"] > 0 and row["ms"]["nearest"] > 0
