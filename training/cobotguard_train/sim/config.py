@@ -238,6 +238,9 @@ TASKS: dict[str, TaskConfig] = {
                                                    speed_m_s=(0.2, 0.5))),
     "empty": TaskConfig(obstacles=ObstacleConfig(box_count=(0, 0), cylinder_count=(0, 0))),
     "protective": TaskConfig(protective_prob=1.0),
+    # default's scenes with Table II's crossing obstacle in 60 % of them (default: 25 %), where the teachers
+    # collide most (docs/policy.md, "Where the collisions come from")
+    "crossing": TaskConfig(crossing_prob=0.6),
     "clean_camera": TaskConfig(camera=CameraConfig(noise_base_m=(0.0, 0.0), noise_quad_per_m=(0.0, 0.0),
                                                    dropout=(0.0, 0.0), depth_quantum_m=0.0,
                                                    jitter_pos_m=0.0, jitter_rot_rad=0.0)),
