@@ -5,8 +5,9 @@ player cycling goals and moving obstacles, watched over the bus and through /pro
 
 What it reports (one JSON object):
 - ``memory_mb``: each service's resident memory (VmRSS from /proc, Linux) at the first sample after start-up
-  and at the end, and the growth between them; ``restarts``: services whose process changed (the launcher
-  restarts a service that exits);
+  and at the end, and the growth between them; ``memory_series_mb``: every sample (``--memory-period``), which
+  tells a leak (growth to the end) from a high-water mark (growth that stops); ``restarts``: services whose
+  process changed (the launcher restarts a service that exits);
 - ``joint_command`` / ``joint_state``: stream rates and missed ticks (sequence gaps and arrival gaps over 1.5
   periods, as ``cobotguard bench-latency`` counts them); ``missed_tick_share`` over the run;
 - ``limit_violations``: joint commands outside the joint limits, joint steps over the safety filter's cap
@@ -220,6 +221,7 @@ def main() -> int:
         cpu0, busy0, t_cpu0 = {k: cpu_seconds(p) for k, p in pids.items()}, machine_busy(), time.monotonic()
         restarts: set[str] = set()
         last = dict(start)
+        series: list[dict] = []  # each memory sample: the minute and every service's VmRSS (MB)
         t0 = time.monotonic()
         t_end = t0 + 60 * a.minutes
         next_goal = next_obs = next_mem = t0
@@ -261,6 +263,7 @@ def main() -> int:
                         restarts.add(name)
                     pids[name] = pid
                 last.update(cur)
+                series.append({"minute": round((now - t0) / 60, 2), **{k: v[1] for k, v in cur.items()}})
                 next_mem += a.memory_period
             time.sleep(0.05)
         wall = time.monotonic() - t_cpu0
@@ -283,6 +286,7 @@ def main() -> int:
             "minutes": round((time.monotonic() - t0) / 60, 2), "goals_sent": i_goal, "obstacle_sets_sent": i_obs,
             "memory_mb": {k: {"start": start[k][1], "end": last.get(k, (0, float("nan")))[1],
                               "growth": round(last.get(k, (0, float("nan")))[1] - start[k][1], 1)} for k in start},
+            "memory_series_mb": series,
             "restarts": sorted(restarts), "joint_state": js, "joint_command": cmd,
             "cpu_share": cpu_share, "machine_busy_share": machine_share,
             "missed_tick_share": round(missed / max(cmd.get("n", 0), 1), 6),
