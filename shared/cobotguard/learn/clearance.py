@@ -6,7 +6,7 @@ minus the sphere radius, clipped to ``CLEARANCE_CLIP_M``), the SDF gradient ther
 ``GRAD_STEP_M``) and the clearance's change over the last tick; ``5 * (links + 8)`` values (:func:`features`).
 Training computes them from the ground-truth scene (``cobotguard_train.sim.clearance``); a deployed policy with
 ``PolicyConfig.occupancy_input`` from the perception model's decoded occupancy grid (:class:`OccupancyFeatures`:
-:func:`occupancy_sdf` over the occupied cells less the robot's own and the tool box's, the table exact), the
+:class:`OccupancySDF` over the occupied cells less the robot's own and the tool box's, the table exact), the
 same function in the batched evaluator and in the policy service.
 
 Imports torch: import this module lazily.
@@ -25,7 +25,7 @@ CLEARANCE_CLIP_M = (-0.1, 0.5)
 GRAD_STEP_M = 0.01
 N_CORNERS = 8
 OCCUPANCY_CUBE_HALF_M = 0.0125
-"""the half side of an occupied cell in :func:`occupancy_sdf` as :class:`OccupancyFeatures` uses it: a quarter
+"""the half side of an occupied cell in :class:`OccupancySDF` as :class:`OccupancyFeatures` uses it: a quarter
 voxel. A cell is occupied when its centre lies within half a voxel of a surface, so a full cube (0.025 m) puts
 the surface 2 cm nearer than it is on average; on ground-truth grids (static task, 16 envs x 300 ticks,
 ``python -m cobotguard_train.perception.evaluate --occupancy-clearance``) 0.0125 m errs 1.0 cm on links and 1.3 cm
@@ -268,15 +268,9 @@ class OccupancySDF:
         return out
 
 
-def occupancy_sdf(occupied: torch.Tensor, centres: torch.Tensor, points: torch.Tensor,
-                  cube_half_m: float = OCCUPANCY_CUBE_HALF_M, chunk: int = 64, method: str = "auto") -> torch.Tensor:
-    """:class:`OccupancySDF` of ``occupied`` (E, X, Y, Z) bool at points (E, P, 3) -> (E, P), built for one call."""
-    return OccupancySDF(occupied, centres, cube_half_m, method, chunk)(points)
-
-
 class OccupancyFeatures:
     """:func:`features` of an occupancy grid, one per control tick, for E robots: the occupied cells less the
-    robot's own (:func:`self_cells`) through :func:`occupancy_sdf`. Keeps the last clearances for the change
+    robot's own (:func:`self_cells`) through :class:`OccupancySDF`. Keeps the last clearances for the change
     (a :class:`ClearanceWindow` of ``change_ticks``); :meth:`reset` (or ``fresh``) starts it again (an episode's
     start, a restarted joint history)."""
 

@@ -64,7 +64,7 @@ class PolicyConfig:
     (``cobotguard train distill --student-input occupancy``); the policy service then reads
     ``perception/occupancy``, not ``perception/latent``"""
     occupancy_cube_half_m: float = OCCUPANCY_CUBE_HALF_M
-    """an occupancy policy's occupied cell as a cube of this half side (``learn.clearance.occupancy_sdf``)"""
+    """an occupancy policy's occupied cell as a cube of this half side (``learn.clearance.OccupancySDF``)"""
     occupancy_threshold: float = 0.5
     """an occupancy policy's cell counts as occupied where the decoded probability is at least this (0.5: the
     bus grids' own reading, ``perception.grid``); the perception model's weighted loss dilates obstacles by about

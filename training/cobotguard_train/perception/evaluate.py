@@ -116,7 +116,7 @@ def evaluate(model_path: str, envs: int = 64, steps: int = 500, seed: int = 123,
     head = model.clearance_head is not None
     prev_clear = None
     # the clearance head's features ("head") and the same features computed from an occupancy grid
-    # (sim.clearance.occupancy_sdf): the model's decoded occupancy ("decoded") and the ground-truth grid ("grid",
+    # (sim.clearance.OccupancySDF): the model's decoded occupancy ("decoded") and the ground-truth grid ("grid",
     # the grid's own resolution limit); per source and
     # links / corners: (sum |error|, count) within 0.2 m, and (false safe, count) where the truth is under 0.05 m
     # and the estimate over 0.1 m; (false alarm, count) where the truth is over 0.15 m and the estimate under
@@ -235,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--task", default="default", choices=sorted(TASKS))
     ap.add_argument("--occupancy-clearance", action="store_true",
                     help="also score the teacher's features computed from the decoded occupancy and from the "
-                         "ground-truth grid (sim.clearance.occupancy_sdf) beside the clearance head")
+                         "ground-truth grid (sim.clearance.OccupancySDF) beside the clearance head")
     a = ap.parse_args(argv)
     print(json.dumps(evaluate(a.model, a.envs, a.steps, a.seed, task=a.task, mode=a.mode, device=a.device,
                               occupancy_clearance=a.occupancy_clearance), indent=1))

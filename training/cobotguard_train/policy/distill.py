@@ -75,7 +75,7 @@ class DistillConfig:
     features of the perception model's decoded occupancy (:func:`occupancy_student`,
     ``PolicyConfig.occupancy_input``: the teacher itself at iteration 0, DAgger from there)"""
     occupancy_cube_half_m: float = OCCUPANCY_CUBE_HALF_M
-    """an occupancy student's occupied cell as a cube of this half side [m] (``learn.clearance.occupancy_sdf``;
+    """an occupancy student's occupied cell as a cube of this half side [m] (``learn.clearance.OccupancySDF``;
     recorded in its ``PolicyConfig``)"""
     occupancy_threshold: float = 0.5
     """an occupancy student's occupied cells: decoded probability at least this (``PolicyConfig``)"""

@@ -21,7 +21,6 @@ from cobotguard.learn.clearance import (  # noqa: F401  (re-exported: training's
     OccupancySDF,
     feature_dim,
     features,
-    occupancy_sdf,
     seen_cells,
     self_cells,
 )
@@ -52,7 +51,7 @@ def privileged_features(sim: BatchedSim, st: State, prev_clearance: torch.Tensor
     Clearances clipped to ``CLEARANCE_CLIP_M``. Returns (features (E, privileged_feature_dim), clearance
     (E, links + 8) for the next tick).
     ``occupied`` (E, X, Y, Z) bool: the same features of the world as that occupancy grid sees it (a perception
-    model's decoded occupancy: the occupied cells less the robot's own, ``occupancy_sdf``), as the policy service
+    model's decoded occupancy: the occupied cells less the robot's own, ``OccupancySDF``), as the policy service
     computes them (``cobotguard.learn.clearance.OccupancyFeatures``), its cells cubes of half side ``cube_half_m``.
     ``window``: the change over a ``ClearanceWindow`` (which keeps the clearances; ``prev_clearance`` unused)."""
     kin = sim.kin
