@@ -119,3 +119,35 @@ def test_occupancy_features_bench_times_both_methods_and_checks_them_equal(tmp_p
     assert [(row["envs"], row["cells"]) for row in rep["rows"]] == [(1, 30), (1, 300), (2, 30), (2, 300)]
     for row in rep["rows"]:
         assert row["equal"] and row["ms"]["dense"] > 0 and row["ms"]["nearest"] > 0
+
+
+def test_occupancy_clearance_error_stats_by_hand():
+    sys.path.insert(0, "bench")
+    try:
+        from occupancy_clearance_error import _stats
+    finally:
+        sys.path.pop(0)
+    import torch
+
+    true = torch.tensor([0.02, 0.04, 0.06, 0.08])
+    occ = torch.tensor([0.02, 0.12, 0.06, 0.05])  # errors 0, +0.08, 0, -0.03
+    d_true = torch.tensor([-0.004, -0.004, 0.0, 0.001])  # two entities closing at 0.2 m/s
+    d_occ = torch.tensor([-0.002, 0.0, 0.0, 0.0])
+    r = {"true": true, "occ": occ, "d_true": d_true, "d_occ": d_occ}
+    s = _stats(r, torch.ones(4, dtype=torch.bool))
+    assert s["samples"] == 4 and s["over_by_5cm"] == 0.25 and s["occ_sees_nothing_within_0.1m"] == 0.25
+    assert s["error_p10_m"] <= s["error_median_m"] <= s["error_p90_m"] and s["error_p90_m"] > 0.03
+    assert s["approaching"] == 2 and s["approach_speed_true_m_s"] == 0.2 and s["approach_speed_occ_m_s"] == 0.05
+    assert _stats(r, torch.zeros(4, dtype=torch.bool)) == {"samples": 0}
+
+
+def test_occupancy_clearance_error_runs_the_deployed_stack(tmp_path):
+    out = tmp_path / "e.json"
+    r = subprocess.run([sys.executable, "bench/occupancy_clearance_error.py", "--episodes", "3", "--episode-s", "0.4",
+                        "--out", str(out)], capture_output=True, text=True, timeout=300,
+                       env={**__import__("os").environ, "PYTHONPATH": "shared:training"})
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(out.read_text())
+    assert set(rep["by_source"]) == {"standing", "moving", "table"} and rep["window_ticks"] >= 1
+    for s in rep["by_source"].values():
+        assert set(s["by_true_clearance_m"]) == {"-1..0.02", "0.02..0.05", "0.05..0.1", "0.1..0.15"}

@@ -139,7 +139,8 @@ def _table3(out: Path, perception, row: dict, args, policy: Path | None = None) 
             for mode in ("protective", "engage"):
                 for controller, thr, prev in rows:
                     r = evaluate(BatchedEvalArgs(controller=controller, mode=mode, episodes=args.eval_episodes,
-                                                 batch=min(args.eval_episodes, 4096), seed=7, device=args.device,
+                                                 batch=min(args.eval_episodes, 4096), seed=args.eval_seed,
+                                                 device=args.device,
                                                  task=task, perception=str(perception),
                                                  policy=str(policy or out / "policy.pt"), critic_threshold=thr,
                                                  episode_s=args.eval_episode_s, previous_action=prev,
@@ -164,6 +165,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--perception", default=None, help="policy: the frozen perception model file")
     ap.add_argument("--teacher", default=None, help="distill: the privileged teacher's policy file")
     ap.add_argument("--eval-episodes", type=int, default=0, help="policy, distill: Table III rows after training")
+    ap.add_argument("--eval-seed", type=int, default=7,
+                    help="seed of those rows' scenes (7: Table III's; another to choose a setting on unseen scenes)")
     ap.add_argument("--eval-episode-s", type=float, default=10.0, help="policy: episode length of those rows")
     ap.add_argument("--eval-tasks", default="default", help="tasks of those rows, comma-separated (sim/config.py)")
     ap.add_argument("--eval-thresholds", default="0.8,0",

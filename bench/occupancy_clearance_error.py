@@ -1,0 +1,173 @@
+"""How far the deployed policy's view of the scene is from the truth: the clearances it computes on the perception
+model's decoded occupancy against the ground truth's, apart for standing and moving obstacles.
+
+    PYTHONPATH=shared:training OMP_NUM_THREADS=2 .venv/bin/python bench/occupancy_clearance_error.py \
+        --task default --mode protective --episodes 32 --out F.json
+
+The shipped policy reads, per collision link and tool-box corner, the clearance to the occupied cells of the
+perception model's decoded grid and its change over 3 ticks (``cobotguard.learn.clearance.OccupancyFeatures``);
+its teacher learned on the same features of the true scene. This runs the deployed stack of the batched
+evaluator (``eval_batched.BatchedOurs``: perception every tick, the policy, the switch at ``--critic-threshold``
++ IK, the sim's safety filter) on Table III's scenes (same seed, same scenes as ``cobotguard eval --backend
+batched``) and, on every tick, takes both views of each entity with a true clearance under ``--near-m``:
+- c_occ - c_true: what the occupancy adds to the clearance (positive: the policy thinks it has more room than it
+  has; its tail is what lets the arm into an obstacle);
+- the change per tick over the window (the approach speed the policy reads) in both views;
+each split by what is nearest in truth: a standing obstacle, a moving one, or the table; and by true clearance.
+Entities: collision links 2-6 (link 1 turns in place on the mount) and, in Protective mode, the tool box's
+corners. Prints a table; ``--out`` writes the figures (JSON).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import torch
+from cobotguard.learn.clearance import ClearanceWindow, OccupancySDF, features, seen_cells
+from cobotguard.learn.device import select_device
+from cobotguard.learn.perception import load_model
+from cobotguard.learn.policy import load_policy, previous_action_for
+from cobotguard_train.eval_batched import BatchedOurs, moving_slots
+from cobotguard_train.policy.task import task_for
+from cobotguard_train.sim.clearance import N_CORNERS
+from cobotguard_train.sim.config import TASKS
+from cobotguard_train.sim.env import BatchedSim
+from cobotguard_train.sim.nominal import BatchedNominal
+from cobotguard_train.sim.scene import obstacle_sdf, park, table_sdf
+
+SOURCES = ("standing", "moving", "table")
+BINS_M = (-1.0, 0.02, 0.05, 0.1, 0.15)
+
+
+def true_views(sim: BatchedSim, st):
+    """(E, links + 8) true clearance of every entity and (E, links + 8) index into ``SOURCES`` of what is nearest."""
+    kin = sim.kin
+    T = kin.link_transforms(st.q)
+    mb, mc = moving_slots(st.scene)
+    standing, moving = park(st.scene, ~mb, ~mc), park(st.scene, mb, mc)
+    per = []
+    for sdf in (lambda p: obstacle_sdf(standing, p), lambda p: obstacle_sdf(moving, p), table_sdf):
+        per.append(features(kin, sdf, st.q, st.tool_corners, None, T_links=T)[1])
+    stack = torch.stack(per, -1)  # (E, N, 3)
+    clearance, source = stack.min(-1)
+    return clearance, source
+
+
+class Recorder:
+    """Per (entity, tick) samples of the true clearance, its source, and the two views' clearance and change."""
+
+    def __init__(self, window: int):
+        self.rows: dict[str, list[torch.Tensor]] = {k: [] for k in
+                                                     ("true", "occ", "d_true", "d_occ", "source", "moving_scene")}
+        self.w_true, self.w_occ = ClearanceWindow(window), ClearanceWindow(window)
+
+    def add(self, sim, st, occupied: torch.Tensor, cube_half_m: float, near_m: float, protective: bool) -> None:
+        kin = sim.kin
+        T = kin.link_transforms(st.q)
+        c_true, source = true_views(sim, st)
+        sdf = OccupancySDF(seen_cells(kin, occupied, st.q, st.tool_size, st.tool_offset, sim.centres, T_links=T),
+                           sim.centres, cube_half_m)
+        c_occ = features(kin, sdf, st.q, st.tool_corners, None, T_links=T)[1]
+        fresh = st.t == 0
+        d_true, d_occ = self.w_true.change(c_true, fresh), self.w_occ.change(c_occ, fresh)
+        n_links = c_true.shape[1] - N_CORNERS
+        keep = torch.zeros_like(c_true, dtype=torch.bool)
+        keep[:, 1:n_links] = True  # links 2-6
+        if protective:
+            keep[:, n_links:] = True
+        keep &= (c_true < near_m) & (st.t[:, None] >= 3)  # a full window of history
+        mb, mc = moving_slots(st.scene)
+        moving_scene = (mb.any(1) | mc.any(1))[:, None].expand_as(keep)
+        for k, v in (("true", c_true), ("occ", c_occ), ("d_true", d_true), ("d_occ", d_occ), ("source", source),
+                     ("moving_scene", moving_scene)):
+            self.rows[k].append(v[keep].cpu())
+
+    def summary(self) -> dict:
+        r = {k: torch.cat(v) for k, v in self.rows.items()}
+        out = {}
+        for si, name in enumerate(SOURCES):
+            m = r["source"] == si
+            by_bin = {}
+            for lo, hi in zip(BINS_M[:-1], BINS_M[1:]):
+                b = m & (r["true"] >= lo) & (r["true"] < hi)
+                by_bin[f"{lo:g}..{hi:g}"] = _stats(r, b)
+            out[name] = {**_stats(r, m), "by_true_clearance_m": by_bin}
+        return out
+
+
+def _stats(r: dict, m: torch.Tensor) -> dict:
+    n = int(m.sum())
+    if n == 0:
+        return {"samples": 0}
+    err = (r["occ"] - r["true"])[m]
+    q = torch.quantile(err, torch.tensor([0.1, 0.5, 0.9]))
+    dt, do = r["d_true"][m], r["d_occ"][m]
+    approaching = dt < -0.002  # closing at 0.1 m/s or faster (per tick, 50 Hz)
+    return {"samples": n, "error_p10_m": round(float(q[0]), 4), "error_median_m": round(float(q[1]), 4),
+            "error_p90_m": round(float(q[2]), 4),
+            "over_by_5cm": round(float((err > 0.05).float().mean()), 4),
+            "occ_sees_nothing_within_0.1m": round(float((r["occ"][m] >= 0.1).float().mean()), 4),
+            "approaching": int(approaching.sum()),
+            "approach_speed_true_m_s": round(float(-dt[approaching].mean()) * 50, 3) if approaching.any() else None,
+            "approach_speed_occ_m_s": round(float(-do[approaching].mean()) * 50, 3) if approaching.any() else None}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--task", default="default", choices=sorted(TASKS))
+    ap.add_argument("--mode", choices=("protective", "engage"), default="protective")
+    ap.add_argument("--episodes", type=int, default=32)
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--policy", type=Path, default=Path("models/policy.pt"))
+    ap.add_argument("--perception", type=Path, default=Path("models/perception.pt"))
+    ap.add_argument("--critic-threshold", type=float, default=0.65)
+    ap.add_argument("--near-m", type=float, default=0.15, help="entities with a true clearance under this")
+    ap.add_argument("--episode-s", type=float, default=10.0)
+    ap.add_argument("--out", type=Path, default=None)
+    a = ap.parse_args()
+    device = select_device(a.device)
+    policy, p_info = load_policy(a.policy, device, allow_privileged=True)
+    if not policy.cfg.occupancy_input:
+        raise SystemExit(f"{a.policy}: not an occupancy policy (PolicyConfig.occupancy_input)")
+    perception, perc_info = load_model(a.perception, device)
+    base = task_for(TASKS[a.task], perc_info)
+    task = dataclasses.replace(base, protective_prob=1.0 if a.mode == "protective" else 0.0, moving_target_prob=0.0,
+                               episode_s=a.episode_s, target_hold_s=min(base.target_hold_s, a.episode_s / 2))
+    gen = torch.Generator(device=device).manual_seed(a.seed)
+    sim = BatchedSim(task, a.episodes, device, render=True, labels=False)
+    ctl = BatchedOurs(sim, perception, policy, BatchedNominal(sim.kin, dt_s=task.control_dt_s), a.critic_threshold,
+                      previous_action=previous_action_for("auto", p_info), release_ticks=5,
+                      nominal_prior=bool(p_info.get("nominal_prior")))
+    cfg = policy.cfg
+    rec = Recorder(cfg.occupancy_change_ticks)
+    t0 = time.perf_counter()
+    st = sim.reset_aligned(gen)
+    for _ in range(task.episode_steps):
+        step = ctl(sim, st)  # the controller's tick on st: its decoded occupancy is the one it acted on
+        rec.add(sim, st, ctl.prev_occ >= cfg.occupancy_threshold, cfg.occupancy_cube_half_m, a.near_m,
+                a.mode == "protective")
+        st = sim.step(st, step, gen, auto_reset=False)
+    out = {"command": " ".join(["bench/occupancy_clearance_error.py", f"--task {a.task}", f"--mode {a.mode}",
+                                f"--episodes {a.episodes}", f"--seed {a.seed}", f"--policy {a.policy}",
+                                f"--perception {a.perception}", f"--critic-threshold {a.critic_threshold}"]),
+           "wall_s": round(time.perf_counter() - t0, 1), "near_m": a.near_m, "window_ticks": cfg.occupancy_change_ticks,
+           "occupancy_threshold": cfg.occupancy_threshold, "by_source": rec.summary()}
+    print(f"{'nearest':9} {'true [m]':>10} {'samples':>8} {'err p10':>8} {'median':>8} {'p90':>8} {'>5cm':>6} "
+          f"{'occ>=0.1':>8} {'v true':>7} {'v occ':>7}")
+    for name, s in out["by_source"].items():
+        for b, x in s.get("by_true_clearance_m", {}).items():
+            if x["samples"]:
+                print(f"{name:9} {b:>10} {x['samples']:8d} {x['error_p10_m']:8.3f} {x['error_median_m']:8.3f} "
+                      f"{x['error_p90_m']:8.3f} {x['over_by_5cm']:6.3f} {x['occ_sees_nothing_within_0.1m']:8.3f} "
+                      f"{x['approach_speed_true_m_s'] or 0:7.3f} {x['approach_speed_occ_m_s'] or 0:7.3f}")
+    if a.out:
+        a.out.write_text(json.dumps(out, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
