@@ -12,6 +12,9 @@ evaluator (``eval_batched.BatchedOurs``: perception every tick, the policy, the 
 batched``) and, on every tick, takes both views of each entity with a true clearance under ``--near-m``:
 - c_occ - c_true: what the occupancy adds to the clearance (positive: the policy thinks it has more room than it
   has; its tail is what lets the arm into an obstacle);
+- that error in two parts: c_occ - c_frame, the model's own (c_frame: the clearance of this tick's arm to the
+  scene as it stood when the frame the occupancy last read was rendered), and c_frame - c_true, the frame's age
+  (the obstacles' motion since; the camera renders every ``period_steps`` ticks);
 - the change per tick over the window (the approach speed the policy reads) in both views;
 each split by what is nearest in truth: a standing obstacle, a moving one, or the table; and by true clearance.
 Entities: collision links 2-6 (link 1 turns in place on the mount) and, in Protective mode, the tool box's
@@ -61,14 +64,17 @@ class Recorder:
     """Per (entity, tick) samples of the true clearance, its source, and the two views' clearance and change."""
 
     def __init__(self, window: int):
-        self.rows: dict[str, list[torch.Tensor]] = {k: [] for k in
-                                                     ("true", "occ", "d_true", "d_occ", "source", "moving_scene")}
+        self.rows: dict[str, list[torch.Tensor]] = {k: [] for k in ("true", "occ", "frame", "d_true", "d_occ",
+                                                                    "source", "moving_scene")}
         self.w_true, self.w_occ = ClearanceWindow(window), ClearanceWindow(window)
 
-    def add(self, sim, st, occupied: torch.Tensor, cube_half_m: float, near_m: float, protective: bool) -> None:
+    def add(self, sim, st, occupied: torch.Tensor, cube_half_m: float, near_m: float, protective: bool,
+            frame_scene) -> None:
+        """``frame_scene``: the scene when the frame that ``occupied`` last read was rendered."""
         kin = sim.kin
         T = kin.link_transforms(st.q)
         c_true, source = true_views(sim, st)
+        c_frame, _ = true_views(sim, st.replace(scene=frame_scene))
         sdf = OccupancySDF(seen_cells(kin, occupied, st.q, st.tool_size, st.tool_offset, sim.centres, T_links=T),
                            sim.centres, cube_half_m)
         c_occ = features(kin, sdf, st.q, st.tool_corners, None, T_links=T)[1]
@@ -82,8 +88,8 @@ class Recorder:
         keep &= (c_true < near_m) & (st.t[:, None] >= 3)  # a full window of history
         mb, mc = moving_slots(st.scene)
         moving_scene = (mb.any(1) | mc.any(1))[:, None].expand_as(keep)
-        for k, v in (("true", c_true), ("occ", c_occ), ("d_true", d_true), ("d_occ", d_occ), ("source", source),
-                     ("moving_scene", moving_scene)):
+        for k, v in (("true", c_true), ("occ", c_occ), ("frame", c_frame), ("d_true", d_true), ("d_occ", d_occ),
+                     ("source", source), ("moving_scene", moving_scene)):
             self.rows[k].append(v[keep].cpu())
 
     def summary(self) -> dict:
@@ -105,10 +111,16 @@ def _stats(r: dict, m: torch.Tensor) -> dict:
         return {"samples": 0}
     err = (r["occ"] - r["true"])[m]
     q = torch.quantile(err, torch.tensor([0.1, 0.5, 0.9]))
+    parts = {}
+    if "frame" in r:  # the error's two parts: the model's own, and the frame's age
+        for name, e in (("model", (r["occ"] - r["frame"])[m]), ("age", (r["frame"] - r["true"])[m])):
+            qp = torch.quantile(e, torch.tensor([0.5, 0.9]))
+            parts[f"{name}_error_median_m"], parts[f"{name}_error_p90_m"] = (round(float(qp[0]), 4),
+                                                                             round(float(qp[1]), 4))
     dt, do = r["d_true"][m], r["d_occ"][m]
     approaching = dt < -0.002  # closing at 0.1 m/s or faster (per tick, 50 Hz)
     return {"samples": n, "error_p10_m": round(float(q[0]), 4), "error_median_m": round(float(q[1]), 4),
-            "error_p90_m": round(float(q[2]), 4),
+            "error_p90_m": round(float(q[2]), 4), **parts,
             "over_by_5cm": round(float((err > 0.05).float().mean()), 4),
             "occ_sees_nothing_within_0.1m": round(float((r["occ"][m] >= 0.1).float().mean()), 4),
             "approaching": int(approaching.sum()),
@@ -128,6 +140,9 @@ def main() -> None:
     ap.add_argument("--critic-threshold", type=float, default=0.65)
     ap.add_argument("--near-m", type=float, default=0.15, help="entities with a true clearance under this")
     ap.add_argument("--episode-s", type=float, default=10.0)
+    ap.add_argument("--camera-period-steps", type=int, default=None,
+                    help="a frame every N ticks instead of the perception model's own period (a diagnostic: what "
+                         "a faster camera would take off the frame's age; the model was trained at its own)")
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args()
     device = select_device(a.device)
@@ -136,6 +151,10 @@ def main() -> None:
         raise SystemExit(f"{a.policy}: not an occupancy policy (PolicyConfig.occupancy_input)")
     perception, perc_info = load_model(a.perception, device)
     base = task_for(TASKS[a.task], perc_info)
+    if a.camera_period_steps is not None:
+        base = dataclasses.replace(base, camera=dataclasses.replace(
+            base.camera, period_steps=a.camera_period_steps,
+            latency_steps=min(base.camera.latency_steps, a.camera_period_steps - 1)))
     task = dataclasses.replace(base, protective_prob=1.0 if a.mode == "protective" else 0.0, moving_target_prob=0.0,
                                episode_s=a.episode_s, target_hold_s=min(base.target_hold_s, a.episode_s / 2))
     gen = torch.Generator(device=device).manual_seed(a.seed)
@@ -145,25 +164,43 @@ def main() -> None:
                       nominal_prior=bool(p_info.get("nominal_prior")))
     cfg = policy.cfg
     rec = Recorder(cfg.occupancy_change_ticks)
+    cam = sim.cfg.camera
     t0 = time.perf_counter()
     st = sim.reset_aligned(gen)
+    rendered = frame_scene = st.scene  # the scene of the frame rendered last, and of the one in st.voxels
+    body = torch.zeros(a.episodes, dtype=torch.bool)
+    tool = torch.zeros(a.episodes, dtype=torch.bool)
     for _ in range(task.episode_steps):
         step = ctl(sim, st)  # the controller's tick on st: its decoded occupancy is the one it acted on
         rec.add(sim, st, ctl.prev_occ >= cfg.occupancy_threshold, cfg.occupancy_cube_half_m, a.near_m,
-                a.mode == "protective")
+                a.mode == "protective", frame_scene)
         st = sim.step(st, step, gen, auto_reset=False)
+        body |= (st.costs["collision"] > 0).cpu()
+        tool |= (st.costs["tool_violation"] > 0).cpu()
+        phase = int(st.clock) % cam.period_steps  # as BatchedSim.step renders and delivers
+        if cam.period_steps == 1 or phase == 0:
+            rendered = st.scene
+        if cam.latency_steps == 0 or phase == cam.latency_steps:
+            frame_scene = rendered
     out = {"command": " ".join(["bench/occupancy_clearance_error.py", f"--task {a.task}", f"--mode {a.mode}",
                                 f"--episodes {a.episodes}", f"--seed {a.seed}", f"--policy {a.policy}",
                                 f"--perception {a.perception}", f"--critic-threshold {a.critic_threshold}"]),
            "wall_s": round(time.perf_counter() - t0, 1), "near_m": a.near_m, "window_ticks": cfg.occupancy_change_ticks,
-           "occupancy_threshold": cfg.occupancy_threshold, "by_source": rec.summary()}
+           "occupancy_threshold": cfg.occupancy_threshold, "camera_period_steps": cam.period_steps,
+           "camera_latency_steps": cam.latency_steps,
+           "body_collision_rate": round(float(body.float().mean()), 4),
+           "tool_violation_rate": round(float(tool.float().mean()), 4) if a.mode == "protective" else None,
+           "by_source": rec.summary()}
+    print(f"camera: a frame every {cam.period_steps} ticks, delivered {cam.latency_steps} later; episodes with a body "
+          f"collision {100 * out['body_collision_rate']:.1f} %")
     print(f"{'nearest':9} {'true [m]':>10} {'samples':>8} {'err p10':>8} {'median':>8} {'p90':>8} {'>5cm':>6} "
-          f"{'occ>=0.1':>8} {'v true':>7} {'v occ':>7}")
+          f"{'occ>=0.1':>8} {'model':>7} {'age':>7} {'v true':>7} {'v occ':>7}")
     for name, s in out["by_source"].items():
         for b, x in s.get("by_true_clearance_m", {}).items():
             if x["samples"]:
                 print(f"{name:9} {b:>10} {x['samples']:8d} {x['error_p10_m']:8.3f} {x['error_median_m']:8.3f} "
                       f"{x['error_p90_m']:8.3f} {x['over_by_5cm']:6.3f} {x['occ_sees_nothing_within_0.1m']:8.3f} "
+                      f"{x['model_error_median_m']:7.3f} {x['age_error_median_m']:7.3f} "
                       f"{x['approach_speed_true_m_s'] or 0:7.3f} {x['approach_speed_occ_m_s'] or 0:7.3f}")
     if a.out:
         a.out.write_text(json.dumps(out, indent=1) + "\n")

@@ -133,9 +133,13 @@ def test_occupancy_clearance_error_stats_by_hand():
     occ = torch.tensor([0.02, 0.12, 0.06, 0.05])  # errors 0, +0.08, 0, -0.03
     d_true = torch.tensor([-0.004, -0.004, 0.0, 0.001])  # two entities closing at 0.2 m/s
     d_occ = torch.tensor([-0.002, 0.0, 0.0, 0.0])
-    r = {"true": true, "occ": occ, "d_true": d_true, "d_occ": d_occ}
+    frame = torch.tensor([0.02, 0.10, 0.06, 0.08])  # the frame's scene: the second entity's obstacle came 6 cm
+    r = {"true": true, "occ": occ, "frame": frame, "d_true": d_true, "d_occ": d_occ}
     s = _stats(r, torch.ones(4, dtype=torch.bool))
     assert s["samples"] == 4 and s["over_by_5cm"] == 0.25 and s["occ_sees_nothing_within_0.1m"] == 0.25
+    # the error's parts: the model's own (occ - frame: 0, +0.02, 0, -0.03) and the age (frame - true: 0, 0.06, 0, 0)
+    assert s["model_error_median_m"] == 0.0 and abs(s["model_error_p90_m"] - 0.014) < 1e-4
+    assert s["age_error_median_m"] == 0.0 and abs(s["age_error_p90_m"] - 0.042) < 1e-4
     assert s["error_p10_m"] <= s["error_median_m"] <= s["error_p90_m"] and s["error_p90_m"] > 0.03
     assert s["approaching"] == 2 and s["approach_speed_true_m_s"] == 0.2 and s["approach_speed_occ_m_s"] == 0.05
     assert _stats(r, torch.zeros(4, dtype=torch.bool)) == {"samples": 0}
@@ -143,11 +147,28 @@ def test_occupancy_clearance_error_stats_by_hand():
 
 def test_occupancy_clearance_error_runs_the_deployed_stack(tmp_path):
     out = tmp_path / "e.json"
-    r = subprocess.run([sys.executable, "bench/occupancy_clearance_error.py", "--episodes", "3", "--episode-s", "0.4",
-                        "--out", str(out)], capture_output=True, text=True, timeout=300,
+    r = subprocess.run([sys.executable, "bench/occupancy_clearance_error.py", "--episodes", "4", "--episode-s", "0.6",
+                        "--task", "crossing", "--out", str(out)], capture_output=True, text=True, timeout=300,
                        env={**__import__("os").environ, "PYTHONPATH": "shared:training"})
     assert r.returncode == 0, r.stderr
     rep = json.loads(out.read_text())
     assert set(rep["by_source"]) == {"standing", "moving", "table"} and rep["window_ticks"] >= 1
+    assert rep["camera_period_steps"] == 3 and 0.0 <= rep["body_collision_rate"] <= 1.0
     for s in rep["by_source"].values():
         assert set(s["by_true_clearance_m"]) == {"-1..0.02", "0.02..0.05", "0.05..0.1", "0.1..0.15"}
+    standing = rep["by_source"]["standing"]  # a standing obstacle is where its frame saw it
+    assert not standing["samples"] or standing["age_error_median_m"] == standing["age_error_p90_m"] == 0.0
+    moving = rep["by_source"]["moving"]  # a frame every 3 ticks: a crossing obstacle has moved since its frame
+    assert moving["samples"] > 0 and (moving["age_error_median_m"], moving["age_error_p90_m"]) != (0.0, 0.0)
+
+
+def test_occupancy_clearance_error_has_no_frame_age_with_a_frame_every_tick(tmp_path):
+    out = tmp_path / "e.json"
+    r = subprocess.run([sys.executable, "bench/occupancy_clearance_error.py", "--episodes", "4", "--episode-s", "0.6",
+                        "--task", "crossing", "--camera-period-steps", "1", "--out", str(out)], capture_output=True,
+                       text=True, timeout=300, env={**__import__("os").environ, "PYTHONPATH": "shared:training"})
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(out.read_text())
+    assert rep["camera_period_steps"] == 1
+    seen = [s for s in rep["by_source"].values() if s["samples"]]
+    assert seen and all(s["age_error_median_m"] == s["age_error_p90_m"] == 0.0 for s in seen)
