@@ -15,6 +15,10 @@ batched``) and, on every tick, takes both views of each entity with a true clear
 - that error in two parts: c_occ - c_frame, the model's own (c_frame: the clearance of this tick's arm to the
   scene as it stood when the frame the occupancy last read was rendered), and c_frame - c_true, the frame's age
   (the obstacles' motion since; the camera renders every ``period_steps`` ticks);
+- the same clearance on the training label's cells (a perfect occupancy model: c_label - c_true is what the
+  cells themselves cost), and the model's error against it, apart for entities whose nearest label cells the
+  camera saw (``visible``) and those it did not (``hidden``: the clearance to the label's unoccluded cells more
+  than 5 cm over the label's; an occluded obstacle, or its side facing the arm, that the model must remember);
 - the change per tick over the window (the approach speed the policy reads) in both views;
 each split by what is nearest in truth: a standing obstacle, a moving one, or the table; and by true clearance.
 Entities: collision links 2-6 (link 1 turns in place on the mount) and, in Protective mode, the tool box's
@@ -64,8 +68,8 @@ class Recorder:
     """Per (entity, tick) samples of the true clearance, its source, and the two views' clearance and change."""
 
     def __init__(self, window: int):
-        self.rows: dict[str, list[torch.Tensor]] = {k: [] for k in ("true", "occ", "frame", "d_true", "d_occ",
-                                                                    "source", "moving_scene")}
+        self.rows: dict[str, list[torch.Tensor]] = {k: [] for k in ("true", "occ", "frame", "label", "hidden",
+                                                                    "d_true", "d_occ", "source", "moving_scene")}
         self.w_true, self.w_occ = ClearanceWindow(window), ClearanceWindow(window)
 
     def add(self, sim, st, occupied: torch.Tensor, cube_half_m: float, near_m: float, protective: bool,
@@ -78,6 +82,11 @@ class Recorder:
         sdf = OccupancySDF(seen_cells(kin, occupied, st.q, st.tool_size, st.tool_offset, sim.centres, T_links=T),
                            sim.centres, cube_half_m)
         c_occ = features(kin, sdf, st.q, st.tool_corners, None, T_links=T)[1]
+        c_label, c_visible = (features(kin, OccupancySDF(seen_cells(kin, cells, st.q, st.tool_size, st.tool_offset,
+                                                                    sim.centres, T_links=T), sim.centres, cube_half_m),
+                                       st.q, st.tool_corners, None, T_links=T)[1]
+                              for cells in (st.occupancy, st.occupancy & ~st.occluded))
+        hidden = (c_visible - c_label) > 0.05
         fresh = st.t == 0
         d_true, d_occ = self.w_true.change(c_true, fresh), self.w_occ.change(c_occ, fresh)
         n_links = c_true.shape[1] - N_CORNERS
@@ -88,8 +97,8 @@ class Recorder:
         keep &= (c_true < near_m) & (st.t[:, None] >= 3)  # a full window of history
         mb, mc = moving_slots(st.scene)
         moving_scene = (mb.any(1) | mc.any(1))[:, None].expand_as(keep)
-        for k, v in (("true", c_true), ("occ", c_occ), ("frame", c_frame), ("d_true", d_true), ("d_occ", d_occ),
-                     ("source", source), ("moving_scene", moving_scene)):
+        for k, v in (("true", c_true), ("occ", c_occ), ("frame", c_frame), ("label", c_label), ("hidden", hidden),
+                     ("d_true", d_true), ("d_occ", d_occ), ("source", source), ("moving_scene", moving_scene)):
             self.rows[k].append(v[keep].cpu())
 
     def summary(self) -> dict:
@@ -105,6 +114,11 @@ class Recorder:
         return out
 
 
+def _median_p90(name: str, e: torch.Tensor) -> dict:
+    q = torch.quantile(e, torch.tensor([0.5, 0.9]))
+    return {f"{name}_error_median_m": round(float(q[0]), 4), f"{name}_error_p90_m": round(float(q[1]), 4)}
+
+
 def _stats(r: dict, m: torch.Tensor) -> dict:
     n = int(m.sum())
     if n == 0:
@@ -114,9 +128,15 @@ def _stats(r: dict, m: torch.Tensor) -> dict:
     parts = {}
     if "frame" in r:  # the error's two parts: the model's own, and the frame's age
         for name, e in (("model", (r["occ"] - r["frame"])[m]), ("age", (r["frame"] - r["true"])[m])):
-            qp = torch.quantile(e, torch.tensor([0.5, 0.9]))
-            parts[f"{name}_error_median_m"], parts[f"{name}_error_p90_m"] = (round(float(qp[0]), 4),
-                                                                             round(float(qp[1]), 4))
+            parts.update(_median_p90(name, e))
+    if "label" in r:  # the label's cells (a perfect model), and the model against them where the camera saw them
+        parts.update(_median_p90("label", (r["label"] - r["true"])[m]))
+        for name, split in (("visible", m & ~r["hidden"]), ("hidden", m & r["hidden"])):
+            e = (r["occ"] - r["label"])[split]
+            parts[f"{name}_samples"] = int(split.sum())
+            if e.numel():
+                parts.update(_median_p90(f"{name}_model_vs_label", e))
+                parts[f"{name}_over_label_by_5cm"] = round(float((e > 0.05).float().mean()), 4)
     dt, do = r["d_true"][m], r["d_occ"][m]
     approaching = dt < -0.002  # closing at 0.1 m/s or faster (per tick, 50 Hz)
     return {"samples": n, "error_p10_m": round(float(q[0]), 4), "error_median_m": round(float(q[1]), 4),
@@ -158,7 +178,7 @@ def main() -> None:
     task = dataclasses.replace(base, protective_prob=1.0 if a.mode == "protective" else 0.0, moving_target_prob=0.0,
                                episode_s=a.episode_s, target_hold_s=min(base.target_hold_s, a.episode_s / 2))
     gen = torch.Generator(device=device).manual_seed(a.seed)
-    sim = BatchedSim(task, a.episodes, device, render=True, labels=False)
+    sim = BatchedSim(task, a.episodes, device, render=True, labels=True)  # the labels: occupancy, occluded
     ctl = BatchedOurs(sim, perception, policy, BatchedNominal(sim.kin, dt_s=task.control_dt_s), a.critic_threshold,
                       previous_action=previous_action_for("auto", p_info), release_ticks=5,
                       nominal_prior=bool(p_info.get("nominal_prior")))
@@ -194,13 +214,16 @@ def main() -> None:
     print(f"camera: a frame every {cam.period_steps} ticks, delivered {cam.latency_steps} later; episodes with a body "
           f"collision {100 * out['body_collision_rate']:.1f} %")
     print(f"{'nearest':9} {'true [m]':>10} {'samples':>8} {'err p10':>8} {'median':>8} {'p90':>8} {'>5cm':>6} "
-          f"{'occ>=0.1':>8} {'model':>7} {'age':>7} {'v true':>7} {'v occ':>7}")
+          f"{'occ>=0.1':>8} {'model':>7} {'age':>7} {'label':>7} {'hidden':>6} {'vis>5':>6} {'hid>5':>6} "
+          f"{'v true':>7} {'v occ':>7}")
     for name, s in out["by_source"].items():
         for b, x in s.get("by_true_clearance_m", {}).items():
             if x["samples"]:
                 print(f"{name:9} {b:>10} {x['samples']:8d} {x['error_p10_m']:8.3f} {x['error_median_m']:8.3f} "
                       f"{x['error_p90_m']:8.3f} {x['over_by_5cm']:6.3f} {x['occ_sees_nothing_within_0.1m']:8.3f} "
                       f"{x['model_error_median_m']:7.3f} {x['age_error_median_m']:7.3f} "
+                      f"{x['label_error_median_m']:7.3f} {x['hidden_samples'] / x['samples']:6.3f} "
+                      f"{x.get('visible_over_label_by_5cm', 0):6.3f} {x.get('hidden_over_label_by_5cm', 0):6.3f} "
                       f"{x['approach_speed_true_m_s'] or 0:7.3f} {x['approach_speed_occ_m_s'] or 0:7.3f}")
     if a.out:
         a.out.write_text(json.dumps(out, indent=1) + "\n")

@@ -143,6 +143,11 @@ def test_occupancy_clearance_error_stats_by_hand():
     assert s["error_p10_m"] <= s["error_median_m"] <= s["error_p90_m"] and s["error_p90_m"] > 0.03
     assert s["approaching"] == 2 and s["approach_speed_true_m_s"] == 0.2 and s["approach_speed_occ_m_s"] == 0.05
     assert _stats(r, torch.zeros(4, dtype=torch.bool)) == {"samples": 0}
+    # the label's cells 1 cm short of the truth; the second entity's nearest label cells hidden from the camera
+    r |= {"label": true - 0.01, "hidden": torch.tensor([False, True, False, False])}
+    s = _stats(r, torch.ones(4, dtype=torch.bool))
+    assert abs(s["label_error_median_m"] + 0.01) < 1e-6 and (s["visible_samples"], s["hidden_samples"]) == (3, 1)
+    assert s["hidden_over_label_by_5cm"] == 1.0 and s["visible_over_label_by_5cm"] == 0.0  # +9 cm against +1, +1, -2
 
 
 def test_occupancy_clearance_error_runs_the_deployed_stack(tmp_path):
@@ -160,6 +165,9 @@ def test_occupancy_clearance_error_runs_the_deployed_stack(tmp_path):
     assert not standing["samples"] or standing["age_error_median_m"] == standing["age_error_p90_m"] == 0.0
     moving = rep["by_source"]["moving"]  # a frame every 3 ticks: a crossing obstacle has moved since its frame
     assert moving["samples"] > 0 and (moving["age_error_median_m"], moving["age_error_p90_m"]) != (0.0, 0.0)
+    # the label's cells: every sample is either visible or hidden, and the label errs by about its cells' size
+    assert moving["visible_samples"] + moving["hidden_samples"] == moving["samples"]
+    assert -0.05 < moving["label_error_median_m"] < 0.0
 
 
 def test_occupancy_clearance_error_has_no_frame_age_with_a_frame_every_tick(tmp_path):
