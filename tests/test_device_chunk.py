@@ -15,10 +15,16 @@ def test_perception_then_policy_chunks_resume(tmp_path):
     assert device_chunk.main(["perception", "--minutes", "1e-6", "--out", str(a), "--device", "cpu",
                               "--set", tiny]) == 0
     assert sorted(x.name for x in (a / "checkpoint").iterdir()) == ["meta.pt", "model.pt", "target.pt"]
+    # resumed, and the shipped occupancy policy scored on the new model's decoded occupancy
     assert device_chunk.main(["perception", "--minutes", "1e-6", "--resume", str(a), "--out", str(b),
-                              "--device", "cpu"]) == 0
+                              "--device", "cpu", "--policy", "models/policy.pt", "--eval-episodes", "2",
+                              "--eval-episode-s", "0.1", "--eval-tasks", "static", "--eval-thresholds", "0.65",
+                              "--eval-previous-action", "commanded"]) == 0
     rows = [json.loads(x) for x in (b / "curves.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in rows] == [1, 2]  # resumed, with the first chunk's settings
+    table = [json.loads(x) for x in (b / "table3.jsonl").read_text().splitlines()]
+    assert [(r["mode"], r["perception_model"], r["policy_model"]) for r in table] == [
+        (m, str(b / "perception.pt"), "models/policy.pt") for m in ("protective", "engage")]
     assert json.loads((b / "chunk.json").read_text())["num_envs"] == 2
     pol = json.dumps({"num_envs": 2, "steps_per_env": 2, "bc_iterations": 1, "constraint_delay": 1})
     c, d = tmp_path / "q1", tmp_path / "q2"

@@ -74,10 +74,14 @@ def run_perception(args) -> dict:
     if model:
         over["model"] = config_from_dict(PerceptionConfig, model)
     cfg = _merge(PerceptionTrainConfig, saved, over)
+    if args.eval_episodes and not args.policy:
+        raise SystemExit("perception --eval-episodes scores a policy on the new model: name it with --policy")
     row = train(cfg, progress=False)
     (out / "chunk.json").write_text(json.dumps(_jsonable(cfg)))
     for name in ("adam_exp_avg.pt", "adam_exp_avg_sq.pt"):  # bring back only what fits: the moments restart
         (out / "checkpoint" / name).unlink(missing_ok=True)
+    if args.eval_episodes:  # e.g. the shipped occupancy policy, which reads any collidable model's occupancy
+        _table3(out, out / "perception.pt", row, args, policy=Path(args.policy))
     return row
 
 
@@ -180,7 +184,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--eval-on-occupancy", action="store_true",
                     help="eval of a privileged teacher: its features from the perception model's decoded occupancy "
                          "(BatchedEvalArgs.teacher_on_occupancy)")
-    ap.add_argument("--policy", default=None, help="eval: the policy file to score")
+    ap.add_argument("--policy", default=None,
+                    help="eval: the policy file to score; perception: the policy whose rows on the new model "
+                         "--eval-episodes asks for")
     ap.add_argument("--nominal", action="store_true", help="eval: the nominal controller's rows first")
     ap.add_argument("--set", default=None, help='config overrides as JSON, e.g. \'{"num_envs": 2048}\'')
     args = ap.parse_args(argv)
