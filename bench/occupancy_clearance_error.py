@@ -204,7 +204,8 @@ def main() -> None:
             frame_scene = rendered
     out = {"command": " ".join(["bench/occupancy_clearance_error.py", f"--task {a.task}", f"--mode {a.mode}",
                                 f"--episodes {a.episodes}", f"--seed {a.seed}", f"--policy {a.policy}",
-                                f"--perception {a.perception}", f"--critic-threshold {a.critic_threshold}"]),
+                                f"--perception {a.perception}", f"--critic-threshold {a.critic_threshold}"]
+                       + ([f"--camera-period-steps {a.camera_period_steps}"] if a.camera_period_steps else [])),
            "wall_s": round(time.perf_counter() - t0, 1), "near_m": a.near_m, "window_ticks": cfg.occupancy_change_ticks,
            "occupancy_threshold": cfg.occupancy_threshold, "camera_period_steps": cam.period_steps,
            "camera_latency_steps": cam.latency_steps,
