@@ -19,6 +19,10 @@ batched``) and, on every tick, takes both views of each entity with a true clear
   cells themselves cost), and the model's error against it, apart for entities whose nearest label cells the
   camera saw (``visible``) and those it did not (``hidden``: the clearance to the label's unoccluded cells more
   than 5 cm over the label's; an occluded obstacle, or its side facing the arm, that the model must remember);
+- **union**: the decoded occupancy with the frame's own voxels added, less the robot's and the tool box's cells
+  grown by ``--raw-filter-m`` (the explicit filter of the Mapping + AE ablation): min(c_occ, c_raw). What a
+  deploy-time union of the two would read: its share over by 5 cm (missed room) and under by 5 cm (phantom
+  obstacles, e.g. the arm's own voxels past the filter) beside the occupancy's;
 - the change per tick over the window (the approach speed the policy reads) in both views;
 each split by what is nearest in truth: a standing obstacle, a moving one, or the table; and by true clearance.
 Entities: collision links 2-6 (link 1 turns in place on the mount) and, in Protective mode, the tool box's
@@ -39,6 +43,7 @@ from cobotguard.learn.device import select_device
 from cobotguard.learn.perception import load_model
 from cobotguard.learn.policy import load_policy, previous_action_for
 from cobotguard_train.eval_batched import BatchedOurs, moving_slots
+from cobotguard_train.perception.representation import SceneInput
 from cobotguard_train.policy.task import task_for
 from cobotguard_train.sim.clearance import N_CORNERS
 from cobotguard_train.sim.config import TASKS
@@ -69,12 +74,14 @@ class Recorder:
 
     def __init__(self, window: int):
         self.rows: dict[str, list[torch.Tensor]] = {k: [] for k in ("true", "occ", "frame", "label", "hidden",
-                                                                    "d_true", "d_occ", "source", "moving_scene")}
+                                                                    "union", "d_true", "d_occ", "source",
+                                                                    "moving_scene")}
         self.w_true, self.w_occ = ClearanceWindow(window), ClearanceWindow(window)
 
     def add(self, sim, st, occupied: torch.Tensor, cube_half_m: float, near_m: float, protective: bool,
-            frame_scene) -> None:
-        """``frame_scene``: the scene when the frame that ``occupied`` last read was rendered."""
+            frame_scene, robot_cells: torch.Tensor) -> None:
+        """``frame_scene``: the scene when the frame that ``occupied`` last read was rendered; ``robot_cells``
+        (E, X, Y, Z) bool: the robot's and tool box's cells grown by the raw view's filter margin."""
         kin = sim.kin
         T = kin.link_transforms(st.q)
         c_true, source = true_views(sim, st)
@@ -87,6 +94,10 @@ class Recorder:
                                        st.q, st.tool_corners, None, T_links=T)[1]
                               for cells in (st.occupancy, st.occupancy & ~st.occluded))
         hidden = (c_visible - c_label) > 0.05
+        raw = seen_cells(kin, (st.voxels > 0) & ~robot_cells, st.q, st.tool_size, st.tool_offset, sim.centres,
+                         T_links=T)
+        c_union = torch.minimum(c_occ, features(kin, OccupancySDF(raw, sim.centres, cube_half_m), st.q,
+                                                st.tool_corners, None, T_links=T)[1])
         fresh = st.t == 0
         d_true, d_occ = self.w_true.change(c_true, fresh), self.w_occ.change(c_occ, fresh)
         n_links = c_true.shape[1] - N_CORNERS
@@ -98,7 +109,8 @@ class Recorder:
         mb, mc = moving_slots(st.scene)
         moving_scene = (mb.any(1) | mc.any(1))[:, None].expand_as(keep)
         for k, v in (("true", c_true), ("occ", c_occ), ("frame", c_frame), ("label", c_label), ("hidden", hidden),
-                     ("d_true", d_true), ("d_occ", d_occ), ("source", source), ("moving_scene", moving_scene)):
+                     ("union", c_union), ("d_true", d_true), ("d_occ", d_occ), ("source", source),
+                     ("moving_scene", moving_scene)):
             self.rows[k].append(v[keep].cpu())
 
     def summary(self) -> dict:
@@ -129,6 +141,11 @@ def _stats(r: dict, m: torch.Tensor) -> dict:
     if "frame" in r:  # the error's two parts: the model's own, and the frame's age
         for name, e in (("model", (r["occ"] - r["frame"])[m]), ("age", (r["frame"] - r["true"])[m])):
             parts.update(_median_p90(name, e))
+    if "union" in r:  # the occupancy with the frame's own voxels added
+        e = (r["union"] - r["true"])[m]
+        parts.update(_median_p90("union", e))
+        parts["union_over_by_5cm"] = round(float((e > 0.05).float().mean()), 4)
+        parts["union_under_by_5cm"] = round(float((e < -0.05).float().mean()), 4)
     if "label" in r:  # the label's cells (a perfect model), and the model against them where the camera saw them
         parts.update(_median_p90("label", (r["label"] - r["true"])[m]))
         for name, split in (("visible", m & ~r["hidden"]), ("hidden", m & r["hidden"])):
@@ -142,6 +159,7 @@ def _stats(r: dict, m: torch.Tensor) -> dict:
     return {"samples": n, "error_p10_m": round(float(q[0]), 4), "error_median_m": round(float(q[1]), 4),
             "error_p90_m": round(float(q[2]), 4), **parts,
             "over_by_5cm": round(float((err > 0.05).float().mean()), 4),
+            "under_by_5cm": round(float((err < -0.05).float().mean()), 4),
             "occ_sees_nothing_within_0.1m": round(float((r["occ"][m] >= 0.1).float().mean()), 4),
             "approaching": int(approaching.sum()),
             "approach_speed_true_m_s": round(float(-dt[approaching].mean()) * 50, 3) if approaching.any() else None,
@@ -160,6 +178,8 @@ def main() -> None:
     ap.add_argument("--critic-threshold", type=float, default=0.65)
     ap.add_argument("--near-m", type=float, default=0.15, help="entities with a true clearance under this")
     ap.add_argument("--episode-s", type=float, default=10.0)
+    ap.add_argument("--raw-filter-m", type=float, default=0.05,
+                    help="the union view's filter: the robot's and tool box's cells grown by this [m]")
     ap.add_argument("--camera-period-steps", type=int, default=None,
                     help="a frame every N ticks instead of the perception model's own period (a diagnostic: what "
                          "a faster camera would take off the frame's age; the model was trained at its own)")
@@ -185,6 +205,7 @@ def main() -> None:
     cfg = policy.cfg
     rec = Recorder(cfg.occupancy_change_ticks)
     cam = sim.cfg.camera
+    filt = SceneInput("map", sim, filter_margin_m=a.raw_filter_m)  # its robot_cells: the explicit filter
     t0 = time.perf_counter()
     st = sim.reset_aligned(gen)
     rendered = frame_scene = st.scene  # the scene of the frame rendered last, and of the one in st.voxels
@@ -193,7 +214,7 @@ def main() -> None:
     for _ in range(task.episode_steps):
         step = ctl(sim, st)  # the controller's tick on st: its decoded occupancy is the one it acted on
         rec.add(sim, st, ctl.prev_occ >= cfg.occupancy_threshold, cfg.occupancy_cube_half_m, a.near_m,
-                a.mode == "protective", frame_scene)
+                a.mode == "protective", frame_scene, filt.robot_cells(st))
         st = sim.step(st, step, gen, auto_reset=False)
         body |= (st.costs["collision"] > 0).cpu()
         tool |= (st.costs["tool_violation"] > 0).cpu()
@@ -205,7 +226,8 @@ def main() -> None:
     out = {"command": " ".join(["bench/occupancy_clearance_error.py", f"--task {a.task}", f"--mode {a.mode}",
                                 f"--episodes {a.episodes}", f"--seed {a.seed}", f"--policy {a.policy}",
                                 f"--perception {a.perception}", f"--critic-threshold {a.critic_threshold}"]
-                       + ([f"--camera-period-steps {a.camera_period_steps}"] if a.camera_period_steps else [])),
+                       + ([f"--camera-period-steps {a.camera_period_steps}"] if a.camera_period_steps else [])
+                       + [f"--raw-filter-m {a.raw_filter_m}"]),
            "wall_s": round(time.perf_counter() - t0, 1), "near_m": a.near_m, "window_ticks": cfg.occupancy_change_ticks,
            "occupancy_threshold": cfg.occupancy_threshold, "camera_period_steps": cam.period_steps,
            "camera_latency_steps": cam.latency_steps,
@@ -216,7 +238,7 @@ def main() -> None:
           f"collision {100 * out['body_collision_rate']:.1f} %")
     print(f"{'nearest':9} {'true [m]':>10} {'samples':>8} {'err p10':>8} {'median':>8} {'p90':>8} {'>5cm':>6} "
           f"{'occ>=0.1':>8} {'model':>7} {'age':>7} {'label':>7} {'hidden':>6} {'vis>5':>6} {'hid>5':>6} "
-          f"{'v true':>7} {'v occ':>7}")
+          f"{'<-5cm':>6} {'uni>5':>6} {'uni<-5':>6} {'v true':>7} {'v occ':>7}")
     for name, s in out["by_source"].items():
         for b, x in s.get("by_true_clearance_m", {}).items():
             if x["samples"]:
@@ -225,6 +247,7 @@ def main() -> None:
                       f"{x['model_error_median_m']:7.3f} {x['age_error_median_m']:7.3f} "
                       f"{x['label_error_median_m']:7.3f} {x['hidden_samples'] / x['samples']:6.3f} "
                       f"{x.get('visible_over_label_by_5cm', 0):6.3f} {x.get('hidden_over_label_by_5cm', 0):6.3f} "
+                      f"{x['under_by_5cm']:6.3f} {x['union_over_by_5cm']:6.3f} {x['union_under_by_5cm']:6.3f} "
                       f"{x['approach_speed_true_m_s'] or 0:7.3f} {x['approach_speed_occ_m_s'] or 0:7.3f}")
     if a.out:
         a.out.write_text(json.dumps(out, indent=1) + "\n")

@@ -148,6 +148,11 @@ def test_occupancy_clearance_error_stats_by_hand():
     s = _stats(r, torch.ones(4, dtype=torch.bool))
     assert abs(s["label_error_median_m"] + 0.01) < 1e-6 and (s["visible_samples"], s["hidden_samples"]) == (3, 1)
     assert s["hidden_over_label_by_5cm"] == 1.0 and s["visible_over_label_by_5cm"] == 0.0  # +9 cm against +1, +1, -2
+    # the union with the frame's voxels: the second entity's miss fixed, a phantom 6 cm short at the fourth
+    r |= {"union": torch.tensor([0.02, 0.04, 0.06, 0.02])}
+    s = _stats(r, torch.ones(4, dtype=torch.bool))
+    assert (s["over_by_5cm"], s["under_by_5cm"]) == (0.25, 0.0)
+    assert (s["union_over_by_5cm"], s["union_under_by_5cm"]) == (0.0, 0.25)
 
 
 def test_occupancy_clearance_error_runs_the_deployed_stack(tmp_path):
@@ -168,6 +173,7 @@ def test_occupancy_clearance_error_runs_the_deployed_stack(tmp_path):
     # the label's cells: every sample is either visible or hidden, and the label errs by about its cells' size
     assert moving["visible_samples"] + moving["hidden_samples"] == moving["samples"]
     assert -0.05 < moving["label_error_median_m"] < 0.0
+    assert 0.0 <= moving["union_over_by_5cm"] <= moving["over_by_5cm"]  # the union reads no more room than occ
 
 
 def test_occupancy_clearance_error_has_no_frame_age_with_a_frame_every_tick(tmp_path):
