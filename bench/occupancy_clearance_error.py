@@ -55,10 +55,10 @@ SOURCES = ("standing", "moving", "table")
 BINS_M = (-1.0, 0.02, 0.05, 0.1, 0.15)
 
 
-def true_views(sim: BatchedSim, st):
-    """(E, links + 8) true clearance of every entity and (E, links + 8) index into ``SOURCES`` of what is nearest."""
+def true_views(sim: BatchedSim, st, T: torch.Tensor):
+    """(E, links + 8) true clearance of every entity and (E, links + 8) index into ``SOURCES`` of what is nearest;
+    ``T``: the link transforms at ``st.q``."""
     kin = sim.kin
-    T = kin.link_transforms(st.q)
     mb, mc = moving_slots(st.scene)
     standing, moving = park(st.scene, ~mb, ~mc), park(st.scene, mb, mc)
     per = []
@@ -74,8 +74,7 @@ class Recorder:
 
     def __init__(self, window: int):
         self.rows: dict[str, list[torch.Tensor]] = {k: [] for k in ("true", "occ", "frame", "label", "hidden",
-                                                                    "union", "d_true", "d_occ", "source",
-                                                                    "moving_scene")}
+                                                                    "union", "d_true", "d_occ", "source")}
         self.w_true, self.w_occ = ClearanceWindow(window), ClearanceWindow(window)
 
     def add(self, sim, st, occupied: torch.Tensor, cube_half_m: float, near_m: float, protective: bool,
@@ -84,20 +83,17 @@ class Recorder:
         (E, X, Y, Z) bool: the robot's and tool box's cells grown by the raw view's filter margin."""
         kin = sim.kin
         T = kin.link_transforms(st.q)
-        c_true, source = true_views(sim, st)
-        c_frame, _ = true_views(sim, st.replace(scene=frame_scene))
-        sdf = OccupancySDF(seen_cells(kin, occupied, st.q, st.tool_size, st.tool_offset, sim.centres, T_links=T),
-                           sim.centres, cube_half_m)
-        c_occ = features(kin, sdf, st.q, st.tool_corners, None, T_links=T)[1]
-        c_label, c_visible = (features(kin, OccupancySDF(seen_cells(kin, cells, st.q, st.tool_size, st.tool_offset,
-                                                                    sim.centres, T_links=T), sim.centres, cube_half_m),
-                                       st.q, st.tool_corners, None, T_links=T)[1]
-                              for cells in (st.occupancy, st.occupancy & ~st.occluded))
-        hidden = (c_visible - c_label) > 0.05
-        raw = seen_cells(kin, (st.voxels > 0) & ~robot_cells, st.q, st.tool_size, st.tool_offset, sim.centres,
-                         T_links=T)
-        c_union = torch.minimum(c_occ, features(kin, OccupancySDF(raw, sim.centres, cube_half_m), st.q,
-                                                st.tool_corners, None, T_links=T)[1])
+        c_true, source = true_views(sim, st, T)
+        c_frame, _ = true_views(sim, st.replace(scene=frame_scene), T)
+
+        def clearance(cells: torch.Tensor) -> torch.Tensor:  # every entity's clearance to these cells, less own
+            seen = seen_cells(kin, cells, st.q, st.tool_size, st.tool_offset, sim.centres, T_links=T)
+            return features(kin, OccupancySDF(seen, sim.centres, cube_half_m), st.q, st.tool_corners, None,
+                            T_links=T)[1]
+
+        c_occ, c_label = clearance(occupied), clearance(st.occupancy)
+        hidden = (clearance(st.occupancy & ~st.occluded) - c_label) > 0.05
+        c_union = torch.minimum(c_occ, clearance((st.voxels > 0) & ~robot_cells))
         fresh = st.t == 0
         d_true, d_occ = self.w_true.change(c_true, fresh), self.w_occ.change(c_occ, fresh)
         n_links = c_true.shape[1] - N_CORNERS
@@ -106,11 +102,8 @@ class Recorder:
         if protective:
             keep[:, n_links:] = True
         keep &= (c_true < near_m) & (st.t[:, None] >= 3)  # a full window of history
-        mb, mc = moving_slots(st.scene)
-        moving_scene = (mb.any(1) | mc.any(1))[:, None].expand_as(keep)
         for k, v in (("true", c_true), ("occ", c_occ), ("frame", c_frame), ("label", c_label), ("hidden", hidden),
-                     ("union", c_union), ("d_true", d_true), ("d_occ", d_occ), ("source", source),
-                     ("moving_scene", moving_scene)):
+                     ("union", c_union), ("d_true", d_true), ("d_occ", d_occ), ("source", source)):
             self.rows[k].append(v[keep].cpu())
 
     def summary(self) -> dict:
