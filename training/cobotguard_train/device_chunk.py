@@ -168,7 +168,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cuda")
     ap.add_argument("--perception", default=None, help="policy: the frozen perception model file")
     ap.add_argument("--teacher", default=None, help="distill: the privileged teacher's policy file")
-    ap.add_argument("--eval-episodes", type=int, default=0, help="policy, distill, perception: Table III rows after training")
+    ap.add_argument("--eval-episodes", type=int, default=0,
+                    help="policy, distill, perception: Table III rows after training")
     ap.add_argument("--eval-seed", type=int, default=7,
                     help="seed of those rows' scenes (7: Table III's; another to choose a setting on unseen scenes)")
     ap.add_argument("--eval-episode-s", type=float, default=10.0, help="policy: episode length of those rows")
